@@ -1,0 +1,102 @@
+"""Self-describing checkpoints: ``weights.safetensors`` + ``card.json``.
+
+No pickle anywhere. The card carries the model config, so a checkpoint
+rebuilds its own model; the sha256 of the weights file is checked on load.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from cddm import __version__
+from cddm.model.trajectory import ModelConfig, TrajectoryModel
+
+WEIGHTS = "weights.safetensors"
+CARD = "card.json"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, incomplete or corrupt."""
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _fsync_write(path: Path, text: str) -> None:
+    with path.open("w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def save_checkpoint(
+    directory: Path, model: TrajectoryModel, card: dict[str, Any]
+) -> dict[str, Any]:
+    """Write weights + card into ``directory`` (created). Returns the full card."""
+    directory.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    save_file(state, str(directory / WEIGHTS))
+    full = {
+        **card,
+        "config": model.config.to_dict(),
+        "hidden": model.config.denoiser.hidden,
+        "parameters": {
+            "encoder": sum(p.numel() for p in model.encoder.parameters()),
+            "denoiser": sum(p.numel() for p in model.denoiser.parameters()),
+        },
+        "package_version": __version__,
+        "weights_sha256": sha256_file(directory / WEIGHTS),
+    }
+    _fsync_write(directory / CARD, json.dumps(full, indent=2, sort_keys=True) + "\n")
+    return full
+
+
+def read_card(directory: Path) -> dict[str, Any]:
+    path = directory / CARD
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no card.json")
+    try:
+        card: dict[str, Any] = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path}: invalid JSON ({exc})") from exc
+    return card
+
+
+def load_checkpoint(
+    directory: Path, *, verify: bool = True
+) -> tuple[TrajectoryModel, dict[str, Any]]:
+    """Rebuild the model from its card and load its weights (eval mode)."""
+    card = read_card(directory)
+    weights = directory / WEIGHTS
+    if not weights.is_file():
+        raise CheckpointError(f"{weights}: missing")
+    if verify:
+        digest = sha256_file(weights)
+        if digest != card.get("weights_sha256"):
+            raise CheckpointError(
+                f"{weights}: sha256 {digest} does not match the card's {card.get('weights_sha256')}"
+            )
+    model = TrajectoryModel(ModelConfig.from_dict(card["config"]))
+    model.load_state_dict(load_file(str(weights)))
+    model.eval()
+    return model, card
+
+
+def save_tensors(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(path))
+
+
+def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(path))

@@ -1,0 +1,201 @@
+"""Command line: ``cddm train | pretrain | evaluate | cost | report``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from cddm.config import get_preset
+from cddm.data.ethucy import SCENES, DataError, resolve_data_root
+from cddm.data.windows import load_windows
+
+
+def _common_data(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--data-root",
+        default=None,
+        help="ETH-UCY root (default: $CDDM_DATA_ROOT, else ./data/eth_ucy)",
+    )
+    p.add_argument("--scene", required=True, choices=SCENES)
+
+
+def _train_one(args: argparse.Namespace, role: str, out: Path, encoder_from: Path | None) -> Any:
+    from cddm.train import pretrain
+
+    cfg = get_preset(args.preset).for_role(role)  # type: ignore[arg-type]
+    cfg = cfg.override(epochs=args.epochs, seed=args.seed)
+    root = resolve_data_root(args.data_root)
+    train_set = load_windows(root, args.scene, "train", full_only=False)
+    val_set = load_windows(root, args.scene, "val", full_only=True)
+    card = {
+        "data": {
+            "dataset": "eth_ucy",
+            "scene": args.scene,
+            "train_split": "train",
+            "selection_split": "val",
+            "train_windows": len(train_set),
+            "val_windows": len(val_set),
+        },
+        "preset": args.preset,
+        "method": "pretrain",
+    }
+    info = pretrain(
+        cfg,
+        role=role,
+        train_set=train_set,
+        val_set=val_set,
+        out=out,  # type: ignore[arg-type]
+        card=card,
+        encoder_from=encoder_from,
+        progress=not args.no_progress,
+    )
+    summary = {
+        "role": role,
+        "scene": args.scene,
+        "preset": args.preset,
+        "best": str(info.best_dir),
+        "best_epoch": info.best_epoch,
+        "best_val": info.best_val,
+        "seconds": round(info.seconds, 1),
+        "seconds_per_epoch": round(info.seconds_per_epoch, 1),
+        "epochs": info.epochs,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary))
+    return info
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    enc = Path(args.encoder_from) if args.encoder_from else None
+    _train_one(args, args.role, Path(args.out), enc)
+    return 0
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    teacher = _train_one(args, "teacher", out / "teacher", None)
+    _train_one(args, "student", out / "student", teacher.best_dir)
+    return 0
+
+
+def _int_list(s: str) -> list[int]:
+    try:
+        values = [int(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {s!r}")
+    return values
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from cddm.evaluate import evaluate_checkpoint
+
+    torch.set_num_threads(args.threads) if args.threads else None
+    res = evaluate_checkpoint(
+        Path(args.checkpoint),
+        data_root=resolve_data_root(args.data_root),
+        scene=args.scene,
+        split=args.split,
+        steps=args.steps,
+        seeds=args.seeds,
+        num_samples=args.num_samples,
+        max_windows=args.max_windows,
+        precision=args.precision,
+    )
+    text = json.dumps(res, indent=2) + "\n"
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+    print(text)
+    return 0
+
+
+def cmd_cost(args: argparse.Namespace) -> int:
+    from cddm.cost import cost_report
+
+    print(json.dumps(cost_report(hiddens=args.hidden), indent=2))
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from cddm.report import write_results
+
+    path = write_results(Path(args.results), Path(args.out))
+    print(f"wrote {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cddm", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def training_args(p: argparse.ArgumentParser) -> None:
+        _common_data(p)
+        p.add_argument("--preset", default="cpu", help="smoke | cpu | paper")
+        p.add_argument("--out", required=True, help="run directory (resumes if it has state/)")
+        p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
+        p.add_argument("--seed", type=int, default=None)
+        p.add_argument(
+            "--no-progress", action="store_true", help="no tqdm bar (logs still written)"
+        )
+
+    p = sub.add_parser("train", help="pretrain one model (teacher or student)")
+    training_args(p)
+    p.add_argument("--role", choices=("teacher", "student"), required=True)
+    p.add_argument(
+        "--encoder-from",
+        default=None,
+        help="student only: teacher checkpoint dir whose encoder is copied and frozen",
+    )
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("pretrain", help="teacher (H=256) then student (H=16, frozen encoder)")
+    training_args(p)
+    p.set_defaults(func=cmd_pretrain)
+
+    p = sub.add_parser("evaluate", help="best-of-N minADE/minFDE of a checkpoint")
+    _common_data(p)
+    p.add_argument("--checkpoint", required=True, help="checkpoint dir (card.json + weights)")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--steps", type=_int_list, default=[128, 32, 8, 4, 2])
+    p.add_argument("--seeds", type=_int_list, default=[0, 1, 2])
+    p.add_argument("--num-samples", type=int, default=20)
+    p.add_argument(
+        "--max-windows",
+        type=int,
+        default=None,
+        help="evaluate a fixed seeded subset of this many windows (reported)",
+    )
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--out", default=None, help="write the JSON here too")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("cost", help="parameters and FLOPs per sampling step")
+    p.add_argument("--hidden", type=_int_list, default=[256, 16])
+    p.set_defaults(func=cmd_cost)
+
+    p = sub.add_parser("report", help="regenerate docs/results.md from results JSON")
+    p.add_argument("--results", default="results")
+    p.add_argument("--out", default="docs/results.md")
+    p.set_defaults(func=cmd_report)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (DataError, ValueError, FileNotFoundError) as exc:
+        print(f"cddm: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""Typed training configurations and the named presets.
+
+Presets (sized by measured seconds per epoch, see docs/results.md):
+
+* ``smoke``: seconds, for tests; tiny widths.
+* ``cpu``: what fits a 2-core machine: H=256 teacher and H=16 student with
+  few epochs over a per-epoch sample of the training windows.
+* ``paper``: H=256, 128 steps, MID-scale epochs, for a GPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Literal
+
+Role = Literal["teacher", "student"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One pretraining run. Every field is checked at construction."""
+
+    hidden: int
+    epochs: int
+    steps: int = 128  # K of the discrete training time grid t = i / K
+    batch_size: int = 256
+    lr: float = 1e-3  # AdamW, decays linearly to 0 over the run
+    weight_decay: float = 0.01
+    ema_decay: float = 0.999
+    grad_clip: float = 1.0
+    seed: int = 0
+    windows_per_epoch: int | None = None  # None: every training window once per epoch
+    val_windows: int = 256  # fixed seeded subset of full val windows for selection
+    val_samples: int = 20
+    val_steps: int = 8  # DDIM steps of the selection metric (val minADE+minFDE)
+    encoder_history_hidden: int = 128
+    encoder_edge_hidden: int = 64
+    decoder_dropout: float = 0.1
+    encoder_dropout: float = 0.25
+    eval_precision: str = "fp32"  # sampling precision of the val metric: fp32 or bf16
+
+    def __post_init__(self) -> None:
+        positive = (
+            "hidden",
+            "epochs",
+            "steps",
+            "batch_size",
+            "val_windows",
+            "val_samples",
+            "val_steps",
+            "encoder_history_hidden",
+            "encoder_edge_hidden",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.grad_clip <= 0:
+            raise ValueError(f"TrainConfig.grad_clip must be > 0, got {self.grad_clip}")
+        if self.eval_precision not in ("fp32", "bf16"):
+            raise ValueError(
+                f"TrainConfig.eval_precision must be fp32 or bf16, got {self.eval_precision!r}"
+            )
+        if self.windows_per_epoch is not None and self.windows_per_epoch < 1:
+            raise ValueError(
+                f"TrainConfig.windows_per_epoch must be >= 1, got {self.windows_per_epoch}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        return cls(**d)
+
+    def override(self, **kwargs: Any) -> TrainConfig:
+        return replace(self, **{k: v for k, v in kwargs.items() if v is not None})
+
+
+@dataclass(frozen=True)
+class Preset:
+    teacher: TrainConfig
+    student: TrainConfig
+
+    def for_role(self, role: Role) -> TrainConfig:
+        return self.teacher if role == "teacher" else self.student
+
+
+PRESETS: dict[str, Preset] = {
+    "smoke": Preset(
+        teacher=TrainConfig(
+            hidden=8,
+            epochs=2,
+            steps=8,
+            batch_size=32,
+            windows_per_epoch=128,
+            val_windows=16,
+            val_samples=4,
+            val_steps=2,
+            encoder_history_hidden=16,
+            encoder_edge_hidden=8,
+            ema_decay=0.9,
+        ),
+        student=TrainConfig(
+            hidden=4,
+            epochs=2,
+            steps=8,
+            batch_size=32,
+            windows_per_epoch=128,
+            val_windows=16,
+            val_samples=4,
+            val_steps=2,
+            encoder_history_hidden=16,
+            encoder_edge_hidden=8,
+            ema_decay=0.9,
+        ),
+    ),
+    "cpu": Preset(
+        teacher=TrainConfig(
+            hidden=256,
+            epochs=10,
+            windows_per_epoch=8192,
+            ema_decay=0.995,
+            val_windows=128,
+            eval_precision="bf16",
+        ),
+        student=TrainConfig(
+            hidden=16,
+            epochs=10,
+            windows_per_epoch=16384,
+            ema_decay=0.995,
+            val_windows=256,
+        ),
+    ),
+    "paper": Preset(
+        teacher=TrainConfig(hidden=256, epochs=90, batch_size=256),
+        student=TrainConfig(hidden=16, epochs=90, batch_size=256),
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None

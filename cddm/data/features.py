@@ -1,0 +1,311 @@
+"""Model inputs and targets (torch), shared by training and the prediction service.
+
+Training batches come from :func:`collate` (a :class:`~cddm.data.windows.WindowSet`);
+serving batches from :func:`batch_from_positions`. Both go through
+:func:`state_features` and :func:`future_velocity`, so features are computed
+identically in both paths.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from cddm.data.ethucy import DT
+from cddm.data.windows import OBS_LEN, PRED_LEN, WindowSet
+
+POS_SCALE: Final = 1.0
+"""Metres; relative positions are already O(1-10) m (Trajectron++ pedestrian standardisation)."""
+
+VEL_SCALE: Final = 2.0
+"""m/s; Trajectron++ pedestrian velocity std, walking speed is ~1.3 m/s."""
+
+ACC_SCALE: Final = 1.0
+"""m/s^2; Trajectron++ pedestrian acceleration std."""
+
+HEADING_EPS: Final = 0.1
+"""m/s; speeds well below this give a heading vector shrinking to 0 instead of noise."""
+
+FUT_VEL_SCALE: Final = 1.0
+"""m/s; measured per-component future velocity std on the five train splits is
+0.34-1.02 m/s before rotation (~0.6-0.8 after random rotation), so the
+diffusion target is O(1) without rescaling."""
+
+STATE_DIM: Final = 8
+"""Per-step features: rel. position (2), velocity (2), acceleration (2), heading (2)."""
+
+
+def _backward_diff(x: Tensor, mask: Tensor, dt: float) -> Tensor:
+    """Backward difference along dim -2 where both ends are observed, else 0.
+
+    A step whose predecessor is unobserved (the first observed step of a run)
+    takes the value of the next step when that one is defined, so a 2-point
+    history gets a constant velocity.
+
+    Args:
+        x: ``[..., T, 2]``; mask: bool ``[..., T]``.
+
+    Returns:
+        ``[..., T, 2]`` (zero at masked steps).
+    """
+    diff = torch.zeros_like(x)
+    both = torch.zeros_like(mask)
+    diff[..., 1:, :] = (x[..., 1:, :] - x[..., :-1, :]) / dt
+    both[..., 1:] = mask[..., 1:] & mask[..., :-1]
+    out = torch.where(both[..., None], diff, torch.zeros_like(diff))
+    if x.shape[-2] > 1:
+        # First observed step of a run: borrow the (defined) value of the next step.
+        start = mask.clone()
+        start[..., 1:] = mask[..., 1:] & ~mask[..., :-1]
+        borrow = torch.zeros_like(mask)
+        borrow[..., :-1] = start[..., :-1] & both[..., 1:]
+        shifted = torch.zeros_like(out)
+        shifted[..., :-1, :] = out[..., 1:, :]
+        out = torch.where(borrow[..., None], shifted, out)
+    return out
+
+
+def state_features(pos: Tensor, mask: Tensor, origin: Tensor, dt: float = DT) -> Tensor:
+    """Standardised per-step state ``[rel_pos, vel, acc, heading]``.
+
+    Args:
+        pos: ``[..., T, 2]`` world positions (m); values at masked steps are ignored
+            (they may even be NaN).
+        mask: bool ``[..., T]`` True where observed.
+        origin: ``[..., 2]`` (broadcastable against ``pos[..., 0, :]``) position
+            subtracted from ``pos``, e.g. ego ``[B, 2]`` for ego ``[B, T, 2]`` or
+            ``[B, 1, 2]`` for neighbours ``[B, M, T, 2]``.
+        dt: seconds per step.
+
+    Returns:
+        ``[..., T, STATE_DIM]``: ``(pos-origin)/POS_SCALE`` (m), ``vel/VEL_SCALE``
+        (m/s), ``acc/ACC_SCALE`` (m/s^2), and the heading
+        ``vel / sqrt(|vel|^2 + HEADING_EPS^2)``. The heading is a smooth unit
+        vector for walking agents that fades to 0 for a standing one, where
+        ``atan2`` of a near-zero velocity would be pure annotation noise.
+        Velocity and acceleration are backward differences over observed pairs
+        only (see :func:`_backward_diff`). All features are 0 at masked steps.
+    """
+    mask = mask.bool()
+    safe = torch.where(mask[..., None], pos, torch.zeros_like(pos))
+    vel = _backward_diff(safe, mask, dt)
+    acc = _backward_diff(vel, mask, dt)
+    heading = vel / torch.sqrt((vel * vel).sum(-1, keepdim=True) + HEADING_EPS**2)
+    rel = (safe - origin[..., None, :]) / POS_SCALE
+    feats = torch.cat([rel, vel / VEL_SCALE, acc / ACC_SCALE, heading], dim=-1)
+    return torch.where(mask[..., None], feats, torch.zeros_like(feats))
+
+
+def future_velocity(fut: Tensor, origin: Tensor, dt: float = DT) -> Tensor:
+    """Standardised future velocities ``[..., P, 2]`` from positions ``fut [..., P, 2]``.
+
+    ``v_t = (p_t - p_{t-1}) / dt / FUT_VEL_SCALE`` with ``p_0 = origin [..., 2]``
+    (the current position). Inverse of :func:`integrate_velocity`.
+    """
+    prev = torch.cat([origin[..., None, :], fut[..., :-1, :]], dim=-2)
+    return (fut - prev) / (dt * FUT_VEL_SCALE)
+
+
+def integrate_velocity(vel_std: Tensor, origin: Tensor, dt: float = DT) -> Tensor:
+    """Positions ``[..., P, 2]`` (m) from standardised velocities ``[..., P, 2]``.
+
+    Single integrator: ``p_t = origin + dt * cumsum(v * FUT_VEL_SCALE)``, the
+    exact inverse of :func:`future_velocity`; ``origin`` is ``[..., 2]``.
+    """
+    return origin[..., None, :] + dt * torch.cumsum(vel_std * FUT_VEL_SCALE, dim=-2)
+
+
+@dataclass(frozen=True, eq=False)
+class Batch:
+    """One model batch; ``B`` windows, ``M >= 1`` neighbour slots.
+
+    Attributes:
+        hist: float32 ``[B, OBS_LEN, STATE_DIM]`` ego features (origin = ego current position).
+        hist_mask: bool ``[B, OBS_LEN]``.
+        nbr: float32 ``[B, M, OBS_LEN, STATE_DIM]`` neighbour features relative to
+            the ego's current position.
+        nbr_mask: bool ``[B, M, OBS_LEN]``; an all-False row is an empty slot.
+        fut_vel: float32 ``[B, PRED_LEN, 2]`` standardised target velocities
+            (zeros at inference).
+        fut_pos: float32 ``[B, PRED_LEN, 2]`` absolute future positions (m) in the
+            (possibly rotated) world frame (zeros at inference).
+        origin: float32 ``[B, 2]`` ego current position (world m); rotation is
+            about this point, so it is unchanged by augmentation.
+    """
+
+    hist: Tensor
+    hist_mask: Tensor
+    nbr: Tensor
+    nbr_mask: Tensor
+    fut_vel: Tensor
+    fut_pos: Tensor
+    origin: Tensor
+
+    def __post_init__(self) -> None:
+        b = self.hist.shape[0]
+        m = self.nbr.shape[1] if self.nbr.dim() == 4 else -1
+        want = {
+            "hist": (self.hist, (b, OBS_LEN, STATE_DIM), torch.float32),
+            "hist_mask": (self.hist_mask, (b, OBS_LEN), torch.bool),
+            "nbr": (self.nbr, (b, m, OBS_LEN, STATE_DIM), torch.float32),
+            "nbr_mask": (self.nbr_mask, (b, m, OBS_LEN), torch.bool),
+            "fut_vel": (self.fut_vel, (b, PRED_LEN, 2), torch.float32),
+            "fut_pos": (self.fut_pos, (b, PRED_LEN, 2), torch.float32),
+            "origin": (self.origin, (b, 2), torch.float32),
+        }
+        for name, (t, shape, dtype) in want.items():
+            if tuple(t.shape) != shape or t.dtype != dtype:
+                raise ValueError(
+                    f"Batch.{name}: got {tuple(t.shape)} {t.dtype}, expected {shape} {dtype}"
+                )
+        if m < 1:
+            raise ValueError("Batch.nbr needs at least one (possibly empty) neighbour slot")
+
+    def __len__(self) -> int:
+        return int(self.hist.shape[0])
+
+    def to(self, device: torch.device | str) -> Batch:
+        """Copy of the batch with every tensor on ``device``."""
+        return Batch(
+            hist=self.hist.to(device),
+            hist_mask=self.hist_mask.to(device),
+            nbr=self.nbr.to(device),
+            nbr_mask=self.nbr_mask.to(device),
+            fut_vel=self.fut_vel.to(device),
+            fut_pos=self.fut_pos.to(device),
+            origin=self.origin.to(device),
+        )
+
+
+def _make_batch(
+    ego: Tensor, ego_mask: Tensor, nbr: Tensor, nbr_mask: Tensor, fut: Tensor | None, dt: float
+) -> Batch:
+    """Features from world positions: ego ``[B, T, 2]``, nbr ``[B, M, T, 2]``, fut ``[B, P, 2]``.
+
+    The single place where model inputs are computed (training and serving);
+    ``fut=None`` gives zero targets (inference).
+    """
+    origin = ego[:, -1, :]
+    if fut is None:
+        fut_pos = ego.new_zeros(ego.shape[0], PRED_LEN, 2)
+        fut_vel = torch.zeros_like(fut_pos)
+    else:
+        fut_pos, fut_vel = fut, future_velocity(fut, origin, dt)
+    return Batch(
+        hist=state_features(ego, ego_mask, origin, dt),
+        hist_mask=ego_mask,
+        nbr=state_features(nbr, nbr_mask, origin[:, None, :], dt),
+        nbr_mask=nbr_mask,
+        fut_vel=fut_vel,
+        fut_pos=fut_pos,
+        origin=origin,
+    )
+
+
+def random_rotations(n: int, generator: torch.Generator | None) -> Tensor:
+    """``[n, 2, 2]`` float32 rotation matrices with angles uniform in [0, 2*pi)."""
+    theta = torch.rand(n, generator=generator, dtype=torch.float64) * (2.0 * math.pi)
+    c, s = torch.cos(theta), torch.sin(theta)
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2).float()
+
+
+def collate(
+    ws: WindowSet,
+    idx: np.ndarray,
+    *,
+    rotate: bool,
+    generator: torch.Generator | None,
+    dt: float = DT,
+    max_neighbours: int | None = None,
+) -> Batch:
+    """Gather windows ``idx`` (int ``[B]``) of ``ws`` into a :class:`Batch`.
+
+    Neighbours are padded to the batch maximum ``M`` (at least 1); with
+    ``max_neighbours`` only the nearest ones at t0 are kept (the WindowSet
+    stores them nearest first). With ``rotate``, each window is rotated by an
+    angle drawn uniformly in [0, 2*pi) from ``generator`` about the ego's
+    current position (ego history, neighbour histories and future together).
+    """
+    idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+    b = idx.shape[0]
+    starts = ws.nbr_offsets[idx]
+    counts = ws.nbr_offsets[idx + 1] - starts
+    if max_neighbours is not None:
+        counts = np.minimum(counts, max_neighbours)
+    m = max(int(counts.max()) if b else 0, 1)
+    slot = np.arange(m)[None, :]
+    filled = slot < counts[:, None]
+    rows = np.where(filled, starts[:, None] + slot, 0)
+    if ws.nbr_hist.shape[0]:
+        nbr_np = np.where(filled[:, :, None, None], ws.nbr_hist[rows], np.float32(0.0))
+        nbr_mask_np = ws.nbr_mask[rows] & filled[:, :, None]
+    else:
+        nbr_np = np.zeros((b, m, OBS_LEN, 2), np.float32)
+        nbr_mask_np = np.zeros((b, m, OBS_LEN), bool)
+
+    ego = torch.from_numpy(ws.hist[idx])
+    ego_mask = torch.from_numpy(ws.hist_mask[idx])
+    fut = torch.from_numpy(ws.fut[idx])
+    nbr = torch.from_numpy(nbr_np)
+    nbr_mask = torch.from_numpy(nbr_mask_np)
+    if rotate:
+        rot = random_rotations(b, generator)  # [B, 2, 2]
+        origin = ego[:, -1, :]
+        ego = origin[:, None] + torch.einsum("bij,btj->bti", rot, ego - origin[:, None])
+        fut = origin[:, None] + torch.einsum("bij,btj->bti", rot, fut - origin[:, None])
+        nbr = origin[:, None, None] + torch.einsum(
+            "bij,bmtj->bmti", rot, nbr - origin[:, None, None]
+        )
+    return _make_batch(ego, ego_mask, nbr, nbr_mask, fut, dt)
+
+
+def batch_from_positions(
+    ego_hist: Tensor,
+    ego_mask: Tensor,
+    nbr_hist: Tensor,
+    nbr_mask: Tensor,
+    dt: float = DT,
+) -> Batch:
+    """Inference batch from raw world positions (m); ``fut_vel``/``fut_pos`` are zeros.
+
+    Args:
+        ego_hist: ``[B, T, 2]``, last step = current; ``ego_mask[:, -1]`` must be True.
+        ego_mask: bool ``[B, T]``.
+        nbr_hist: ``[B, M, T, 2]`` (``M`` may be 0); masked values may be NaN.
+        nbr_mask: bool ``[B, M, T]``.
+        dt: seconds per step.
+
+    ``T < OBS_LEN`` is left-padded with masked steps; ``T > OBS_LEN`` keeps the
+    last OBS_LEN steps. ``M = 0`` becomes one empty slot.
+    """
+    b, t = ego_hist.shape[0], ego_hist.shape[1]
+    if ego_mask.shape != (b, t) or nbr_hist.shape[0] != b or nbr_hist.shape[2:] != (t, 2):
+        raise ValueError(
+            f"inconsistent shapes ego_hist={tuple(ego_hist.shape)} ego_mask="
+            f"{tuple(ego_mask.shape)} nbr_hist={tuple(nbr_hist.shape)}"
+        )
+    if nbr_mask.shape != nbr_hist.shape[:3]:
+        raise ValueError(f"nbr_mask {tuple(nbr_mask.shape)} vs nbr_hist {tuple(nbr_hist.shape)}")
+    if t == 0 or not bool(ego_mask[:, -1].all()):
+        raise ValueError("the ego's current (last) step must be observed")
+    ego, nbr = ego_hist.float(), nbr_hist.float()
+    ego_mask, nbr_mask = ego_mask.bool(), nbr_mask.bool()
+    if t > OBS_LEN:
+        ego, ego_mask = ego[:, -OBS_LEN:], ego_mask[:, -OBS_LEN:]
+        nbr, nbr_mask = nbr[:, :, -OBS_LEN:], nbr_mask[:, :, -OBS_LEN:]
+    pad = OBS_LEN - ego.shape[1]
+    if pad > 0:
+        # Pad positions with the earliest given one (ignored anyway: masked).
+        ego = torch.cat([ego[:, :1].expand(b, pad, 2), ego], dim=1)
+        ego_mask = torch.cat([ego_mask.new_zeros(b, pad), ego_mask], dim=1)
+        nbr = torch.cat([nbr[:, :, :1].expand(-1, -1, pad, 2), nbr], dim=2)
+        nbr_mask = torch.cat([nbr_mask.new_zeros(b, nbr.shape[1], pad), nbr_mask], dim=2)
+    if nbr.shape[1] == 0:
+        nbr = ego.new_zeros(b, 1, OBS_LEN, 2)
+        nbr_mask = ego_mask.new_zeros(b, 1, OBS_LEN)
+    return _make_batch(ego, ego_mask, nbr, nbr_mask, None, dt)

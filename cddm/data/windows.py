@@ -1,0 +1,293 @@
+"""Prediction windows (ego history, ego future, neighbour histories) over a split.
+
+A window is one ego pedestrian at one current step ``t0``: observed steps
+``t0-OBS_LEN+1 .. t0`` and future steps ``t0+1 .. t0+PRED_LEN``. Everything for
+a whole split is stored as flat numpy arrays (neighbours in CSR form) so that a
+training epoch only indexes arrays.
+
+Histories use only the contiguous run of presence that ends at ``t0``; steps
+before a gap are masked out even if annotated. This is applied identically to
+ego and neighbours, so every history is "left-padded" (masked prefix, observed
+suffix), which is also the form the serving path produces. Padded entries hold
+the earliest observed position so finite differences across the padding
+boundary are zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+
+from cddm.data.ethucy import Recording, load_split
+
+OBS_LEN: Final = 8
+"""Observed steps including the current one (3.2 s at DT = 0.4 s), standard ETH-UCY protocol."""
+
+PRED_LEN: Final = 12
+"""Predicted future steps (4.8 s at DT = 0.4 s), standard ETH-UCY protocol."""
+
+MIN_OBS: Final = 2
+"""Minimum observed steps for a training window: two points are needed for a velocity."""
+
+NEIGHBOUR_RADIUS: Final = 3.0
+"""Metres; neighbours are agents present at t0 within this distance of the ego at t0
+(the MID / Trajectron++ pedestrian attention radius)."""
+
+
+@dataclass(frozen=True, eq=False)
+class WindowSet:
+    """All windows of a split as flat arrays.
+
+    Shapes: ``W`` windows, ``E`` neighbour histories in total.
+
+    Attributes:
+        hist: float32 ``[W, OBS_LEN, 2]`` ego world positions (m), oldest first;
+            index ``OBS_LEN-1`` is the current step t0. Padded entries repeat the
+            earliest observed position.
+        hist_mask: bool ``[W, OBS_LEN]`` True where observed (a suffix of each row).
+        fut: float32 ``[W, PRED_LEN, 2]`` ego world positions (m) at t0+1..t0+PRED_LEN.
+        nbr_offsets: int64 ``[W+1]`` CSR offsets: window ``w`` owns neighbour rows
+            ``nbr_offsets[w]:nbr_offsets[w+1]``, sorted by distance to the ego at t0
+            (nearest first).
+        nbr_hist: float32 ``[E, OBS_LEN, 2]`` neighbour world positions (m) over
+            the ego's observed steps, padded like ``hist``.
+        nbr_mask: bool ``[E, OBS_LEN]``; the last column is always True.
+        recording_names: names of the source recordings (file stems).
+        recording: int64 ``[W]`` index into ``recording_names``.
+        ped_id: int64 ``[W]`` ego pedestrian id.
+        t0: int64 ``[W]`` current step index (raw frame id = t0 * FRAME_STEP).
+    """
+
+    hist: np.ndarray
+    hist_mask: np.ndarray
+    fut: np.ndarray
+    nbr_offsets: np.ndarray
+    nbr_hist: np.ndarray
+    nbr_mask: np.ndarray
+    recording_names: tuple[str, ...]
+    recording: np.ndarray
+    ped_id: np.ndarray
+    t0: np.ndarray
+
+    def __post_init__(self) -> None:
+        w = self.hist.shape[0]
+        e = self.nbr_hist.shape[0]
+        checks = {
+            "hist": (self.hist.shape, (w, OBS_LEN, 2)),
+            "hist_mask": (self.hist_mask.shape, (w, OBS_LEN)),
+            "fut": (self.fut.shape, (w, PRED_LEN, 2)),
+            "nbr_offsets": (self.nbr_offsets.shape, (w + 1,)),
+            "nbr_mask": (self.nbr_mask.shape, (e, OBS_LEN)),
+            "recording": (self.recording.shape, (w,)),
+            "ped_id": (self.ped_id.shape, (w,)),
+            "t0": (self.t0.shape, (w,)),
+        }
+        for name, (got, want) in checks.items():
+            if got != want:
+                raise ValueError(f"WindowSet.{name}: shape {got}, expected {want}")
+        if self.nbr_hist.shape != (e, OBS_LEN, 2):
+            raise ValueError(f"WindowSet.nbr_hist: shape {self.nbr_hist.shape}")
+        if int(self.nbr_offsets[0]) != 0 or int(self.nbr_offsets[-1]) != e:
+            raise ValueError("WindowSet.nbr_offsets must start at 0 and end at E")
+
+    def __len__(self) -> int:
+        return int(self.hist.shape[0])
+
+    @property
+    def nbr_counts(self) -> np.ndarray:
+        """int64 ``[W]`` number of neighbours of each window."""
+        return np.diff(self.nbr_offsets)
+
+    def subset(self, idx: np.ndarray) -> WindowSet:
+        """Windows ``idx`` (int array ``[K]``, any order, repeats allowed) as a new set."""
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        edges, offsets = _csr_gather(self.nbr_offsets, idx)
+        return WindowSet(
+            hist=self.hist[idx],
+            hist_mask=self.hist_mask[idx],
+            fut=self.fut[idx],
+            nbr_offsets=offsets,
+            nbr_hist=self.nbr_hist[edges],
+            nbr_mask=self.nbr_mask[edges],
+            recording_names=self.recording_names,
+            recording=self.recording[idx],
+            ped_id=self.ped_id[idx],
+            t0=self.t0[idx],
+        )
+
+    def summary(self) -> dict[str, float | int]:
+        """Counts: windows, recordings, neighbours total / mean / max per window, mean obs steps."""
+        counts = self.nbr_counts
+        n = len(self)
+        return {
+            "windows": n,
+            "recordings": len(self.recording_names),
+            "neighbours_total": int(self.nbr_hist.shape[0]),
+            "neighbours_mean": float(counts.mean()) if n else 0.0,
+            "neighbours_max": int(counts.max()) if n else 0,
+            "obs_steps_mean": float(self.hist_mask.sum(axis=1).mean()) if n else 0.0,
+        }
+
+
+def _csr_gather(offsets: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices of the CSR segments ``idx`` and the new offsets ``[len(idx)+1]``."""
+    starts = offsets[idx]
+    counts = offsets[idx + 1] - starts
+    new_offsets = np.zeros(idx.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=new_offsets[1:])
+    within = np.arange(new_offsets[-1], dtype=np.int64) - np.repeat(new_offsets[:-1], counts)
+    return np.repeat(starts, counts) + within, new_offsets
+
+
+def _run_lengths(present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive-presence run lengths for ``present`` bool ``[S, P]``.
+
+    Returns ``(bwd, fwd)`` int64 ``[S, P]``: ``bwd[t, p]`` = number of consecutive
+    present steps ending at t (0 if absent), ``fwd[t, p]`` = number starting at t.
+    """
+    steps = present.shape[0]
+    bwd = np.zeros(present.shape, dtype=np.int64)
+    fwd = np.zeros(present.shape, dtype=np.int64)
+    run = np.zeros(present.shape[1], dtype=np.int64)
+    for t in range(steps):
+        run = np.where(present[t], run + 1, 0)
+        bwd[t] = run
+    run = np.zeros(present.shape[1], dtype=np.int64)
+    for t in range(steps - 1, -1, -1):
+        run = np.where(present[t], run + 1, 0)
+        fwd[t] = run
+    return bwd, fwd
+
+
+def _gather_hist(
+    pos: np.ndarray, bwd: np.ndarray, t: np.ndarray, p: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Histories of agents ``p`` ending at steps ``t`` (both int ``[N]``).
+
+    Args:
+        pos: float64 ``[S, P, 2]`` dense positions (NaN where absent).
+        bwd: int64 ``[S, P]`` backward run lengths from :func:`_run_lengths`.
+
+    Returns:
+        float32 ``[N, OBS_LEN, 2]`` positions left-padded with the earliest
+        observed one, and bool ``[N, OBS_LEN]`` mask.
+    """
+    n_obs = np.minimum(bwd[t, p], OBS_LEN)
+    steps = t[:, None] + np.arange(-OBS_LEN + 1, 1)
+    hist = pos[np.maximum(steps, 0), p[:, None]]
+    first = OBS_LEN - n_obs
+    mask = np.arange(OBS_LEN)[None, :] >= first[:, None]
+    earliest = hist[np.arange(t.shape[0]), first]
+    hist = np.where(mask[:, :, None], hist, earliest[:, None, :])
+    return hist.astype(np.float32), mask
+
+
+@dataclass(frozen=True, eq=False)
+class _Part:
+    """Windows of one recording before concatenation."""
+
+    hist: np.ndarray
+    hist_mask: np.ndarray
+    fut: np.ndarray
+    nbr_counts: np.ndarray
+    nbr_hist: np.ndarray
+    nbr_mask: np.ndarray
+    ped_id: np.ndarray
+    t0: np.ndarray
+
+
+def _recording_windows(rec: Recording, need_obs: int, radius: float) -> _Part:
+    """All windows of one recording with at least ``need_obs`` observed steps."""
+    step0 = int(rec.frames.min())
+    n_steps = int(rec.frames.max()) - step0 + 1
+    peds, col = np.unique(rec.ped_ids, return_inverse=True)
+    pos = np.full((n_steps, peds.shape[0], 2), np.nan)
+    pos[rec.frames - step0, col] = rec.xy
+    present = np.zeros((n_steps, peds.shape[0]), dtype=bool)
+    present[rec.frames - step0, col] = True
+    bwd, fwd = _run_lengths(present)
+
+    # fwd >= PRED_LEN + 1: present at t0 and at all PRED_LEN following steps.
+    valid = (fwd >= PRED_LEN + 1) & (bwd >= need_obs)
+    t, p = np.nonzero(valid)  # sorted by (t0, ped id)
+    hist, hist_mask = _gather_hist(pos, bwd, t, p)
+    fut = pos[t[:, None] + np.arange(1, PRED_LEN + 1), p[:, None]].astype(np.float32)
+
+    # Candidate neighbours: every agent present at t0 (CSR over steps).
+    pt, pp = np.nonzero(present)
+    step_start = np.searchsorted(pt, np.arange(n_steps + 1))
+    cand_rows, cand_offsets = _csr_gather(step_start, t)
+    win = np.repeat(np.arange(t.shape[0]), np.diff(cand_offsets))
+    cand = pp[cand_rows]
+    dist = np.linalg.norm(pos[t[win], cand] - pos[t[win], p[win]], axis=-1)
+    keep = (cand != p[win]) & (dist <= radius)
+    win, cand, dist = win[keep], cand[keep], dist[keep]
+    order = np.lexsort((dist, win))  # by window, nearest first
+    win, cand = win[order], cand[order]
+    nbr_hist, nbr_mask = _gather_hist(pos, bwd, t[win], cand)
+    return _Part(
+        hist=hist,
+        hist_mask=hist_mask,
+        fut=fut,
+        nbr_counts=np.bincount(win, minlength=t.shape[0]).astype(np.int64),
+        nbr_hist=nbr_hist,
+        nbr_mask=nbr_mask,
+        ped_id=peds[p].astype(np.int64),
+        t0=(t + step0).astype(np.int64),
+    )
+
+
+def build_windows(
+    recordings: list[Recording],
+    *,
+    full_only: bool,
+    min_obs: int = MIN_OBS,
+    radius: float = NEIGHBOUR_RADIUS,
+) -> WindowSet:
+    """Build every window of ``recordings``.
+
+    Args:
+        recordings: output of :func:`cddm.data.ethucy.load_split`.
+        full_only: require all OBS_LEN observed steps (evaluation protocol);
+            otherwise at least ``min_obs`` (training).
+        min_obs: minimum contiguous observed steps ending at t0 (1..OBS_LEN),
+            used only when ``full_only`` is False.
+        radius: neighbour radius in metres (inclusive).
+    """
+    if not 1 <= min_obs <= OBS_LEN:
+        raise ValueError(f"min_obs must be in 1..{OBS_LEN}, got {min_obs}")
+    need_obs = OBS_LEN if full_only else min_obs
+    parts = [_recording_windows(r, need_obs, radius) for r in recordings if len(r)]
+    names = tuple(r.name for r in recordings if len(r))
+
+    def cat(arrays: list[np.ndarray], empty: np.ndarray) -> np.ndarray:
+        return np.concatenate(arrays) if arrays else empty
+
+    counts = cat([q.nbr_counts for q in parts], np.zeros(0, dtype=np.int64))
+    offsets = np.zeros(counts.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    return WindowSet(
+        hist=cat([q.hist for q in parts], np.zeros((0, OBS_LEN, 2), np.float32)),
+        hist_mask=cat([q.hist_mask for q in parts], np.zeros((0, OBS_LEN), bool)),
+        fut=cat([q.fut for q in parts], np.zeros((0, PRED_LEN, 2), np.float32)),
+        nbr_offsets=offsets,
+        nbr_hist=cat([q.nbr_hist for q in parts], np.zeros((0, OBS_LEN, 2), np.float32)),
+        nbr_mask=cat([q.nbr_mask for q in parts], np.zeros((0, OBS_LEN), bool)),
+        recording_names=names,
+        recording=cat(
+            [np.full(q.t0.shape[0], i, dtype=np.int64) for i, q in enumerate(parts)],
+            np.zeros(0, dtype=np.int64),
+        ),
+        ped_id=cat([q.ped_id for q in parts], np.zeros(0, dtype=np.int64)),
+        t0=cat([q.t0 for q in parts], np.zeros(0, dtype=np.int64)),
+    )
+
+
+def load_windows(
+    root: Path, scene: str, split: str, *, full_only: bool, min_obs: int = MIN_OBS
+) -> WindowSet:
+    """Convenience: :func:`load_split` followed by :func:`build_windows`."""
+    return build_windows(load_split(root, scene, split), full_only=full_only, min_obs=min_obs)

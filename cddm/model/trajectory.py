@@ -1,0 +1,111 @@
+"""The full predictor: context encoder + v-prediction denoiser + DDIM sampler
++ single-integrator dynamics back to world positions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from cddm import sampler
+from cddm.data.ethucy import DT
+from cddm.data.features import Batch, integrate_velocity
+from cddm.data.windows import OBS_LEN, PRED_LEN
+from cddm.model.denoiser import Denoiser, DenoiserConfig
+from cddm.model.encoder import ContextEncoder, EncoderConfig
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to rebuild a model from its card."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
+    dt: float = DT
+    history: int = OBS_LEN
+    horizon: int = PRED_LEN
+
+    def __post_init__(self) -> None:
+        if self.encoder.context_dim != self.denoiser.context_dim:
+            raise ValueError(
+                f"encoder.context_dim={self.encoder.context_dim} != "
+                f"denoiser.context_dim={self.denoiser.context_dim}"
+            )
+        if self.denoiser.horizon != self.horizon:
+            raise ValueError(f"denoiser.horizon={self.denoiser.horizon} != horizon={self.horizon}")
+        if self.dt <= 0:
+            raise ValueError(f"dt must be > 0, got {self.dt}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "encoder": self.encoder.to_dict(),
+            "denoiser": self.denoiser.to_dict(),
+            "dt": self.dt,
+            "history": self.history,
+            "horizon": self.horizon,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        return cls(
+            encoder=EncoderConfig(**d["encoder"]),
+            denoiser=DenoiserConfig(**d["denoiser"]),
+            dt=float(d["dt"]),
+            history=int(d["history"]),
+            horizon=int(d["horizon"]),
+        )
+
+    def with_hidden(self, hidden: int) -> ModelConfig:
+        """Same model with another denoiser width H (the student of this model)."""
+        den = DenoiserConfig(**{**self.denoiser.to_dict(), "hidden": hidden})
+        return ModelConfig(self.encoder, den, self.dt, self.history, self.horizon)
+
+
+class TrajectoryModel(nn.Module):
+    """F_phi (encoder) + F_theta (denoiser)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ContextEncoder(config.encoder)
+        self.denoiser = Denoiser(config.denoiser)
+
+    def encode(self, batch: Batch) -> Tensor:
+        """Context f [B, F]; run once per agent, never per sample or step."""
+        return self.encoder(batch)
+
+    def velocity(self, y: Tensor, t: Tensor, f: Tensor) -> Tensor:
+        """v_hat for noisy standardised future velocities y [B, S, P, 2] at times t [B]."""
+        return self.denoiser(y, t, f)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        batch: Batch,
+        *,
+        num_samples: int,
+        steps: int,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+        context: Tensor | None = None,
+    ) -> Tensor:
+        """Draw futures with K-step DDIM: returns world positions [B, N, P, 2] (metres).
+
+        ``noise`` [B, N, P, 2] overrides the generator (the service draws it per
+        request so results do not depend on what else was batched).
+        """
+        f = self.encode(batch) if context is None else context
+        b = f.shape[0]
+        shape = (b, num_samples, self.config.horizon, 2)
+        if noise is None:
+            noise = torch.randn(shape, generator=generator, device=f.device)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {shape}")
+        vel = sampler.ddim_sample(lambda z, t: self.velocity(z, t, f), noise, steps)
+        return integrate_velocity(vel, batch.origin[:, None, :], self.config.dt)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

@@ -1,0 +1,60 @@
+"""Stateless DDIM sampling (eta = 0) over a v-predicting denoiser.
+
+The sampler never sees the network: it gets a ``VelocityFn`` that maps
+(z, t) to v_hat and turns it into data and noise estimates with the
+parameterisation helpers. Everything is vectorised: ``z`` carries all agents
+and all samples at once (shape [A, N, P, 2]), so there is no Python loop over
+samples or agents, only over the K steps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from cddm import param, schedule
+
+VelocityFn = Callable[[Tensor, Tensor], Tensor]
+"""(z [A, N, P, 2], t [A]) -> v_hat [A, N, P, 2]; all rows share one t per call."""
+
+
+def _bcast(c: Tensor, like: Tensor) -> Tensor:
+    """Reshape a per-row coefficient [A] to broadcast over [A, ...]."""
+    return c.reshape(c.shape[0], *([1] * (like.dim() - 1)))
+
+
+def ddim_step(v_hat: Tensor, z: Tensor, t: Tensor, s: Tensor) -> Tensor:
+    """One deterministic DDIM update from time t to time s < t (DDIM eq. 12, eta = 0).
+
+    x_hat = alpha_t z - sigma_t v_hat, eps_hat = sigma_t z + alpha_t v_hat,
+    z_s = alpha_s x_hat + sigma_s eps_hat. Using eps from v keeps t = 1 well posed.
+    ``t`` and ``s`` have shape [A] and broadcast over the remaining dims of z.
+    """
+    a_t, s_t = _bcast(schedule.alpha(t), z), _bcast(schedule.sigma(t), z)
+    a_s, s_s = _bcast(schedule.alpha(s), z), _bcast(schedule.sigma(s), z)
+    x_hat = param.x_from_v(z=z, v=v_hat, alpha=a_t, sigma=s_t)
+    eps_hat = param.eps_from_v(z=z, v=v_hat, alpha=a_t, sigma=s_t)
+    return a_s * x_hat + s_s * eps_hat
+
+
+@torch.no_grad()
+def ddim_sample(velocity: VelocityFn, z: Tensor, steps: int) -> Tensor:
+    """Run K = ``steps`` DDIM steps on the grid t_i = i / K from t = 1 down to 0.
+
+    Args:
+        velocity: the v-predicting denoiser, see ``VelocityFn``.
+        z: initial noise, [A, N, P, 2] (any trailing shape works).
+        steps: number of denoiser evaluations K >= 1.
+
+    Returns:
+        The final data estimate x at t = 0, same shape as z.
+    """
+    grid = schedule.time_grid(steps, device=z.device)
+    rows = z.shape[0]
+    for i in range(steps):
+        t = grid[i].expand(rows)
+        s = grid[i + 1].expand(rows)
+        z = ddim_step(velocity(z, t), z, t, s)
+    return z
