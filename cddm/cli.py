@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from cddm.config import get_preset
+from cddm.config import Role, get_preset
 from cddm.data.ethucy import SCENES, DataError, resolve_data_root
 from cddm.data.windows import load_windows
 
@@ -24,10 +24,10 @@ def _common_data(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", required=True, choices=SCENES)
 
 
-def _train_one(args: argparse.Namespace, role: str, out: Path, encoder_from: Path | None) -> Any:
+def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Path | None) -> Any:
     from cddm.train import pretrain
 
-    cfg = get_preset(args.preset).for_role(role)  # type: ignore[arg-type]
+    cfg = get_preset(args.preset).for_role(role)
     cfg = cfg.override(epochs=args.epochs, seed=args.seed)
     root = resolve_data_root(args.data_root)
     train_set = load_windows(root, args.scene, "train", full_only=False)
@@ -49,7 +49,7 @@ def _train_one(args: argparse.Namespace, role: str, out: Path, encoder_from: Pat
         role=role,
         train_set=train_set,
         val_set=val_set,
-        out=out,  # type: ignore[arg-type]
+        out=out,
         card=card,
         encoder_from=encoder_from,
         progress=not args.no_progress,
@@ -72,7 +72,8 @@ def _train_one(args: argparse.Namespace, role: str, out: Path, encoder_from: Pat
 
 def cmd_train(args: argparse.Namespace) -> int:
     enc = Path(args.encoder_from) if args.encoder_from else None
-    _train_one(args, args.role, Path(args.out), enc)
+    role: Role = "teacher" if args.role == "teacher" else "student"
+    _train_one(args, role, Path(args.out), enc)
     return 0
 
 
@@ -83,14 +84,18 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     return 0
 
 
-def _int_list(s: str) -> list[int]:
+def _int_list(s: str, minimum: int = 1) -> list[int]:
     try:
         values = [int(x) for x in s.split(",") if x.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {s!r}")
+    if not values or min(values) < minimum:
+        raise argparse.ArgumentTypeError(f"expected integers >= {minimum}, got {s!r}")
     return values
+
+
+def _seed_list(s: str) -> list[int]:
+    return _int_list(s, minimum=0)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -164,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, help="checkpoint dir (card.json + weights)")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("--steps", type=_int_list, default=[128, 32, 8, 4, 2])
-    p.add_argument("--seeds", type=_int_list, default=[0, 1, 2])
+    p.add_argument("--seeds", type=_seed_list, default=[0, 1, 2])
     p.add_argument("--num-samples", type=int, default=20)
     p.add_argument(
         "--max-windows",

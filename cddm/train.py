@@ -189,8 +189,13 @@ def pretrain(
     card: dict[str, Any],
     encoder_from: Path | None = None,
     progress: bool = True,
+    stop_after: int | None = None,
 ) -> RunInfo:
-    """Train one model; resumes from ``out/state`` if present. Returns the best run info."""
+    """Train one model; resumes from ``out/state`` if present. Returns the best run info.
+
+    ``stop_after`` ends the call after that many epochs in total (the schedule
+    still spans ``cfg.epochs``), like an interruption; calling again resumes.
+    """
     if role == "student" and encoder_from is None:
         raise ValueError(
             "a student needs encoder_from= (the teacher checkpoint whose encoder it shares)"
@@ -234,7 +239,8 @@ def pretrain(
         meta = _load_state(out, model, ema, opt, gen)
     log = (out / LOG_FILE).open("a")
     t_run = time.perf_counter() - float(meta["seconds"])
-    for epoch in range(int(meta["epoch"]), cfg.epochs):
+    last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
+    for epoch in range(int(meta["epoch"]), last_epoch):
         model.train()
         if frozen_encoder:
             model.encoder.eval()

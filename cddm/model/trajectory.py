@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
@@ -59,8 +59,7 @@ class ModelConfig:
 
     def with_hidden(self, hidden: int) -> ModelConfig:
         """Same model with another denoiser width H (the student of this model)."""
-        den = DenoiserConfig(**{**self.denoiser.to_dict(), "hidden": hidden})
-        return ModelConfig(self.encoder, den, self.dt, self.history, self.horizon)
+        return replace(self, denoiser=replace(self.denoiser, hidden=hidden))
 
 
 class TrajectoryModel(nn.Module):

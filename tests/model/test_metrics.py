@@ -1,0 +1,39 @@
+"""minADE / minFDE on hand-computed cases."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cddm.metrics import best_of_n
+
+
+def test_hand_computed_best_of_n() -> None:
+    gt = torch.zeros(1, 3, 2)
+    # Sample 0: constant offset 1 m in x  -> ADE 1.0, FDE 1.0
+    # Sample 1: exact for two steps, 3-4-5 miss at the end -> ADE 5/3, FDE 5.0
+    # Sample 2: 2 m off, then exact at the end -> ADE 4/3, FDE 0.0
+    pred = torch.tensor(
+        [
+            [
+                [[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]],
+                [[0.0, 0.0], [0.0, 0.0], [3.0, 4.0]],
+                [[2.0, 0.0], [0.0, 2.0], [0.0, 0.0]],
+            ]
+        ]
+    )
+    res = best_of_n(pred, gt)
+    assert float(res.min_ade[0]) == pytest.approx(1.0)
+    assert float(res.min_fde[0]) == pytest.approx(0.0)  # minimum taken separately (sample 2)
+    assert float(res.joint_fde[0]) == pytest.approx(1.0)  # FDE of the min-ADE sample (sample 0)
+
+
+def test_per_agent_and_shape_checks() -> None:
+    gt = torch.zeros(2, 12, 2)
+    pred = torch.zeros(2, 5, 12, 2)
+    pred[1] += torch.tensor([0.6, 0.8])  # every sample of agent 1 is 1 m off everywhere
+    res = best_of_n(pred, gt)
+    torch.testing.assert_close(res.min_ade, torch.tensor([0.0, 1.0]))
+    torch.testing.assert_close(res.min_fde, torch.tensor([0.0, 1.0]))
+    with pytest.raises(ValueError, match="do not match"):
+        best_of_n(torch.zeros(2, 5, 11, 2), gt)

@@ -1,0 +1,241 @@
+"""Pretraining, resumption, checkpoints and evaluation on the synthetic scene."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cddm import checkpoint
+from cddm.cli import main
+from cddm.data.features import collate
+from cddm.evaluate import evaluate_checkpoint
+from cddm.train import pretrain
+from tests.conftest import TINY
+
+CARD = {"data": {"dataset": "synthetic"}}
+
+
+def _epochs(run: Path) -> list[dict]:
+    lines = (run / "log.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["event"] == "epoch"]
+
+
+def test_smoke_training_lowers_the_loss(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=6, lr=3e-3)
+    info = pretrain(
+        cfg,
+        role="teacher",
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "t",
+        card=CARD,
+        progress=False,
+    )
+    losses = [r["train_loss"] for r in _epochs(tmp_path / "t")]
+    assert len(losses) == 6
+    assert losses[-1] < 0.8 * losses[0]
+    assert (info.best_dir / "weights.safetensors").is_file()
+    card = checkpoint.read_card(info.best_dir)
+    assert card["role"] == "teacher" and card["hidden"] == 8 and card["steps"] == 8
+    assert card["metrics"]["val_windows"] == min(16, len(val))
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=3)
+    pretrain(
+        cfg,
+        role="teacher",
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "a",
+        card=CARD,
+        progress=False,
+    )
+    # The same run interrupted after 2 of 3 epochs, then resumed.
+    out_c = tmp_path / "c"
+    pretrain(
+        cfg,
+        role="teacher",
+        train_set=train,
+        val_set=val,
+        out=out_c,
+        card=CARD,
+        progress=False,
+        stop_after=2,
+    )
+    assert json.loads((out_c / "state" / "state.json").read_text())["epoch"] == 2
+    pretrain(
+        cfg, role="teacher", train_set=train, val_set=val, out=out_c, card=CARD, progress=False
+    )
+    a = checkpoint.load_tensors(tmp_path / "a" / "state" / "state.safetensors")
+    c = checkpoint.load_tensors(out_c / "state" / "state.safetensors")
+    for k in a:
+        if k.startswith("model."):
+            torch.testing.assert_close(a[k], c[k], msg=f"{k} differs after resume")
+    assert [r["epoch"] for r in _epochs(out_c)] == [1, 2, 3]
+
+
+def test_student_shares_the_frozen_teacher_encoder(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    teacher = pretrain(
+        TINY,
+        role="teacher",
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "t",
+        card=CARD,
+        progress=False,
+    )
+    student = pretrain(
+        TINY.override(hidden=4),
+        role="student",
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "s",
+        card=CARD,
+        encoder_from=teacher.best_dir,
+        progress=False,
+    )
+    t_model, t_card = checkpoint.load_checkpoint(teacher.best_dir)
+    s_model, s_card = checkpoint.load_checkpoint(student.best_dir)
+    for (k, a), (_, b) in zip(
+        t_model.encoder.state_dict().items(), s_model.encoder.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), k
+    assert s_card["encoder_from"] == t_card["weights_sha256"]
+    assert s_card["hidden"] == 4 and s_card["role"] == "student"
+    with pytest.raises(ValueError, match="encoder_from"):
+        pretrain(
+            TINY,
+            role="student",
+            train_set=train,
+            val_set=val,
+            out=tmp_path / "x",
+            card=CARD,
+            progress=False,
+        )
+
+
+def test_checkpoint_round_trip_is_bit_identical(
+    tmp_path: Path, tiny_model, synthetic_windows
+) -> None:
+    train, _ = synthetic_windows
+    batch = collate(train, np.arange(4), rotate=False, generator=None)
+    checkpoint.save_checkpoint(tmp_path / "ck", tiny_model, {"role": "teacher"})
+    loaded, card = checkpoint.load_checkpoint(tmp_path / "ck")
+    noise = torch.randn(4, 3, 12, 2, generator=torch.Generator().manual_seed(0))
+    a = tiny_model.sample(batch, num_samples=3, steps=4, noise=noise)
+    b = loaded.sample(batch, num_samples=3, steps=4, noise=noise)
+    assert torch.equal(a, b)
+    assert card["parameters"]["denoiser"] == sum(
+        p.numel() for p in tiny_model.denoiser.parameters()
+    )
+    # A corrupted weights file is refused with a clear error.
+    w = tmp_path / "ck" / "weights.safetensors"
+    data = bytearray(w.read_bytes())
+    data[-1] ^= 0xFF
+    w.write_bytes(bytes(data))
+    with pytest.raises(checkpoint.CheckpointError, match="sha256"):
+        checkpoint.load_checkpoint(tmp_path / "ck")
+
+
+def test_evaluate_checkpoint_reports_seeds_and_windows(
+    tmp_path: Path, tiny_model, synthetic_root
+) -> None:
+    checkpoint.save_checkpoint(tmp_path / "ck", tiny_model, {"role": "teacher"})
+    res = evaluate_checkpoint(
+        tmp_path / "ck",
+        data_root=synthetic_root,
+        scene="eth",
+        steps=[2, 1],
+        seeds=[0, 1, 2],
+        num_samples=4,
+        max_windows=10,
+    )
+    assert res["windows_evaluated"] == min(10, res["windows_total"])
+    assert set(res["results"]) == {"2", "1"}
+    ade = res["results"]["2"]["min_ade"]
+    assert len(ade["per_seed"]) == 3 and ade["std"] > 0
+    assert ade["mean"] == pytest.approx(sum(ade["per_seed"]) / 3)
+    # More samples can only lower the best-of-N error (same seed, nested draws are not
+    # guaranteed, so compare N=1 against N=20 on average).
+    r1 = evaluate_checkpoint(
+        tmp_path / "ck", data_root=synthetic_root, scene="eth", steps=[2], seeds=[0], num_samples=1
+    )
+    r20 = evaluate_checkpoint(
+        tmp_path / "ck", data_root=synthetic_root, scene="eth", steps=[2], seeds=[0], num_samples=20
+    )
+    assert r20["results"]["2"]["min_ade"]["mean"] < r1["results"]["2"]["min_ade"]["mean"]
+
+
+def test_cli_reports_a_missing_data_root(tmp_path: Path, capsys) -> None:
+    rc = main(
+        [
+            "train",
+            "--scene",
+            "eth",
+            "--role",
+            "teacher",
+            "--preset",
+            "smoke",
+            "--out",
+            str(tmp_path / "r"),
+            "--data-root",
+            str(tmp_path / "nope"),
+        ]
+    )
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "nope" in err and "CDDM_DATA_ROOT" in err
+
+
+def test_cli_pretrain_and_evaluate_smoke(tmp_path: Path, synthetic_root) -> None:
+    out = tmp_path / "run"
+    assert (
+        main(
+            [
+                "pretrain",
+                "--scene",
+                "eth",
+                "--preset",
+                "smoke",
+                "--out",
+                str(out),
+                "--data-root",
+                str(synthetic_root),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert (out / "student" / "best" / "card.json").is_file()
+    res = tmp_path / "res.json"
+    assert (
+        main(
+            [
+                "evaluate",
+                "--scene",
+                "eth",
+                "--checkpoint",
+                str(out / "student" / "best"),
+                "--data-root",
+                str(synthetic_root),
+                "--steps",
+                "2",
+                "--seeds",
+                "0,1,2",
+                "--num-samples",
+                "3",
+                "--out",
+                str(res),
+            ]
+        )
+        == 0
+    )
+    assert json.loads(res.read_text())["results"]["2"]["min_fde"]["mean"] > 0
