@@ -26,8 +26,11 @@ class ModelConfig:
     dt: float = DT
     history: int = OBS_LEN
     horizon: int = PRED_LEN
+    sampler: str = "standard"  # DDIM convention the weights were trained for
 
     def __post_init__(self) -> None:
+        if self.sampler not in sampler.CONVENTIONS:
+            raise ValueError(f"sampler must be one of {sampler.CONVENTIONS}, got {self.sampler!r}")
         if self.encoder.context_dim != self.denoiser.context_dim:
             raise ValueError(
                 f"encoder.context_dim={self.encoder.context_dim} != "
@@ -45,6 +48,7 @@ class ModelConfig:
             "dt": self.dt,
             "history": self.history,
             "horizon": self.horizon,
+            "sampler": self.sampler,
         }
 
     @classmethod
@@ -55,6 +59,7 @@ class ModelConfig:
             dt=float(d["dt"]),
             history=int(d["history"]),
             horizon=int(d["horizon"]),
+            sampler=str(d.get("sampler", "standard")),
         )
 
     def with_hidden(self, hidden: int) -> ModelConfig:
@@ -102,7 +107,9 @@ class TrajectoryModel(nn.Module):
             noise = torch.randn(shape, generator=generator, device=f.device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {shape}")
-        vel = sampler.ddim_sample(lambda z, t: self.velocity(z, t, f), noise, steps)
+        vel = sampler.ddim_sample(
+            lambda z, t: self.velocity(z, t, f), noise, steps, convention=self.config.sampler
+        )
         return integrate_velocity(vel, batch.origin[:, None, :], self.config.dt)
 
 

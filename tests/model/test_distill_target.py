@@ -1,0 +1,68 @@
+"""The distillation target against a random (untrained) teacher."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cddm import param, sampler, schedule
+from cddm.distill_target import distillation_target
+from cddm.model.denoiser import Denoiser, DenoiserConfig
+
+
+@pytest.fixture
+def setup():
+    torch.manual_seed(0)
+    net = Denoiser(DenoiserConfig(hidden=8, context_dim=6, time_dim=4, dropout=0.0)).double().eval()
+    f = torch.randn(32, 6, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(3)
+    y0 = torch.randn(32, 12, 2, generator=gen, dtype=torch.float64)
+    eps = torch.randn(32, 12, 2, generator=gen, dtype=torch.float64)
+    k = 4
+    t = torch.randint(1, k + 1, (32,), generator=gen).double() / k
+    return (lambda z, lab: net(z, lab, f)), y0, eps, t, k
+
+
+def test_exact_target_lands_on_the_teachers_two_step_point(setup) -> None:
+    teacher, y0, eps, t, k = setup
+    tgt = distillation_target(teacher, y0=y0, eps=eps, t=t, student_steps=k, target="exact")
+    s = (t - 1 / k).clamp_min(0)
+    one_step = sampler.ddim_step(tgt.v_teacher, tgt.z_t, t, s)
+    torch.testing.assert_close(one_step, tgt.z_teacher, atol=1e-5, rtol=0)
+    # and the teacher point really is two DDIM steps of the teacher
+    half = t - 0.5 / k
+    z1 = sampler.ddim_step(teacher(tgt.z_t, t), tgt.z_t, t, half)
+    torch.testing.assert_close(sampler.ddim_step(teacher(z1, half), z1, half, s), tgt.z_teacher)
+    torch.testing.assert_close(tgt.label, t)
+
+
+def test_paper_target_reproduces_the_teachers_second_x0_estimate(setup) -> None:
+    teacher, y0, eps, t, k = setup
+    tgt = distillation_target(teacher, y0=y0, eps=eps, t=t, student_steps=k, target="paper")
+    half, s = t - 0.5 / k, t - 1 / k
+    z1 = sampler.ddim_step(teacher(tgt.z_t, t), tgt.z_t, t, half)
+    a1, s1 = schedule.alpha(half)[:, None, None, None], schedule.sigma(half)[:, None, None, None]
+    x2 = param.x_from_v(z=z1, v=teacher(z1, half), alpha=a1, sigma=s1)
+    inner = s > 0
+    assert bool(inner.any()) and bool((~inner).any())
+    a2, s2 = schedule.alpha(s)[:, None, None, None], schedule.sigma(s)[:, None, None, None]
+    x_student = param.x_from_v(z=tgt.z_t, v=tgt.v_teacher, alpha=a2, sigma=s2)
+    torch.testing.assert_close(x_student[inner], x2[inner], atol=1e-6, rtol=0)
+    torch.testing.assert_close(tgt.label[inner], s[inner])
+    # ... which is not the teacher's two-step point in general
+    z_paper, _ = sampler.ddim_update(tgt.v_teacher, tgt.z_t, t, s.clamp_min(0), tgt.label)
+    assert not torch.allclose(z_paper[inner], tgt.z_teacher[inner], atol=1e-3)
+    # rows with t'' = 0 use the exact target and the start-time label
+    exact = distillation_target(teacher, y0=y0, eps=eps, t=t, student_steps=k, target="exact")
+    torch.testing.assert_close(tgt.v_teacher[~inner], exact.v_teacher[~inner])
+    torch.testing.assert_close(tgt.label[~inner], t[~inner])
+    assert torch.isfinite(tgt.v_teacher).all()
+
+
+def test_v_true_is_the_ground_truth_velocity_at_the_label(setup) -> None:
+    teacher, y0, eps, t, k = setup
+    for target in ("exact", "paper"):
+        tgt = distillation_target(teacher, y0=y0, eps=eps, t=t, student_steps=k, target=target)
+        a = schedule.alpha(tgt.label)[:, None, None, None]
+        s = schedule.sigma(tgt.label)[:, None, None, None]
+        torch.testing.assert_close(tgt.v_true, a * eps[:, None] - s * y0[:, None])
