@@ -136,6 +136,44 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_registry(args: argparse.Namespace) -> int:
+    from cddm.registry import Registry, RegistryError
+
+    reg = Registry(args.root)
+    if args.action in ("show", "export"):
+        missing = [f"--{n}" for n in ("model", "version") if getattr(args, n) is None]
+        if args.action == "export" and args.dest is None:
+            missing.append("--dest")
+        if missing:
+            print(f"cddm: error: registry {args.action} needs {' '.join(missing)}", file=sys.stderr)
+            return 2
+    try:
+        if args.action == "list":
+            for m in reg.models():
+                serves = reg.servable(m)
+                print(f"{m}  (serves K = {', '.join(map(str, serves)) or 'none'})")
+                for v in reg.versions(m):
+                    c = reg.card(m, v)
+                    print(f"  {v:28s} {c.get('role', '?'):8s} {c.get('method', '?'):9s} "
+                          f"H={c.get('hidden', '?'):<4} K={c.get('steps', '?'):<4} "
+                          f"round={c.get('round', '?')}")
+        elif args.action == "show":
+            print(json.dumps(reg.card(args.model, args.version), indent=2))
+        elif args.action == "verify":
+            problems = reg.verify()
+            for p in problems:
+                print(f"{p.model}/{p.version}: {p.message}")
+            n = sum(len(reg.versions(m)) for m in reg.models())
+            print(f"{n} versions checked, {len(problems)} problems")
+            return 1 if problems else 0
+        elif args.action == "export":
+            print(reg.export(args.model, args.version, args.dest))
+    except RegistryError as exc:
+        print(f"cddm: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cddm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -185,6 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cost", help="parameters and FLOPs per sampling step")
     p.add_argument("--hidden", type=_int_list, default=[256, 16])
     p.set_defaults(func=cmd_cost)
+
+    p = sub.add_parser("registry", help="list | show | verify | export registry versions")
+    p.add_argument("action", choices=("list", "show", "verify", "export"))
+    p.add_argument("--root", default="registry", help="registry directory (default: ./registry)")
+    p.add_argument("--model", default=None)
+    p.add_argument("--version", default=None)
+    p.add_argument("--dest", default=None, help="export: destination registry root")
+    p.set_defaults(func=cmd_registry)
 
     p = sub.add_parser("report", help="regenerate docs/results.md from results JSON")
     p.add_argument("--results", default="results")

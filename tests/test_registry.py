@@ -1,0 +1,91 @@
+"""Registry: publish, list, servable steps, verify, corrupt-hash refusal, crash safety."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from cddm import checkpoint
+from cddm.cli import main
+from cddm.registry import Registry, RegistryError
+
+
+def _publish(reg: Registry, model, version: str, role: str, steps: int) -> Path:
+    return reg.publish("ped", version, model,
+                       {"role": role, "steps": steps, "method": "cpd", "round": 0})
+
+
+def test_publish_list_and_servable(tmp_path: Path, tiny_model) -> None:
+    reg = Registry(tmp_path / "reg")
+    assert reg.models() == []
+    _publish(reg, tiny_model, "r1-student-k4", "student", 4)
+    _publish(reg, tiny_model, "r2-student-k2", "student", 2)
+    _publish(reg, tiny_model, "r2-teacher-k2", "teacher", 2)
+    assert reg.models() == ["ped"]
+    assert reg.versions("ped") == ["r1-student-k4", "r2-student-k2", "r2-teacher-k2"]
+    assert reg.servable("ped") == {4: "r1-student-k4", 2: "r2-student-k2"}
+    card = reg.card("ped", "r1-student-k4")
+    assert card["dt"] == pytest.approx(0.4) and card["horizon"] == 12 and card["history"] == 8
+    assert card["standardisation"]["vel_scale_m_s"] == 2.0
+    model, _ = reg.load("ped", "r2-student-k2")
+    assert sum(p.numel() for p in model.parameters()) == sum(
+        p.numel() for p in tiny_model.parameters())
+    with pytest.raises(RegistryError, match="already exists"):
+        _publish(reg, tiny_model, "r1-student-k4", "student", 4)
+    with pytest.raises(RegistryError, match="unknown version"):
+        reg.load("ped", "nope")
+    with pytest.raises(RegistryError, match="unknown model"):
+        reg.versions("cars")
+    with pytest.raises(RegistryError, match="invalid version"):
+        _publish(reg, tiny_model, "../escape", "student", 4)
+    with pytest.raises(RegistryError, match="not supported"):
+        Registry("s3://bucket/reg")
+
+
+def test_verify_and_corrupt_hash_refusal(tmp_path: Path, tiny_model, capsys) -> None:
+    reg = Registry(tmp_path / "reg")
+    path = _publish(reg, tiny_model, "v1", "student", 2)
+    _publish(reg, tiny_model, "v2", "student", 4)
+    assert reg.verify() == []
+    assert main(["registry", "verify", "--root", str(reg.root)]) == 0
+    w = path / checkpoint.WEIGHTS
+    data = bytearray(w.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    w.write_bytes(bytes(data))
+    (reg.root / "ped" / "v2" / checkpoint.CARD).unlink()
+    problems = {p.version: p.message for p in reg.verify()}
+    assert problems["v1"].startswith("corrupt") and problems["v2"].startswith("incomplete")
+    with pytest.raises(RegistryError, match="sha256"):
+        reg.load("ped", "v1")
+    assert main(["registry", "verify", "--root", str(reg.root)]) == 1
+    assert "corrupt" in capsys.readouterr().out
+
+
+def test_crash_midway_leaves_no_half_version(tmp_path: Path, tiny_model, monkeypatch) -> None:
+    reg = Registry(tmp_path / "reg")
+    real = checkpoint.save_checkpoint
+
+    def crash(directory: Path, *args, **kwargs):
+        real(directory, *args, **kwargs)
+        (directory / checkpoint.CARD).write_text("{trunc")
+        raise KeyboardInterrupt("power cut")
+
+    monkeypatch.setattr(checkpoint, "save_checkpoint", crash)
+    with pytest.raises(KeyboardInterrupt):
+        _publish(reg, tiny_model, "v1", "student", 2)
+    assert reg.versions("ped") == []
+    assert not any((reg.root / "ped").iterdir())  # the temporary directory was removed
+    # A hard kill (no cleanup) leaves only a hidden temp dir: ignored by listing, reported by verify.
+    (reg.root / "ped" / ".tmp-v1-deadbeef").mkdir()
+    assert reg.versions("ped") == []
+    assert [p.message.split()[0] for p in reg.verify()] == ["leftover"]
+
+
+def test_export_copies_byte_for_byte(tmp_path: Path, tiny_model, capsys) -> None:
+    reg = Registry(tmp_path / "a")
+    src = _publish(reg, tiny_model, "v1", "student", 2)
+    out = reg.export("ped", "v1", tmp_path / "b")
+    assert (out / checkpoint.WEIGHTS).read_bytes() == (src / checkpoint.WEIGHTS).read_bytes()
+    assert main(["registry", "list", "--root", str(tmp_path / "b")]) == 0
+    assert "v1" in capsys.readouterr().out
