@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -136,6 +137,70 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_distill(args: argparse.Namespace) -> int:
+    from cddm import checkpoint
+    from cddm.distill import PRESETS, apply_ablation, distill
+    from cddm.registry import Registry
+
+    if args.preset not in PRESETS:
+        raise ValueError(f"unknown distill preset {args.preset!r}; choose one of {sorted(PRESETS)}")
+    teacher, t_card = checkpoint.load_checkpoint(Path(args.teacher))
+    student = None
+    s_card: dict[str, Any] = {}
+    if args.student:
+        student, s_card = checkpoint.load_checkpoint(Path(args.student))
+    cfg = PRESETS[args.preset]
+    overrides = {
+        "method": args.method,
+        "target": args.target,
+        "lam": args.lam,
+        "iterations": args.iterations,
+        "final_steps": args.final_steps,
+        "seed": args.seed,
+    }
+    cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    cfg = apply_ablation(cfg, args.ablation, int(t_card["steps"]))
+    root = resolve_data_root(args.data_root)
+    train_set = load_windows(root, args.scene, "train", full_only=False)
+    val_set = load_windows(root, args.scene, "val", full_only=True)
+    card = {
+        "data": {
+            "dataset": "eth_ucy",
+            "scene": args.scene,
+            "train_split": "train",
+            "selection_split": "val",
+        },
+        "preset": args.preset,
+        "ablation": args.ablation,
+        "student_parent": s_card.get("weights_sha256"),
+        "teacher_source": t_card.get("weights_sha256"),
+    }
+    if args.registry and not args.model_name:
+        raise ValueError("--registry needs --model-name (the registry model to publish under)")
+    registry = Registry(args.registry) if args.registry else None
+    reports = distill(
+        cfg,
+        teacher=teacher,
+        teacher_card=t_card,
+        student=student,
+        train_set=train_set,
+        val_set=val_set,
+        out=Path(args.out),
+        card=card,
+        registry=registry,
+        model_name=args.model_name,
+        progress=not args.no_progress,
+    )
+    summary = {"config": cfg.to_dict(), "rounds": reports}
+    (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(
+        json.dumps(
+            {"rounds": [{"steps": r["steps"], "student_val": r["student_val"]} for r in reports]}
+        )
+    )
+    return 0
+
+
 def cmd_registry(args: argparse.Namespace) -> int:
     from cddm.registry import Registry, RegistryError
 
@@ -154,9 +219,11 @@ def cmd_registry(args: argparse.Namespace) -> int:
                 print(f"{m}  (serves K = {', '.join(map(str, serves)) or 'none'})")
                 for v in reg.versions(m):
                     c = reg.card(m, v)
-                    print(f"  {v:28s} {c.get('role', '?'):8s} {c.get('method', '?'):9s} "
-                          f"H={c.get('hidden', '?'):<4} K={c.get('steps', '?'):<4} "
-                          f"round={c.get('round', '?')}")
+                    print(
+                        f"  {v:28s} {c.get('role', '?'):8s} {c.get('method', '?'):9s} "
+                        f"H={c.get('hidden', '?'):<4} K={c.get('steps', '?'):<4} "
+                        f"round={c.get('round', '?')}"
+                    )
         elif args.action == "show":
             print(json.dumps(reg.card(args.model, args.version), indent=2))
         elif args.action == "verify":
@@ -223,6 +290,33 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cost", help="parameters and FLOPs per sampling step")
     p.add_argument("--hidden", type=_int_list, default=[256, 16])
     p.set_defaults(func=cmd_cost)
+
+    p = sub.add_parser("distill", help="CPD / PD rounds from a teacher checkpoint (and ablations)")
+    _common_data(p)
+    p.add_argument(
+        "--teacher",
+        required=True,
+        help="large teacher checkpoint dir (its card's "
+        "steps start the rounds); for --method pd the small model to distil",
+    )
+    p.add_argument("--student", default=None, help="cpd: the pretrained small model")
+    p.add_argument("--method", choices=("cpd", "pd"), default=None)
+    p.add_argument("--target", choices=("exact", "paper"), default=None)
+    p.add_argument("--lam", type=float, default=None, help="data regularisation weight lambda")
+    p.add_argument("--iterations", type=int, default=None, help="iterations per round")
+    p.add_argument("--final-steps", type=int, default=None)
+    p.add_argument(
+        "--ablation",
+        default="none",
+        choices=("none", "no-collab-accel", "no-collab-compress", "no-data-reg", "no-init"),
+    )
+    p.add_argument("--preset", default="cpu", help="smoke | cpu | paper")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--out", required=True, help="run directory (finished rounds are skipped)")
+    p.add_argument("--registry", default=None, help="publish every round here")
+    p.add_argument("--model-name", default=None, help="registry model name")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_distill)
 
     p = sub.add_parser("registry", help="list | show | verify | export registry versions")
     p.add_argument("action", choices=("list", "show", "verify", "export"))

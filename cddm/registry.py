@@ -127,16 +127,17 @@ class Registry:
     def models(self) -> list[str]:
         if not self.root.is_dir():
             return []
-        return sorted(p.name for p in self.root.iterdir()
-                      if p.is_dir() and not p.name.startswith("."))
+        return sorted(
+            p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")
+        )
 
     def versions(self, model_name: str) -> list[str]:
         d = self.root / model_name
         if not d.is_dir():
-            raise RegistryError(f"unknown model {model_name!r} in {self.root}; "
-                                f"known: {self.models()}")
-        return sorted(p.name for p in d.iterdir()
-                      if p.is_dir() and not p.name.startswith("."))
+            raise RegistryError(
+                f"unknown model {model_name!r} in {self.root}; known: {self.models()}"
+            )
+        return sorted(p.name for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
 
     def card(self, model_name: str, version: str) -> dict[str, Any]:
         path = self._path(model_name, version)
@@ -173,8 +174,13 @@ class Registry:
         problems: list[Problem] = []
         for m in self.models():
             for tmp in sorted((self.root / m).glob(f"{TMP_PREFIX}*")):
-                problems.append(Problem(m, tmp.name, "leftover temporary directory "
-                                        "(an interrupted publish); safe to delete"))
+                problems.append(
+                    Problem(
+                        m,
+                        tmp.name,
+                        "leftover temporary directory (an interrupted publish); safe to delete",
+                    )
+                )
             for v in self.versions(m):
                 path = self.root / m / v
                 try:
@@ -188,8 +194,14 @@ class Registry:
                     continue
                 digest = checkpoint.sha256_file(weights)
                 if digest != card.get("weights_sha256"):
-                    problems.append(Problem(m, v, f"corrupt: sha256 {digest[:12]}... != card "
-                                            f"{str(card.get('weights_sha256'))[:12]}..."))
+                    problems.append(
+                        Problem(
+                            m,
+                            v,
+                            f"corrupt: sha256 {digest[:12]}... != card "
+                            f"{str(card.get('weights_sha256'))[:12]}...",
+                        )
+                    )
         return problems
 
     def export(self, model_name: str, version: str, dest: str | Path) -> Path:
@@ -219,8 +231,10 @@ class Registry:
         path = self.root / model_name / version
         if not path.is_dir():
             if not (self.root / model_name).is_dir():
-                raise RegistryError(f"unknown model {model_name!r} in {self.root}; "
-                                    f"known: {self.models()}")
-            raise RegistryError(f"unknown version {version!r} of {model_name!r}; known: "
-                                f"{self.versions(model_name)}")
+                raise RegistryError(
+                    f"unknown model {model_name!r} in {self.root}; known: {self.models()}"
+                )
+            raise RegistryError(
+                f"unknown version {version!r} of {model_name!r}; known: {self.versions(model_name)}"
+            )
         return path

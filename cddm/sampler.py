@@ -58,7 +58,9 @@ def time_label(t: Tensor, s: Tensor, convention: str) -> Tensor:
     return torch.where(s > 0, s, t)
 
 
-def ddim_update(v_hat: Tensor, z: Tensor, t: Tensor, s: Tensor, label: Tensor) -> tuple[Tensor, Tensor]:
+def ddim_update(
+    v_hat: Tensor, z: Tensor, t: Tensor, s: Tensor, label: Tensor
+) -> tuple[Tensor, Tensor]:
     """One DDIM step t -> s for a network called with time ``label`` (t or s per row).
 
     The output is read with the coefficients of its label,

@@ -12,8 +12,9 @@ from cddm.registry import Registry, RegistryError
 
 
 def _publish(reg: Registry, model, version: str, role: str, steps: int) -> Path:
-    return reg.publish("ped", version, model,
-                       {"role": role, "steps": steps, "method": "cpd", "round": 0})
+    return reg.publish(
+        "ped", version, model, {"role": role, "steps": steps, "method": "cpd", "round": 0}
+    )
 
 
 def test_publish_list_and_servable(tmp_path: Path, tiny_model) -> None:
@@ -30,7 +31,8 @@ def test_publish_list_and_servable(tmp_path: Path, tiny_model) -> None:
     assert card["standardisation"]["vel_scale_m_s"] == 2.0
     model, _ = reg.load("ped", "r2-student-k2")
     assert sum(p.numel() for p in model.parameters()) == sum(
-        p.numel() for p in tiny_model.parameters())
+        p.numel() for p in tiny_model.parameters()
+    )
     with pytest.raises(RegistryError, match="already exists"):
         _publish(reg, tiny_model, "r1-student-k4", "student", 4)
     with pytest.raises(RegistryError, match="unknown version"):

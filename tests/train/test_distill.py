@@ -1,0 +1,198 @@
+"""Distillation rounds on the synthetic scene: loss goes down, rounds publish, resume."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cddm import checkpoint, losses
+from cddm.cli import main
+from cddm.data.features import collate
+from cddm.distill import DistillConfig, apply_ablation, distill, distill_round, round_schedule
+from cddm.distill_target import distillation_target
+from cddm.model.trajectory import TrajectoryModel
+from cddm.registry import Registry
+from cddm.train import model_config
+from tests.conftest import TINY
+
+
+def _loss_on(student, teacher, batch, k: int, lam: float, seed: int = 0) -> float:
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        f = teacher.encode(batch)
+        t = losses.discrete_times(len(batch), k, gen)
+        eps = torch.randn(batch.fut_vel.shape, generator=gen)
+        tgt = distillation_target(
+            lambda z, lab: teacher.velocity(z, lab, f),
+            y0=batch.fut_vel,
+            eps=eps,
+            t=t,
+            student_steps=k,
+            target="exact",
+        )
+        v = student.velocity(tgt.z_t, tgt.label, f)
+        return float(
+            (1 - lam) * ((v - tgt.v_teacher) ** 2).mean() + lam * ((v - tgt.v_true) ** 2).mean()
+        )
+
+
+def test_round_schedule() -> None:
+    assert round_schedule(128, 2) == [64, 32, 16, 8, 4, 2]
+    assert round_schedule(8, 4) == [4]
+    with pytest.raises(ValueError, match="powers of two"):
+        round_schedule(100, 2)
+
+
+def test_a_tiny_round_lowers_the_distillation_loss(synthetic_windows) -> None:
+    train, _ = synthetic_windows
+    torch.manual_seed(0)
+    teacher = TrajectoryModel(model_config(TINY)).eval()
+    small = TrajectoryModel(model_config(TINY.override(hidden=4)))
+    small.encoder.load_state_dict(teacher.encoder.state_dict())
+    batch = collate(train, np.arange(64), rotate=False, generator=None)
+    cfg = DistillConfig(iterations=60, batch_size=32, lr=3e-3, ema_decay=0.0, lam=0.3)
+    before = _loss_on(small.eval(), teacher, batch, 4, 0.3)
+    student = copy.deepcopy(small).train()
+    for p in student.encoder.parameters():
+        p.requires_grad_(False)
+    s_ema, a_ema, means = distill_round(
+        cfg,
+        teacher=teacher,
+        student=student,
+        accelerate=copy.deepcopy(teacher).train(),
+        student_steps=4,
+        train_set=train,
+        gen=torch.Generator().manual_seed(1),
+    )
+    after = _loss_on(s_ema, teacher, batch, 4, 0.3)
+    assert after < 0.8 * before
+    assert a_ema is not None and means["accelerate"] >= 0
+    # the frozen encoder did not move
+    for a, b in zip(s_ema.encoder.parameters(), teacher.encoder.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+@pytest.fixture
+def pretrained(tmp_path: Path, tiny_model):
+    t_dir = tmp_path / "teacher"
+    checkpoint.save_checkpoint(t_dir, tiny_model, {"role": "teacher", "steps": 8})
+    small = TrajectoryModel(model_config(TINY.override(hidden=4)))
+    small.encoder.load_state_dict(tiny_model.encoder.state_dict())
+    s_dir = tmp_path / "student"
+    checkpoint.save_checkpoint(s_dir, small.eval(), {"role": "student", "steps": 8})
+    return t_dir, s_dir
+
+
+@pytest.mark.parametrize("target", ["exact", "paper"])
+def test_rounds_publish_and_resume(tmp_path: Path, pretrained, synthetic_windows, target) -> None:
+    train, val = synthetic_windows
+    t_dir, s_dir = pretrained
+    teacher, t_card = checkpoint.load_checkpoint(t_dir)
+    student, _ = checkpoint.load_checkpoint(s_dir)
+    reg = Registry(tmp_path / "reg")
+    cfg = DistillConfig(iterations=2, batch_size=16, val_windows=4, val_samples=2, target=target)
+    reports = distill(
+        cfg,
+        teacher=teacher,
+        teacher_card=t_card,
+        student=student,
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "run",
+        card={},
+        registry=reg,
+        model_name="ped",
+        progress=False,
+    )
+    assert [r["steps"] for r in reports] == [4, 2]
+    assert reg.servable("ped") == {4: "r01-student-k4", 2: "r02-student-k2"}
+    card = reg.card("ped", "r02-student-k2")
+    assert card["role"] == "student" and card["round"] == 2 and card["lambda"] == 0.5
+    assert card["parent"] == reg.card("ped", "r01-student-k4")["weights_sha256"]
+    assert card["config"]["sampler"] == ("paper" if target == "paper" else "standard")
+    assert reg.card("ped", "r02-teacher-k2")["role"] == "teacher"
+    assert reg.verify() == []
+    # Running again skips finished rounds (and does not re-publish).
+    again = distill(
+        cfg,
+        teacher=teacher,
+        teacher_card=t_card,
+        student=student,
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "run",
+        card={},
+        registry=reg,
+        model_name="ped",
+        progress=False,
+    )
+    assert [r["student_val"] for r in again] == [r["student_val"] for r in reports]
+
+
+def test_pd_and_ablations(tmp_path: Path, pretrained, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    _, s_dir = pretrained
+    small, s_card = checkpoint.load_checkpoint(s_dir)
+    cfg = DistillConfig(
+        method="pd",
+        lam=0.0,
+        iterations=2,
+        batch_size=16,
+        val_windows=4,
+        val_samples=2,
+        final_steps=4,
+    )
+    reports = distill(
+        cfg,
+        teacher=small,
+        teacher_card=s_card,
+        student=None,
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "pd",
+        card={},
+        progress=False,
+    )
+    assert [r["steps"] for r in reports] == [4] and "teacher_val" not in reports[0]
+    base = DistillConfig(final_steps=4)
+    assert apply_ablation(base, "no-collab-accel", 8).method == "pd"
+    assert apply_ablation(base, "no-data-reg", 8).lam == 0.0
+    assert not apply_ablation(base, "no-init", 8).init_student
+    assert not apply_ablation(base, "no-collab-compress", 8).accelerate
+    with pytest.raises(ValueError, match="8 steps"):
+        apply_ablation(base, "no-init", 128)
+
+
+def test_cli_distill_smoke(tmp_path: Path, pretrained, synthetic_root) -> None:
+    t_dir, s_dir = pretrained
+    rc = main(
+        [
+            "distill",
+            "--scene",
+            "eth",
+            "--data-root",
+            str(synthetic_root),
+            "--teacher",
+            str(t_dir),
+            "--student",
+            str(s_dir),
+            "--preset",
+            "smoke",
+            "--out",
+            str(tmp_path / "d"),
+            "--registry",
+            str(tmp_path / "reg"),
+            "--model-name",
+            "ped",
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert [r["steps"] for r in summary["rounds"]] == [4, 2]
+    assert main(["registry", "verify", "--root", str(tmp_path / "reg")]) == 0
