@@ -12,7 +12,7 @@ from typing import Any
 import torch
 
 from cddm.config import Role, get_preset
-from cddm.data.ethucy import SCENES, DataError, resolve_data_root
+from cddm.data.ethucy import ALL_SCENES, SCENES, DataError, resolve_data_root
 from cddm.data.windows import load_windows
 
 
@@ -22,7 +22,8 @@ def _common_data(p: argparse.ArgumentParser) -> None:
         default=None,
         help="ETH-UCY root (default: $CDDM_DATA_ROOT, else ./data/eth_ucy)",
     )
-    p.add_argument("--scene", required=True, choices=SCENES)
+    p.add_argument("--scene", required=True, choices=(*SCENES, ALL_SCENES),
+                   help="a leave-one-out scene, or 'all' (train/val of every scene; serving)")
 
 
 def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Path | None) -> Any:

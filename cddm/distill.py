@@ -262,6 +262,7 @@ def distill(
     if student is None:
         raise ValueError("method cpd needs a student (the pretrained small model)")
     teacher = _frozen(teacher)
+    initial_student = student
     student = _trainable(student, conv)
     if not cfg.init_student:
         _reinit(student, cfg.seed)
@@ -269,6 +270,13 @@ def distill(
     val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
     parent = {"student": card.get("student_parent"), "teacher": teacher_card.get("weights_sha256")}
     reports: list[dict[str, Any]] = []
+    if registry is not None and model_name is not None and cfg.method == "cpd":
+        # Round 0: the pretrained small model serves the teacher's step count.
+        v0 = f"r00-student-k{teacher_steps}"
+        if v0 not in (registry.versions(model_name) if model_name in registry.models() else []):
+            registry.publish(model_name, v0, initial_student, {
+                **card, "method": "pretrain", "role": "student", "round": 0,
+                "steps": teacher_steps, "parent": None, "lambda": None})
     log = (out / "log.jsonl").open("a")
     for n, k in enumerate(schedule_k, start=1):
         rdir = out / f"round{n:02d}-k{k}"

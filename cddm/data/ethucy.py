@@ -25,6 +25,9 @@ SCENES: Final = ("eth", "hotel", "univ", "zara1", "zara2")
 """The five leave-one-out scenes; each one names the held-out test scene."""
 
 SPLITS: Final = ("train", "val", "test")
+
+# Pseudo-scene: the union of all five scenes' train (or val) recordings, for the serving model.
+ALL_SCENES: Final = "all"
 """Split directories inside each scene directory."""
 
 DT: Final = 0.4
@@ -187,9 +190,25 @@ def split_dir(root: Path, scene: str, split: str) -> Path:
 def load_split(root: Path, scene: str, split: str) -> list[Recording]:
     """Read every ``*.txt`` of ``root/scene/split``, sorted by file name.
 
+    ``scene="all"`` (train and val only) is the union of the five scenes'
+    splits with each recording file taken once (the leave-one-out splits share
+    files by name and content): every recording's train (or val) portion. It
+    is for the serving model, which therefore never enters the benchmark.
+
     Raises :class:`DataError` for an unknown scene/split, a missing directory or
     a directory with no ``.txt`` files.
     """
+    if scene == ALL_SCENES:
+        if split == "test":
+            raise DataError(
+                "scene 'all' has no test split: every scene's test recording is in the "
+                "other scenes' train splits"
+            )
+        by_name: dict[str, Path] = {}
+        for sc in SCENES:
+            for p in sorted(split_dir(root, sc, split).glob("*.txt")):
+                by_name.setdefault(p.name, p)
+        return [read_recording(by_name[n]) for n in sorted(by_name)]
     directory = split_dir(root, scene, split)
     files = sorted(p for p in directory.iterdir() if p.suffix == ".txt" and p.is_file())
     if not files:

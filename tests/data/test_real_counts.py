@@ -17,3 +17,13 @@ def test_test_split_full_windows(data_root: Path, scene: str) -> None:
     ws = load_windows(data_root, scene, "test", full_only=True)
     assert len(ws) == EXPECTED_TEST_WINDOWS[scene]
     assert bool(ws.hist_mask.all())  # evaluation windows have all 8 observed steps
+
+
+@pytest.mark.data
+def test_all_scenes_union_takes_each_recording_once(data_root: Path) -> None:
+    from cddm.data.ethucy import DataError, load_split
+
+    names = [r.name for r in load_split(data_root, "all", "train")]
+    assert len(names) == len(set(names)) == 8  # 8 recordings, each with a train portion
+    with pytest.raises(DataError, match="no test split"):
+        load_split(data_root, "all", "test")

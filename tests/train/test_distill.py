@@ -110,7 +110,9 @@ def test_rounds_publish_and_resume(tmp_path: Path, pretrained, synthetic_windows
         progress=False,
     )
     assert [r["steps"] for r in reports] == [4, 2]
-    assert reg.servable("ped") == {4: "r01-student-k4", 2: "r02-student-k2"}
+    assert reg.servable("ped") == {8: "r00-student-k8", 4: "r01-student-k4", 2: "r02-student-k2"}
+    assert reg.card("ped", "r00-student-k8")["method"] == "pretrain"
+    assert reg.card("ped", "r00-student-k8")["config"]["sampler"] == "standard"
     card = reg.card("ped", "r02-student-k2")
     assert card["role"] == "student" and card["round"] == 2 and card["lambda"] == 0.5
     assert card["parent"] == reg.card("ped", "r01-student-k4")["weights_sha256"]
