@@ -45,6 +45,7 @@ def example_batch(neighbours: int = 5) -> Any:
 def count_flops(model: TrajectoryModel, neighbours: int = 5) -> dict[str, int]:
     """FLOPs of one encoder pass (one agent, ``neighbours`` neighbours) and one
     denoiser step (one agent, one sample)."""
+    was_training = model.training
     model.eval()
     batch = example_batch(neighbours)
     with torch.no_grad():
@@ -53,6 +54,7 @@ def count_flops(model: TrajectoryModel, neighbours: int = 5) -> dict[str, int]:
         y = torch.zeros(1, 1, model.config.horizon, 2)
         with FlopCounterMode(display=False) as dec:
             model.velocity(y, torch.full((1,), 0.5), f)
+    model.train(was_training)
     return {"encoder": int(enc.get_total_flops()), "denoiser_step": int(dec.get_total_flops())}
 
 

@@ -373,7 +373,9 @@ def distill(
 
 PRESETS: dict[str, DistillConfig] = {
     "smoke": DistillConfig(iterations=3, batch_size=16, val_windows=8, val_samples=4),
-    "cpu": DistillConfig(iterations=150, val_windows=128, eval_precision="bf16"),
+    # ~0.8 s per CPD iteration here (two H=256 teacher passes, one H=256 and one
+    # H=16 training pass at batch 128): ~2 min per round, ~12 min for 128 -> 2.
+    "cpu": DistillConfig(iterations=120, batch_size=128, val_windows=128, eval_precision="bf16"),
     "paper": DistillConfig(iterations=4000),
 }
 

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from cddm import checkpoint
+from cddm.cost import count_flops
 from cddm.data import features
 from cddm.model.trajectory import TrajectoryModel
 
@@ -110,6 +111,7 @@ class Registry:
             "history": model.config.history,
             "horizon": model.config.horizon,
             "standardisation": standardisation(),
+            "flops": count_flops(model),
             "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         }
         try:

@@ -29,6 +29,7 @@ def test_publish_list_and_servable(tmp_path: Path, tiny_model) -> None:
     card = reg.card("ped", "r1-student-k4")
     assert card["dt"] == pytest.approx(0.4) and card["horizon"] == 12 and card["history"] == 8
     assert card["standardisation"]["vel_scale_m_s"] == 2.0
+    assert card["flops"]["denoiser_step"] > 0 and card["flops"]["encoder"] > 0
     model, _ = reg.load("ped", "r2-student-k2")
     assert sum(p.numel() for p in model.parameters()) == sum(
         p.numel() for p in tiny_model.parameters()
