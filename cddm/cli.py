@@ -22,8 +22,12 @@ def _common_data(p: argparse.ArgumentParser) -> None:
         default=None,
         help="ETH-UCY root (default: $CDDM_DATA_ROOT, else ./data/eth_ucy)",
     )
-    p.add_argument("--scene", required=True, choices=(*SCENES, ALL_SCENES),
-                   help="a leave-one-out scene, or 'all' (train/val of every scene; serving)")
+    p.add_argument(
+        "--scene",
+        required=True,
+        choices=(*SCENES, ALL_SCENES),
+        help="a leave-one-out scene, or 'all' (train/val of every scene; serving)",
+    )
 
 
 def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Path | None) -> Any:
@@ -313,6 +317,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--preset", default="cpu", help="smoke | cpu | paper")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument(
+        "--teachers-from",
+        default=None,
+        help="reuse the accelerated teachers of this earlier CPD run directory",
+    )
     p.add_argument("--out", required=True, help="run directory (finished rounds are skipped)")
     p.add_argument("--registry", default=None, help="publish every round here")
     p.add_argument("--model-name", default=None, help="registry model name")

@@ -251,8 +251,14 @@ def distill(
     registry: Registry | None = None,
     model_name: str | None = None,
     progress: bool = True,
+    teachers_from: Path | None = None,
 ) -> list[dict[str, Any]]:
-    """Run every round from the teacher's steps / 2 down to ``cfg.final_steps``."""
+    """Run every round from the teacher's steps / 2 down to ``cfg.final_steps``.
+
+    ``teachers_from``: an earlier CPD run directory whose accelerated teachers
+    supervise the rounds instead of co-distilling new ones (same chain, only
+    the student trains; for lambda sweeps and target variants on a budget).
+    """
     out.mkdir(parents=True, exist_ok=True)
     teacher_steps = int(teacher_card["steps"])
     schedule_k = round_schedule(teacher_steps, cfg.final_steps)
@@ -274,9 +280,20 @@ def distill(
         # Round 0: the pretrained small model serves the teacher's step count.
         v0 = f"r00-student-k{teacher_steps}"
         if v0 not in (registry.versions(model_name) if model_name in registry.models() else []):
-            registry.publish(model_name, v0, initial_student, {
-                **card, "method": "pretrain", "role": "student", "round": 0,
-                "steps": teacher_steps, "parent": None, "lambda": None})
+            registry.publish(
+                model_name,
+                v0,
+                initial_student,
+                {
+                    **card,
+                    "method": "pretrain",
+                    "role": "student",
+                    "round": 0,
+                    "steps": teacher_steps,
+                    "parent": None,
+                    "lambda": None,
+                },
+            )
     log = (out / "log.jsonl").open("a")
     for n, k in enumerate(schedule_k, start=1):
         rdir = out / f"round{n:02d}-k{k}"
@@ -289,11 +306,16 @@ def distill(
                 teacher = _frozen(checkpoint.load_checkpoint(rdir / "teacher")[0])
             elif cfg.method == "pd":
                 teacher = _frozen(student_m)
+            elif teachers_from is not None:
+                teacher = _frozen(
+                    checkpoint.load_checkpoint(teachers_from / rdir.name / "teacher")[0]
+                )
             gen.set_state(checkpoint.load_tensors(rdir / "rng.safetensors")["rng"])
             reports.append(done)
             continue
         t0 = time.perf_counter()
-        accel = _trainable(teacher, conv) if (cfg.method == "cpd" and cfg.accelerate) else None
+        co_distil = cfg.method == "cpd" and cfg.accelerate and teachers_from is None
+        accel = _trainable(teacher, conv) if co_distil else None
         s_ema, a_ema, means = distill_round(
             cfg,
             teacher=teacher,
@@ -366,6 +388,8 @@ def distill(
             teacher = _frozen(a_ema)
         elif cfg.method == "pd":
             teacher = _frozen(s_ema)
+        elif teachers_from is not None:
+            teacher = _frozen(checkpoint.load_checkpoint(teachers_from / rdir.name / "teacher")[0])
         student = _trainable(s_ema, conv)
     log.close()
     return reports

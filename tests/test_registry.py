@@ -79,7 +79,7 @@ def test_crash_midway_leaves_no_half_version(tmp_path: Path, tiny_model, monkeyp
         _publish(reg, tiny_model, "v1", "student", 2)
     assert reg.versions("ped") == []
     assert not any((reg.root / "ped").iterdir())  # the temporary directory was removed
-    # A hard kill (no cleanup) leaves only a hidden temp dir: ignored by listing, reported by verify.
+    # A hard kill (no cleanup) leaves a hidden temp dir: ignored by listing, reported by verify.
     (reg.root / "ped" / ".tmp-v1-deadbeef").mkdir()
     assert reg.versions("ped") == []
     assert [p.message.split()[0] for p in reg.verify()] == ["leftover"]

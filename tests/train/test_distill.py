@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -198,3 +199,19 @@ def test_cli_distill_smoke(tmp_path: Path, pretrained, synthetic_root) -> None:
     summary = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert [r["steps"] for r in summary["rounds"]] == [4, 2]
     assert main(["registry", "verify", "--root", str(tmp_path / "reg")]) == 0
+
+
+def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    t_dir, s_dir = pretrained
+    teacher, t_card = checkpoint.load_checkpoint(t_dir)
+    student, _ = checkpoint.load_checkpoint(s_dir)
+    cfg = DistillConfig(iterations=2, batch_size=16, val_windows=4, val_samples=2)
+    distill(cfg, teacher=teacher, teacher_card=t_card, student=student, train_set=train,
+            val_set=val, out=tmp_path / "main", card={}, progress=False)
+    reports = distill(replace(cfg, lam=0.0), teacher=teacher, teacher_card=t_card,
+                      student=student, train_set=train, val_set=val, out=tmp_path / "lam0",
+                      card={}, progress=False, teachers_from=tmp_path / "main")
+    assert [r["steps"] for r in reports] == [4, 2]
+    assert all("teacher_val" not in r for r in reports)  # no new teachers trained
+    assert not (tmp_path / "lam0" / "round01-k4" / "teacher").exists()
