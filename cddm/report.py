@@ -15,6 +15,7 @@ from typing import Any
 from cddm.cost import cost_report
 from cddm.data.ethucy import SCENES
 from cddm.paper_numbers import paper_value
+from cddm.report_distill import distill_section
 
 STEPS = (128, 32, 8, 4, 2)
 
@@ -265,6 +266,8 @@ def write_results(results_root: Path, out: Path) -> Path:
         "(paper: 161x / 79x; the paper's 9,043K counts MID's feed-forward 4H and a layer MID "
         "registers but never runs; we follow the stated feed-forward 2H and count what runs).",
     ]
+
+    lines += distill_section(results_root, out.parent)
 
     lat = _load(results_root / "bench_latency.json")
     if lat is not None:

@@ -1,0 +1,309 @@
+"""The distillation part of ``docs/results.md`` (issue 3): Table III layout,
+Table V ablations, Table VI best-of-N, target variants, lambda sweep, the
+headline ratio and the Figure 4 plot, all from ``results/cpu/*/distill``."""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+from typing import Any
+
+from cddm.cost import cost_report
+from cddm.data.ethucy import SCENES
+from cddm.paper_numbers import PAPER_STEPS, paper_value
+
+METHODS = ("Baseline", "DDIM", "PD", "CDDM")
+PAPER_TABLE_V = {  # ablation -> (ADE, FDE) on ETH, H=16, K=4
+    "no-collab-accel": (0.49, 0.78),
+    "no-collab-compress": (0.76, 0.81),
+    "no-data-reg": (0.52, 0.73),
+    "no-init": (0.60, 0.76),
+    "full": (0.46, 0.69),
+}
+PAPER_TABLE_VI = {  # N -> ((ADE, FDE) at K=4, (ADE, FDE) at K=2)
+    1: ((1.43, 2.82), (1.24, 2.37)),
+    5: ((0.71, 1.28), (0.71, 1.26)),
+    10: ((0.58, 0.94), (0.59, 0.98)),
+    20: ((0.46, 0.69), (0.49, 0.74)),
+    40: ((0.42, 0.52), (0.43, 0.56)),
+}
+
+
+def _load(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _metric(res: Any, k: int) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    if res is None or str(k) not in res["results"]:
+        return None
+    r = res["results"][str(k)]
+    return r["min_ade"], r["min_fde"]
+
+
+def lookup(
+    cpu: Path, scene: str, method: str, k: int
+) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """(ADE summary, FDE summary) of one Table III cell of ours, or None."""
+    d = cpu / scene / "distill"
+    if method == "Baseline":
+        return (
+            _metric(_load(cpu / scene / "teacher.json"), k)
+            if k == 128
+            else _metric(_load(d / f"cpd-exact-teacher-k{k}.json"), k)
+        )
+    if k == 128 or method == "DDIM":
+        return _metric(_load(cpu / scene / "student.json"), k) or _metric(
+            _load(d / "ddim-student.json"), k
+        )
+    name = "pd-exact" if method == "PD" else "cpd-exact"
+    return _metric(_load(d / f"{name}-student-k{k}.json"), k)
+
+
+def _fmt(cell: Any) -> str:
+    if cell is None:
+        return "–"
+    a, f = cell
+    return f"{a['mean']:.3f} / {f['mean']:.3f}"
+
+
+def _paper(scene: str, method: str, k: int) -> str:
+    v = paper_value(scene, method, k)
+    return "–" if v is None else f"{v[0]:.2f} / {v[1]:.2f}"
+
+
+def _avg(cpu: Path, method: str, k: int) -> tuple[float, float] | None:
+    cells = [lookup(cpu, s, method, k) for s in SCENES]
+    if any(c is None for c in cells):
+        return None
+    return (
+        statistics.fmean(c[0]["mean"] for c in cells if c),
+        statistics.fmean(c[1]["mean"] for c in cells if c),
+    )
+
+
+def _pair(cpu: Path, scene: str, method: str, k: int) -> tuple[float, float] | None:
+    """Mean (ADE, FDE) of one cell, or of the five-scene average for scene 'avg'."""
+    if scene == "avg":
+        return _avg(cpu, method, k)
+    cell = lookup(cpu, scene, method, k)
+    return None if cell is None else (cell[0]["mean"], cell[1]["mean"])
+
+
+def _plot_fig4(cpu: Path, scene: str, png: Path) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    drawn = False
+    for i, (ax, name) in enumerate(zip(axes, ("minADE20", "minFDE20"), strict=True)):
+        for method, style in zip(METHODS, ("k--", "o-", "s-", "D-"), strict=True):
+            pts = [(k, p[i]) for k in PAPER_STEPS if (p := _pair(cpu, scene, method, k))]
+            if not pts:
+                continue
+            ks, vals = [k for k, _ in pts], [v for _, v in pts]
+            label = "Baseline H=256 (PD)" if method == "Baseline" else f"{method} H=16"
+            ax.plot(ks, vals, style, label=label, ms=4)
+            drawn = True
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(list(PAPER_STEPS), [str(k) for k in PAPER_STEPS])
+        ax.invert_xaxis()
+        ax.set_xlabel("sampling steps K")
+        ax.set_ylabel(f"{name} (m)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{scene}: accuracy against sampling steps (cf. the paper's Figure 4)")
+    fig.tight_layout()
+    if drawn:
+        fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return drawn
+
+
+def _run_seconds(path: Path) -> str:
+    s = _load(path)
+    if s is None:
+        return "–"
+    secs = sum(r["seconds"] for r in s["rounds"])
+    cfg = s["config"]
+    return (
+        f"{len(s['rounds'])} rounds x {cfg['iterations']} iterations of batch "
+        f"{cfg['batch_size']}, {secs / 60:.1f} min"
+    )
+
+
+def distill_section(results_root: Path, docs: Path) -> list[str]:
+    cpu = results_root / "cpu"
+    have = [s for s in SCENES if (cpu / s / "distill").is_dir()]
+    lines = ["", "## Distillation: CPD vs PD vs DDIM (issue 3, Table III layout)", ""]
+    if not have:
+        return [*lines, "No distillation run yet."]
+    lines += [
+        "Ours: the `cpu` preset (`scripts/run_distill_cpu.sh`), CPD with the exact target",
+        "(`--target exact`), lambda = 0.5; PD is the usual Salimans & Ho method on the H=16",
+        "model (lambda = 0, exact target); DDIM is the pretrained H=16 model at fewer steps.",
+        "Baseline = our H=256 model, DDIM at 128 steps and below that the accelerated",
+        "teachers of the CPD run (PD on the large model). Cells: mean over 3 seeds,",
+        "minADE20 / minFDE20 (m); H=16 on up to 512 test windows per scene, H=256 on 128.",
+        "",
+        "| scene | method | " + " | ".join(f"K={k}" for k in PAPER_STEPS) + " |",
+        "|---|---|" + "---|" * len(PAPER_STEPS),
+    ]
+    for s in SCENES:
+        if s not in have:
+            lines.append(f"| {s} | not run yet | " + " | ".join("–" for _ in PAPER_STEPS) + " |")
+            continue
+        for m in METHODS:
+            lines.append(
+                f"| {s} | ours {m} | "
+                + " | ".join(_fmt(lookup(cpu, s, m, k)) for k in PAPER_STEPS)
+                + " |"
+            )
+            lines.append(
+                f"| {s} | paper {m} | " + " | ".join(_paper(s, m, k) for k in PAPER_STEPS) + " |"
+            )
+    lines += [
+        "",
+        "Five-scene average:",
+        "",
+        "| method | " + " | ".join(f"K={k}" for k in PAPER_STEPS) + " |",
+        "|---|" + "---|" * len(PAPER_STEPS),
+    ]
+    for m in METHODS:
+        cells = []
+        for k in PAPER_STEPS:
+            v = _avg(cpu, m, k)
+            cells.append("incomplete" if v is None else f"{v[0]:.3f} / {v[1]:.3f}")
+        lines.append(f"| ours {m} | " + " | ".join(cells) + " |")
+        lines.append(
+            f"| paper {m} | " + " | ".join(_paper("avg", m, k) for k in PAPER_STEPS) + " |"
+        )
+
+    # Headline.
+    cost = cost_report([256, 16])["models"]
+    enc = cost["16"]["encoder_params"]
+    dec256, dec16 = cost["256"]["decoder_params"], cost["16"]["decoder_params"]
+    lines += ["", "### Headline", ""]
+    for s in have + (["avg"] if len(have) == len(SCENES) else []):
+        b = _pair(cpu, s, "Baseline", 128)
+        for k in (4, 2):
+            v = _pair(cpu, s, "CDDM", k)
+            if b is None or v is None:
+                continue
+            lines.append(
+                f"- {s}, CDDM H=16 K={k}: {v[0]:.3f} / {v[1]:.3f} m, i.e. accuracy "
+                f"{b[0] / v[0]:.1%} (ADE) / {b[1] / v[1]:.1%} (FDE) of our H=256 "
+                f"128-step baseline ({b[0]:.3f} / {b[1]:.3f}); paper: 96.2% / 95.5%."
+            )
+    lines.append(
+        f"- Parameters: H=16 student {enc + dec16:,} ({enc:,} encoder + {dec16:,} "
+        f"decoder) vs H=256 {enc + dec256:,}; decoder compression {dec256 / dec16:.0f}x "
+        "(paper 161x, whose 9,043K decoder count includes MID's feed-forward 4H and a "
+        "registered-but-unused layer; we count what runs)."
+    )
+
+    # Figure 4.
+    if _plot_fig4(cpu, "eth", docs / "fig4_eth_steps.png"):
+        lines += ["", "![accuracy vs steps on ETH](fig4_eth_steps.png)"]
+
+    eth = cpu / "eth" / "distill"
+    # Table V.
+    lines += [
+        "",
+        "### Ablations on ETH (Table V; H=16, K=4)",
+        "",
+        "| variant | ours ADE / FDE | paper |",
+        "|---|---|---|",
+    ]
+    for key, label in (
+        ("no-collab-accel", "without collaborative acceleration (PD on H=16, lambda 0.5)"),
+        (
+            "no-collab-compress",
+            "without collaborative compression (one round from the 8-step H=256 teacher)",
+        ),
+        ("no-data-reg", "without data regularisation (lambda = 0)"),
+        (
+            "no-init",
+            "without weight initialisation (random init, one round from the 8-step teacher)",
+        ),
+    ):
+        cell = _metric(_load(eth / f"abl-{key}-student-k4.json"), 4)
+        p = PAPER_TABLE_V[key]
+        lines.append(f"| {label} | {_fmt(cell)} | {p[0]:.2f} / {p[1]:.2f} |")
+    lines.append(f"| CDDM (all components) | {_fmt(lookup(cpu, 'eth', 'CDDM', 4))} | 0.46 / 0.69 |")
+
+    # Table VI.
+    lines += [
+        "",
+        "### Best-of-N on ETH (Table VI)",
+        "",
+        "| N | ours K=4 | paper K=4 | ours K=2 | paper K=2 |",
+        "|---|---|---|---|---|",
+    ]
+    for n in (1, 5, 10, 20, 40):
+        cells = []
+        for i, k in enumerate((4, 2)):
+            res = (
+                lookup(cpu, "eth", "CDDM", k)
+                if n == 20
+                else _metric(_load(eth / f"bestof-n{n}-k{k}.json"), k)
+            )
+            p = PAPER_TABLE_VI[n][i]
+            cells += [_fmt(res), f"{p[0]:.2f} / {p[1]:.2f}"]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+
+    # Target variants and lambda sweep.
+    lines += [
+        "",
+        "### Distillation target: exact vs the paper's lines (ETH)",
+        "",
+        "`exact`: one standard student DDIM step from t lands on the teacher's two-step "
+        "point (student called at t). `paper`: Algorithm 1 as written (student called with "
+        "the label t'' and read with its coefficients, so its x0 estimate equals the "
+        'teacher\'s second x0 estimate; sampled with `convention="paper"`); its last step '
+        "(t'' = 0) divides by sigma = 0 and uses the exact target. The paper variant here "
+        "reuses the exact run's accelerated teachers.",
+        "",
+        "| target | " + " | ".join(f"K={k}" for k in PAPER_STEPS[1:]) + " |",
+        "|---|" + "---|" * (len(PAPER_STEPS) - 1),
+    ]
+    for name in ("cpd-exact", "cpd-paper"):
+        lines.append(
+            f"| {name.split('-')[1]} | "
+            + " | ".join(
+                _fmt(_metric(_load(eth / f"{name}-student-k{k}.json"), k)) for k in PAPER_STEPS[1:]
+            )
+            + " |"
+        )
+    lines += [
+        "",
+        "### lambda sweep (ETH, exact target, same teacher chain)",
+        "",
+        "| lambda | K=4 | K=2 |",
+        "|---|---|---|",
+    ]
+    for lam, name in (
+        ("0", "abl-no-data-reg"),
+        ("0.25", "cpd-exact-lam0.25"),
+        ("0.5", "cpd-exact"),
+        ("0.75", "cpd-exact-lam0.75"),
+    ):
+        lines.append(
+            f"| {lam} | "
+            + " | ".join(_fmt(_metric(_load(eth / f"{name}-student-k{k}.json"), k)) for k in (4, 2))
+            + " |"
+        )
+
+    lines += [
+        "",
+        "### Distillation runs",
+        "",
+        "| scene | run | budget and wall time |",
+        "|---|---|---|",
+    ]
+    for s in have:
+        for f in sorted((cpu / s / "distill").glob("*-train.json")):
+            lines.append(f"| {s} | {f.name[: -len('-train.json')]} | {_run_seconds(f)} |")
+    return lines
