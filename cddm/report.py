@@ -231,6 +231,36 @@ def write_results(results_root: Path, out: Path) -> Path:
             "![val curves](val_curves.png)",
         ]
 
+    trend = []
+    for sc in SCENES:
+        ep = _epochs(cpu / sc / "teacher_log.jsonl")
+        if len(ep) >= 3:
+            a, b = ep[-3]["val_min_ade"], ep[-1]["val_min_ade"]
+            trend.append(f"{sc} {(a - b) / a:.0%}")
+    if trend:
+        lines += [
+            "",
+            "Teacher val minADE gain over its last two epochs (still falling means the "
+            "budget, not the model, is the limit): " + ", ".join(trend) + ".",
+        ]
+
+    fp32 = _load(cpu / "eth" / "teacher_val_fp32.json")
+    bf16 = _load(cpu / "eth" / "teacher_val_bf16.json")
+    if fp32 and bf16:
+        lines += [
+            "",
+            "### bf16 sampling check (H=256, eth val subset, same seeds)",
+            "",
+            "`scripts/check_precision.sh`: the H=256 test numbers above were sampled with "
+            "bf16 autocast (the CPU's bf16 units; speed in the latency table); this is "
+            "what it changes.",
+            "",
+            "| K | fp32 minADE / minFDE | bf16 minADE / minFDE |",
+            "|---|---|---|",
+        ]
+        for k in sorted(fp32["results"], key=int, reverse=True):
+            lines.append(f"| {k} | {_cell(fp32, int(k))} | {_cell(bf16, int(k))} |")
+
     cost = cost_report([256, 16])
     lines += [
         "",
