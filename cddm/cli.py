@@ -195,8 +195,9 @@ def cmd_distill(args: argparse.Namespace) -> int:
         registry=registry,
         model_name=args.model_name,
         progress=not args.no_progress,
+        teachers_from=Path(args.teachers_from) if args.teachers_from else None,
     )
-    summary = {"config": cfg.to_dict(), "rounds": reports}
+    summary = {"config": cfg.to_dict(), "rounds": reports, "teachers_from": args.teachers_from}
     (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(
         json.dumps(

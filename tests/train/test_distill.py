@@ -215,3 +215,14 @@ def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_wind
     assert [r["steps"] for r in reports] == [4, 2]
     assert all("teacher_val" not in r for r in reports)  # no new teachers trained
     assert not (tmp_path / "lam0" / "round01-k4" / "teacher").exists()
+
+
+def test_cli_distill_teachers_from(tmp_path: Path, pretrained, synthetic_root) -> None:
+    t_dir, s_dir = pretrained
+    common = ["distill", "--scene", "eth", "--data-root", str(synthetic_root), "--teacher",
+              str(t_dir), "--student", str(s_dir), "--preset", "smoke", "--no-progress"]
+    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    assert main([*common, "--out", str(tmp_path / "b"), "--lam", "0",
+                 "--teachers-from", str(tmp_path / "a")]) == 0
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["teachers_from"] == str(tmp_path / "a") and summary["config"]["lam"] == 0
