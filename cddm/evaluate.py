@@ -24,11 +24,15 @@ METRICS = ("min_ade", "min_fde", "joint_fde")
 
 
 def window_subset(ws: WindowSet, max_windows: int | None, seed: int = 0) -> np.ndarray:
-    """All windows, or a fixed seeded subset of ``max_windows`` of them (sorted)."""
+    """All windows, or the first ``max_windows`` of a fixed seeded permutation (sorted).
+
+    Prefixes of one permutation nest: the 128-window subset used for the H=256
+    model lies inside the 512-window subset used for H=16.
+    """
     n = len(ws)
     if max_windows is None or max_windows >= n:
         return np.arange(n)
-    return np.sort(np.random.default_rng(seed).choice(n, size=max_windows, replace=False))
+    return np.sort(np.random.default_rng(seed).permutation(n)[:max_windows])
 
 
 def summarise(values: list[float]) -> dict[str, Any]:
@@ -94,7 +98,7 @@ def evaluate_checkpoint(
         "precision": precision,
         "windows_total": len(ws),
         "windows_evaluated": len(idx),
-        "subset": "all" if len(idx) == len(ws) else f"seeded random subset (seed 0) of {len(idx)}",
+        "subset": "all" if len(idx) == len(ws) else f"first {len(idx)} of a seed-0 permutation",
         "results": results,
         "seconds": time.perf_counter() - t0,
     }

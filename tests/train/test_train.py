@@ -239,3 +239,12 @@ def test_cli_pretrain_and_evaluate_smoke(tmp_path: Path, synthetic_root) -> None
         == 0
     )
     assert json.loads(res.read_text())["results"]["2"]["min_fde"]["mean"] > 0
+
+
+def test_window_subsets_nest(synthetic_windows) -> None:
+    from cddm.evaluate import window_subset
+
+    train, _ = synthetic_windows
+    small, large = window_subset(train, 16), window_subset(train, 64)
+    assert len(small) == 16 and set(small) <= set(large)
+    assert len(window_subset(train, None)) == len(train)
