@@ -18,6 +18,7 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy cddm
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
