@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: test lint typecheck install clean
+.PHONY: test serve lint typecheck install clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -12,20 +12,24 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/python -m service.proto
 	touch $(STAMP)
 
 install: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy cddm
+	$(BIN)/mypy cddm service
 	$(BIN)/python -m pytest -q
+
+serve: $(STAMP)
+	$(BIN)/cddm serve
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
 typecheck: $(STAMP)
-	$(BIN)/mypy cddm
+	$(BIN)/mypy cddm service
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

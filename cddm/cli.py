@@ -247,6 +247,13 @@ def cmd_registry(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from service.main import run
+
+    run()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cddm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -336,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", default=None)
     p.add_argument("--dest", default=None, help="export: destination registry root")
     p.set_defaults(func=cmd_registry)
+
+    p = sub.add_parser("serve", help="REST + gRPC prediction service (settings: CDDM_* env)")
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("report", help="regenerate docs/results.md from results JSON")
     p.add_argument("--results", default="results")

@@ -12,10 +12,21 @@ def _eval(steps: list[int], ade: float, windows: int = 10) -> dict:
     def summ(v: float) -> dict:
         return {"mean": v, "std": 0.01, "per_seed": [v - 0.01, v, v + 0.01]}
 
-    return {"precision": "fp32", "windows_evaluated": windows, "windows_total": 364,
-            "checkpoint": {"hidden": 16},
-            "results": {str(k): {"min_ade": summ(ade + 0.001 * k), "min_fde": summ(2 * ade),
-                                 "joint_fde": summ(2.5 * ade), "seconds": 1.0} for k in steps}}
+    return {
+        "precision": "fp32",
+        "windows_evaluated": windows,
+        "windows_total": 364,
+        "checkpoint": {"hidden": 16},
+        "results": {
+            str(k): {
+                "min_ade": summ(ade + 0.001 * k),
+                "min_fde": summ(2 * ade),
+                "joint_fde": summ(2.5 * ade),
+                "seconds": 1.0,
+            }
+            for k in steps
+        },
+    }
 
 
 def test_report_tables_from_results(tmp_path: Path) -> None:
@@ -25,8 +36,9 @@ def test_report_tables_from_results(tmp_path: Path) -> None:
     (cpu / "teacher.json").write_text(json.dumps(_eval([128, 32, 8, 4, 2], 0.4)))
     (cpu / "distill" / "cpd-exact-student-k4.json").write_text(json.dumps(_eval([4], 0.45)))
     (cpu / "distill" / "cpd-exact-teacher-k4.json").write_text(json.dumps(_eval([4], 0.42)))
-    (cpu / "teacher_log.jsonl").write_text(json.dumps(
-        {"event": "epoch", "epoch": 1, "val_min_ade": 0.5, "val_min_fde": 0.9}) + "\n")
+    (cpu / "teacher_log.jsonl").write_text(
+        json.dumps({"event": "epoch", "epoch": 1, "val_min_ade": 0.5, "val_min_fde": 0.9}) + "\n"
+    )
     out = write_results(tmp_path / "results", tmp_path / "docs" / "results.md")
     text = out.read_text()
     assert "| eth | ours H=16 | 10/364 | 0.628±0.010 / 1.000±0.010 |" in text

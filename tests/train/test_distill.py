@@ -207,11 +207,29 @@ def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_wind
     teacher, t_card = checkpoint.load_checkpoint(t_dir)
     student, _ = checkpoint.load_checkpoint(s_dir)
     cfg = DistillConfig(iterations=2, batch_size=16, val_windows=4, val_samples=2)
-    distill(cfg, teacher=teacher, teacher_card=t_card, student=student, train_set=train,
-            val_set=val, out=tmp_path / "main", card={}, progress=False)
-    reports = distill(replace(cfg, lam=0.0), teacher=teacher, teacher_card=t_card,
-                      student=student, train_set=train, val_set=val, out=tmp_path / "lam0",
-                      card={}, progress=False, teachers_from=tmp_path / "main")
+    distill(
+        cfg,
+        teacher=teacher,
+        teacher_card=t_card,
+        student=student,
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "main",
+        card={},
+        progress=False,
+    )
+    reports = distill(
+        replace(cfg, lam=0.0),
+        teacher=teacher,
+        teacher_card=t_card,
+        student=student,
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "lam0",
+        card={},
+        progress=False,
+        teachers_from=tmp_path / "main",
+    )
     assert [r["steps"] for r in reports] == [4, 2]
     assert all("teacher_val" not in r for r in reports)  # no new teachers trained
     assert not (tmp_path / "lam0" / "round01-k4" / "teacher").exists()
@@ -219,10 +237,34 @@ def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_wind
 
 def test_cli_distill_teachers_from(tmp_path: Path, pretrained, synthetic_root) -> None:
     t_dir, s_dir = pretrained
-    common = ["distill", "--scene", "eth", "--data-root", str(synthetic_root), "--teacher",
-              str(t_dir), "--student", str(s_dir), "--preset", "smoke", "--no-progress"]
+    common = [
+        "distill",
+        "--scene",
+        "eth",
+        "--data-root",
+        str(synthetic_root),
+        "--teacher",
+        str(t_dir),
+        "--student",
+        str(s_dir),
+        "--preset",
+        "smoke",
+        "--no-progress",
+    ]
     assert main([*common, "--out", str(tmp_path / "a")]) == 0
-    assert main([*common, "--out", str(tmp_path / "b"), "--lam", "0",
-                 "--teachers-from", str(tmp_path / "a")]) == 0
+    assert (
+        main(
+            [
+                *common,
+                "--out",
+                str(tmp_path / "b"),
+                "--lam",
+                "0",
+                "--teachers-from",
+                str(tmp_path / "a"),
+            ]
+        )
+        == 0
+    )
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert summary["teachers_from"] == str(tmp_path / "a") and summary["config"]["lam"] == 0

@@ -1,0 +1,141 @@
+"""Dynamic batching: requests for the same (model, steps, num_samples) are
+merged into one sampler call until ``max_agents`` target agents or a short
+window, then split back. Compute runs on one worker thread (torch releases
+the GIL), so the event loop keeps accepting while a batch computes.
+
+Seeded requests are computed in sampler calls of their own: batched matmuls
+on the CPU are not bit-for-bit independent of the other rows, and a seed
+promises identical samples whatever else is in flight.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Executor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.errors import ServiceError
+from service.schemas import Work
+
+Compute = Callable[[list[Work]], list[np.ndarray]]
+
+
+@dataclass
+class _Item:
+    work: Work
+    future: asyncio.Future[np.ndarray]
+
+
+@dataclass
+class _Lane:
+    items: deque[_Item] = field(default_factory=deque)
+    wakeup: asyncio.Event = field(default_factory=asyncio.Event)
+    task: asyncio.Task[None] | None = None
+
+
+class Batcher:
+    """A bounded set of per-key queues drained by one compute executor."""
+
+    def __init__(
+        self,
+        compute: Compute,
+        executor: Executor,
+        *,
+        window_s: float,
+        max_agents: int,
+        queue_bound: int,
+        on_queue_change: Callable[[int], None] | None = None,
+        on_batch: Callable[[list[Work], float], None] | None = None,
+    ) -> None:
+        self.compute, self.executor = compute, executor
+        self.window_s, self.max_agents, self.queue_bound = window_s, max_agents, queue_bound
+        self.on_queue_change, self.on_batch = on_queue_change, on_batch
+        self.lanes: dict[tuple[str, int, int], _Lane] = {}
+        self.queued = 0
+
+    def _changed(self, delta: int) -> None:
+        self.queued += delta
+        if self.on_queue_change is not None:
+            self.on_queue_change(self.queued)
+
+    async def submit(self, work: Work) -> np.ndarray:
+        """Queue ``work``; returns its samples [A, N, P, 2] or raises ServiceError."""
+        if self.queued >= self.queue_bound:
+            raise ServiceError(
+                "resource_exhausted",
+                f"queue full ({self.queue_bound} requests); retry shortly",
+                retry_after_s=1.0,
+            )
+        key = (work.model, work.steps, work.num_samples)
+        lane = self.lanes.get(key)
+        if lane is None:
+            lane = self.lanes[key] = _Lane()
+        work.enqueued = time.monotonic()
+        fut: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
+        lane.items.append(_Item(work, fut))
+        self._changed(+1)
+        lane.wakeup.set()
+        if lane.task is None or lane.task.done():
+            lane.task = asyncio.create_task(self._drain(lane))
+        return await fut
+
+    def _take(self, lane: _Lane) -> list[_Item]:
+        """The next batch: expired requests fail, a seeded one goes alone."""
+        batch: list[_Item] = []
+        agents = 0
+        now = time.monotonic()
+        while lane.items:
+            item = lane.items[0]
+            if item.future.done():  # cancelled by its caller
+                lane.items.popleft()
+                self._changed(-1)
+                continue
+            if item.work.deadline is not None and now > item.work.deadline:
+                lane.items.popleft()
+                self._changed(-1)
+                item.future.set_exception(
+                    ServiceError(
+                        "deadline_exceeded", "the request's deadline passed before compute"
+                    )
+                )
+                continue
+            if batch and (
+                item.work.seeded
+                or batch[0].work.seeded
+                or agents + item.work.agents > self.max_agents
+            ):
+                break
+            lane.items.popleft()
+            self._changed(-1)
+            batch.append(item)
+            agents += item.work.agents
+        return batch
+
+    async def _drain(self, lane: _Lane) -> None:
+        loop = asyncio.get_running_loop()
+        while lane.items:
+            pending = sum(i.work.agents for i in lane.items)
+            if self.window_s > 0 and pending < self.max_agents and not lane.items[0].work.seeded:
+                await asyncio.sleep(self.window_s)
+            batch = self._take(lane)
+            if not batch:
+                continue
+            works = [i.work for i in batch]
+            t0 = time.monotonic()
+            try:
+                outs = await loop.run_in_executor(self.executor, self.compute, works)
+            except Exception as exc:  # surface as 500 to those callers, keep serving others
+                for i in batch:
+                    if not i.future.done():
+                        i.future.set_exception(ServiceError("internal", f"inference failed: {exc}"))
+                continue
+            if self.on_batch is not None:
+                self.on_batch(works, time.monotonic() - t0)
+            for i, out in zip(batch, outs, strict=True):
+                if not i.future.done():
+                    i.future.set_result(out)

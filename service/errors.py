@@ -1,0 +1,58 @@
+"""Errors of the core, each carrying its HTTP status and gRPC code."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import grpc
+
+_HTTP = {
+    "invalid_argument": 422,
+    "bad_request": 400,
+    "not_found": 404,
+    "payload_too_large": 413,
+    "resource_exhausted": 429,
+    "unavailable": 503,
+    "deadline_exceeded": 504,
+    "internal": 500,
+}
+_GRPC = {
+    "invalid_argument": grpc.StatusCode.INVALID_ARGUMENT,
+    "bad_request": grpc.StatusCode.INVALID_ARGUMENT,
+    "not_found": grpc.StatusCode.NOT_FOUND,
+    "payload_too_large": grpc.StatusCode.RESOURCE_EXHAUSTED,
+    "resource_exhausted": grpc.StatusCode.RESOURCE_EXHAUSTED,
+    "unavailable": grpc.StatusCode.UNAVAILABLE,
+    "deadline_exceeded": grpc.StatusCode.DEADLINE_EXCEEDED,
+    "internal": grpc.StatusCode.INTERNAL,
+}
+
+
+@dataclass
+class ServiceError(Exception):
+    """A failure the client should see: ``code`` picks the HTTP status and gRPC code."""
+
+    code: str
+    message: str
+    field: str | None = None
+    retry_after_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.code not in _HTTP:
+            raise ValueError(f"unknown error code {self.code!r}")
+        super().__init__(self.message)
+
+    @property
+    def http_status(self) -> int:
+        return _HTTP[self.code]
+
+    @property
+    def grpc_code(self) -> grpc.StatusCode:
+        return _GRPC[self.code]
+
+    def body(self) -> dict[str, dict[str, str | None]]:
+        return {"error": {"code": self.code, "message": self.message, "field": self.field}}
+
+
+def invalid(field: str, message: str) -> ServiceError:
+    return ServiceError("invalid_argument", message, field)

@@ -1,0 +1,119 @@
+"""One process, one event loop: REST (uvicorn) and gRPC (grpc.aio) over one
+DataPlane, one copy of each model and one batch queue.
+
+Start-up: both servers bind first (liveness answers at once), models load and
+warm up off the loop, then readiness turns true. SIGTERM/SIGINT: readiness
+goes false, new requests get 503 / UNAVAILABLE, in-flight ones finish, and the
+process exits within ``drain_seconds``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+import uvicorn
+from prometheus_client import CollectorRegistry
+
+from cddm.registry import Registry
+from service.dataplane import DataPlane
+from service.grpc_server import build_server, set_serving
+from service.metrics import Metrics
+from service.models import ModelStore
+from service.rest import create_app
+from service.settings import Settings
+
+log = logging.getLogger("cddm.service")
+
+
+@dataclass
+class Running:
+    """Handles of a started service (tests use the bound ports)."""
+
+    plane: DataPlane
+    http_port: int
+    grpc_port: int
+    stop: asyncio.Event
+
+
+class _HTTPServer(uvicorn.Server):
+    """uvicorn without its own signal capture: SIGTERM drives our drain instead."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        yield
+
+
+def build_plane(settings: Settings) -> DataPlane:
+    torch.set_num_threads(settings.torch_threads)
+    store = ModelStore(Registry(settings.registry))
+    return DataPlane(store, settings, Metrics(CollectorRegistry()))
+
+
+async def serve(settings: Settings, started: asyncio.Future[Running] | None = None) -> None:
+    plane = build_plane(settings)
+    app = create_app(plane, max_body_bytes=settings.max_body_bytes)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.http_port,
+        lifespan="off",
+        log_level="warning",
+        access_log=False,
+    )
+    http = _HTTPServer(config)
+    grpc_server, grpc_port, health = build_server(plane, f"{settings.host}:{settings.grpc_port}")
+    await set_serving(health, False)
+    await grpc_server.start()
+    http_task = asyncio.create_task(http.serve())
+    while not http.started:
+        if http_task.done():
+            await http_task  # re-raise a bind failure
+        await asyncio.sleep(0.01)
+    http_port = http.servers[0].sockets[0].getsockname()[1]
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError, RuntimeError):  # not the main thread
+            loop.add_signal_handler(sig, stop.set)
+    if started is not None:
+        started.set_result(Running(plane, http_port, grpc_port, stop))
+    log.info(
+        "listening: http %s, grpc %s; loading models from %s",
+        http_port,
+        grpc_port,
+        settings.registry,
+    )
+
+    await asyncio.to_thread(plane.store.load_all)
+    plane.publish_model_info()
+    await set_serving(health, True)
+    log.info("ready: %s", sorted(plane.store.models))
+
+    await stop.wait()
+    log.info("draining (grace %.1f s)", settings.drain_seconds)
+    plane.draining = True
+    await set_serving(health, False)
+    deadline = time.monotonic() + settings.drain_seconds
+    while plane.inflight > 0 and time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+    await grpc_server.stop(max(0.0, deadline - time.monotonic()))
+    http.should_exit = True
+    await http_task
+    plane.executor.shutdown(wait=False, cancel_futures=True)
+    log.info("stopped")
+
+
+def run(settings: Settings | None = None) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    asyncio.run(serve(settings or Settings()))
+
+
+if __name__ == "__main__":
+    run()

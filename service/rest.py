@@ -1,0 +1,196 @@
+"""REST front end (FastAPI): translates JSON to the core's types and back."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import BaseModel, Field
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.dataplane import DataPlane
+from service.errors import ServiceError
+from service.schemas import PredictRequest
+
+TIMEOUT_HEADER = "x-request-timeout-ms"
+
+
+class AgentJSON(BaseModel):
+    id: Any = Field(description="agent id (a non-empty string, unique in the request)")
+    history: Any = Field(
+        description="[[x, y], ...] in metres, oldest first, spaced by the "
+        "model's dt; the last point is now"
+    )
+
+
+class PredictJSON(BaseModel):
+    model: str | None = Field(default=None, description="model name (default: server default)")
+    steps: int | None = Field(default=None, description="sampling steps (default: model's)")
+    num_samples: int | None = Field(default=None, description="N futures per target (20)")
+    seed: int | None = Field(default=None, description="same seed, same samples, bit for bit")
+    agents: list[AgentJSON]
+    targets: list[Any] | None = Field(default=None, description="ids to predict (default all)")
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for bodies over ``limit`` bytes, by header or by count."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        too_big = ServiceError("payload_too_large", f"request body exceeds {self.limit} bytes")
+        for k, v in scope.get("headers", []):
+            if k == b"content-length" and v.isdigit() and int(v) > self.limit:
+                await JSONResponse(too_big.body(), 413)(scope, receive, send)
+                return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise too_big
+            return msg
+
+        try:
+            await self.app(scope, limited, send)
+        except ServiceError as exc:
+            await JSONResponse(exc.body(), exc.http_status)(scope, receive, send)
+
+
+def _error(exc: ServiceError) -> JSONResponse:
+    headers = {}
+    if exc.retry_after_s is not None:
+        headers["Retry-After"] = str(max(1, math.ceil(exc.retry_after_s)))
+    return JSONResponse(exc.body(), exc.http_status, headers=headers)
+
+
+def _field(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        if part == "body":
+            continue
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "body"
+
+
+def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
+    app = FastAPI(
+        title="cddm",
+        version="1",
+        description="Trajectory prediction with "
+        "Collaborative-Distilled Diffusion Models: N sampled futures per agent.",
+    )
+    metrics = plane.metrics
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
+        return _error(exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        first = exc.errors()[0] if exc.errors() else {"loc": ("body",), "msg": "invalid body"}
+        field = _field(tuple(first.get("loc", ("body",))))
+        return _error(ServiceError("invalid_argument", f"{field}: {first.get('msg')}", field))
+
+    def _deadline(raw: str | None, t0: float) -> float | None:
+        if raw is None:
+            return None
+        try:
+            ms = float(raw)
+        except ValueError:
+            raise ServiceError(
+                "bad_request",
+                "X-Request-Timeout-Ms must be a number of milliseconds",
+                "X-Request-Timeout-Ms",
+            ) from None
+        if not math.isfinite(ms) or ms <= 0:
+            raise ServiceError(
+                "bad_request", "X-Request-Timeout-Ms must be > 0", "X-Request-Timeout-Ms"
+            )
+        return t0 + ms / 1000.0
+
+    @app.post("/v1/predict")
+    async def predict(body: PredictJSON, request: Request) -> dict[str, Any]:
+        t0 = time.monotonic()
+        model_l = body.model or plane.settings.default_model
+        with plane.tracking():
+            try:
+                req = PredictRequest(
+                    agents=[(a.id, a.history) for a in body.agents],
+                    model=body.model,
+                    steps=body.steps,
+                    num_samples=body.num_samples,
+                    seed=body.seed,
+                    targets=body.targets,
+                    deadline=_deadline(request.headers.get(TIMEOUT_HEADER), t0),
+                )
+                res = await plane.predict(req)
+            except ServiceError as exc:
+                known = model_l in plane.store.models
+                metrics.requests.labels(
+                    "rest", model_l if known else "unknown", str(body.steps or "default"), exc.code
+                ).inc()
+                raise
+        labels = ("rest", res.model, str(res.steps))
+        metrics.requests.labels(*labels, "ok").inc()
+        metrics.request_duration.labels(*labels).observe(time.monotonic() - t0)
+        return {
+            "model": res.model,
+            "version": res.version,
+            "steps": res.steps,
+            "num_samples": res.num_samples,
+            "dt": res.dt,
+            "horizon": res.horizon,
+            "predictions": [
+                {"id": i, "samples": s.tolist()} for i, s in zip(res.ids, res.samples, strict=True)
+            ],
+        }
+
+    @app.get("/v1/models")
+    async def models() -> dict[str, Any]:
+        return {
+            "models": [
+                {
+                    "name": s.name,
+                    "versions": s.versions,
+                    "servable": [{"steps": k, "version": v} for k, v in s.servable.items()],
+                    "default_steps": s.default_steps,
+                    "dt": s.dt,
+                    "history": s.history,
+                    "horizon": s.horizon,
+                    "parameters": s.parameters,
+                    "metrics": s.metrics,
+                }
+                for s in plane.models()
+            ]
+        }
+
+    @app.get("/healthz")
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/readyz")
+    async def readyz() -> JSONResponse:
+        if plane.ready:
+            return JSONResponse({"status": "ready"})
+        why = "draining" if plane.draining else "loading"
+        return JSONResponse({"status": why}, 503)
+
+    @app.get("/metrics")
+    async def prometheus() -> Response:
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    app.add_middleware(BodyLimit, limit=max_body_bytes)
+    return app

@@ -1,0 +1,82 @@
+"""Protocol-free request, work and response types of the core."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class PredictRequest:
+    """A request as the protocol adapters hand it over (not yet validated).
+
+    ``agents``: (id, history) pairs; a history is a [T, 2] sequence of [x, y]
+    (REST) or a flat [x0, y0, x1, y1, ...] sequence (gRPC), metres, oldest first.
+    ``None`` (or 0 from gRPC, mapped by the adapter) means "the default".
+    """
+
+    agents: Sequence[tuple[Any, Any]]
+    model: str | None = None
+    steps: int | None = None
+    num_samples: int | None = None
+    seed: int | None = None
+    targets: Sequence[Any] | None = None
+    deadline: float | None = None  # time.monotonic() by which compute must start
+
+
+@dataclass
+class Work:
+    """A validated request, ready to be merged into a sampler call.
+
+    ego: float32 [A, T, 2] target histories (left-padded to the model's
+    history length T), ego_mask bool [A, T]; nbr float32 [A, M, T, 2] the
+    other agents within the neighbour radius, nbr_mask bool [A, M, T];
+    noise float32 [A, N, P, 2] drawn for this request alone.
+    """
+
+    model: str
+    version: str
+    steps: int
+    num_samples: int
+    target_ids: list[str]
+    ego: np.ndarray
+    ego_mask: np.ndarray
+    nbr: np.ndarray
+    nbr_mask: np.ndarray
+    noise: torch.Tensor
+    seeded: bool
+    deadline: float | None = None
+    enqueued: float = 0.0
+
+    @property
+    def agents(self) -> int:
+        return len(self.target_ids)
+
+
+@dataclass(frozen=True)
+class PredictResult:
+    model: str
+    version: str
+    steps: int
+    num_samples: int
+    dt: float
+    horizon: int
+    ids: list[str]
+    samples: np.ndarray  # float32 [A, N, P, 2], world metres
+
+
+@dataclass(frozen=True)
+class ModelSummary:
+    name: str
+    versions: list[str]
+    servable: dict[int, str]
+    default_steps: int
+    dt: float
+    history: int
+    horizon: int
+    parameters: int
+    metrics: dict[str, Any] = field(default_factory=dict)

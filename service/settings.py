@@ -1,0 +1,31 @@
+"""Service settings (environment prefix ``CDDM_``), checked at start-up."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# The registry shipped in the repository (students of the default pedestrian model).
+SHIPPED_REGISTRY = Path(__file__).resolve().parent.parent / "registry"
+
+
+class Settings(BaseSettings):
+    """Every field can be set as ``CDDM_<NAME>`` (e.g. ``CDDM_HTTP_PORT=8080``)."""
+
+    model_config = SettingsConfigDict(env_prefix="CDDM_", extra="ignore")
+
+    registry: str = Field(default=str(SHIPPED_REGISTRY), description="registry path or file:// URI")
+    host: str = Field(default="0.0.0.0", description="address both front ends bind")
+    http_port: int = Field(default=8000, ge=0, le=65535, description="REST port (0: ephemeral)")
+    grpc_port: int = Field(default=50051, ge=0, le=65535, description="gRPC port (0: ephemeral)")
+    default_model: str = Field(default="pedestrian", description="model used when none is named")
+    max_agents: int = Field(default=64, ge=1, description="agents per request")
+    max_samples: int = Field(default=256, ge=1, description="num_samples per request")
+    max_body_bytes: int = Field(default=1_048_576, ge=1024, description="REST body limit")
+    batch_window_ms: float = Field(default=1.0, ge=0.0, description="batching window; 0 disables")
+    max_batch_agents: int = Field(default=256, ge=1, description="target agents per sampler call")
+    queue_bound: int = Field(default=512, ge=1, description="queued requests before shedding")
+    torch_threads: int = Field(default=2, ge=1, description="intra-op threads of the model")
+    drain_seconds: float = Field(default=10.0, ge=0.0, description="grace period on SIGTERM")

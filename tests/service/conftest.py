@@ -1,0 +1,102 @@
+"""A temporary registry of tiny models and a service running on ephemeral ports."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+
+from cddm.model.trajectory import TrajectoryModel
+from cddm.registry import Registry
+from cddm.train import model_config
+from service.main import Running, serve
+from service.settings import Settings
+from tests.conftest import TINY
+
+
+@pytest.fixture(scope="session")
+def tiny_registry(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("registry")
+    reg = Registry(root)
+    for steps, seed in ((4, 1), (2, 2)):
+        torch.manual_seed(seed)
+        model = TrajectoryModel(model_config(TINY)).eval()
+        reg.publish(
+            "ped",
+            f"r0{seed}-student-k{steps}",
+            model,
+            {
+                "role": "student",
+                "steps": steps,
+                "method": "cpd",
+                "round": seed,
+                "metrics": {"val_min_ade": 0.5},
+            },
+        )
+    torch.manual_seed(3)
+    reg.publish(
+        "ped",
+        "r02-teacher-k2",
+        TrajectoryModel(model_config(TINY)).eval(),
+        {"role": "teacher", "steps": 2, "method": "cpd", "round": 2},
+    )
+    return root
+
+
+def settings_for(registry: Path, **kw: object) -> Settings:
+    base = dict(
+        registry=str(registry),
+        host="127.0.0.1",
+        http_port=0,
+        grpc_port=0,
+        default_model="ped",
+        torch_threads=1,
+        batch_window_ms=2.0,
+        drain_seconds=2.0,
+    )
+    base.update(kw)
+    return Settings(**base)  # type: ignore[arg-type]
+
+
+class LiveService:
+    """serve() on its own event loop in a thread; stopped at teardown."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.loop = asyncio.new_event_loop()
+        self.started: asyncio.Future[Running] = self.loop.create_future()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+        self.running = asyncio.run_coroutine_threadsafe(self._wait(), self.loop).result(30)
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop)
+        self.loop.run_until_complete(serve(self.settings, self.started))
+
+    async def _wait(self) -> Running:
+        return await self.started
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        import time
+
+        t0 = time.monotonic()
+        while not self.running.plane.ready:
+            if time.monotonic() - t0 > timeout:
+                raise TimeoutError("service did not become ready")
+            time.sleep(0.02)
+
+    def stop(self) -> None:
+        self.loop.call_soon_threadsafe(self.running.stop.set)
+        self.thread.join(15)
+
+
+@pytest.fixture(scope="module")
+def live(tiny_registry: Path) -> Iterator[LiveService]:
+    svc = LiveService(settings_for(tiny_registry))
+    svc.wait_ready()
+    yield svc
+    svc.stop()
