@@ -1,0 +1,137 @@
+"""Load shedding, deadlines before compute, readiness and SIGTERM draining."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+from service.main import build_plane
+from service.rest import create_app
+from tests.service.conftest import settings_for
+from tests.service.test_rest import SCENE, walker
+
+
+def _slow_plane(registry: Path, delay: float, **kw: object):
+    plane = build_plane(settings_for(registry, **kw))
+    plane.store.load_all(warmup=False)
+    real = plane._compute
+
+    def slow(works):
+        time.sleep(delay)
+        return real(works)
+
+    plane.batcher.compute = slow
+    return plane
+
+
+def test_queue_full_sheds_with_429_and_retry_after(tiny_registry: Path) -> None:
+    plane = _slow_plane(tiny_registry, 0.3, queue_bound=1, batch_window_ms=0.0)
+    app = create_app(plane, max_body_bytes=1 << 20)
+
+    async def go() -> list[httpx.Response]:
+        async with httpx.AsyncClient(
+            transport=httpx.ASGITransport(app=app), base_url="http://t", timeout=30
+        ) as c:
+            first = asyncio.create_task(c.post("/v1/predict", json={"agents": SCENE}))
+            await asyncio.sleep(0.05)  # first is computing; the queue is empty again
+            second = asyncio.create_task(c.post("/v1/predict", json={"agents": SCENE}))
+            await asyncio.sleep(0.05)  # second waits in the queue (bound 1)
+            third = await c.post("/v1/predict", json={"agents": SCENE})
+            return [await first, await second, third]
+
+    first, second, third = asyncio.run(go())
+    assert first.status_code == 200 and second.status_code == 200
+    assert third.status_code == 429 and third.headers["Retry-After"] == "1"
+    assert third.json()["error"]["code"] == "resource_exhausted"
+    assert any(
+        s.labels.get("code") == "resource_exhausted" and s.value == 1
+        for m in plane.metrics.registry.collect()
+        for s in m.samples
+        if s.name == "cddm_requests_total"
+    )
+
+
+def test_deadline_passing_in_the_queue_gives_504(tiny_registry: Path) -> None:
+    plane = _slow_plane(tiny_registry, 0.3, batch_window_ms=0.0)
+    app = create_app(plane, max_body_bytes=1 << 20)
+
+    async def go() -> tuple[int, int]:
+        async with httpx.AsyncClient(
+            transport=httpx.ASGITransport(app=app), base_url="http://t", timeout=30
+        ) as c:
+            slow = asyncio.create_task(c.post("/v1/predict", json={"agents": SCENE}))
+            await asyncio.sleep(0.05)
+            late = await c.post(
+                "/v1/predict", json={"agents": SCENE}, headers={"X-Request-Timeout-Ms": "50"}
+            )
+            return (await slow).status_code, late.status_code
+
+    assert asyncio.run(go()) == (200, 504)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
+    http, grpc_port = _free_port(), _free_port()
+    env = {
+        **os.environ,
+        "CDDM_REGISTRY": str(tiny_registry),
+        "CDDM_HOST": "127.0.0.1",
+        "CDDM_HTTP_PORT": str(http),
+        "CDDM_GRPC_PORT": str(grpc_port),
+        "CDDM_DEFAULT_MODEL": "ped",
+        "CDDM_DRAIN_SECONDS": "5",
+        "CDDM_TORCH_THREADS": "1",
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.main"],
+        env=env,
+        cwd=Path(__file__).resolve().parents[2],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    url = f"http://127.0.0.1:{http}"
+    try:
+        t0 = time.monotonic()
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() - t0 < 60, "service never became ready"
+            time.sleep(0.05)
+        big = {
+            "agents": [{"id": f"x{i}", "history": walker(i, 0, 1, 0)} for i in range(64)],
+            "num_samples": 256,
+        }
+        result: dict[str, int] = {}
+
+        def call() -> None:
+            result["status"] = httpx.post(f"{url}/v1/predict", json=big, timeout=30).status_code
+
+        th = threading.Thread(target=call)
+        th.start()
+        time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        th.join(30)
+        assert result.get("status") == 200  # the in-flight request finished
+        assert proc.wait(timeout=10) == 0  # and the process exited within the grace period
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = proc.stdout.read().decode() if proc.stdout else ""
+    assert "draining" in out and "stopped" in out
