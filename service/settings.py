@@ -27,5 +27,5 @@ class Settings(BaseSettings):
     batch_window_ms: float = Field(default=1.0, ge=0.0, description="batching window; 0 disables")
     max_batch_agents: int = Field(default=256, ge=1, description="target agents per sampler call")
     queue_bound: int = Field(default=512, ge=1, description="queued requests before shedding")
-    torch_threads: int = Field(default=2, ge=1, description="intra-op threads of the model")
+    torch_threads: int = Field(default=1, ge=1, description="intra-op threads of the model")
     drain_seconds: float = Field(default=10.0, ge=0.0, description="grace period on SIGTERM")
