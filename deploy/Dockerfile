@@ -1,0 +1,37 @@
+# syntax=docker/dockerfile:1
+# CPU-only image of the cddm prediction service (REST :8000, gRPC :50051).
+# Build from the repository root:  docker build -f deploy/Dockerfile -t cddm:latest .
+# The shipped registry/ is baked in; mount another one at /models and set
+# CDDM_REGISTRY=/models to serve it instead.
+
+FROM python:3.11-slim AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+# The CPU wheel index keeps CUDA libraries out of the image.
+RUN python -m venv /opt/venv \
+ && /opt/venv/bin/pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+COPY pyproject.toml README.md ./
+COPY cddm ./cddm
+COPY service ./service
+COPY protos ./protos
+# gRPC code is generated from the .proto first, then packaged with the service.
+RUN /opt/venv/bin/pip install grpcio-tools \
+ && /opt/venv/bin/python -m service.proto \
+ && /opt/venv/bin/pip install .
+
+FROM python:3.11-slim AS runtime
+RUN useradd --system --uid 10001 --home-dir /app cddm
+COPY --from=build /opt/venv /opt/venv
+WORKDIR /app
+COPY --chown=cddm:cddm registry ./registry
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    CDDM_REGISTRY=/app/registry \
+    CDDM_HTTP_PORT=8000 \
+    CDDM_GRPC_PORT=50051
+USER cddm
+EXPOSE 8000 50051
+HEALTHCHECK --interval=10s --timeout=2s --start-period=30s --retries=3 \
+  CMD ["python", "-c", "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"]
+# Exec form: the server is PID 1 and receives SIGTERM itself (it drains, then exits).
+ENTRYPOINT ["cddm", "serve"]
