@@ -7,7 +7,6 @@ import json
 import re
 from pathlib import Path
 
-import pytest
 import yaml
 
 from service.settings import Settings
@@ -106,6 +105,6 @@ def test_dashboard_and_alerts_use_exported_metrics() -> None:
     assert used and used <= names, used - names
 
 
-@pytest.mark.parametrize("doc", ["README.md"])
-def test_readme_says_the_image_was_not_built_here(doc: str) -> None:
-    assert "not been built" in (ROOT / doc).read_text()
+def test_readme_says_the_image_was_not_built_here() -> None:
+    text = " ".join((ROOT / "README.md").read_text().split())
+    assert "the image itself has not been built here" in text
