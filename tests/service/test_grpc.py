@@ -69,6 +69,31 @@ def test_same_seed_same_samples_across_protocols(channel, live: LiveService) -> 
         ({"num_samples": 1000}, grpc.StatusCode.INVALID_ARGUMENT, "num_samples"),
         ({"steps": 16}, grpc.StatusCode.INVALID_ARGUMENT, "steps"),
         ({"model": "cars"}, grpc.StatusCode.NOT_FOUND, "model"),
+        (
+            {
+                "agents": [
+                    pb2.Agent(id="a", history=[0, 0, 1, 1]),
+                    pb2.Agent(id="a", history=[1, 1, 2, 2]),
+                ]
+            },
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "agents[1].id",
+        ),
+        (
+            {"agents": [pb2.Agent(id="", history=[0, 0, 1, 1])]},
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "agents[0].id",
+        ),
+        (
+            {"agents": [pb2.Agent(id="a", history=[0, 0])]},
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "agents[0].history",
+        ),
+        (
+            {"agents": [pb2.Agent(id=f"x{i}", history=[i, 0, i, 1]) for i in range(65)]},
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "agents",
+        ),
     ],
 )
 def test_errors(channel, kwargs, code, field) -> None:

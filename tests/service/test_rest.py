@@ -68,6 +68,14 @@ ERRORS = [
     ({"agents": [{"id": 5, "history": walker(0, 0, 1, 0)}]}, 422, "agents[0].id"),
     ({"agents": "nope"}, 422, "agents"),
     ({}, 422, "agents"),
+    (
+        {"agents": [{"id": f"x{i}", "history": walker(i, 0, 1, 0)} for i in range(65)]},
+        422,
+        "agents",
+    ),
+    ({"agents": [{"id": "", "history": walker(0, 0, 1, 0)}]}, 422, "agents[0].id"),
+    ({"agents": SCENE, "targets": ["a", "a"]}, 422, "targets[1]"),
+    ({"agents": SCENE, "seed": -3}, 422, "seed"),
 ]
 
 
