@@ -19,7 +19,9 @@ For a student that samples in K steps, at a training time t = i / K:
      ``sampler.ddim_update`` with label t'' (the "paper" convention), which does
      not land on z_t'' in general. v_true = alpha_t'' eps - sigma_t'' y0. At
      t'' = 0 (i = 1) sigma_t'' = 0 and the lines divide by zero, so those rows
-     use the exact target (label t), as the paper convention's sampler does.
+     regress the exact target (read out at t, as the paper convention's sampler
+     does on its last step) while keeping the label t'' = 0, so that no two
+     steps of a sampler share a label.
 """
 
 from __future__ import annotations
@@ -85,10 +87,11 @@ def distillation_target(
     # 1. the two teacher half-steps
     t1 = t - 0.5 / student_steps
     t2 = (t - 1.0 / student_steps).clamp_min(0.0)
-    lab = sampler.time_label(t, t1, teacher_convention)
-    z_1, _ = sampler.ddim_update(teacher(z_t, lab), z_t, t, t1, lab)
-    lab = sampler.time_label(t1, t2, teacher_convention)
-    z_2, x2 = sampler.ddim_update(teacher(z_1, lab), z_1, t1, t2, lab)
+    conv = teacher_convention
+    lab, ro = sampler.time_label(t, t1, conv), sampler.readout_time(t, t1, conv)
+    z_1, _ = sampler.ddim_update(teacher(z_t, lab), z_t, t, t1, ro)
+    lab, ro = sampler.time_label(t1, t2, conv), sampler.readout_time(t1, t2, conv)
+    z_2, x2 = sampler.ddim_update(teacher(z_1, lab), z_1, t1, t2, ro)
     # 2. the exact one-step target (standard convention, label t)
     d = 0.5 * math.pi * (t - t2)
     v_exact = (_b(torch.cos(d)) * z_t - z_2) / _b(torch.sin(d))
@@ -103,7 +106,7 @@ def distillation_target(
     last = _b(t2 <= 0)
     return DistillTarget(
         z_t=z_t,
-        label=torch.where(t2 > 0, t2, t),
+        label=t2,
         v_teacher=torch.where(last, v_exact, v_paper),
         v_true=torch.where(last, v_true_exact, v_true_paper),
         z_teacher=z_2,

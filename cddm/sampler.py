@@ -42,39 +42,50 @@ def ddim_step(v_hat: Tensor, z: Tensor, t: Tensor, s: Tensor) -> Tensor:
 CONVENTIONS = ("standard", "paper")
 
 
+def _check(convention: str) -> None:
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, got {convention!r}")
+
+
 def time_label(t: Tensor, s: Tensor, convention: str) -> Tensor:
     """The time the network is called with for a step t -> s, per row [A].
 
     ``standard``: the start time t (pretrained models, ``--target exact``).
     ``paper``: the end time s, as the paper's Algorithm 1 feeds its student
-    (``--target paper``); where s = 0 that convention is degenerate
-    (sigma_0 = 0 would ignore the network), so such rows use t, which is how
-    that target is trained there too.
+    (``--target paper``), including s = 0 on the last step, so that every step
+    of a K-step sampler has a label of its own.
     """
-    if convention not in CONVENTIONS:
-        raise ValueError(f"convention must be one of {CONVENTIONS}, got {convention!r}")
-    if convention == "standard":
-        return t
-    return torch.where(s > 0, s, t)
+    _check(convention)
+    return t if convention == "standard" else s
+
+
+def readout_time(t: Tensor, s: Tensor, convention: str) -> Tensor:
+    """The time whose coefficients turn the network's v into x_hat, per row [A].
+
+    ``standard``: t. ``paper``: s, except on the last step (s = 0), where
+    sigma_0 = 0 would ignore the network; there it is t (and that step is
+    trained with the exact target, see ``cddm.distill_target``).
+    """
+    _check(convention)
+    return t if convention == "standard" else torch.where(s > 0, s, t)
 
 
 def ddim_update(
-    v_hat: Tensor, z: Tensor, t: Tensor, s: Tensor, label: Tensor
+    v_hat: Tensor, z: Tensor, t: Tensor, s: Tensor, readout: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """One DDIM step t -> s for a network called with time ``label`` (t or s per row).
+    """One DDIM step t -> s, reading the network's output at time ``readout`` (t or s per row).
 
-    The output is read with the coefficients of its label,
-    x_hat = alpha_label z - sigma_label v_hat; the step then goes
+    x_hat = alpha_r z - sigma_r v_hat; the step then goes
     z_s = alpha_s x_hat + sigma_s eps_hat with eps_hat = (z - alpha_t x_hat) / sigma_t
-    (computed as sigma_t z + alpha_t v_hat where label = t, which needs no division).
+    (computed as sigma_t z + alpha_t v_hat where r = t, which needs no division).
     Returns (z_s, x_hat).
     """
     standard = ddim_step(v_hat, z, t, s)
     a_t, s_t = _bcast(schedule.alpha(t), z), _bcast(schedule.sigma(t), z)
     a_s, s_s = _bcast(schedule.alpha(s), z), _bcast(schedule.sigma(s), z)
-    a_l, s_l = _bcast(schedule.alpha(label), z), _bcast(schedule.sigma(label), z)
-    x_hat = param.x_from_v(z=z, v=v_hat, alpha=a_l, sigma=s_l)
-    at_start = _bcast(label == t, z)
+    a_r, s_r = _bcast(schedule.alpha(readout), z), _bcast(schedule.sigma(readout), z)
+    x_hat = param.x_from_v(z=z, v=v_hat, alpha=a_r, sigma=s_r)
+    at_start = _bcast(readout == t, z)
     if bool(at_start.all()):
         return standard, x_hat
     eps_hat = param.eps_from_x(z=z, x=x_hat, alpha=a_t, sigma=s_t.clamp_min(1e-12))
@@ -91,7 +102,7 @@ def ddim_sample(
         velocity: the v-predicting denoiser, see ``VelocityFn``.
         z: initial noise, [A, N, P, 2] (any trailing shape works).
         steps: number of denoiser evaluations K >= 1.
-        convention: which time the network is called with, see ``time_label``.
+        convention: ``"standard"`` or ``"paper"``, see ``time_label`` and ``readout_time``.
 
     Returns:
         The final data estimate x at t = 0, same shape as z.
@@ -102,5 +113,6 @@ def ddim_sample(
         t = grid[i].expand(rows)
         s = grid[i + 1].expand(rows)
         label = time_label(t, s, convention)
-        z, _ = ddim_update(velocity(z, label), z, t, s, label)
+        readout = readout_time(t, s, convention)
+        z, _ = ddim_update(velocity(z, label), z, t, s, readout)
     return z

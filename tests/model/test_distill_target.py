@@ -50,19 +50,30 @@ def test_paper_target_reproduces_the_teachers_second_x0_estimate(setup) -> None:
     torch.testing.assert_close(x_student[inner], x2[inner], atol=1e-6, rtol=0)
     torch.testing.assert_close(tgt.label[inner], s[inner])
     # ... which is not the teacher's two-step point in general
-    z_paper, _ = sampler.ddim_update(tgt.v_teacher, tgt.z_t, t, s.clamp_min(0), tgt.label)
+    readout = sampler.readout_time(t, s.clamp_min(0), "paper")
+    z_paper, _ = sampler.ddim_update(tgt.v_teacher, tgt.z_t, t, s.clamp_min(0), readout)
     assert not torch.allclose(z_paper[inner], tgt.z_teacher[inner], atol=1e-3)
-    # rows with t'' = 0 use the exact target and the start-time label
+    # rows with t'' = 0 regress the exact target but keep their own label 0
     exact = distillation_target(teacher, y0=y0, eps=eps, t=t, student_steps=k, target="exact")
     torch.testing.assert_close(tgt.v_teacher[~inner], exact.v_teacher[~inner])
-    torch.testing.assert_close(tgt.label[~inner], t[~inner])
+    assert bool((tgt.label[~inner] == 0).all())
     assert torch.isfinite(tgt.v_teacher).all()
 
 
 def test_v_true_is_the_ground_truth_velocity_at_the_label(setup) -> None:
     teacher, y0, eps, t, k = setup
-    for target in ("exact", "paper"):
+    for target, conv in (("exact", "standard"), ("paper", "paper")):
         tgt = distillation_target(teacher, y0=y0, eps=eps, t=t, student_steps=k, target=target)
-        a = schedule.alpha(tgt.label)[:, None, None, None]
-        s = schedule.sigma(tgt.label)[:, None, None, None]
+        ro = sampler.readout_time(t, (t - 1 / k).clamp_min(0), conv)  # v_true is read out here
+        a = schedule.alpha(ro)[:, None, None, None]
+        s = schedule.sigma(ro)[:, None, None, None]
         torch.testing.assert_close(tgt.v_true, a * eps[:, None] - s * y0[:, None])
+
+
+def test_paper_convention_gives_every_step_its_own_label() -> None:
+    grid = schedule.time_grid(2)
+    labels = [
+        float(sampler.time_label(grid[i : i + 1], grid[i + 1 : i + 2], "paper")) for i in range(2)
+    ]
+    assert labels == [0.5, 0.0]
+    assert float(sampler.readout_time(grid[1:2], grid[2:3], "paper")) == 0.5
