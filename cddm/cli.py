@@ -165,6 +165,11 @@ def cmd_distill(args: argparse.Namespace) -> int:
     }
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     cfg = apply_ablation(cfg, args.ablation, int(t_card["steps"]))
+    if cfg.method == "pd" and args.student:
+        raise ValueError(
+            "--method pd distils the --teacher model into itself; --student is "
+            "not used (pass the small model as --teacher)"
+        )
     root = resolve_data_root(args.data_root)
     train_set = load_windows(root, args.scene, "train", full_only=False)
     val_set = load_windows(root, args.scene, "val", full_only=True)

@@ -238,6 +238,22 @@ def _val(
     )
 
 
+def _publish_round(
+    registry: Registry, model_name: str, rdir: Path, versions: dict[str, str]
+) -> None:
+    """Publish a finished round's checkpoints (those not in the registry yet)."""
+    have = set(registry.versions(model_name)) if model_name in registry.models() else set()
+    for role, version in versions.items():
+        if version not in have:
+            model, card = checkpoint.load_checkpoint(rdir / role)
+            keep = {
+                k: v
+                for k, v in card.items()
+                if k not in ("config", "hidden", "parameters", "package_version", "weights_sha256")
+            }
+            registry.publish(model_name, version, model, keep)
+
+
 def distill(
     cfg: DistillConfig,
     *,
@@ -267,6 +283,43 @@ def distill(
         student = teacher
     if student is None:
         raise ValueError("method cpd needs a student (the pretrained small model)")
+    if cfg.method == "cpd":
+        for (name, a), b in zip(
+            teacher.encoder.state_dict().items(), student.encoder.state_dict().values(), strict=True
+        ):
+            if not torch.equal(a, b):
+                raise ValueError(
+                    f"student and teacher encoders differ ({name}): the student "
+                    "must be pretrained with the teacher's frozen encoder"
+                )
+    record = out / "config.json"
+    wanted = {
+        "distill_config": cfg.to_dict(),
+        "teacher": teacher_card.get("weights_sha256"),
+        "teachers_from": str(teachers_from) if teachers_from else None,
+    }
+    if record.is_file():
+        had = json.loads(record.read_text())
+        if had != wanted:
+            raise ValueError(
+                f"{out} holds a run with another configuration ({record}); "
+                "use a new --out directory"
+            )
+    else:
+        record.write_text(json.dumps(wanted, indent=2) + "\n")
+    if registry is not None and model_name is not None and model_name in registry.models():
+        have = set(registry.versions(model_name))
+        clash = [
+            f"r{n:02d}-{role}-k{k}"
+            for n, k in enumerate(schedule_k, start=1)
+            for role in ("student", "teacher")
+            if not (out / f"round{n:02d}-k{k}" / "report.json").is_file()
+            and f"r{n:02d}-{role}-k{k}" in have
+        ]
+        if clash:
+            raise ValueError(
+                f"registry model {model_name!r} already has {clash}; choose another --model-name"
+            )
     teacher = _frozen(teacher)
     initial_student = student
     student = _trainable(student, conv)
@@ -276,7 +329,8 @@ def distill(
     val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
     parent = {"student": card.get("student_parent"), "teacher": teacher_card.get("weights_sha256")}
     reports: list[dict[str, Any]] = []
-    if registry is not None and model_name is not None and cfg.method == "cpd":
+    full_chain = cfg.method == "cpd" and cfg.accelerate and cfg.init_student
+    if registry is not None and model_name is not None and full_chain and teachers_from is None:
         # Round 0: the pretrained small model serves the teacher's step count.
         v0 = f"r00-student-k{teacher_steps}"
         if v0 not in (registry.versions(model_name) if model_name in registry.models() else []):
@@ -311,6 +365,8 @@ def distill(
                     checkpoint.load_checkpoint(teachers_from / rdir.name / "teacher")[0]
                 )
             gen.set_state(checkpoint.load_tensors(rdir / "rng.safetensors")["rng"])
+            if registry is not None and model_name is not None:  # a crash after the report
+                _publish_round(registry, model_name, rdir, done["versions"])
             reports.append(done)
             continue
         t0 = time.perf_counter()
@@ -365,15 +421,13 @@ def distill(
             a_full = checkpoint.save_checkpoint(rdir / "teacher", a_ema, a_card)
             versions["teacher"] = f"r{n:02d}-teacher-k{k}"
             parent["teacher"] = a_full["weights_sha256"]
-        if registry is not None and model_name is not None:
-            registry.publish(model_name, versions["student"], s_ema, s_card)
-            if a_ema is not None:
-                registry.publish(model_name, versions["teacher"], a_ema, a_card)
         parent["student"] = s_full["weights_sha256"]
         checkpoint.save_tensors(rdir / "rng.safetensors", {"rng": gen.get_state()})
         rep["versions"] = versions
         rep["parents_after"] = dict(parent)
         (rdir / "report.json").write_text(json.dumps(rep, indent=2) + "\n")
+        if registry is not None and model_name is not None:
+            _publish_round(registry, model_name, rdir, versions)
         log.write(json.dumps({"event": "round", **rep}) + "\n")
         log.flush()
         if progress:
