@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -136,20 +137,27 @@ def _save_state(
             tensors[f"opt.{pid}.{name}"] = val if torch.is_tensor(val) else torch.tensor(val)
     tensors["rng"] = gen.get_state()
     tmp = out / (STATE_DIR + ".tmp")
-    tmp.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(tmp, ignore_errors=True)  # a save interrupted earlier
+    tmp.mkdir(parents=True)
     checkpoint.save_tensors(tmp / "state.safetensors", tensors)
     meta = {**meta, "param_groups": opt_state["param_groups"]}
     (tmp / "state.json").write_text(json.dumps(meta, indent=2) + "\n")
-    final = out / STATE_DIR
+    # Swap in the new state; at every instant either state/ or state.old/ is complete
+    # (_state_dir picks the one to resume from).
+    final, old = out / STATE_DIR, out / (STATE_DIR + ".old")
     if final.exists():
-        old = out / (STATE_DIR + ".old")
+        shutil.rmtree(old, ignore_errors=True)
         final.rename(old)
-        tmp.rename(final)
-        for f in old.iterdir():
-            f.unlink()
-        old.rmdir()
-    else:
-        tmp.rename(final)
+    tmp.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _state_dir(out: Path) -> Path | None:
+    """The complete training state to resume from, if any."""
+    for name in (STATE_DIR, STATE_DIR + ".old"):
+        if (out / name / "state.json").is_file() and (out / name / "state.safetensors").is_file():
+            return out / name
+    return None
 
 
 def _load_state(
@@ -159,8 +167,10 @@ def _load_state(
     opt: torch.optim.Optimizer,
     gen: torch.Generator,
 ) -> dict[str, Any]:
-    tensors = checkpoint.load_tensors(out / STATE_DIR / "state.safetensors")
-    meta: dict[str, Any] = json.loads((out / STATE_DIR / "state.json").read_text())
+    where = _state_dir(out)
+    assert where is not None
+    tensors = checkpoint.load_tensors(where / "state.safetensors")
+    meta: dict[str, Any] = json.loads((where / "state.json").read_text())
     model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
     ema.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})
     state: dict[int, dict[str, torch.Tensor]] = {}
@@ -235,7 +245,7 @@ def pretrain(
         "best_val": None,
         "seconds": 0.0,
     }
-    if (out / STATE_DIR / "state.json").is_file():
+    if _state_dir(out) is not None:
         meta = _load_state(out, model, ema, opt, gen)
     log = (out / LOG_FILE).open("a")
     t_run = time.perf_counter() - float(meta["seconds"])

@@ -270,8 +270,9 @@ def test_cli_distill_teachers_from(tmp_path: Path, pretrained, synthetic_root) -
     assert summary["teachers_from"] == str(tmp_path / "a") and summary["config"]["lam"] == 0
 
 
-def test_resume_republishes_and_refuses_changed_config(tmp_path: Path, pretrained,
-                                                       synthetic_windows) -> None:
+def test_resume_republishes_and_refuses_changed_config(
+    tmp_path: Path, pretrained, synthetic_windows
+) -> None:
     import shutil
 
     train, val = synthetic_windows
@@ -280,8 +281,16 @@ def test_resume_republishes_and_refuses_changed_config(tmp_path: Path, pretraine
     student, _ = checkpoint.load_checkpoint(s_dir)
     reg = Registry(tmp_path / "reg")
     cfg = DistillConfig(iterations=2, batch_size=16, val_windows=4, val_samples=2)
-    kw = dict(teacher=teacher, teacher_card=t_card, student=student, train_set=train,
-              val_set=val, card={}, registry=reg, progress=False)
+    kw = dict(
+        teacher=teacher,
+        teacher_card=t_card,
+        student=student,
+        train_set=train,
+        val_set=val,
+        card={},
+        registry=reg,
+        progress=False,
+    )
     distill(cfg, out=tmp_path / "run", model_name="ped", **kw)
     # A crash after a round's report but before its publish: the rerun publishes it.
     shutil.rmtree(reg.root / "ped" / "r02-student-k2")

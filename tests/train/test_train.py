@@ -248,3 +248,25 @@ def test_window_subsets_nest(synthetic_windows) -> None:
     small, large = window_subset(train, 16), window_subset(train, 64)
     assert len(small) == 16 and set(small) <= set(large)
     assert len(window_subset(train, None)) == len(train)
+
+
+def test_resume_from_an_interrupted_state_swap(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=3)
+    out = tmp_path / "r"
+    pretrain(
+        cfg,
+        role="teacher",
+        train_set=train,
+        val_set=val,
+        out=out,
+        card=CARD,
+        progress=False,
+        stop_after=2,
+    )
+    # Killed between the two renames of the next save: only state.old/ is left.
+    (out / "state").rename(out / "state.old")
+    (out / "state.tmp").mkdir()  # and a half-written temporary directory
+    pretrain(cfg, role="teacher", train_set=train, val_set=val, out=out, card=CARD, progress=False)
+    assert [r["epoch"] for r in _epochs(out)] == [1, 2, 3]
+    assert (out / "state").is_dir() and not (out / "state.old").exists()
