@@ -34,7 +34,6 @@ class _Item:
 @dataclass
 class _Lane:
     items: deque[_Item] = field(default_factory=deque)
-    wakeup: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task[None] | None = None
 
 
@@ -79,10 +78,28 @@ class Batcher:
         fut: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
         lane.items.append(_Item(work, fut))
         self._changed(+1)
-        lane.wakeup.set()
         if lane.task is None or lane.task.done():
             lane.task = asyncio.create_task(self._drain(lane))
-        return await fut
+        if work.deadline is None:
+            return await fut
+        try:  # answer at the deadline even if compute is stuck behind a long batch
+            return await asyncio.wait_for(
+                asyncio.shield(fut), max(0.0, work.deadline - time.monotonic())
+            )
+        except TimeoutError:
+            fut.cancel()  # _take skips it if it is still queued
+            raise ServiceError(
+                "deadline_exceeded", "the request's deadline passed before its result"
+            ) from None
+
+    def fail_all(self, message: str) -> None:
+        """Fail every queued request (used when the drain period ends)."""
+        for lane in self.lanes.values():
+            while lane.items:
+                item = lane.items.popleft()
+                self._changed(-1)
+                if not item.future.done():
+                    item.future.set_exception(ServiceError("unavailable", message))
 
     def _take(self, lane: _Lane) -> list[_Item]:
         """The next batch: expired requests fail, a seeded one goes alone."""
@@ -129,13 +146,14 @@ class Batcher:
             t0 = time.monotonic()
             try:
                 outs = await loop.run_in_executor(self.executor, self.compute, works)
-            except Exception as exc:  # surface as 500 to those callers, keep serving others
+                if self.on_batch is not None:
+                    self.on_batch(works, time.monotonic() - t0)
+                for i, out in zip(batch, outs, strict=True):
+                    if not i.future.done():
+                        i.future.set_result(out)
+            except BaseException as exc:  # never leave a caller hanging
                 for i in batch:
                     if not i.future.done():
                         i.future.set_exception(ServiceError("internal", f"inference failed: {exc}"))
-                continue
-            if self.on_batch is not None:
-                self.on_batch(works, time.monotonic() - t0)
-            for i, out in zip(batch, outs, strict=True):
-                if not i.future.done():
-                    i.future.set_result(out)
+                if not isinstance(exc, Exception):
+                    raise

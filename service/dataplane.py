@@ -53,6 +53,13 @@ class DataPlane:
             for steps, version in s.servable.items():
                 self.metrics.model_info.labels(s.name, version, str(steps)).set(1)
 
+    def steps_label(self, model: str, steps: object) -> str:
+        """A bounded Prometheus label for a requested step count."""
+        if steps in (None, 0):
+            return "default"
+        loaded = self.store.models.get(model)
+        return str(steps) if loaded is not None and steps in loaded.by_steps else "invalid"
+
     @property
     def ready(self) -> bool:
         return self.store.ready and not self.draining

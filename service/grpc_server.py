@@ -46,7 +46,7 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
                 m.requests.labels(
                     "grpc",
                     model_l if known else "unknown",
-                    str(request.steps or "default"),
+                    self.plane.steps_label(model_l, request.steps),
                     exc.code,
                 ).inc()
                 if exc.field:

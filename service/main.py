@@ -66,6 +66,8 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         lifespan="off",
         log_level="warning",
         access_log=False,
+        # bounds uvicorn's own wait for open connections after our drain
+        timeout_graceful_shutdown=max(1, int(settings.drain_seconds)),
     )
     http = _HTTPServer(config)
     grpc_server, grpc_port, health = build_server(plane, f"{settings.host}:{settings.grpc_port}")
@@ -91,18 +93,22 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         settings.registry,
     )
 
-    await asyncio.to_thread(plane.store.load_all)
-    plane.publish_model_info()
-    await set_serving(health, True)
-    log.info("ready: %s", sorted(plane.store.models))
-
-    await stop.wait()
+    loading = asyncio.create_task(asyncio.to_thread(plane.store.load_all))
+    stopping = asyncio.create_task(stop.wait())
+    await asyncio.wait({loading, stopping}, return_when=asyncio.FIRST_COMPLETED)
+    if loading.done() and not stop.is_set():
+        loading.result()  # re-raise a load failure
+        plane.publish_model_info()
+        await set_serving(health, True)
+        log.info("ready: %s", sorted(plane.store.models))
+    await stopping
     log.info("draining (grace %.1f s)", settings.drain_seconds)
     plane.draining = True
     await set_serving(health, False)
     deadline = time.monotonic() + settings.drain_seconds
     while plane.inflight > 0 and time.monotonic() < deadline:
         await asyncio.sleep(0.02)
+    plane.batcher.fail_all("server is shutting down")  # whatever the grace period left
     await grpc_server.stop(max(0.0, deadline - time.monotonic()))
     http.should_exit = True
     await http_task

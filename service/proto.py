@@ -35,8 +35,14 @@ def generate(proto: Path | None = None) -> None:
     if proto is None:
         raise FileNotFoundError(f"{RELATIVE} not found; run from the repository root")
     OUT.mkdir(exist_ok=True)
-    args = ["grpc_tools.protoc", f"-I{proto.parent}", f"--python_out={OUT}",
-            f"--grpc_python_out={OUT}", f"--pyi_out={OUT}", str(proto)]
+    args = [
+        "grpc_tools.protoc",
+        f"-I{proto.parent}",
+        f"--python_out={OUT}",
+        f"--grpc_python_out={OUT}",
+        f"--pyi_out={OUT}",
+        str(proto),
+    ]
     if protoc.main(args) != 0:
         raise RuntimeError(f"protoc failed on {proto}")
 
@@ -48,8 +54,10 @@ def load() -> tuple[ModuleType, ModuleType]:
     if proto is not None and (not pb2.is_file() or pb2.stat().st_mtime < proto.stat().st_mtime):
         generate(proto)
     elif not pb2.is_file():
-        raise RuntimeError(f"generated gRPC code missing in {OUT} and {RELATIVE} not found; "
-                           "run `python -m service.proto` from the repository root")
+        raise RuntimeError(
+            f"generated gRPC code missing in {OUT} and {RELATIVE} not found; "
+            "run `python -m service.proto` from the repository root"
+        )
     if str(OUT) not in sys.path:
         sys.path.insert(0, str(OUT))
     return importlib.import_module("predictor_pb2"), importlib.import_module("predictor_pb2_grpc")

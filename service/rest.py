@@ -10,7 +10,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, StrictInt
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.dataplane import DataPlane
@@ -32,13 +32,15 @@ class PredictJSON(BaseModel):
     model: str | None = Field(default=None, description="model name (default: server default)")
     steps: int | None = Field(default=None, description="sampling steps (default: model's)")
     num_samples: int | None = Field(default=None, description="N futures per target (20)")
-    seed: int | None = Field(default=None, description="same seed, same samples, bit for bit")
+    seed: StrictInt | None = Field(default=None, description="same seed, same samples, bit for bit")
     agents: list[AgentJSON]
     targets: list[Any] | None = Field(default=None, description="ids to predict (default all)")
 
 
 class BodyLimit:
-    """ASGI middleware: 413 for bodies over ``limit`` bytes, by header or by count."""
+    """ASGI middleware: 413 for bodies over ``limit`` bytes, whether the client
+    sent a Content-Length or streamed the body in chunks (it is read here, counted,
+    and replayed to the app)."""
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
@@ -52,21 +54,30 @@ class BodyLimit:
             if k == b"content-length" and v.isdigit() and int(v) > self.limit:
                 await JSONResponse(too_big.body(), 413)(scope, receive, send)
                 return
-        seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
+        chunks: list[bytes] = []
+        size = 0
+        while True:
             msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.limit:
-                    raise too_big
-            return msg
+            if msg["type"] != "http.request":  # client went away
+                return
+            chunk = msg.get("body", b"")
+            size += len(chunk)
+            if size > self.limit:
+                await JSONResponse(too_big.body(), 413)(scope, receive, send)
+                return
+            chunks.append(chunk)
+            if not msg.get("more_body", False):
+                break
+        replayed = False
 
-        try:
-            await self.app(scope, limited, send)
-        except ServiceError as exc:
-            await JSONResponse(exc.body(), exc.http_status)(scope, receive, send)
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
 
 
 def _error(exc: ServiceError) -> JSONResponse:
@@ -140,7 +151,10 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
             except ServiceError as exc:
                 known = model_l in plane.store.models
                 metrics.requests.labels(
-                    "rest", model_l if known else "unknown", str(body.steps or "default"), exc.code
+                    "rest",
+                    model_l if known else "unknown",
+                    plane.steps_label(model_l, body.steps),
+                    exc.code,
                 ).inc()
                 raise
         labels = ("rest", res.model, str(res.steps))

@@ -20,6 +20,7 @@ from service.settings import Settings
 DEFAULT_SAMPLES = 20
 MIN_HISTORY = 2  # two points give a velocity
 MAX_SEED = 2**64 - 1
+MAX_ABS_COORD = 1e5  # metres; far beyond any scene, keeps float32 features finite
 
 
 def _history(raw: Any, field: str, max_len: int) -> np.ndarray:
@@ -41,6 +42,8 @@ def _history(raw: Any, field: str, max_len: int) -> np.ndarray:
         )
     if not np.isfinite(arr).all():
         raise invalid(field, f"{field} contains NaN or infinite values")
+    if np.abs(arr).max() > MAX_ABS_COORD:
+        raise invalid(field, f"{field} has coordinates beyond {MAX_ABS_COORD:g} m")
     return arr
 
 
@@ -56,7 +59,9 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
     n = DEFAULT_SAMPLES if req.num_samples in (None, 0) else int(req.num_samples)  # type: ignore[arg-type]
     if not 1 <= n <= settings.max_samples:
         raise invalid("num_samples", f"num_samples must be in 1..{settings.max_samples}, got {n}")
-    if req.seed is not None and not (isinstance(req.seed, int) and 0 <= req.seed <= MAX_SEED):
+    if req.seed is not None and (
+        isinstance(req.seed, bool) or not isinstance(req.seed, int) or not 0 <= req.seed <= MAX_SEED
+    ):
         raise invalid("seed", f"seed must be an integer in 0..2^64-1, got {req.seed!r}")
 
     agents = list(req.agents)

@@ -93,7 +93,9 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
         "CDDM_HTTP_PORT": str(http),
         "CDDM_GRPC_PORT": str(grpc_port),
         "CDDM_DEFAULT_MODEL": "ped",
-        "CDDM_DRAIN_SECONDS": "5",
+        "CDDM_DRAIN_SECONDS": "8",
+        # a 1.5 s batching window keeps the first request in flight while SIGTERM lands
+        "CDDM_BATCH_WINDOW_MS": "1500",
         "CDDM_TORCH_THREADS": "1",
     }
     proc = subprocess.Popen(
@@ -125,8 +127,12 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
 
         th = threading.Thread(target=call)
         th.start()
-        time.sleep(0.05)
+        time.sleep(0.5)  # the request is queued in the batching window
         proc.send_signal(signal.SIGTERM)
+        time.sleep(0.3)
+        late = httpx.post(f"{url}/v1/predict", json={"agents": SCENE}, timeout=10)
+        assert late.status_code == 503  # new requests are refused while draining
+        assert httpx.get(f"{url}/readyz", timeout=5).status_code == 503
         th.join(30)
         assert result.get("status") == 200  # the in-flight request finished
         assert proc.wait(timeout=10) == 0  # and the process exited within the grace period

@@ -192,3 +192,23 @@ def test_asgi_app_without_a_server(tiny_registry: Path) -> None:
             return not_ready, ready_before, ok
 
     assert asyncio.run(go()) == (503, 503, 200)
+
+
+def test_huge_coordinates_and_boolean_seed_are_rejected(client: httpx.Client) -> None:
+    hist = walker(0, 0, 1, 0)
+    hist[0][0] = 1e39  # finite in float64, inf in float32
+    r = client.post("/v1/predict", json={"agents": [{"id": "a", "history": hist}]})
+    assert r.status_code == 422 and r.json()["error"]["field"] == "agents[0].history"
+    r = client.post("/v1/predict", json={"agents": SCENE, "seed": True})
+    assert r.status_code == 422 and r.json()["error"]["field"] == "seed"
+
+
+def test_chunked_body_over_the_limit_gives_413(client: httpx.Client) -> None:
+    def chunks():
+        yield b'{"agents": ['
+        for _ in range(2000):
+            yield b'{"id": "x", "history": [[0, 0], [1, 1]]},' * 20
+        yield b"]}"
+
+    r = client.post("/v1/predict", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413 and r.json()["error"]["code"] == "payload_too_large"
