@@ -352,6 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="REST + gRPC prediction service (settings: CDDM_* env)")
     p.set_defaults(func=cmd_serve)
 
+    sub.add_parser("loadtest", help="open-loop load test of a running service "
+                   "(see `cddm loadtest --help`)")
+
     p = sub.add_parser("report", help="regenerate docs/results.md from results JSON")
     p.add_argument("--results", default="results")
     p.add_argument("--out", default="docs/results.md")
@@ -360,6 +363,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["loadtest"]:  # its own argument parser (service.loadtest)
+        from service.loadtest import main as loadtest_main
+
+        return loadtest_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
