@@ -8,8 +8,17 @@ from cddm.cli import build_parser, main
 
 
 def test_every_subcommand_has_help(capsys: pytest.CaptureFixture[str]) -> None:
-    for name in ("train", "pretrain", "evaluate", "cost", "distill", "registry", "serve",
-                 "report", "loadtest"):
+    for name in (
+        "train",
+        "pretrain",
+        "evaluate",
+        "cost",
+        "distill",
+        "registry",
+        "serve",
+        "report",
+        "loadtest",
+    ):
         with pytest.raises(SystemExit) as info:
             main([name, "--help"])
         assert info.value.code == 0, name
