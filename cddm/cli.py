@@ -136,9 +136,13 @@ def cmd_cost(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from cddm.report import write_results
+    from cddm.report_bench import write_benchmarks
 
     path = write_results(Path(args.results), Path(args.out))
     print(f"wrote {path}")
+    bench = write_benchmarks(Path(args.results), Path(args.out).parent / "benchmarks.md")
+    if bench is not None:
+        print(f"wrote {bench}")
     return 0
 
 
@@ -352,8 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="REST + gRPC prediction service (settings: CDDM_* env)")
     p.set_defaults(func=cmd_serve)
 
-    sub.add_parser("loadtest", help="open-loop load test of a running service "
-                   "(see `cddm loadtest --help`)")
+    sub.add_parser(
+        "loadtest", help="open-loop load test of a running service (see `cddm loadtest --help`)"
+    )
 
     p = sub.add_parser("report", help="regenerate docs/results.md from results JSON")
     p.add_argument("--results", default="results")
