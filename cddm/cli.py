@@ -13,7 +13,7 @@ import torch
 
 from cddm.config import Role, get_preset
 from cddm.data.ethucy import ALL_SCENES, SCENES, DataError, resolve_data_root
-from cddm.data.windows import load_windows
+from cddm.data.windows import WindowSet, load_windows
 
 
 def _common_data(p: argparse.ArgumentParser) -> None:
@@ -30,26 +30,29 @@ def _common_data(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _load_data(args: argparse.Namespace) -> tuple[WindowSet, WindowSet, dict[str, Any]]:
+    """Train windows (short histories allowed), full val windows, and their card entry."""
+    root = resolve_data_root(args.data_root)
+    train_set = load_windows(root, args.scene, "train", full_only=False)
+    val_set = load_windows(root, args.scene, "val", full_only=True)
+    data = {
+        "dataset": "eth_ucy",
+        "scene": args.scene,
+        "train_split": "train",
+        "selection_split": "val",
+        "train_windows": len(train_set),
+        "val_windows": len(val_set),
+    }
+    return train_set, val_set, data
+
+
 def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Path | None) -> Any:
     from cddm.train import pretrain
 
     cfg = get_preset(args.preset).for_role(role)
     cfg = cfg.override(epochs=args.epochs, seed=args.seed)
-    root = resolve_data_root(args.data_root)
-    train_set = load_windows(root, args.scene, "train", full_only=False)
-    val_set = load_windows(root, args.scene, "val", full_only=True)
-    card = {
-        "data": {
-            "dataset": "eth_ucy",
-            "scene": args.scene,
-            "train_split": "train",
-            "selection_split": "val",
-            "train_windows": len(train_set),
-            "val_windows": len(val_set),
-        },
-        "preset": args.preset,
-        "method": "pretrain",
-    }
+    train_set, val_set, data = _load_data(args)
+    card = {"data": data, "preset": args.preset, "method": "pretrain"}
     info = pretrain(
         cfg,
         role=role,
@@ -174,16 +177,9 @@ def cmd_distill(args: argparse.Namespace) -> int:
             "--method pd distils the --teacher model into itself; --student is "
             "not used (pass the small model as --teacher)"
         )
-    root = resolve_data_root(args.data_root)
-    train_set = load_windows(root, args.scene, "train", full_only=False)
-    val_set = load_windows(root, args.scene, "val", full_only=True)
+    train_set, val_set, data = _load_data(args)
     card = {
-        "data": {
-            "dataset": "eth_ucy",
-            "scene": args.scene,
-            "train_split": "train",
-            "selection_split": "val",
-        },
+        "data": data,
         "preset": args.preset,
         "ablation": args.ablation,
         "student_parent": s_card.get("weights_sha256"),

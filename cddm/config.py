@@ -89,35 +89,22 @@ class Preset:
         return self.teacher if role == "teacher" else self.student
 
 
+_SMOKE = TrainConfig(
+    hidden=8,
+    epochs=2,
+    steps=8,
+    batch_size=32,
+    windows_per_epoch=128,
+    val_windows=16,
+    val_samples=4,
+    val_steps=2,
+    encoder_history_hidden=16,
+    encoder_edge_hidden=8,
+    ema_decay=0.9,
+)
+
 PRESETS: dict[str, Preset] = {
-    "smoke": Preset(
-        teacher=TrainConfig(
-            hidden=8,
-            epochs=2,
-            steps=8,
-            batch_size=32,
-            windows_per_epoch=128,
-            val_windows=16,
-            val_samples=4,
-            val_steps=2,
-            encoder_history_hidden=16,
-            encoder_edge_hidden=8,
-            ema_decay=0.9,
-        ),
-        student=TrainConfig(
-            hidden=4,
-            epochs=2,
-            steps=8,
-            batch_size=32,
-            windows_per_epoch=128,
-            val_windows=16,
-            val_samples=4,
-            val_steps=2,
-            encoder_history_hidden=16,
-            encoder_edge_hidden=8,
-            ema_decay=0.9,
-        ),
-    ),
+    "smoke": Preset(teacher=_SMOKE, student=replace(_SMOKE, hidden=4)),
     "cpu": Preset(
         teacher=TrainConfig(
             hidden=256,

@@ -7,27 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cddm.config import TrainConfig
+from cddm.config import PRESETS
 from cddm.data.ethucy import read_recording
 from cddm.data.windows import WindowSet, build_windows
 from cddm.model.trajectory import TrajectoryModel
 from cddm.train import model_config
 
-TINY = TrainConfig(
-    hidden=8,
-    epochs=2,
-    steps=8,
-    batch_size=32,
-    windows_per_epoch=128,
-    val_windows=16,
-    val_samples=4,
-    val_steps=2,
-    encoder_history_hidden=16,
-    encoder_edge_hidden=8,
-    ema_decay=0.9,
-    decoder_dropout=0.0,
-    encoder_dropout=0.0,
-)
+# The smoke preset without dropout, so that runs are exactly reproducible.
+TINY = PRESETS["smoke"].teacher.override(decoder_dropout=0.0, encoder_dropout=0.0)
 
 
 def write_synthetic_scene(path: Path, *, seed: int, peds: int = 12, frames: int = 60) -> Path:
