@@ -143,7 +143,7 @@ class _Learner:
         loss.backward()
         nn.utils.clip_grad_norm_(self.params, self.cfg.grad_clip)
         self.opt.step()
-        ema_update(self.ema, self.model, self.cfg.ema_decay)
+        ema_update(self.ema, self.model, self.cfg.ema_decay, it)
 
 
 def _velocity(

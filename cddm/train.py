@@ -100,10 +100,23 @@ def evaluate_windows(
     }
 
 
+def ema_decay_at(decay: float, step: int) -> float:
+    """EMA decay with warm-up: min(decay, (1 + n) / (10 + n)) after n updates.
+
+    Without it the average keeps decay^n of its starting weights: 0.995^320
+    ~ 20% of the random initialisation after a `cpu`-preset teacher run, which
+    cost ~20% val minADE (docs/results.md, "EMA warm-up"). With it the early
+    updates move the average quickly and the nominal decay takes over later.
+    """
+    return min(decay, (1.0 + step) / (10.0 + step))
+
+
 @torch.no_grad()
-def ema_update(ema: nn.Module, model: nn.Module, decay: float) -> None:
+def ema_update(ema: nn.Module, model: nn.Module, decay: float, step: int) -> None:
+    """ema <- d ema + (1 - d) model with d = ema_decay_at(decay, step)."""
+    d = ema_decay_at(decay, step)
     for e, p in zip(ema.parameters(), model.parameters(), strict=True):
-        e.lerp_(p, 1.0 - decay)
+        e.lerp_(p, 1.0 - d)
 
 
 @dataclass
@@ -282,7 +295,7 @@ def pretrain(
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
-            ema_update(ema, model, cfg.ema_decay)
+            ema_update(ema, model, cfg.ema_decay, step)
             meta["step"] = step + 1
             loss_sum += loss.item()
             bar.set_postfix(loss=f"{loss.item():.4f}", lr=f"{lr:.2e}")

@@ -270,3 +270,20 @@ def test_resume_from_an_interrupted_state_swap(tmp_path: Path, synthetic_windows
     pretrain(cfg, role="teacher", train_set=train, val_set=val, out=out, card=CARD, progress=False)
     assert [r["epoch"] for r in _epochs(out)] == [1, 2, 3]
     assert (out / "state").is_dir() and not (out / "state.old").exists()
+
+
+def test_ema_warmup_forgets_the_initial_weights() -> None:
+    from torch import nn
+
+    from cddm.train import ema_decay_at, ema_update
+
+    assert ema_decay_at(0.995, 0) == pytest.approx(0.1)
+    assert ema_decay_at(0.995, 10_000) == 0.995
+    ema, model = nn.Linear(1, 1, bias=False), nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        ema.weight.fill_(100.0)  # the initial weights
+        model.weight.fill_(1.0)
+    for step in range(320):  # a cpu-preset teacher run
+        ema_update(ema, model, 0.995, step)
+    # Without warm-up 0.995**320 ~ 20% of the initial 100 would remain (~21).
+    assert abs(float(ema.weight) - 1.0) < 1.0
