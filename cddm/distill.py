@@ -400,6 +400,7 @@ def distill(
             "lambda": cfg.lam,
             "target": cfg.target,
             "distill_config": cfg.to_dict(),
+            "ema_warmup": True,
         }
         s_card = {
             **common,

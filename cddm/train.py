@@ -332,6 +332,7 @@ def pretrain(
                 "role": role,
                 "steps": cfg.steps,
                 "train_config": cfg.to_dict(),
+                "ema_warmup": True,  # cards without this key predate the EMA warm-up
                 "epoch": epoch + 1,
                 "metrics": {f"val_{k}@{cfg.val_steps}": v for k, v in val.items()}
                 | {"val_windows": len(val_idx), "val_samples": cfg.val_samples},
