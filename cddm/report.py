@@ -204,8 +204,8 @@ def write_results(results_root: Path, out: Path) -> Path:
         "## Training runs",
         "",
         "| scene | role | H | epochs | windows/epoch | best epoch (val) | val minADE/minFDE "
-        "at best | wall time | s/epoch |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "at best | wall time | s/epoch | EMA warm-up |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in SCENES:
         for role in ("teacher", "student"):
@@ -220,7 +220,8 @@ def write_results(results_root: Path, out: Path) -> Path:
             lines.append(
                 f"| {s} | {role} | {h} | {tr['epochs']} | {wpe} | {tr['best_epoch']} | "
                 f"{bv['min_ade']:.3f} / {bv['min_fde']:.3f} | "
-                f"{tr['seconds'] / 60:.1f} min | {tr['seconds_per_epoch']:.0f} |"
+                f"{tr['seconds'] / 60:.1f} min | {tr['seconds_per_epoch']:.0f} | "
+                f"{'yes' if cfg and cfg.get('ema_warmup') else 'no (before the fix)'} |"
             )
     if _plot_val_curves(cpu, out.parent / "val_curves.png"):
         lines += [
@@ -229,6 +230,23 @@ def write_results(results_root: Path, out: Path) -> Path:
             "subset; DDIM at the preset's val steps):",
             "",
             "![val curves](val_curves.png)",
+        ]
+
+    ema = _load(cpu / "eth" / "teacher_val_raw_vs_ema.json")
+    if ema is not None:
+        e, r = ema["ema"], ema["raw_last_epoch"]
+        lines += [
+            "",
+            "### EMA warm-up (a defect found in this run)",
+            "",
+            f"Runs marked 'no' kept an EMA of decay {ema['ema_decay']} without warm-up: after the "
+            "`cpu` preset's 320 teacher updates it still held 0.995^320 ~ 20% of the random "
+            "initial weights. `scripts/check_ema.py` on the "
+            f"{ema['scene']} teacher ({ema['windows']} val windows, K=8): EMA "
+            f"{e['min_ade']:.3f} / {e['min_fde']:.3f} m vs the raw last-epoch weights "
+            f"{r['min_ade']:.3f} / {r['min_fde']:.3f} m. The code now warms the EMA up "
+            "(decay min(0.995, (1+n)/(10+n))); the H=256 numbers of those runs are handicapped "
+            "by it and are to be re-run.",
         ]
 
     trend = []
