@@ -286,4 +286,4 @@ def test_ema_warmup_forgets_the_initial_weights() -> None:
     for step in range(320):  # a cpu-preset teacher run
         ema_update(ema, model, 0.995, step)
     # Without warm-up 0.995**320 ~ 20% of the initial 100 would remain (~21).
-    assert abs(float(ema.weight) - 1.0) < 1.0
+    assert abs(ema.weight.item() - 1.0) < 1.0
