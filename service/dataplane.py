@@ -24,7 +24,10 @@ from service.validation import validate
 class DataPlane:
     def __init__(self, store: ModelStore, settings: Settings, metrics: Metrics) -> None:
         self.store, self.settings, self.metrics = store, settings, metrics
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cddm-infer")
+        # torch's intra-op thread count is per thread: set it in the worker too.
+        self.executor = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="cddm-infer",
+            initializer=torch.set_num_threads, initargs=(settings.torch_threads,))
         self.batcher = Batcher(
             self._compute,
             self.executor,
