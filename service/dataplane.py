@@ -122,7 +122,13 @@ class DataPlane:
         ego_mask = torch.from_numpy(np.concatenate([w.ego_mask for w in works]))
         nbr = torch.from_numpy(np.concatenate([pad(w.nbr) for w in works]))
         nbr_mask = torch.from_numpy(np.concatenate([pad(w.nbr_mask) for w in works]))
-        noise = torch.cat([w.noise for w in works])
+        # Noise per request from its own seed, drawn here so that every torch op of
+        # a request runs on the compute thread (none on the event loop's).
+        horizon = model.config.horizon
+        noise = torch.cat([
+            torch.randn((w.agents, w.num_samples, horizon, 2),
+                        generator=torch.Generator().manual_seed(w.seed))
+            for w in works])
         batch = batch_from_positions(ego, ego_mask, nbr, nbr_mask, dt=model.config.dt)
         with torch.inference_mode():
             out = model.sample(batch, num_samples=w0.num_samples, steps=w0.steps, noise=noise)

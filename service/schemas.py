@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 
 @dataclass(frozen=True)
@@ -35,7 +34,8 @@ class Work:
     ego: float32 [A, T, 2] target histories (left-padded to the model's
     history length T), ego_mask bool [A, T]; nbr float32 [A, M, T, 2] the
     other agents within the neighbour radius, nbr_mask bool [A, M, T];
-    noise float32 [A, N, P, 2] drawn for this request alone.
+    seed: the request's noise seed (drawn at random when the client gave none);
+    the noise [A, N, P, 2] is drawn from it alone, in the compute thread.
     """
 
     model: str
@@ -47,7 +47,7 @@ class Work:
     ego_mask: np.ndarray
     nbr: np.ndarray
     nbr_mask: np.ndarray
-    noise: torch.Tensor
+    seed: int
     seeded: bool
     deadline: float | None = None
     enqueued: float = 0.0

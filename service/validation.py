@@ -9,7 +9,6 @@ import os
 from typing import Any
 
 import numpy as np
-import torch
 
 from cddm.data.windows import NEIGHBOUR_RADIUS
 from service.errors import ServiceError, invalid
@@ -113,8 +112,6 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
         nbr_mask[a, : len(js)] = mask[js]
 
     seed = req.seed if req.seed is not None else int.from_bytes(os.urandom(8), "little")
-    gen = torch.Generator().manual_seed(seed)
-    noise = torch.randn((len(targets), n, summ.horizon, 2), generator=gen)
     version = loaded.by_steps[steps][0]
     if req.deadline is not None and math.isnan(req.deadline):
         raise ServiceError("bad_request", "invalid deadline", "X-Request-Timeout-Ms")
@@ -128,7 +125,7 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
         ego_mask=mask[tidx],
         nbr=nbr,
         nbr_mask=nbr_mask,
-        noise=noise,
+        seed=seed,
         seeded=req.seed is not None,
         deadline=req.deadline,
     )
