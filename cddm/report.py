@@ -223,6 +223,11 @@ def write_results(results_root: Path, out: Path) -> Path:
                 f"{tr['seconds'] / 60:.1f} min | {tr['seconds_per_epoch']:.0f} | "
                 f"{'yes' if cfg and cfg.get('ema_warmup') else 'no (before the fix)'} |"
             )
+    lines += [
+        "",
+        "Wall times are as run: eth and hotel had the machine alone; zara1, zara2 and univ "
+        "shared its 2 cores with distillation jobs, so their seconds per epoch are inflated.",
+    ]
     if _plot_val_curves(cpu, out.parent / "val_curves.png"):
         lines += [
             "",
