@@ -38,6 +38,13 @@ def _masked_lstm(cell: nn.LSTMCell, x: Tensor, mask: Tensor) -> Tensor:
     Returns the final hidden state [R, hidden].
     """
     r = x.shape[0]
+    if bool(mask.all()):
+        # Every step observed (the usual serving case): one fused LSTM call on the
+        # cell's own weights instead of T cell calls; same math (tested).
+        h0 = x.new_zeros(1, r, cell.hidden_size)
+        weights = [cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh]
+        _, h_n, _ = torch.lstm(x, (h0, h0), weights, True, 1, 0.0, False, False, True)
+        return h_n[0]
     h = x.new_zeros(r, cell.hidden_size)
     c = x.new_zeros(r, cell.hidden_size)
     for step in range(x.shape[1]):

@@ -1,0 +1,193 @@
+"""A frozen, op-lean sampler for serving: the same math as
+``TrajectoryModel.sample``, with everything that does not depend on the
+request computed once when the plan is built.
+
+Why: at serving sizes (one target, N = 20, K = 2) the H = 16 model is a few
+hundred tiny tensor ops, so its latency is dispatch overhead, not FLOPs. The
+plan removes ops rather than FLOPs:
+
+* the context projections of every ConcatSquash layer are linear in
+  ctx = [time embedding, f]. The f part is computed once per request for all
+  layers in one matmul; the time part depends only on the step (all rows
+  share t) and is precomputed per step count. A step then costs one add and
+  one sigmoid for all gates and shifts instead of eight linears;
+* the 12 future positions are padded once to ``MIN_KEYS`` (the torch CPU
+  softmax is slow on rows shorter than 16) with an additive key mask, instead
+  of padding keys and values in every layer; padded rows are dropped at the end;
+* the DDIM update for a v-predicting network is linear in (z, v) at fixed
+  (t, s): z_s = c_z z + c_v v. The two coefficients per step come from
+  ``cddm.sampler.ddim_update`` itself (probed with unit inputs), so the plan
+  follows whichever sampler convention the weights were trained for;
+* layers are called as functions on detached weight tensors (no module call
+  overhead); weights are snapshots, so the plan is independent of later
+  training of the model it came from.
+
+``tests/model/test_inference.py`` checks it against ``TrajectoryModel.sample``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from cddm import sampler, schedule
+from cddm.data.features import Batch, integrate_velocity
+from cddm.model.layers import MIN_KEYS, ConcatSquashLinear, EncoderLayer, sinusoidal_time_embedding
+from cddm.model.trajectory import TrajectoryModel
+
+
+@dataclass(frozen=True)
+class _Step:
+    cond_t: Tensor  # [C] time part of every layer's gate/shift pre-activation
+    c_z: float
+    c_v: float
+
+
+@dataclass(frozen=True)
+class _Attn:
+    qkv_w: Tensor
+    qkv_b: Tensor
+    out_w: Tensor
+    out_b: Tensor
+    ff1_w: Tensor
+    ff1_b: Tensor
+    ff2_w: Tensor
+    ff2_b: Tensor
+    norm1: tuple[Tensor, Tensor]
+    norm2: tuple[Tensor, Tensor]
+    eps1: float
+    eps2: float
+
+
+def _frozen(t: Tensor) -> Tensor:
+    return t.detach().clone()
+
+
+def _update_coefficients(steps: int, convention: str) -> list[tuple[float, float, float]]:
+    """(time label, c_z, c_v) per step such that ddim_update gives c_z z + c_v v."""
+    grid = schedule.time_grid(steps)
+    out = []
+    one, zero = torch.ones(1, 1), torch.zeros(1, 1)
+    for i in range(steps):
+        t, s = grid[i : i + 1], grid[i + 1 : i + 2]
+        label = sampler.time_label(t, s, convention)
+        readout = sampler.readout_time(t, s, convention)
+        c_z = sampler.ddim_update(zero, one, t, s, readout)[0]
+        c_v = sampler.ddim_update(one, zero, t, s, readout)[0]
+        out.append((float(label), float(c_z), float(c_v)))
+    return out
+
+
+class InferencePlan:
+    """Sampling for one frozen ``TrajectoryModel``; build once, call per batch."""
+
+    def __init__(self, model: TrajectoryModel) -> None:
+        self.config = model.config
+        self.encoder = model.encoder  # already one fused LSTM call per history when unmasked
+        self.encoder.eval()
+        den = model.denoiser
+        cfg = den.config
+        self.heads = cfg.heads
+        self.time_dim = cfg.time_dim
+        self.horizon = cfg.horizon
+        layers: list[ConcatSquashLinear] = [den.embed, *den.head]  # type: ignore[list-item]
+        # Gate pre-activations of all layers first, then all shifts: one sigmoid per step.
+        gate_w = torch.cat([lin.hyper_gate.weight for lin in layers])
+        gate_b = torch.cat([lin.hyper_gate.bias for lin in layers])
+        shift_w = torch.cat([lin.hyper_bias.weight for lin in layers])
+        w = torch.cat([gate_w, shift_w])  # [C, time_dim + F]
+        self._cond_w_t = _frozen(w[:, : cfg.time_dim])
+        self._cond_w_f = _frozen(w[:, cfg.time_dim :])
+        self._cond_b = _frozen(torch.cat([gate_b, torch.zeros_like(gate_b)]))
+        widths = [lin.layer.out_features for lin in layers]
+        self._n_gate = sum(widths)
+        self._splits = widths
+        self._lin = [(_frozen(lin.layer.weight), _frozen(lin.layer.bias)) for lin in layers]
+        p = self.horizon
+        self._pad = max(0, MIN_KEYS - p)
+        pos = den.get_buffer("positions")
+        self._positions = _frozen(F.pad(pos, (0, 0, 0, self._pad)))  # [P', 2H]
+        keys = p + self._pad
+        mask = torch.zeros(keys)
+        mask[p:] = float("-inf")
+        self._key_mask = mask[None, :]  # additive, broadcast over [B, heads, P', P']
+        self._attn = [self._freeze_layer(layer) for layer in den.transformer]  # type: ignore[arg-type]
+        self._steps: dict[int, list[_Step]] = {}
+
+    @staticmethod
+    def _freeze_layer(layer: EncoderLayer) -> _Attn:
+        return _Attn(
+            qkv_w=_frozen(layer.qkv.weight),
+            qkv_b=_frozen(layer.qkv.bias),
+            out_w=_frozen(layer.out.weight),
+            out_b=_frozen(layer.out.bias),
+            ff1_w=_frozen(layer.ff1.weight),
+            ff1_b=_frozen(layer.ff1.bias),
+            ff2_w=_frozen(layer.ff2.weight),
+            ff2_b=_frozen(layer.ff2.bias),
+            norm1=(_frozen(layer.norm1.weight), _frozen(layer.norm1.bias)),
+            norm2=(_frozen(layer.norm2.weight), _frozen(layer.norm2.bias)),
+            eps1=layer.norm1.eps,
+            eps2=layer.norm2.eps,
+        )
+
+    def _schedule(self, steps: int) -> list[_Step]:
+        plan = self._steps.get(steps)
+        if plan is None:
+            plan = []
+            for label, c_z, c_v in _update_coefficients(steps, self.config.sampler):
+                temb = sinusoidal_time_embedding(torch.tensor([label]), self.time_dim)[0]
+                plan.append(_Step(cond_t=self._cond_w_t @ temb, c_z=c_z, c_v=c_v))
+            self._steps[steps] = plan
+        return plan
+
+    def _layer(self, x: Tensor, a: _Attn) -> Tensor:
+        b, p, d = x.shape
+        h = self.heads
+        q, k, v = F.linear(x, a.qkv_w, a.qkv_b).view(b, p, 3, h, d // h).permute(2, 0, 3, 1, 4)
+        att = F.scaled_dot_product_attention(q, k, v, attn_mask=self._key_mask)
+        att = F.linear(att.transpose(1, 2).reshape(b, p, d), a.out_w, a.out_b)
+        x = F.layer_norm(x + att, (d,), a.norm1[0], a.norm1[1], a.eps1)
+        ff = F.linear(F.relu(F.linear(x, a.ff1_w, a.ff1_b)), a.ff2_w, a.ff2_b)
+        return F.layer_norm(x + ff, (d,), a.norm2[0], a.norm2[1], a.eps2)
+
+    def _velocity(self, z: Tensor, cond: Tensor) -> Tensor:
+        """v_hat [R, S, P, 2] from z [R, S, P, 2] and this step's pre-activations [R, C]."""
+        r, s, p, _ = z.shape
+        gates = torch.sigmoid(cond[:, : self._n_gate]).split(self._splits, dim=1)
+        shifts = cond[:, self._n_gate :].split(self._splits, dim=1)
+        (w0, b0), *head = self._lin
+        x = torch.addcmul(
+            shifts[0][:, None, None, :], F.linear(z, w0, b0), gates[0][:, None, None, :]
+        )
+        x = x.reshape(r * s, p, -1)
+        if self._pad:
+            x = F.pad(x, (0, 0, 0, self._pad))
+        x = x + self._positions
+        for a in self._attn:
+            x = self._layer(x, a)
+        x = x[:, :p].reshape(r, s, p, -1)
+        for i, (w, b) in enumerate(head, start=1):
+            x = torch.addcmul(
+                shifts[i][:, None, None, :], F.linear(x, w, b), gates[i][:, None, None, :]
+            )
+            if i < len(head):
+                x = F.leaky_relu(x)
+        return x
+
+    @torch.inference_mode()
+    def sample(self, batch: Batch, *, steps: int, noise: Tensor) -> Tensor:
+        """World positions [B, N, P, 2] from K = ``steps`` DDIM steps on ``noise`` [B, N, P, 2]."""
+        f = self.encoder(batch)
+        if noise.dim() != 4 or noise.shape[0] != f.shape[0] or noise.shape[2:] != (self.horizon, 2):
+            want = f"[{f.shape[0]}, N, {self.horizon}, 2]"
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
+        cond_f = torch.addmm(self._cond_b, f, self._cond_w_f.T)  # [B, C], once per request
+        z = noise
+        for step in self._schedule(steps):
+            v = self._velocity(z, cond_f + step.cond_t)
+            z = torch.add(z * step.c_z, v, alpha=step.c_v)
+        return integrate_velocity(z, batch.origin[:, None, :], self.config.dt)
