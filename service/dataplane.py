@@ -26,8 +26,11 @@ class DataPlane:
         self.store, self.settings, self.metrics = store, settings, metrics
         # torch's intra-op thread count is per thread: set it in the worker too.
         self.executor = ThreadPoolExecutor(
-            max_workers=1, thread_name_prefix="cddm-infer",
-            initializer=torch.set_num_threads, initargs=(settings.torch_threads,))
+            max_workers=1,
+            thread_name_prefix="cddm-infer",
+            initializer=torch.set_num_threads,
+            initargs=(settings.torch_threads,),
+        )
         self.batcher = Batcher(
             self._compute,
             self.executor,
@@ -105,7 +108,7 @@ class DataPlane:
     def _compute(self, works: list[Work]) -> list[np.ndarray]:
         """One sampler call for all target agents x samples of ``works`` (worker thread)."""
         w0 = works[0]
-        _, model = self.store.get(w0.model).by_steps[w0.steps]
+        _, plan = self.store.get(w0.model).by_steps[w0.steps]
         m = max(w.nbr.shape[1] for w in works)
 
         def pad(a: np.ndarray) -> np.ndarray:
@@ -124,14 +127,18 @@ class DataPlane:
         nbr_mask = torch.from_numpy(np.concatenate([pad(w.nbr_mask) for w in works]))
         # Noise per request from its own seed, drawn here so that every torch op of
         # a request runs on the compute thread (none on the event loop's).
-        horizon = model.config.horizon
-        noise = torch.cat([
-            torch.randn((w.agents, w.num_samples, horizon, 2),
-                        generator=torch.Generator().manual_seed(w.seed))
-            for w in works])
-        batch = batch_from_positions(ego, ego_mask, nbr, nbr_mask, dt=model.config.dt)
-        with torch.inference_mode():
-            out = model.sample(batch, num_samples=w0.num_samples, steps=w0.steps, noise=noise)
-        arr = out.numpy()
+        horizon = plan.config.horizon
+        noise = torch.cat(
+            [
+                torch.randn(
+                    (w.agents, w.num_samples, horizon, 2),
+                    generator=torch.Generator().manual_seed(w.seed),
+                )
+                for w in works
+            ]
+        )
+        batch = batch_from_positions(ego, ego_mask, nbr, nbr_mask, dt=plan.config.dt)
+        out = plan.sample(batch, steps=w0.steps, noise=noise)
+        arr = np.ascontiguousarray(out.numpy(), dtype=np.float32)
         bounds = np.cumsum([0] + [w.agents for w in works])
         return [arr[bounds[i] : bounds[i + 1]] for i in range(len(works))]

@@ -16,6 +16,7 @@ import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import uvicorn
@@ -93,9 +94,13 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         settings.registry,
     )
 
-    loading = asyncio.create_task(asyncio.to_thread(plane.store.load_all))
+    # Load and warm up on the compute thread itself (its torch thread settings, its caches).
+    loading: asyncio.Future[None] = asyncio.ensure_future(
+        loop.run_in_executor(plane.executor, plane.store.load_all)
+    )
     stopping = asyncio.create_task(stop.wait())
-    await asyncio.wait({loading, stopping}, return_when=asyncio.FIRST_COMPLETED)
+    waiting: set[asyncio.Future[Any]] = {loading, stopping}
+    await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
     if loading.done() and not stop.is_set():
         loading.result()  # re-raise a load failure
         plane.publish_model_info()

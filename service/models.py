@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 
 from cddm.cost import example_batch
-from cddm.model.trajectory import TrajectoryModel
+from cddm.model.inference import InferencePlan
 from cddm.registry import Registry
 from service.errors import ServiceError
 from service.schemas import ModelSummary
@@ -22,7 +22,7 @@ PREFERRED_DEFAULT_STEPS = 4  # the paper's headline student; else the fewest ser
 @dataclass
 class LoadedModel:
     summary: ModelSummary
-    by_steps: dict[int, tuple[str, TrajectoryModel]]
+    by_steps: dict[int, tuple[str, InferencePlan]]  # steps -> (version, frozen sampler)
 
 
 class ModelStore:
@@ -40,14 +40,16 @@ class ModelStore:
             if not servable:
                 log.warning("model %s has no student versions; not served", name)
                 continue
-            by_steps: dict[int, tuple[str, TrajectoryModel]] = {}
+            by_steps: dict[int, tuple[str, InferencePlan]] = {}
             cards = {}
+            parameters = 0
             for steps, version in servable.items():
                 model, card = self.registry.load(name, version)
                 model.eval()
                 for p in model.parameters():
                     p.requires_grad_(False)
-                by_steps[steps] = (version, model)
+                parameters = sum(p.numel() for p in model.parameters())
+                by_steps[steps] = (version, InferencePlan(model))
                 cards[steps] = card
             default = (
                 PREFERRED_DEFAULT_STEPS if PREFERRED_DEFAULT_STEPS in servable else min(servable)
@@ -63,20 +65,18 @@ class ModelStore:
                     dt=float(first.config.dt),
                     history=int(first.config.history),
                     horizon=int(first.config.horizon),
-                    parameters=sum(p.numel() for p in first.parameters()),
+                    parameters=parameters,
                     metrics=dict(card.get("metrics", {})),
                 ),
                 by_steps=by_steps,
             )
             if warmup:
-                for steps, (_, model) in by_steps.items():
-                    with torch.no_grad():
-                        model.sample(
-                            example_batch(5),
-                            num_samples=20,
-                            steps=steps,
-                            generator=torch.Generator().manual_seed(0),
-                        )
+                for steps, (_, plan) in by_steps.items():
+                    plan.sample(
+                        example_batch(5),
+                        steps=steps,
+                        noise=torch.randn(1, 20, plan.config.horizon, 2),
+                    )
             log.info("loaded %s: steps %s", name, sorted(by_steps))
         self.models = models
         self.ready = True
