@@ -1,6 +1,9 @@
 """Dynamic batching: requests for the same (model, steps, num_samples) are
 merged into one sampler call until ``max_agents`` target agents or a short
-window, then split back. Compute runs on one worker thread (torch releases
+window, then split back. The window is only waited when it can pay: a lane
+whose requests arrive further apart than the window (a low rate) dispatches at
+once, and requests that arrive while a batch computes are merged into the
+next one anyway. Compute runs on one worker thread (torch releases
 the GIL), so the event loop keeps accepting while a batch computes.
 
 Seeded requests are computed in sampler calls of their own: batched matmuls
@@ -35,6 +38,8 @@ class _Item:
 class _Lane:
     items: deque[_Item] = field(default_factory=deque)
     task: asyncio.Task[None] | None = None
+    last_arrival: float = float("-inf")
+    gap: float = float("inf")  # seconds between the last two arrivals
 
 
 class Batcher:
@@ -75,6 +80,7 @@ class Batcher:
         if lane is None:
             lane = self.lanes[key] = _Lane()
         work.enqueued = time.monotonic()
+        lane.gap, lane.last_arrival = work.enqueued - lane.last_arrival, work.enqueued
         fut: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
         lane.items.append(_Item(work, fut))
         self._changed(+1)
@@ -137,7 +143,12 @@ class Batcher:
         loop = asyncio.get_running_loop()
         while lane.items:
             pending = sum(i.work.agents for i in lane.items)
-            if self.window_s > 0 and pending < self.max_agents and not lane.items[0].work.seeded:
+            if (
+                self.window_s > 0
+                and lane.gap <= self.window_s  # companions are likely within the window
+                and pending < self.max_agents
+                and not lane.items[0].work.seeded
+            ):
                 await asyncio.sleep(self.window_s)
             batch = self._take(lane)
             if not batch:

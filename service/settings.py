@@ -24,7 +24,11 @@ class Settings(BaseSettings):
     max_agents: int = Field(default=64, ge=1, description="agents per request")
     max_samples: int = Field(default=256, ge=1, description="num_samples per request")
     max_body_bytes: int = Field(default=1_048_576, ge=1024, description="REST body limit")
-    batch_window_ms: float = Field(default=1.0, ge=0.0, description="batching window; 0 disables")
+    batch_window_ms: float = Field(
+        default=1.0,
+        ge=0.0,
+        description="batching window, waited only when requests arrive closer together; 0 disables",
+    )
     max_batch_agents: int = Field(default=256, ge=1, description="target agents per sampler call")
     queue_bound: int = Field(default=512, ge=1, description="queued requests before shedding")
     torch_threads: int = Field(default=1, ge=1, description="intra-op threads of the model")

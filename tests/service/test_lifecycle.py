@@ -94,7 +94,8 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
         "CDDM_GRPC_PORT": str(grpc_port),
         "CDDM_DEFAULT_MODEL": "ped",
         "CDDM_DRAIN_SECONDS": "8",
-        # a 1.5 s batching window keeps the first request in flight while SIGTERM lands
+        # a 1.5 s batching window keeps a request in flight while SIGTERM lands (it
+        # follows another within the window, so the batcher waits for companions)
         "CDDM_BATCH_WINDOW_MS": "1500",
         "CDDM_TORCH_THREADS": "1",
     }
@@ -126,6 +127,7 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
             result["status"] = httpx.post(f"{url}/v1/predict", json=big, timeout=30).status_code
 
         th = threading.Thread(target=call)
+        assert httpx.post(f"{url}/v1/predict", json=big, timeout=30).is_success  # same lane
         th.start()
         time.sleep(0.5)  # the request is queued in the batching window
         proc.send_signal(signal.SIGTERM)

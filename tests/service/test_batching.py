@@ -1,0 +1,88 @@
+"""The batcher on its own, with a fake compute: the window is waited only when
+requests arrive closer together than it, and merged batches split back."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from service.batching import Batcher
+from service.schemas import Work
+
+
+def _work(tag: float, agents: int = 1) -> Work:
+    ego = np.full((agents, 8, 2), tag, np.float32)
+    return Work(
+        model="m",
+        version="v",
+        steps=2,
+        num_samples=3,
+        target_ids=[f"a{i}" for i in range(agents)],
+        ego=ego,
+        ego_mask=np.ones((agents, 8), bool),
+        nbr=np.zeros((agents, 1, 8, 2), np.float32),
+        nbr_mask=np.zeros((agents, 1, 8), bool),
+        seed=0,
+        seeded=False,
+    )
+
+
+def _batcher(window_s: float) -> tuple[Batcher, list[int]]:
+    sizes: list[int] = []
+
+    def compute(works: list[Work]) -> list[np.ndarray]:
+        sizes.append(len(works))
+        return [np.full((w.agents, 3, 12, 2), w.ego[0, 0, 0]) for w in works]
+
+    return Batcher(
+        compute, ThreadPoolExecutor(1), window_s=window_s, max_agents=64, queue_bound=100
+    ), sizes
+
+
+def test_a_lone_request_does_not_wait_for_the_window() -> None:
+    batcher, sizes = _batcher(window_s=0.5)
+
+    async def run() -> float:
+        t0 = time.monotonic()
+        await batcher.submit(_work(1.0))
+        return time.monotonic() - t0
+
+    assert asyncio.run(run()) < 0.25  # far below the 0.5 s window
+    assert sizes == [1]
+
+
+def test_close_arrivals_are_merged_and_split_back() -> None:
+    batcher, sizes = _batcher(window_s=0.05)
+
+    async def run() -> list[np.ndarray]:
+        first = await batcher.submit(_work(0.0))  # a lone request first: dispatched at once
+        assert first.shape == (1, 3, 12, 2)
+        return await asyncio.gather(*(batcher.submit(_work(float(i), agents=i)) for i in (1, 2, 3)))
+
+    outs = asyncio.run(run())
+    assert sizes == [1, 3]  # the three close arrivals went in one sampler call
+    for i, out in zip((1, 2, 3), outs, strict=True):
+        assert out.shape == (i, 3, 12, 2) and np.all(out == i)  # each caller its own agents
+
+
+def test_at_a_high_rate_the_window_gathers_later_arrivals() -> None:
+    batcher, sizes = _batcher(window_s=0.2)
+
+    async def later(delay: float, tag: float) -> np.ndarray:
+        await asyncio.sleep(delay)
+        return await batcher.submit(_work(tag))
+
+    async def run() -> float:
+        await batcher.submit(_work(0.0))
+        t0 = time.monotonic()
+        # 5 ms after the first: within the window, so this batch waits for company,
+        # and a request 50 ms later still joins it.
+        await asyncio.gather(later(0.005, 1.0), later(0.05, 2.0))
+        return time.monotonic() - t0
+
+    elapsed = asyncio.run(run())
+    assert sizes == [1, 2]
+    assert elapsed >= 0.2
