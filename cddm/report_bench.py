@@ -33,8 +33,9 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
         "",
         f"## Latency at a low rate ({b['low_rate_per_s']:g} requests/s for {b['low_seconds']:g} s)",
         "",
-        "| K | protocol | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | ok / sent | goal p50 |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| K | protocol | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | ok / sent | goal p50 | "
+        "server: mean request ms | server: mean inference ms |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k, per in b["served"].items():
         for proto, r in per.items():
@@ -48,7 +49,9 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
             lines.append(
                 f"| {k} | {proto} | {_f(low['p50_ms'])} | {_f(low['p90_ms'])} | "
                 f"{_f(low['p99_ms'])} | {_f(low['p999_ms'])} | {_f(low['max_ms'])} | "
-                f"{low['ok']} / {low['sent']} | {verdict} |"
+                f"{low['ok']} / {low['sent']} | {verdict} | "
+                f"{_f((low.get('server') or {}).get('mean_request_ms'))} | "
+                f"{_f((low.get('server') or {}).get('mean_inference_ms'))} |"
             )
     lines += [
         "",
@@ -85,20 +88,28 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
         "",
         "## Raw model (in-process, same version)",
         "",
+        "Through the `InferencePlan` the service runs; in brackets the same call through",
+        "`TrajectoryModel.sample`, interleaved with it in the same run.",
+        "",
         "| K | 1 target: median ms | 1 target: agents/s | 64 targets: median ms | "
         "64 targets: agents/s |",
         "|---|---|---|---|---|",
     ]
     for k, raw in b["raw_model"].items():
+        m1, m64 = raw.get("t1_module_median_ms"), raw.get("t64_module_median_ms")
         lines.append(
-            f"| {k} | {raw['t1_median_ms']:.2f} | {raw['t1_agents_per_s']:.0f} | "
-            f"{raw['t64_median_ms']:.2f} | {raw['t64_agents_per_s']:.0f} |"
+            f"| {k} | {raw['t1_median_ms']:.2f} ({_f(m1)}) | {raw['t1_agents_per_s']:.0f} | "
+            f"{raw['t64_median_ms']:.2f} ({_f(m64)}) | {raw['t64_agents_per_s']:.0f} |"
         )
     lines += [
         "",
         "Serving overhead at a low rate = REST or gRPC p50 minus the raw 1-target "
         "median (the model's own time); at saturation = served agent-predictions/s over "
-        "the raw batched figure.",
+        "the raw batched figure. The server's own figures come from its `/metrics` "
+        "(request: from the handler's start to its answer; inference: the sampler call "
+        "on the compute thread, including the hand-off to it); the rest of the client's "
+        "latency is the HTTP/2 or HTTP/1.1 stack on both sides and the load generator "
+        "itself, which shares the two cores with the server.",
     ]
     out.write_text("\n".join(lines) + "\n")
     return out

@@ -29,6 +29,7 @@ import torch
 
 from cddm.data.features import batch_from_positions
 from cddm.machine import describe
+from cddm.model.inference import InferencePlan
 from cddm.registry import Registry
 from service.loadtest import GrpcTransport, RequestSpec, RestTransport, make_scene, run_step, sweep
 
@@ -42,10 +43,13 @@ def _free_port() -> int:
 
 
 def raw_model(registry: Path, model: str, steps: int, threads: int) -> dict[str, float]:
-    """In-process sampler calls on the same version: 1 target alone, and 64 targets batched."""
+    """In-process sampler calls on the same version through the plan the service
+    runs (``InferencePlan``), and through ``TrajectoryModel.sample`` for
+    comparison: 1 target alone, and 64 targets batched."""
     torch.set_num_threads(threads)
     reg = Registry(registry)
     net, _ = reg.load(model, reg.servable(model)[steps])
+    plan = InferencePlan(net.eval())
     rng = np.random.default_rng(0)
     out: dict[str, float] = {}
     for targets in (1, 64):
@@ -58,17 +62,22 @@ def raw_model(registry: Path, model: str, steps: int, threads: int) -> dict[str,
             nbr,
             torch.ones(nbr.shape[:3], dtype=torch.bool),
         )
-        times = []
+        times: dict[str, list[float]] = {"plan": [], "module": []}
         with torch.inference_mode():
-            for i in range(60 if targets == 1 else 15):
-                t0 = time.perf_counter()
-                net.sample(
-                    batch, num_samples=20, steps=steps, generator=torch.Generator().manual_seed(i)
+            for i in range(60 if targets == 1 else 15):  # interleaved: same machine state
+                noise = torch.randn(
+                    (targets, 20, 12, 2), generator=torch.Generator().manual_seed(i)
                 )
-                times.append(time.perf_counter() - t0)
-        med = statistics.median(times[5:])
+                t0 = time.perf_counter()
+                plan.sample(batch, steps=steps, noise=noise)
+                t1 = time.perf_counter()
+                net.sample(batch, num_samples=20, steps=steps, noise=noise)
+                times["plan"].append(t1 - t0)
+                times["module"].append(time.perf_counter() - t1)
+        med = statistics.median(times["plan"][5:])
         out[f"t{targets}_median_ms"] = med * 1e3
         out[f"t{targets}_agents_per_s"] = targets / med
+        out[f"t{targets}_module_median_ms"] = statistics.median(times["module"][5:]) * 1e3
     return out
 
 
