@@ -20,6 +20,9 @@ from cddm.report_distill import distill_section
 STEPS = (128, 32, 8, 4, 2)
 
 
+MID_ETH_SCALE = 0.6  # MID's evaluation code scales ETH errors by this; we never do
+
+
 def _load(path: Path) -> Any:
     return json.loads(path.read_text()) if path.is_file() else None
 
@@ -181,6 +184,19 @@ def write_results(results_root: Path, out: Path) -> Path:
             f"{verdict} 10%.",
         ]
 
+    eth_paper = paper_value("eth", "Baseline", 128)
+    if eth_paper is not None:
+        lines += [
+            "",
+            "ETH: the paper's tables come from MID's pipeline, whose public code multiplies "
+            f"ETH errors by {MID_ETH_SCALE} (and picks checkpoints on the test split); we do "
+            "neither. Undoing that factor on the paper's ETH Baseline at K=128 gives "
+            f"{eth_paper[0] / MID_ETH_SCALE:.2f} / {eth_paper[1] / MID_ETH_SCALE:.2f} m, the "
+            "scale our ETH rows are on. The paper's repository holds no code, so whether its "
+            "numbers carry the factor is inferred, not known; the tables above show the paper "
+            "as published and our numbers unscaled.",
+        ]
+
     lines += [
         "",
         "### Joint variant",
@@ -225,8 +241,11 @@ def write_results(results_root: Path, out: Path) -> Path:
             )
     lines += [
         "",
-        "Wall times are as run: eth and hotel had the machine alone; zara1, zara2 and univ "
-        "shared its 2 cores with distillation jobs, so their seconds per epoch are inflated.",
+        "Wall times are as run on the 2-core machine, which the runs shared: the runs "
+        "marked 'yes' ran two at a time with one torch thread each (or beside "
+        "distillation jobs), so their seconds per epoch are inflated over a machine "
+        "to themselves (the two runs that had it alone, eth and hotel before the fix, "
+        "took 60-62 s per teacher epoch).",
     ]
     if _plot_val_curves(cpu, out.parent / "val_curves.png"):
         lines += [
@@ -238,6 +257,13 @@ def write_results(results_root: Path, out: Path) -> Path:
         ]
 
     ema = _load(cpu / "eth" / "teacher_val_raw_vs_ema.json")
+    stale = [
+        f"{sc} {role}"
+        for sc in SCENES
+        for role in ("teacher", "student")
+        if (card := _load(cpu / sc / f"{role}_card.json")) is not None
+        and not card.get("ema_warmup")
+    ]
     if ema is not None:
         e, r = ema["ema"], ema["raw_last_epoch"]
         lines += [
@@ -250,8 +276,13 @@ def write_results(results_root: Path, out: Path) -> Path:
             f"{ema['scene']} teacher ({ema['windows']} val windows, K=8): EMA "
             f"{e['min_ade']:.3f} / {e['min_fde']:.3f} m vs the raw last-epoch weights "
             f"{r['min_ade']:.3f} / {r['min_fde']:.3f} m. The code now warms the EMA up "
-            "(decay min(0.995, (1+n)/(10+n))); the H=256 numbers of those runs are handicapped "
-            "by it and are to be re-run.",
+            "(decay min(0.995, (1+n)/(10+n))). "
+            + (
+                "Every run in the tables above was trained with the fix."
+                if not stale
+                else "Runs still marked 'no' above (" + ", ".join(stale) + ") are handicapped "
+                "by it and are to be re-run."
+            ),
         ]
 
     trend = []
