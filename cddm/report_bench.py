@@ -91,14 +91,15 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
         "Through the `InferencePlan` the service runs; in brackets the same call through",
         "`TrajectoryModel.sample`, interleaved with it in the same run.",
         "",
-        "| K | 1 target: median ms | 1 target: agents/s | 64 targets: median ms | "
-        "64 targets: agents/s |",
-        "|---|---|---|---|---|",
+        "| K | 1 target: median ms | 1 target after an idle gap: median ms | "
+        "1 target: agents/s | 64 targets: median ms | 64 targets: agents/s |",
+        "|---|---|---|---|---|---|",
     ]
     for k, raw in b["raw_model"].items():
         m1, m64 = raw.get("t1_module_median_ms"), raw.get("t64_module_median_ms")
         lines.append(
-            f"| {k} | {raw['t1_median_ms']:.2f} ({_f(m1)}) | {raw['t1_agents_per_s']:.0f} | "
+            f"| {k} | {raw['t1_median_ms']:.2f} ({_f(m1)}) | "
+            f"{_f(raw.get('t1_after_idle_median_ms'))} | {raw['t1_agents_per_s']:.0f} | "
             f"{raw['t64_median_ms']:.2f} ({_f(m64)}) | {raw['t64_agents_per_s']:.0f} |"
         )
     lines += [
@@ -109,7 +110,11 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
         "(request: from the handler's start to its answer; inference: the sampler call "
         "on the compute thread, including the hand-off to it); the rest of the client's "
         "latency is the HTTP/2 or HTTP/1.1 stack on both sides and the load generator "
-        "itself, which shares the two cores with the server.",
+        "itself, which shares the two cores with the server. 'After an idle gap' is the "
+        "same in-process call made after sleeping the low rate's inter-arrival time: on this "
+        "virtual machine a core that idled runs the next few milliseconds of work markedly "
+        "slower, which is part of why the server's inference time at a low rate exceeds the "
+        "back-to-back figure.",
     ]
     out.write_text("\n".join(lines) + "\n")
     return out

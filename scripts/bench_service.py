@@ -42,7 +42,9 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def raw_model(registry: Path, model: str, steps: int, threads: int) -> dict[str, float]:
+def raw_model(
+    registry: Path, model: str, steps: int, threads: int, idle_s: float
+) -> dict[str, float]:
     """In-process sampler calls on the same version through the plan the service
     runs (``InferencePlan``), and through ``TrajectoryModel.sample`` for
     comparison: 1 target alone, and 64 targets batched."""
@@ -78,6 +80,16 @@ def raw_model(registry: Path, model: str, steps: int, threads: int) -> dict[str,
         out[f"t{targets}_median_ms"] = med * 1e3
         out[f"t{targets}_agents_per_s"] = targets / med
         out[f"t{targets}_module_median_ms"] = statistics.median(times["module"][5:]) * 1e3
+        if targets == 1:  # the same call after an idle gap, as at the low request rate
+            idle = []
+            for i in range(40):
+                time.sleep(idle_s)
+                noise = torch.randn((1, 20, 12, 2), generator=torch.Generator().manual_seed(i))
+                t0 = time.perf_counter()
+                plan.sample(batch, steps=steps, noise=noise)
+                idle.append(time.perf_counter() - t0)
+            out["t1_after_idle_median_ms"] = statistics.median(idle[5:]) * 1e3
+            out["idle_gap_ms"] = idle_s * 1e3
     return out
 
 
@@ -158,7 +170,10 @@ def main() -> None:
     finally:
         proc.terminate()
         proc.wait(30)
-    raw = {str(k): raw_model(Path(args.registry), args.model, k, threads=1) for k in (2, 4)}
+    raw = {
+        str(k): raw_model(Path(args.registry), args.model, k, threads=1, idle_s=1.0 / args.low_rate)
+        for k in (2, 4)
+    }
     m = describe()
     out = {
         "machine": f"{m['cpu']}, {m['cores']} cores",

@@ -11,9 +11,10 @@ plan removes ops rather than FLOPs:
   layers in one matmul; the time part depends only on the step (all rows
   share t) and is precomputed per step count. A step then costs one add and
   one sigmoid for all gates and shifts instead of eight linears;
-* the 12 future positions are padded once to ``MIN_KEYS`` (the torch CPU
-  softmax is slow on rows shorter than 16) with an additive key mask, instead
-  of padding keys and values in every layer; padded rows are dropped at the end;
+* keys and values are padded to ``MIN_KEYS`` (the torch CPU softmax is slow
+  on rows shorter than 16) against one additive key mask built with the plan
+  (padding the whole sequence once instead costs a third more FLOPs in every
+  linear and is slower at 64 agents);
 * the DDIM update for a v-predicting network is linear in (z, v) at fixed
   (t, s): z_s = c_z z + c_v v. The two coefficients per step come from
   ``cddm.sampler.ddim_update`` itself (probed with unit inputs), so the plan
@@ -109,11 +110,11 @@ class InferencePlan:
         p = self.horizon
         self._pad = max(0, MIN_KEYS - p)
         pos = den.get_buffer("positions")
-        self._positions = _frozen(F.pad(pos, (0, 0, 0, self._pad)))  # [P', 2H]
+        self._positions = _frozen(pos)  # [P, 2H]
         keys = p + self._pad
         mask = torch.zeros(keys)
         mask[p:] = float("-inf")
-        self._key_mask = mask[None, :]  # additive, broadcast over [B, heads, P', P']
+        self._key_mask = mask[None, :]  # additive, broadcast over [B, heads, P, P + pad]
         self._attn = [self._freeze_layer(layer) for layer in den.transformer]  # type: ignore[arg-type]
         self._steps: dict[int, list[_Step]] = {}
 
@@ -148,6 +149,9 @@ class InferencePlan:
         b, p, d = x.shape
         h = self.heads
         q, k, v = F.linear(x, a.qkv_w, a.qkv_b).view(b, p, 3, h, d // h).permute(2, 0, 3, 1, 4)
+        if self._pad:
+            k = F.pad(k, (0, 0, 0, self._pad))
+            v = F.pad(v, (0, 0, 0, self._pad))
         att = F.scaled_dot_product_attention(q, k, v, attn_mask=self._key_mask)
         att = F.linear(att.transpose(1, 2).reshape(b, p, d), a.out_w, a.out_b)
         x = F.layer_norm(x + att, (d,), a.norm1[0], a.norm1[1], a.eps1)
@@ -163,13 +167,10 @@ class InferencePlan:
         x = torch.addcmul(
             shifts[0][:, None, None, :], F.linear(z, w0, b0), gates[0][:, None, None, :]
         )
-        x = x.reshape(r * s, p, -1)
-        if self._pad:
-            x = F.pad(x, (0, 0, 0, self._pad))
-        x = x + self._positions
+        x = (x + self._positions).reshape(r * s, p, -1)
         for a in self._attn:
             x = self._layer(x, a)
-        x = x[:, :p].reshape(r, s, p, -1)
+        x = x.reshape(r, s, p, -1)
         for i, (w, b) in enumerate(head, start=1):
             x = torch.addcmul(
                 shifts[i][:, None, None, :], F.linear(x, w, b), gates[i][:, None, None, :]
