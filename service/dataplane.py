@@ -4,6 +4,7 @@ sampler -> response types. REST and gRPC only translate and delegate here."""
 from __future__ import annotations
 
 import contextlib
+import logging
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -19,6 +20,8 @@ from service.models import ModelStore
 from service.schemas import ModelSummary, PredictRequest, PredictResult, Work
 from service.settings import Settings
 from service.validation import validate
+
+log = logging.getLogger("cddm.service")
 
 
 class DataPlane:
@@ -61,9 +64,9 @@ class DataPlane:
 
     def steps_label(self, model: str, steps: object) -> str:
         """A bounded Prometheus label for a requested step count."""
-        if steps in (None, 0):
-            return "default"
         loaded = self.store.models.get(model)
+        if steps in (None, 0):  # the default, labelled as the step count it resolves to
+            return str(loaded.summary.default_steps) if loaded is not None else "default"
         return str(steps) if loaded is not None and steps in loaded.by_steps else "invalid"
 
     @property
@@ -74,6 +77,16 @@ class DataPlane:
         return self.store.summaries()
 
     async def predict(self, req: PredictRequest) -> PredictResult:
+        """Validate, queue and answer ``req``; every failure is a ServiceError."""
+        try:
+            return await self._predict(req)
+        except ServiceError:
+            raise
+        except Exception as exc:  # a bug, never the client's input: log it, answer "internal"
+            log.exception("predict failed")
+            raise ServiceError("internal", f"internal error ({type(exc).__name__})") from exc
+
+    async def _predict(self, req: PredictRequest) -> PredictResult:
         if not self.store.ready:
             raise ServiceError("unavailable", "models are still loading", retry_after_s=1.0)
         if self.draining:

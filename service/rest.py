@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import orjson
@@ -19,6 +21,7 @@ from service.errors import ServiceError
 from service.schemas import PredictRequest
 
 TIMEOUT_HEADER = "x-request-timeout-ms"
+log = logging.getLogger("cddm.service")
 
 
 class AgentJSON(BaseModel):
@@ -60,8 +63,17 @@ class BodyLimit:
     sent a Content-Length or streamed the body in chunks (it is read here, counted,
     and replayed to the app)."""
 
-    def __init__(self, app: ASGIApp, limit: int) -> None:
-        self.app, self.limit = app, limit
+    def __init__(
+        self, app: ASGIApp, limit: int, on_reject: Callable[[], None] | None = None
+    ) -> None:
+        self.app, self.limit, self.on_reject = app, limit, on_reject
+
+    async def _reject(
+        self, too_big: ServiceError, scope: Scope, receive: Receive, send: Send
+    ) -> None:
+        if self.on_reject is not None:
+            self.on_reject()
+        await JSONResponse(too_big.body(), 413)(scope, receive, send)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -70,7 +82,7 @@ class BodyLimit:
         too_big = ServiceError("payload_too_large", f"request body exceeds {self.limit} bytes")
         for k, v in scope.get("headers", []):
             if k == b"content-length" and v.isdigit() and int(v) > self.limit:
-                await JSONResponse(too_big.body(), 413)(scope, receive, send)
+                await self._reject(too_big, scope, receive, send)
                 return
         chunks: list[bytes] = []
         size = 0
@@ -81,7 +93,7 @@ class BodyLimit:
             chunk = msg.get("body", b"")
             size += len(chunk)
             if size > self.limit:
-                await JSONResponse(too_big.body(), 413)(scope, receive, send)
+                await self._reject(too_big, scope, receive, send)
                 return
             chunks.append(chunk)
             if not msg.get("more_body", False):
@@ -131,7 +143,15 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
         first = exc.errors()[0] if exc.errors() else {"loc": ("body",), "msg": "invalid body"}
         field = _field(tuple(first.get("loc", ("body",))))
+        metrics.requests.labels("rest", "unknown", "invalid", "invalid_argument").inc()
         return _error(ServiceError("invalid_argument", f"{field}: {first.get('msg')}", field))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception) -> JSONResponse:
+        # A bug outside the core (the core already maps its own to "internal"):
+        # still the error envelope, never a bare 500 page.
+        log.exception("unhandled error in a REST handler", exc_info=exc)
+        return _error(ServiceError("internal", f"internal error ({type(exc).__name__})"))
 
     def _deadline(raw: str | None, t0: float) -> float | None:
         if raw is None:
@@ -233,5 +253,9 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
     async def prometheus() -> Response:
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
-    app.add_middleware(BodyLimit, limit=max_body_bytes)
+    app.add_middleware(
+        BodyLimit,
+        limit=max_body_bytes,
+        on_reject=metrics.requests.labels("rest", "unknown", "invalid", "payload_too_large").inc,
+    )
     return app

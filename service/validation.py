@@ -25,7 +25,7 @@ MAX_ABS_COORD = 1e5  # metres; far beyond any scene, keeps float32 features fini
 def _history(raw: Any, field: str, max_len: int) -> np.ndarray:
     try:
         arr = np.asarray(raw, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float64
         raise invalid(field, f"{field} must be numbers: [[x, y], ...]") from None
     if arr.ndim == 1:  # packed x0, y0, x1, y1, ... (gRPC)
         if arr.shape[0] % 2:

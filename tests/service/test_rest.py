@@ -212,3 +212,35 @@ def test_chunked_body_over_the_limit_gives_413(client: httpx.Client) -> None:
 
     r = client.post("/v1/predict", content=chunks(), headers={"content-type": "application/json"})
     assert r.status_code == 413 and r.json()["error"]["code"] == "payload_too_large"
+
+
+def test_integer_beyond_float64_is_a_422_and_rejections_are_counted(
+    client: httpx.Client, live: LiveService
+) -> None:
+    hist = walker(0, 0, 1, 0)
+    hist[0][0] = 10**400  # valid JSON, no float64 holds it
+    r = client.post("/v1/predict", json={"agents": [{"id": "a", "history": hist}]})
+    assert r.status_code == 422 and r.json()["error"]["field"] == "agents[0].history"
+    requests = live.running.plane.metrics.requests
+    parse = requests.labels("rest", "unknown", "invalid", "invalid_argument")
+    big = requests.labels("rest", "unknown", "invalid", "payload_too_large")
+    before = (parse._value.get(), big._value.get())
+    assert client.post("/v1/predict", json={"agents": "nope"}).status_code == 422
+    assert client.post("/v1/predict", content=b"x" * 2_000_000).status_code == 413
+    assert (parse._value.get(), big._value.get()) == (before[0] + 1, before[1] + 1)
+
+
+def test_a_bug_gives_the_error_envelope_not_a_bare_500(
+    client: httpx.Client, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import service.dataplane
+
+    def broken(*_: object) -> None:
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(service.dataplane, "validate", broken)
+    r = client.post("/v1/predict", json={"agents": SCENE})
+    assert r.status_code == 500
+    assert (
+        r.json()["error"]["code"] == "internal" and "RuntimeError" in r.json()["error"]["message"]
+    )
