@@ -32,6 +32,6 @@ ENV PATH=/opt/venv/bin:$PATH \
 USER cddm
 EXPOSE 8000 50051
 HEALTHCHECK --interval=10s --timeout=2s --start-period=30s --retries=3 \
-  CMD ["python", "-c", "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"]
+  CMD ["python", "-c", "import os,sys,urllib.request; port = os.environ.get('CDDM_HTTP_PORT', '8000'); sys.exit(0 if urllib.request.urlopen(f'http://127.0.0.1:{port}/healthz', timeout=2).status == 200 else 1)"]
 # Exec form: the server is PID 1 and receives SIGTERM itself (it drains, then exits).
 ENTRYPOINT ["cddm", "serve"]

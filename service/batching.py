@@ -149,7 +149,11 @@ class Batcher:
                 and pending < self.max_agents
                 and not lane.items[0].work.seeded
             ):
-                await asyncio.sleep(self.window_s)
+                # The window counts from the oldest request's arrival: requests that
+                # queued while the previous batch computed have waited already.
+                wait = lane.items[0].work.enqueued + self.window_s - time.monotonic()
+                if wait > 0:
+                    await asyncio.sleep(wait)
             batch = self._take(lane)
             if not batch:
                 continue

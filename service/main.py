@@ -67,7 +67,7 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         lifespan="off",
         log_level="warning",
         access_log=False,
-        # bounds uvicorn's own wait for open connections after our drain
+        # reset to what is left of the grace period when the drain ends (below)
         timeout_graceful_shutdown=max(1, int(settings.drain_seconds)),
     )
     http = _HTTPServer(config)
@@ -115,6 +115,9 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         await asyncio.sleep(0.02)
     plane.batcher.fail_all("server is shutting down")  # whatever the grace period left
     await grpc_server.stop(max(0.0, deadline - time.monotonic()))
+    # uvicorn's own wait for open connections gets only what is left of the grace
+    # period, so the whole shutdown stays within drain_seconds (plus a beat).
+    config.timeout_graceful_shutdown = max(0.1, deadline - time.monotonic())  # type: ignore[assignment]
     http.should_exit = True
     await http_task
     plane.executor.shutdown(wait=False, cancel_futures=True)

@@ -50,6 +50,9 @@ def test_compose_matches_settings() -> None:
     assert f"{DEFAULTS.http_port}:{DEFAULTS.http_port}" in svc["ports"]
     assert f"{DEFAULTS.grpc_port}:{DEFAULTS.grpc_port}" in svc["ports"]
     assert set(svc["environment"]) <= SETTINGS
+    # docker stop's SIGKILL must come after the server's own bounded drain
+    grace = float(str(svc["stop_grace_period"]).rstrip("s"))
+    assert grace > float(svc["environment"].get("CDDM_DRAIN_SECONDS", DEFAULTS.drain_seconds))
     for mount in compose["services"]["prometheus"]["volumes"]:
         assert (DEPLOY / mount.split(":")[0]).is_file(), mount
     for mount in compose["services"]["grafana"]["volumes"]:

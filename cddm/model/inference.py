@@ -19,9 +19,9 @@ plan removes ops rather than FLOPs:
   (t, s): z_s = c_z z + c_v v. The two coefficients per step come from
   ``cddm.sampler.ddim_update`` itself (probed with unit inputs), so the plan
   follows whichever sampler convention the weights were trained for;
-* layers are called as functions on detached weight tensors (no module call
-  overhead); weights are snapshots, so the plan is independent of later
-  training of the model it came from.
+* denoiser layers are called as functions on detached copies of their
+  weights (no module call overhead, and independent of later training of the
+  model they came from); the encoder is the model's own module, in eval mode.
 
 ``tests/model/test_inference.py`` checks it against ``TrajectoryModel.sample``.
 """

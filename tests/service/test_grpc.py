@@ -3,6 +3,8 @@ client built from the .proto."""
 
 from __future__ import annotations
 
+import time
+
 import grpc
 import numpy as np
 import pytest
@@ -150,3 +152,44 @@ def test_deadline_is_honoured(channel) -> None:
     with pytest.raises(grpc.RpcError) as info:
         stub.Predict(pb2.PredictRequest(agents=big, num_samples=256, steps=4), timeout=0.001)
     assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+
+
+def test_unavailable_before_ready_and_while_draining(tiny_registry, monkeypatch) -> None:
+    import threading
+
+    from service.models import ModelStore
+    from tests.service.conftest import settings_for
+
+    gate = threading.Event()
+    real = ModelStore.load_all
+
+    def held(self, **kw):
+        gate.wait(30)
+        return real(self, **kw)
+
+    monkeypatch.setattr(ModelStore, "load_all", held)
+    svc = LiveService(settings_for(tiny_registry))
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{svc.running.grpc_port}") as ch:
+            stub, health = pb2_grpc.TrajectoryPredictorStub(ch), health_pb2_grpc.HealthStub(ch)
+            check = health_pb2.HealthCheckRequest(service="")
+            with pytest.raises(grpc.RpcError) as info:
+                stub.Predict(pb2.PredictRequest(agents=agents()), timeout=10)
+            assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+            assert (
+                health.Check(check, timeout=5).status == health_pb2.HealthCheckResponse.NOT_SERVING
+            )
+            gate.set()
+            svc.wait_ready()
+            deadline = time.monotonic() + 10
+            while health.Check(check, timeout=5).status != health_pb2.HealthCheckResponse.SERVING:
+                assert time.monotonic() < deadline
+            assert stub.Predict(pb2.PredictRequest(agents=agents()), timeout=30).predictions
+            svc.running.plane.draining = True  # what SIGTERM sets first
+            with pytest.raises(grpc.RpcError) as info:
+                stub.Predict(pb2.PredictRequest(agents=agents()), timeout=10)
+            assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+            assert "shutting down" in info.value.details()
+    finally:
+        gate.set()
+        svc.stop()
