@@ -13,6 +13,12 @@ def _f(v: Any, d: int = 2) -> str:
     return "–" if v is None else f"{v:.{d}f}"
 
 
+def _raw_best(raw: dict[str, Any]) -> float:
+    """The faster raw path at 64 targets (plan or module), agents/s: the ratio's denominator."""
+    module = raw.get("t64_module_median_ms")
+    return max(raw["t64_agents_per_s"], 64e3 / module if module else 0.0)
+
+
 def write_benchmarks(results_root: Path, out: Path) -> Path | None:
     path = results_root / "bench_service.json"
     if not path.is_file():
@@ -59,7 +65,7 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
         f"{b['sweep_seconds']:g} s per step, stopping at the knee)",
         "",
         "| K | protocol | max sustained req/s | agent-predictions/s there | knee | "
-        "server mean batch agents | raw model, 64 targets batched, agents/s | "
+        "server mean batch agents | raw model, 64 targets batched, agents/s (faster path) | "
         "served / raw |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -77,12 +83,12 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
                 )
             apps = best["agent_predictions_per_s"] if best else None
             batch = (best or {}).get("server") or {}
-            ratio = None if apps is None else apps / raw["t64_agents_per_s"]
+            ratio = None if apps is None else apps / _raw_best(raw)
             lines.append(
                 f"| {k} | {proto} | {_f(sw['max_sustained_per_s'], 0)} | {_f(apps, 0)} | "
                 f"{'; '.join(sw['stop_reasons']) or 'none within the sweep'} | "
                 f"{_f(batch.get('mean_batch_agents'), 1)} | "
-                f"{raw['t64_agents_per_s']:.0f} | {_f(ratio)} |"
+                f"{_raw_best(raw):.0f} | {_f(ratio)} |"
             )
     lines += [
         "",
