@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -73,6 +74,10 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         "seconds": round(info.seconds, 1),
         "seconds_per_epoch": round(info.seconds_per_epoch, 1),
         "epochs": info.epochs,
+        # what the wall time was measured under: torch threads, and the machine's
+        # 1-minute load average at the end (above the thread count: it was shared)
+        "threads": torch.get_num_threads(),
+        "load_avg_1m": round(os.getloadavg()[0], 2),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary))

@@ -37,6 +37,12 @@ def _cell(
     return f"{a['mean']:.3f}±{a['std']:.3f} / {f['mean']:.3f}±{f['std']:.3f}"
 
 
+def _threads_load(summary: dict[str, Any]) -> str:
+    if "threads" not in summary:
+        return "not recorded"
+    return f"{summary['threads']} / {summary['load_avg_1m']:.1f}"
+
+
 def _paper_cell(scene: str, method: str, k: int) -> str:
     v = paper_value(scene, method, k)
     return "–" if v is None else f"{v[0]:.2f} / {v[1]:.2f}"
@@ -220,8 +226,8 @@ def write_results(results_root: Path, out: Path) -> Path:
         "## Training runs",
         "",
         "| scene | role | H | epochs | windows/epoch | best epoch (val) | val minADE/minFDE "
-        "at best | wall time | s/epoch | EMA warm-up |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "at best | wall time | s/epoch | threads / load at end | EMA warm-up |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in SCENES:
         for role in ("teacher", "student"):
@@ -237,6 +243,7 @@ def write_results(results_root: Path, out: Path) -> Path:
                 f"| {s} | {role} | {h} | {tr['epochs']} | {wpe} | {tr['best_epoch']} | "
                 f"{bv['min_ade']:.3f} / {bv['min_fde']:.3f} | "
                 f"{tr['seconds'] / 60:.1f} min | {tr['seconds_per_epoch']:.0f} | "
+                f"{_threads_load(tr)} | "
                 f"{'yes' if cfg and cfg.get('ema_warmup') else 'no (before the fix)'} |"
             )
     lines += [
