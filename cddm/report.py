@@ -12,6 +12,7 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+from cddm.config import get_preset
 from cddm.cost import cost_report
 from cddm.data.ethucy import SCENES
 from cddm.paper_numbers import paper_value
@@ -35,6 +36,44 @@ def _cell(
     r = res["results"][str(k)]
     a, f = r[metric_a], r[metric_f]
     return f"{a['mean']:.3f}±{a['std']:.3f} / {f['mean']:.3f}±{f['std']:.3f}"
+
+
+def _budget_note(cpu: Path) -> list[str]:
+    """What the paper preset would cost here, from the teacher cards and logs."""
+    rows = []
+    for sc in SCENES:
+        card = _load(cpu / sc / "teacher_card.json")
+        ep = _epochs(cpu / sc / "teacher_log.jsonl")
+        if card is None or not ep:
+            continue
+        tc = card["train_config"]
+        seen = tc["epochs"] * (tc["windows_per_epoch"] or card["data"]["train_windows"])
+        batches = tc["epochs"] * -(-(tc["windows_per_epoch"] or 0) // tc["batch_size"])
+        per_batch = sum(e["seconds"] for e in ep) / max(batches, 1)
+        rows.append((sc, seen, card["data"]["train_windows"], per_batch, tc["batch_size"]))
+    if not rows:
+        return []
+    falling = 0
+    for sc, *_ in rows:
+        ep = _epochs(cpu / sc / "teacher_log.jsonl")
+        falling += len(ep) >= 3 and ep[-1]["val_min_ade"] < ep[-3]["val_min_ade"]
+    paper = get_preset("paper").teacher
+    fastest = min(r[3] for r in rows)
+    ratios = [paper.epochs * train / seen for _, seen, train, _, _ in rows]
+    hours = sum(paper.epochs * train / bs * fastest for _, _, train, _, bs in rows) / 3600
+    return [
+        "",
+        "What more budget would buy: the `cpu` preset's teachers saw "
+        + ", ".join(f"{sc} {seen / train:.1f}" for sc, seen, train, _, _ in rows)
+        + " passes over their train windows; the `paper` preset's "
+        f"{paper.epochs} full epochs are {min(ratios):.0f}-{max(ratios):.0f}x more. At the "
+        f"fastest measured {fastest:.2f} s per batch of {rows[0][4]} here, the paper preset's "
+        f"H=256 pretraining of these scenes would take about {hours:.0f} h of this 2-core "
+        "machine, before distillation; on a GPU it is a matter of minutes per scene. The "
+        f"teacher's val minADE was lower at its last epoch than two epochs before in {falling} "
+        f"of {len(rows)} scenes (curves below): more epochs are where the gap to the paper "
+        "is expected to close (not verified here).",
+    ]
 
 
 def _threads_load(summary: dict[str, Any]) -> str:
@@ -189,6 +228,8 @@ def write_results(results_root: Path, out: Path) -> Path:
             f"{base[1]:.3f} m vs the paper's 0.24 / 0.42 m ({ra:+.0%} / {rf:+.0%}): "
             f"{verdict} 10%.",
         ]
+
+    lines += _budget_note(cpu)
 
     eth_paper = paper_value("eth", "Baseline", 128)
     if eth_paper is not None:
