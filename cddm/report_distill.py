@@ -90,6 +90,32 @@ def _pair(cpu: Path, scene: str, method: str, k: int) -> tuple[float, float] | N
     return None if cell is None else (cell[0]["mean"], cell[1]["mean"])
 
 
+def _verdict(cpu: Path, have: list[str]) -> list[str]:
+    """Says plainly, per scene and K, whether CDDM beats PD and DDIM (ADE and FDE)."""
+    out = []
+    for s in have + (["avg"] if len(have) == len(SCENES) else []):
+        for k in (4, 2):
+            cells = {m: _pair(cpu, s, m, k) for m in ("CDDM", "PD", "DDIM")}
+            c = cells["CDDM"]
+            if c is None:
+                continue
+            parts = []
+            for m in ("PD", "DDIM"):
+                o = cells[m]
+                if o is None:
+                    parts.append(f"{m} not run")
+                    continue
+                da, df = c[0] - o[0], c[1] - o[1]
+                word = (
+                    "ahead of"
+                    if da < 0 and df < 0
+                    else ("behind" if da > 0 and df > 0 else "mixed against")
+                )
+                parts.append(f"{word} {m} ({da:+.3f} / {df:+.3f} m)")
+            out.append(f"- {s}, K={k}: CDDM is " + "; ".join(parts) + ".")
+    return out
+
+
 def _plot_fig4(cpu: Path, scene: str, png: Path) -> bool:
     import matplotlib
 
@@ -197,6 +223,7 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
                 f"{b[0] / v[0]:.1%} (ADE) / {b[1] / v[1]:.1%} (FDE) of our H=256 "
                 f"128-step baseline ({b[0]:.3f} / {b[1]:.3f}); paper: 96.2% / 95.5%."
             )
+    lines += _verdict(cpu, have)
     lines.append(
         f"- Parameters: H=16 student {enc + dec16:,} ({enc:,} encoder + {dec16:,} "
         f"decoder) vs H=256 {enc + dec256:,}; decoder compression {dec256 / dec16:.0f}x "
