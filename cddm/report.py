@@ -228,6 +228,26 @@ def write_results(results_root: Path, out: Path) -> Path:
             f"{base[1]:.3f} m vs the paper's 0.24 / 0.42 m ({ra:+.0%} / {rf:+.0%}): "
             f"{verdict} 10%.",
         ]
+        unscaled = [paper_value(sc, "Baseline", 128) for sc in SCENES]
+        if all(v is not None for v in unscaled):
+            pa = [
+                v[0] / (MID_ETH_SCALE if sc == "eth" else 1.0)
+                for sc, v in zip(SCENES, unscaled, strict=True)
+                if v
+            ]
+            pf = [
+                v[1] / (MID_ETH_SCALE if sc == "eth" else 1.0)
+                for sc, v in zip(SCENES, unscaled, strict=True)
+                if v
+            ]
+            ua, uf = statistics.fmean(pa), statistics.fmean(pf)
+            lines += [
+                "",
+                f"Against the paper's average with only its ETH row divided by {MID_ETH_SCALE} "
+                f"(see the ETH note below; {ua:.3f} / {uf:.3f} m) ours is "
+                f"{base[0] / ua - 1:+.0%} / {base[1] / uf - 1:+.0%}. This is context, not the "
+                "target: the target above is checked against the paper as published.",
+            ]
 
     lines += _budget_note(cpu)
 
