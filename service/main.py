@@ -115,9 +115,10 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         await asyncio.sleep(0.02)
     plane.batcher.fail_all("server is shutting down")  # whatever the grace period left
     await grpc_server.stop(max(0.0, deadline - time.monotonic()))
-    # uvicorn's own wait for open connections gets only what is left of the grace
-    # period, so the whole shutdown stays within drain_seconds (plus a beat).
-    config.timeout_graceful_shutdown = max(0.1, deadline - time.monotonic())  # type: ignore[assignment]
+    # uvicorn's own wait for open connections gets what is left of the grace period,
+    # but at least 1 s: a request counts as done when its answer is computed, and
+    # uvicorn still has to send it. Shutdown is bounded by drain_seconds + 1 s.
+    config.timeout_graceful_shutdown = max(1.0, deadline - time.monotonic())  # type: ignore[assignment]
     http.should_exit = True
     await http_task
     plane.executor.shutdown(wait=False, cancel_futures=True)

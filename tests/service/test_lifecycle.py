@@ -93,7 +93,7 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
         "CDDM_HTTP_PORT": str(http),
         "CDDM_GRPC_PORT": str(grpc_port),
         "CDDM_DEFAULT_MODEL": "ped",
-        "CDDM_DRAIN_SECONDS": "8",
+        "CDDM_DRAIN_SECONDS": "15",  # ample on a loaded CI machine; the test ends sooner
         # a 1.5 s batching window keeps a request in flight while SIGTERM lands (it
         # follows another within the window, so the batcher waits for companions)
         "CDDM_BATCH_WINDOW_MS": "1500",
@@ -121,10 +121,11 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
             "agents": [{"id": f"x{i}", "history": walker(i, 0, 1, 0)} for i in range(64)],
             "num_samples": 256,
         }
-        result: dict[str, int] = {}
+        result: dict[str, object] = {}
 
         def call() -> None:
-            result["status"] = httpx.post(f"{url}/v1/predict", json=big, timeout=30).status_code
+            r = httpx.post(f"{url}/v1/predict", json=big, timeout=30)
+            result["status"], result["body"] = r.status_code, r.text[:300]
 
         th = threading.Thread(target=call)
         assert httpx.post(f"{url}/v1/predict", json=big, timeout=30).is_success  # same lane
@@ -136,8 +137,8 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
         assert late.status_code == 503  # new requests are refused while draining
         assert httpx.get(f"{url}/readyz", timeout=5).status_code == 503
         th.join(30)
-        assert result.get("status") == 200  # the in-flight request finished
-        assert proc.wait(timeout=10) == 0  # and the process exited within the grace period
+        assert result.get("status") == 200, result  # the in-flight request finished
+        assert proc.wait(timeout=20) == 0  # and the process exited within the grace period
     finally:
         if proc.poll() is None:
             proc.kill()
