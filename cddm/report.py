@@ -41,6 +41,7 @@ def _cell(
 def _budget_note(cpu: Path) -> list[str]:
     """What the paper preset would cost here, from the teacher cards and logs."""
     rows = []
+    falling = 0
     for sc in SCENES:
         card = _load(cpu / sc / "teacher_card.json")
         ep = _epochs(cpu / sc / "teacher_log.jsonl")
@@ -51,12 +52,9 @@ def _budget_note(cpu: Path) -> list[str]:
         batches = tc["epochs"] * -(-(tc["windows_per_epoch"] or 0) // tc["batch_size"])
         per_batch = sum(e["seconds"] for e in ep) / max(batches, 1)
         rows.append((sc, seen, card["data"]["train_windows"], per_batch, tc["batch_size"]))
+        falling += len(ep) >= 3 and ep[-1]["val_min_ade"] < ep[-3]["val_min_ade"]
     if not rows:
         return []
-    falling = 0
-    for sc, *_ in rows:
-        ep = _epochs(cpu / sc / "teacher_log.jsonl")
-        falling += len(ep) >= 3 and ep[-1]["val_min_ade"] < ep[-3]["val_min_ade"]
     paper = get_preset("paper").teacher
     fastest = min(r[3] for r in rows)
     ratios = [paper.epochs * train / seen for _, seen, train, _, _ in rows]
