@@ -144,6 +144,7 @@ def _plot_val_curves(root: Path, out_png: Path) -> bool:
 
 def write_results(results_root: Path, out: Path) -> Path:
     cpu = results_root / "cpu"
+    out.parent.mkdir(parents=True, exist_ok=True)  # the figures go beside it
     machine = _load(cpu / "machine.json") or {}
     teacher = {s: _load(cpu / s / "teacher.json") for s in SCENES}
     student = {s: _load(cpu / s / "student.json") for s in SCENES}

@@ -60,6 +60,100 @@ def lookup(
     return _metric(_load(d / f"{name}-student-k{k}.json"), k)
 
 
+def lookup_val(cpu: Path, scene: str, method: str, k: int) -> Any:
+    """One H=16 cell of ours on the validation split, or None."""
+    d = cpu / scene / "distill"
+    if method == "DDIM":
+        return _metric(_load(d / "val-ddim-student.json"), k)
+    name = "pd-exact" if method == "PD" else "cpd-exact"
+    return _metric(_load(d / f"val-{name}-student-k{k}.json"), k)
+
+
+def _val_section(cpu: Path, have: list[str]) -> list[str]:
+    """Table III's H=16 rows at K = 4 and 2 on the validation split, beside test."""
+    methods = ("DDIM", "PD", "CDDM")
+    ks = (4, 2)
+    head = [f"{m} K={k}" for k in ks for m in methods]
+    lines = [
+        "",
+        "### The same H=16 methods on the validation split",
+        "",
+        "Validation = the val files of the scenes the model trained on (in-distribution); "
+        "test = the held-out scene. Nothing is chosen from either table. DDIM at K=128 on "
+        "val is the pretrained model's reference.",
+        "",
+        "| scene | split | DDIM K=128 | " + " | ".join(head) + " |",
+        "|---|---|---|" + "---|" * len(head),
+    ]
+    rows: dict[str, dict[tuple[str, int], Any]] = {}
+    for s in have:
+        for split, fn in (("val", lookup_val), ("test", lookup)):
+            cells = {(m, k): fn(cpu, s, m, k) for m in methods for k in ks}
+            cells[("DDIM", 128)] = fn(cpu, s, "DDIM", 128)
+            rows[f"{s}/{split}"] = cells
+            lines.append(
+                f"| {s} | {split} | {_fmt(cells[('DDIM', 128)])} | "
+                + " | ".join(_fmt(cells[(m, k)]) for k in ks for m in methods)
+                + " |"
+            )
+    if len(have) == len(SCENES):
+        for split in ("val", "test"):
+            avg: list[str] = []
+            for key in [("DDIM", 128)] + [(m, k) for k in ks for m in methods]:
+                got = [rows[f"{s}/{split}"][key] for s in SCENES]
+                avg.append(
+                    "incomplete"
+                    if any(g is None for g in got)
+                    else f"{statistics.fmean(g[0]['mean'] for g in got):.3f} / "
+                    f"{statistics.fmean(g[1]['mean'] for g in got):.3f}"
+                )
+            lines.append(f"| average | {split} | " + " | ".join(avg) + " |")
+    lines.append("")
+    for split in ("val", "test"):
+        for k in ks:
+            wins = []
+            for s in have:
+                c, p, d = (rows[f"{s}/{split}"][(m, k)] for m in methods[::-1])
+                if c is None or p is None or d is None:
+                    continue
+                best = all(c[i]["mean"] < o[i]["mean"] for o in (p, d) for i in (0, 1))
+                wins.append(f"{s} {'yes' if best else 'no'}")
+            if wins:
+                lines.append(
+                    f"- {split}, K={k}: CDDM ahead of both PD and DDIM on ADE and FDE: "
+                    + ", ".join(wins)
+                    + "."
+                )
+    return lines
+
+
+def _budget_section(eth: Path) -> list[str]:
+    """ETH: CPD (same teacher chain) and PD at the preset's iterations and at 4x."""
+    runs = sorted(f.name[: -len("-train.json")] for f in eth.glob("*-it*-train.json"))
+    if not runs:
+        return []
+    lines = [
+        "",
+        "### Budget: iterations per round (ETH)",
+        "",
+        "The `-it` runs train 4x the preset's iterations per round; the CPD one reuses the "
+        "preset run's accelerated teachers, so only the student's budget changes.",
+        "",
+        "| run | iterations per round | test K=4 | test K=2 | val K=4 | val K=2 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in ("cpd-exact", "pd-exact", *runs):
+        train = _load(eth / f"{name}-train.json")
+        it = "–" if train is None else str(train["config"]["iterations"])
+        cells = [
+            _fmt(_metric(_load(eth / f"{tag}{name}-student-k{k}.json"), k))
+            for tag in ("", "val-")
+            for k in (4, 2)
+        ]
+        lines.append(f"| {name} | {it} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _fmt(cell: Any) -> str:
     if cell is None:
         return "–"
@@ -231,6 +325,8 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
         "registered-but-unused layer; we count what runs)."
     )
 
+    lines += _val_section(cpu, have)
+
     # Figure 4.
     if _plot_fig4(cpu, "eth", docs / "fig4_eth_steps.png"):
         lines += ["", "![accuracy vs steps on ETH](fig4_eth_steps.png)"]
@@ -323,6 +419,7 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
             + " |"
         )
 
+    lines += _budget_section(eth)
     lines += [
         "",
         "### Distillation runs",

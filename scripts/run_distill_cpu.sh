@@ -4,7 +4,10 @@
 # from 128 to 2 steps and test evaluation of every round (Table III), then on
 # ETH also best-of-N (Table VI), the Table V ablations, the paper's target
 # and a small lambda sweep. DDIM needs no training (the pretrained H=16 model
-# at fewer steps). Resumable: finished runs and evaluations are skipped.
+# at fewer steps). The H=16 methods are also evaluated at K = 4 and 2 on the
+# validation split (the training scenes; the test scene is held out). On ETH a
+# budget check runs CPD and PD with 4x the iterations per round.
+# Resumable: finished runs and evaluations are skipped.
 #   SCENE=eth nohup scripts/run_distill_cpu.sh > runs/distill_eth.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,6 +32,11 @@ ev() {  # ev OUT CHECKPOINT STEPS [evaluate args]
   [ -f "$out" ] || "$CDDM" evaluate --scene "$scene" --checkpoint "$ck" --steps "$k" "$@" \
     --out "$out" > /dev/null
 }
+ev_k() {  # ev_k NAME ROLE K TAG [evaluate args]: one round of a run at its K
+  local name="$1" role="$2" k="$3" tag="$4"; shift 4
+  local d; d=$(ls -d "$runs/$name"/round*-k"$k")
+  ev "$res/$tag$name-$role-k$k.json" "$d/$role" "$k" "$@"
+}
 ev_rounds() {  # ev_rounds NAME ROLE [evaluate args]: every round of a run at its own K
   local name="$1" role="$2"; shift 2
   for d in "$runs/$name"/round*; do
@@ -45,6 +53,12 @@ echo "$(stamp) evaluate $scene"
 ev_rounds cpd-exact student --max-windows "$STUDENT_WINDOWS"
 ev_rounds pd-exact student --max-windows "$STUDENT_WINDOWS"
 ev "$res/ddim-student.json" "$pre/student/best" 64,16 --max-windows "$STUDENT_WINDOWS"
+# The same H=16 methods on the validation split (no choice is made from it here).
+ev "$res/val-ddim-student.json" "$pre/student/best" 128,4,2 --split val \
+  --max-windows "$STUDENT_WINDOWS"
+for name in cpd-exact pd-exact; do
+  for k in 4 2; do ev_k "$name" student "$k" val- --split val --max-windows "$STUDENT_WINDOWS"; done
+done
 if [ "$EXTRAS" = 1 ]; then
   # Table VI: best-of-N at K = 4 and 2.
   for n in 1 5 10 40; do
@@ -80,6 +94,20 @@ if [ "$EXTRAS" = 1 ]; then
     dist "cpd-exact-lam$lam" --teacher "$pre/teacher/best" --student "$pre/student/best" \
       --lam "$lam" --teachers-from "$runs/cpd-exact"
     ev_rounds "cpd-exact-lam$lam" student --max-windows "$STUDENT_WINDOWS"
+  done
+fi
+if [ "$EXTRAS" = 1 ]; then
+  # Budget: 4x the iterations per round, CPD on the same teacher chain, and PD.
+  it=$((4 * ${ITERATIONS:-120}))
+  dist "cpd-exact-it$it" --teacher "$pre/teacher/best" --student "$pre/student/best" \
+    --lam "$LAM" --iterations "$it" --teachers-from "$runs/cpd-exact"
+  dist "pd-exact-it$it" --teacher "$pre/student/best" --method pd --lam 0 --target exact \
+    --iterations "$it"
+  for name in "cpd-exact-it$it" "pd-exact-it$it"; do
+    for k in 4 2; do
+      ev_k "$name" student "$k" "" --max-windows "$STUDENT_WINDOWS"
+      ev_k "$name" student "$k" val- --split val --max-windows "$STUDENT_WINDOWS"
+    done
   done
 fi
 echo "$(stamp) done $scene"

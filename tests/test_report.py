@@ -48,3 +48,25 @@ def test_report_tables_from_results(tmp_path: Path) -> None:
     assert "eth, CDDM H=16 K=4" in text  # headline ratio line
     assert (tmp_path / "docs" / "val_curves.png").is_file()
     assert (tmp_path / "docs" / "fig4_eth_steps.png").is_file()
+
+
+def test_report_val_section_and_budget(tmp_path: Path) -> None:
+    d = tmp_path / "results" / "cpu" / "eth" / "distill"
+    d.mkdir(parents=True)
+    (d.parent / "student.json").write_text(json.dumps(_eval([128, 4, 2], 0.5)))
+    (d / "ddim-student.json").write_text(json.dumps(_eval([4, 2], 0.5)))
+    (d / "val-ddim-student.json").write_text(json.dumps(_eval([128, 4, 2], 0.3)))
+    for k in (4, 2):
+        (d / f"cpd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.6)))
+        (d / f"pd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.55)))
+        (d / f"val-cpd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.2)))
+        (d / f"val-pd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.25)))
+        (d / f"cpd-exact-it480-student-k{k}.json").write_text(json.dumps(_eval([k], 0.52)))
+    cfg = {"config": {"iterations": 480, "batch_size": 128}, "rounds": [{"seconds": 60.0}]}
+    (d / "cpd-exact-it480-train.json").write_text(json.dumps(cfg))
+    text = write_results(tmp_path / "results", tmp_path / "docs" / "results.md").read_text()
+    # CDDM is best on val (0.2 < 0.25 < 0.3) and worst on test (0.6 > 0.55 > 0.5).
+    assert "- val, K=4: CDDM ahead of both PD and DDIM on ADE and FDE: eth yes." in text
+    assert "- test, K=2: CDDM ahead of both PD and DDIM on ADE and FDE: eth no." in text
+    assert "| eth | val | 0.428 / 0.600 | 0.304 / 0.600 | 0.254 / 0.500 | 0.204 / 0.400 |" in text
+    assert "| cpd-exact-it480 | 480 | 0.524 / 1.040 | 0.522 / 1.040 | – | – |" in text
