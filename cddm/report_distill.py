@@ -237,20 +237,24 @@ def _plot_fig4(cpu: Path, scene: str, png: Path) -> bool:
     fig.suptitle(f"{scene}: accuracy against sampling steps (cf. the paper's Figure 4)")
     fig.tight_layout()
     if drawn:
+        png.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(png, dpi=110)
     plt.close(fig)
     return drawn
 
 
-def _run_seconds(path: Path) -> str:
+def _run_seconds(path: Path, train_windows: int | None) -> str:
     s = _load(path)
     if s is None:
         return "–"
     secs = sum(r["seconds"] for r in s["rounds"])
     cfg = s["config"]
+    per_round = cfg["iterations"] * cfg["batch_size"]
+    epochs = f" ({per_round / train_windows:.2f} epochs)" if train_windows else ""
     return (
-        f"{len(s['rounds'])} rounds x {cfg['iterations']} iterations of batch "
-        f"{cfg['batch_size']}, {secs / 60:.1f} min"
+        f"{len(s['rounds'])} round{'s' if len(s['rounds']) != 1 else ''} x "
+        f"{cfg['iterations']} iterations of batch "
+        f"{cfg['batch_size']}{epochs}, {secs / 60:.1f} min"
     )
 
 
@@ -424,10 +428,17 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
         "",
         "### Distillation runs",
         "",
+        "Preset `cpu`; epochs = iterations x batch / the scene's train windows, per round;",
+        "wall time summed over rounds (training and the per-round val check), two runs at",
+        "a time on the 2-core VM, one torch thread each.",
+        "",
         "| scene | run | budget and wall time |",
         "|---|---|---|",
     ]
     for s in have:
+        card = _load(cpu / s / "teacher_card.json")
+        train = card["data"]["train_windows"] if card else None
         for f in sorted((cpu / s / "distill").glob("*-train.json")):
-            lines.append(f"| {s} | {f.name[: -len('-train.json')]} | {_run_seconds(f)} |")
+            name = f.name[: -len("-train.json")]
+            lines.append(f"| {s} | {name} | {_run_seconds(f, train)} |")
     return lines
