@@ -210,6 +210,35 @@ def _verdict(cpu: Path, have: list[str]) -> list[str]:
     return out
 
 
+def _target_check(cpu: Path) -> list[str]:
+    """Issue 3's target on the five-scene test average, each part met or not."""
+    b = _avg(cpu, "Baseline", 128)
+    out = []
+    for k in (4, 2):
+        c = _avg(cpu, "CDDM", k)
+        paper = paper_value("avg", "CDDM", k)
+        if c is None or b is None or paper is None:
+            out.append(f"- Target at K={k}: not checkable yet (five-scene average incomplete).")
+            continue
+        others = {m: _avg(cpu, m, k) for m in ("PD", "DDIM")}
+        parts = [
+            f"at or below the paper's CDDM row {paper[0]:.2f} / {paper[1]:.2f}: "
+            + ("met" if c[0] <= paper[0] and c[1] <= paper[1] else "NOT met"),
+            f"within 5% of our H=256 128-step {b[0]:.3f} / {b[1]:.3f} "
+            f"({c[0] / b[0] - 1:+.0%} / {c[1] / b[1] - 1:+.0%}): "
+            + ("met" if c[0] <= 1.05 * b[0] and c[1] <= 1.05 * b[1] else "NOT met"),
+        ]
+        for m, o in others.items():
+            ok = o is not None and c[0] < o[0] and c[1] < o[1]
+            parts.append(f"ahead of {m}: " + ("met" if ok else "NOT met"))
+        out.append(
+            f"- Target at K={k}, five-scene average {c[0]:.3f} / {c[1]:.3f}: "
+            + "; ".join(parts)
+            + "."
+        )
+    return out
+
+
 def _plot_fig4(cpu: Path, scene: str, png: Path) -> bool:
     import matplotlib
 
@@ -322,6 +351,7 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
                 f"128-step baseline ({b[0]:.3f} / {b[1]:.3f}); paper: 96.2% / 95.5%."
             )
     lines += _verdict(cpu, have)
+    lines += _target_check(cpu)
     lines.append(
         f"- Parameters: H=16 student {enc + dec16:,} ({enc:,} encoder + {dec16:,} "
         f"decoder) vs H=256 {enc + dec256:,}; decoder compression {dec256 / dec16:.0f}x "

@@ -70,3 +70,24 @@ def test_report_val_section_and_budget(tmp_path: Path) -> None:
     assert "- test, K=2: CDDM ahead of both PD and DDIM on ADE and FDE: eth no." in text
     assert "| eth | val | 0.428 / 0.600 | 0.304 / 0.600 | 0.254 / 0.500 | 0.204 / 0.400 |" in text
     assert "| cpd-exact-it480 | 480 | 0.524 / 1.040 | 0.522 / 1.040 | – | – |" in text
+
+
+def test_distill_target_check_says_met_or_not(tmp_path: Path) -> None:
+    from cddm.data.ethucy import SCENES
+    from cddm.report_distill import _target_check
+
+    for s in SCENES:
+        d = tmp_path / s / "distill"
+        d.mkdir(parents=True)
+        (d.parent / "teacher.json").write_text(json.dumps(_eval([128], 0.15)))
+        (d.parent / "student.json").write_text(json.dumps(_eval([128, 4, 2], 0.3)))
+        for k in (4, 2):
+            (d / f"cpd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.21)))
+            (d / f"pd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.25)))
+    k4, k2 = _target_check(tmp_path)
+    # CDDM 0.214 / 0.42 vs paper 0.26 / 0.44: met; vs our baseline 0.278 / 0.3: FDE +40%.
+    assert k4.startswith("- Target at K=4, five-scene average 0.214 / 0.420:")
+    assert "paper's CDDM row 0.26 / 0.44: met" in k4
+    assert "128-step 0.278 / 0.300 (-23% / +40%): NOT met;" in k4
+    assert "ahead of PD: met; ahead of DDIM: met." in k4
+    assert "paper's CDDM row 0.27 / 0.45: met" in k2
