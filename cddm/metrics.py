@@ -42,3 +42,15 @@ def best_of_n(pred: Tensor, gt: Tensor) -> BestOfN:
     best = ade.argmin(dim=-1)
     joint = fde.gather(1, best[:, None])[:, 0]
     return BestOfN(min_ade=ade.min(dim=-1).values, min_fde=fde.min(dim=-1).values, joint_fde=joint)
+
+
+def endpoint_spread(pred: Tensor) -> Tensor:
+    """How far the N sampled endpoints scatter: RMS distance from their mean, [B] in metres.
+
+    A diagnostic beside best-of-N: a sampler that collapses towards the mean
+    future has a small spread, which best-of-N errors punish.
+    """
+    if pred.dim() != 4:
+        raise ValueError(f"pred must be [B, N, P, 2], got {tuple(pred.shape)}")
+    end = pred[:, :, -1]
+    return (end - end.mean(dim=1, keepdim=True)).square().sum(-1).mean(1).sqrt()

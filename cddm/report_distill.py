@@ -154,6 +154,32 @@ def _budget_section(eth: Path) -> list[str]:
     return lines
 
 
+def _spread_section(eth: Path) -> list[str]:
+    """scripts/sample_spread.py: best-of-N errors beside how far the samples scatter."""
+    sp = _load(eth / "spread.json")
+    if sp is None:
+        return []
+    lines = [
+        "",
+        f"### Sample spread ({sp['scene']} {sp['split']}, `python scripts/sample_spread.py`)",
+        "",
+        f"One seed, {sp['windows_evaluated']} of {sp['windows_total']} windows, "
+        f"N = {sp['num_samples']}. Mean ADE is over all samples (not the best); the "
+        "endpoint spread is the RMS distance of the sampled endpoints from their mean. "
+        "It tests whether the data term (whose minimiser is the posterior mean) "
+        "narrows the few-step student's samples.",
+        "",
+        "| model | K | minADE / minFDE | mean ADE | endpoint spread (m) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in sp["rows"]:
+        lines.append(
+            f"| {r['label']} | {r['steps']} | {r['min_ade']:.3f} / {r['min_fde']:.3f} | "
+            f"{r['mean_ade']:.3f} | {r['endpoint_spread']:.3f} |"
+        )
+    return lines
+
+
 def _fmt(cell: Any) -> str:
     if cell is None:
         return "–"
@@ -454,6 +480,7 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
         )
 
     lines += _budget_section(eth)
+    lines += _spread_section(eth)
     lines += [
         "",
         "### Distillation runs",

@@ -37,3 +37,17 @@ def test_per_agent_and_shape_checks() -> None:
     torch.testing.assert_close(res.min_fde, torch.tensor([0.0, 1.0]))
     with pytest.raises(ValueError, match="do not match"):
         best_of_n(torch.zeros(2, 5, 11, 2), gt)
+
+
+def test_endpoint_spread_is_rms_distance_from_the_mean_endpoint() -> None:
+    from cddm.metrics import endpoint_spread
+
+    pred = torch.zeros(2, 4, 3, 2)
+    # Agent 0: endpoints at (+-1, 0) and (0, +-1): RMS distance 1 from the mean (0, 0).
+    pred[0, :, -1] = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    pred[1, :, -1] = torch.tensor([5.0, 5.0])  # agent 1: all samples agree
+    pred[1, :, 0] = torch.randn(4, 2)  # earlier steps do not count
+    out = endpoint_spread(pred)
+    assert torch.allclose(out, torch.tensor([1.0, 0.0]))
+    with pytest.raises(ValueError, match="B, N, P, 2"):
+        endpoint_spread(pred[0])
