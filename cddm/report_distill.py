@@ -289,7 +289,8 @@ def _plot_fig4(cpu: Path, scene: str, png: Path) -> bool:
         ax.set_ylabel(f"{name} (m)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle(f"{scene}: accuracy against sampling steps (cf. the paper's Figure 4)")
+    where = "five-scene average" if scene == "avg" else scene
+    fig.suptitle(f"{where}: accuracy against sampling steps (cf. the paper's Figure 4)")
     fig.tight_layout()
     if drawn:
         png.parent.mkdir(parents=True, exist_ok=True)
@@ -390,6 +391,8 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
     # Figure 4.
     if _plot_fig4(cpu, "eth", docs / "fig4_eth_steps.png"):
         lines += ["", "![accuracy vs steps on ETH](fig4_eth_steps.png)"]
+    if len(have) == len(SCENES) and _plot_fig4(cpu, "avg", docs / "fig4_avg_steps.png"):
+        lines += ["", "![accuracy vs steps, five-scene average](fig4_avg_steps.png)"]
 
     eth = cpu / "eth" / "distill"
     # Table V.
