@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import statistics
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -176,6 +177,28 @@ def _spread_section(eth: Path) -> list[str]:
         lines.append(
             f"| {r['label']} | {r['steps']} | {r['min_ade']:.3f} / {r['min_fde']:.3f} | "
             f"{r['mean_ade']:.3f} | {r['endpoint_spread']:.3f} |"
+        )
+    lines.append("")
+    for k in sorted({r["steps"] for r in sp["rows"]}, reverse=True):
+        lam = sorted(
+            (float(r["label"].split("=")[1]), r)
+            for r in sp["rows"]
+            if r["steps"] == k and r["label"].startswith("CDDM lambda=")
+        )
+        if len(lam) < 2:
+            continue
+        spread = [r["endpoint_spread"] for _, r in lam]
+        fde = [r["min_fde"] for _, r in lam]
+        narrows = all(b < a for a, b in pairwise(spread))
+        worse = all(b > a for a, b in pairwise(fde))
+        lines.append(
+            f"- K={k}, lambda "
+            + ", ".join(f"{v:g}" for v, _ in lam)
+            + ": spread "
+            + ", ".join(f"{v:.3f}" for v in spread)
+            + f" ({'falls with lambda' if narrows else 'not monotone'}); minFDE "
+            + ", ".join(f"{v:.3f}" for v in fde)
+            + f" ({'rises with lambda' if worse else 'not monotone'})."
         )
     return lines
 

@@ -67,10 +67,15 @@ def test_report_val_section_and_budget(tmp_path: Path) -> None:
     row = {"label": "PD H=16", "steps": 2, "min_ade": 0.5, "min_fde": 1.0}
     row |= {"mean_ade": 1.5, "endpoint_spread": 0.75}
     sp = {"scene": "eth", "split": "test", "windows_evaluated": 8, "windows_total": 9}
-    sp |= {"num_samples": 20, "rows": [row]}
+    lam = [
+        {**row, "label": f"CDDM lambda={v}", "endpoint_spread": 1 - v, "min_fde": 1 + v}
+        for v in (0.5, 0.25)
+    ]
+    sp |= {"num_samples": 20, "rows": [row, *lam]}
     (d / "spread.json").write_text(json.dumps(sp))
     text = write_results(tmp_path / "results", tmp_path / "docs" / "results.md").read_text()
     assert "| PD H=16 | 2 | 0.500 / 1.000 | 1.500 | 0.750 |" in text
+    assert "- K=2, lambda 0.25, 0.5: spread 0.750, 0.500 (falls with lambda); minFDE" in text
     # CDDM is best on val (0.2 < 0.25 < 0.3) and worst on test (0.6 > 0.55 > 0.5).
     assert "- val, K=4: CDDM ahead of both PD and DDIM on ADE and FDE: eth yes." in text
     assert "- test, K=2: CDDM ahead of both PD and DDIM on ADE and FDE: eth no." in text
