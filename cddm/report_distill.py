@@ -288,6 +288,30 @@ def _target_check(cpu: Path) -> list[str]:
     return out
 
 
+def _tried(eth: Path) -> list[str]:
+    """What else was run on ETH to look for CDDM's edge, each at K = 4 / 2 (test)."""
+    runs = (
+        ("the paper's target as written", "cpd-paper"),
+        ("lambda = 0.25", "cpd-exact-lam0.25"),
+        ("lambda = 0.75", "cpd-exact-lam0.75"),
+        ("4x iterations per round", "cpd-exact-it480"),
+        ("PD with 4x iterations", "pd-exact-it480"),
+    )
+    parts = []
+    for label, name in runs:
+        cells = [_metric(_load(eth / f"{name}-student-k{k}.json"), k) for k in (4, 2)]
+        if all(c is None for c in cells):
+            continue
+        parts.append(f"{label} {_fmt(cells[0])} at K=4, {_fmt(cells[1])} at K=2")
+    if not parts:
+        return []
+    return [
+        "- Also tried on ETH (test, sections below; nothing was chosen from them): "
+        + "; ".join(parts)
+        + ". The sample-spread check below links the data term to narrower samples."
+    ]
+
+
 def _plot_fig4(cpu: Path, scene: str, png: Path) -> bool:
     import matplotlib
 
@@ -402,6 +426,7 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
             )
     lines += _verdict(cpu, have)
     lines += _target_check(cpu)
+    lines += _tried(cpu / "eth" / "distill")
     lines.append(
         f"- Parameters: H=16 student {enc + dec16:,} ({enc:,} encoder + {dec16:,} "
         f"decoder) vs H=256 {enc + dec256:,}; decoder compression {dec256 / dec16:.0f}x "

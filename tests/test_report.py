@@ -81,6 +81,7 @@ def test_report_val_section_and_budget(tmp_path: Path) -> None:
     assert "- test, K=2: CDDM ahead of both PD and DDIM on ADE and FDE: eth no." in text
     assert "| eth | val | 0.428 / 0.600 | 0.304 / 0.600 | 0.254 / 0.500 | 0.204 / 0.400 |" in text
     assert "| cpd-exact-it480 | 480 | 0.524 / 1.040 | 0.522 / 1.040 | – | – |" in text
+    assert "4x iterations per round 0.524 / 1.040 at K=4, 0.522 / 1.040 at K=2." in text
 
 
 def test_distill_target_check_says_met_or_not(tmp_path: Path) -> None:
