@@ -43,38 +43,34 @@ def _metric(res: Any, k: int) -> tuple[dict[str, Any], dict[str, Any]] | None:
 
 
 def lookup(
-    cpu: Path, scene: str, method: str, k: int
+    cpu: Path, scene: str, method: str, k: int, split: str = "test"
 ) -> tuple[dict[str, Any], dict[str, Any]] | None:
-    """(ADE summary, FDE summary) of one Table III cell of ours, or None."""
+    """(ADE summary, FDE summary) of one Table III cell of ours, or None.
+
+    ``split="val"``: the H=16 cells that scripts/run_distill_cpu.sh also
+    evaluates on the validation split (DDIM at 128, 4 and 2; PD and CDDM at 4, 2).
+    """
     d = cpu / scene / "distill"
+    tag = "" if split == "test" else f"{split}-"
     if method == "Baseline":
+        if tag:
+            return None
         return (
             _metric(_load(cpu / scene / "teacher.json"), k)
             if k == 128
             else _metric(_load(d / f"cpd-exact-teacher-k{k}.json"), k)
         )
     if k == 128 or method == "DDIM":
-        return _metric(_load(cpu / scene / "student.json"), k) or _metric(
-            _load(d / "ddim-student.json"), k
-        )
+        pretrained = None if tag else _metric(_load(cpu / scene / "student.json"), k)
+        return pretrained or _metric(_load(d / f"{tag}ddim-student.json"), k)
     name = "pd-exact" if method == "PD" else "cpd-exact"
-    return _metric(_load(d / f"{name}-student-k{k}.json"), k)
-
-
-def lookup_val(cpu: Path, scene: str, method: str, k: int) -> Any:
-    """One H=16 cell of ours on the validation split, or None."""
-    d = cpu / scene / "distill"
-    if method == "DDIM":
-        return _metric(_load(d / "val-ddim-student.json"), k)
-    name = "pd-exact" if method == "PD" else "cpd-exact"
-    return _metric(_load(d / f"val-{name}-student-k{k}.json"), k)
+    return _metric(_load(d / f"{tag}{name}-student-k{k}.json"), k)
 
 
 def _val_section(cpu: Path, have: list[str]) -> list[str]:
     """Table III's H=16 rows at K = 4 and 2 on the validation split, beside test."""
     methods = ("DDIM", "PD", "CDDM")
-    ks = (4, 2)
-    head = [f"{m} K={k}" for k in ks for m in methods]
+    keys = [("DDIM", 128)] + [(m, k) for k in (4, 2) for m in methods]
     lines = [
         "",
         "### The same H=16 methods on the validation split",
@@ -83,41 +79,27 @@ def _val_section(cpu: Path, have: list[str]) -> list[str]:
         "test = the held-out scene. Nothing is chosen from either table. DDIM at K=128 on "
         "val is the pretrained model's reference.",
         "",
-        "| scene | split | DDIM K=128 | " + " | ".join(head) + " |",
-        "|---|---|---|" + "---|" * len(head),
+        "| scene | split | " + " | ".join(f"{m} K={k}" for m, k in keys) + " |",
+        "|---|---|" + "---|" * len(keys),
     ]
-    rows: dict[str, dict[tuple[str, int], Any]] = {}
-    for s in have:
-        for split, fn in (("val", lookup_val), ("test", lookup)):
-            cells = {(m, k): fn(cpu, s, m, k) for m in methods for k in ks}
-            cells[("DDIM", 128)] = fn(cpu, s, "DDIM", 128)
-            rows[f"{s}/{split}"] = cells
+    rows = [*have, "average"] if len(have) == len(SCENES) else have
+    for s in rows:
+        for split in ("val", "test"):
+            cells = [_pair(cpu, "avg" if s == "average" else s, m, k, split) for m, k in keys]
             lines.append(
-                f"| {s} | {split} | {_fmt(cells[('DDIM', 128)])} | "
-                + " | ".join(_fmt(cells[(m, k)]) for k in ks for m in methods)
+                f"| {s} | {split} | "
+                + " | ".join("–" if c is None else f"{c[0]:.3f} / {c[1]:.3f}" for c in cells)
                 + " |"
             )
-    if len(have) == len(SCENES):
-        for split in ("val", "test"):
-            avg: list[str] = []
-            for key in [("DDIM", 128)] + [(m, k) for k in ks for m in methods]:
-                got = [rows[f"{s}/{split}"][key] for s in SCENES]
-                avg.append(
-                    "incomplete"
-                    if any(g is None for g in got)
-                    else f"{statistics.fmean(g[0]['mean'] for g in got):.3f} / "
-                    f"{statistics.fmean(g[1]['mean'] for g in got):.3f}"
-                )
-            lines.append(f"| average | {split} | " + " | ".join(avg) + " |")
     lines.append("")
     for split in ("val", "test"):
-        for k in ks:
+        for k in (4, 2):
             wins = []
             for s in have:
-                c, p, d = (rows[f"{s}/{split}"][(m, k)] for m in methods[::-1])
+                c, p, d = (_pair(cpu, s, m, k, split) for m in methods[::-1])
                 if c is None or p is None or d is None:
                     continue
-                best = all(c[i]["mean"] < o[i]["mean"] for o in (p, d) for i in (0, 1))
+                best = all(c[i] < o[i] for o in (p, d) for i in (0, 1))
                 wins.append(f"{s} {'yes' if best else 'no'}")
             if wins:
                 lines.append(
@@ -164,8 +146,10 @@ def _spread_section(eth: Path) -> list[str]:
         "",
         f"### Sample spread ({sp['scene']} {sp['split']}, `python scripts/sample_spread.py`)",
         "",
-        f"One seed, {sp['windows_evaluated']} of {sp['windows_total']} windows, "
-        f"N = {sp['num_samples']}. Mean ADE is over all samples (not the best); the "
+        f"The `cpu` preset's checkpoints; one seed, {sp['windows_evaluated']} of "
+        f"{sp['windows_total']} windows, N = {sp['num_samples']}; "
+        f"{sum(r.get('seconds', 0.0) for r in sp['rows']) / 60:.1f} min of sampling in all "
+        "(under load from other runs). Mean ADE is over all samples (not the best); the "
         "endpoint spread is the RMS distance of the sampled endpoints from their mean. "
         "It tests whether the data term (whose minimiser is the posterior mean) "
         "narrows the few-step student's samples.",
@@ -215,8 +199,8 @@ def _paper(scene: str, method: str, k: int) -> str:
     return "–" if v is None else f"{v[0]:.2f} / {v[1]:.2f}"
 
 
-def _avg(cpu: Path, method: str, k: int) -> tuple[float, float] | None:
-    cells = [lookup(cpu, s, method, k) for s in SCENES]
+def _avg(cpu: Path, method: str, k: int, split: str = "test") -> tuple[float, float] | None:
+    cells = [lookup(cpu, s, method, k, split) for s in SCENES]
     if any(c is None for c in cells):
         return None
     return (
@@ -225,11 +209,13 @@ def _avg(cpu: Path, method: str, k: int) -> tuple[float, float] | None:
     )
 
 
-def _pair(cpu: Path, scene: str, method: str, k: int) -> tuple[float, float] | None:
+def _pair(
+    cpu: Path, scene: str, method: str, k: int, split: str = "test"
+) -> tuple[float, float] | None:
     """Mean (ADE, FDE) of one cell, or of the five-scene average for scene 'avg'."""
     if scene == "avg":
-        return _avg(cpu, method, k)
-    cell = lookup(cpu, scene, method, k)
+        return _avg(cpu, method, k, split)
+    cell = lookup(cpu, scene, method, k, split)
     return None if cell is None else (cell[0]["mean"], cell[1]["mean"])
 
 
