@@ -19,7 +19,7 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy cddm service
+	$(BIN)/mypy cddm service tools
 	$(BIN)/python -m pytest -q
 
 serve: $(STAMP)
@@ -29,7 +29,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 typecheck: $(STAMP)
-	$(BIN)/mypy cddm service
+	$(BIN)/mypy cddm service tools
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -1,4 +1,4 @@
-"""Command line: ``cddm train | pretrain | evaluate | cost | report``."""
+"""Command line: ``cddm train | pretrain | evaluate | cost | distill | registry`` (+ ``serve``)."""
 
 from __future__ import annotations
 
@@ -7,14 +7,19 @@ import json
 import os
 import sys
 from dataclasses import replace
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from cddm.config import Role, get_preset
 from cddm.data.ethucy import ALL_SCENES, SCENES, DataError, resolve_data_root
 from cddm.data.windows import WindowSet, load_windows
+from cddm.training.config import Role, get_preset
+
+COMMAND_PLUGINS = "cddm.commands"
+"""Entry-point group of subcommands other packages add (``service`` adds ``serve``), so
+that this library never imports the service built on it."""
 
 
 def _common_data(p: argparse.ArgumentParser) -> None:
@@ -48,7 +53,7 @@ def _load_data(args: argparse.Namespace) -> tuple[WindowSet, WindowSet, dict[str
 
 
 def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Path | None) -> Any:
-    from cddm.train import pretrain
+    from cddm.training.pretrain import pretrain
 
     cfg = get_preset(args.preset).for_role(role)
     cfg = cfg.override(epochs=args.epochs, seed=args.seed)
@@ -113,7 +118,7 @@ def _seed_list(s: str) -> list[int]:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from cddm.evaluate import evaluate_checkpoint
+    from cddm.eval.evaluate import evaluate_checkpoint
 
     torch.set_num_threads(args.threads) if args.threads else None
     res = evaluate_checkpoint(
@@ -136,28 +141,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_cost(args: argparse.Namespace) -> int:
-    from cddm.cost import cost_report
+    from cddm.eval.cost import cost_report
 
     print(json.dumps(cost_report(hiddens=args.hidden), indent=2))
     return 0
 
 
-def cmd_report(args: argparse.Namespace) -> int:
-    from cddm.report import write_results
-    from cddm.report_bench import write_benchmarks
-
-    path = write_results(Path(args.results), Path(args.out))
-    print(f"wrote {path}")
-    bench = write_benchmarks(Path(args.results), Path(args.out).parent / "benchmarks.md")
-    if bench is not None:
-        print(f"wrote {bench}")
-    return 0
-
-
 def cmd_distill(args: argparse.Namespace) -> int:
-    from cddm import checkpoint
-    from cddm.distill import PRESETS, apply_ablation, distill
-    from cddm.registry import Registry
+    from cddm.store import checkpoint
+    from cddm.store.registry import Registry
+    from cddm.training.distill import PRESETS, apply_ablation, distill
 
     if args.preset not in PRESETS:
         raise ValueError(f"unknown distill preset {args.preset!r}; choose one of {sorted(PRESETS)}")
@@ -218,7 +211,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
 
 
 def cmd_registry(args: argparse.Namespace) -> int:
-    from cddm.registry import Registry, RegistryError
+    from cddm.store.registry import Registry, RegistryError
 
     reg = Registry(args.root)
     if args.action in ("show", "export"):
@@ -254,13 +247,6 @@ def cmd_registry(args: argparse.Namespace) -> int:
     except RegistryError as exc:
         print(f"cddm: error: {exc}", file=sys.stderr)
         return 2
-    return 0
-
-
-def cmd_serve(args: argparse.Namespace) -> int:
-    from service.main import run
-
-    run()
     return 0
 
 
@@ -354,26 +340,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dest", default=None, help="export: destination registry root")
     p.set_defaults(func=cmd_registry)
 
-    p = sub.add_parser("serve", help="REST + gRPC prediction service (settings: CDDM_* env)")
-    p.set_defaults(func=cmd_serve)
-
-    sub.add_parser(
-        "loadtest", help="open-loop load test of a running service (see `cddm loadtest --help`)"
-    )
-
-    p = sub.add_parser("report", help="regenerate docs/results.md from results JSON")
-    p.add_argument("--results", default="results")
-    p.add_argument("--out", default="docs/results.md")
-    p.set_defaults(func=cmd_report)
+    for plugin in entry_points(group=COMMAND_PLUGINS):
+        plugin.load()(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["loadtest"]:  # its own argument parser (service.loadtest)
-        from service.loadtest import main as loadtest_main
-
-        return loadtest_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))

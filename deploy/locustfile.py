@@ -1,4 +1,4 @@
-"""Locust load test of ``POST /v1/predict`` with the scenes of ``service.loadtest``.
+"""Locust load test of ``POST /v1/predict`` with the scenes of ``tools.loadtest``.
 
 Run from the repository root with the project installed (``pip install -e .``
 or ``PYTHONPATH=.``), and locust installed separately::
@@ -11,7 +11,7 @@ Locust users are closed loop: a user waits for its response before its next
 request, so a slow server lowers the offered rate and its latency figures
 understate queueing (coordinated omission). For open-loop numbers, latency
 measured from the intended send time, and a knee search use
-``cddm loadtest`` (``service/loadtest.py``) instead.
+``python -m tools.loadtest`` (``tools/loadtest.py``) instead.
 
 Environment (all optional): ``CDDM_LOAD_AGENTS`` (6), ``CDDM_LOAD_TARGETS``
 (1), ``CDDM_LOAD_NUM_SAMPLES`` (20), ``CDDM_LOAD_STEPS`` (2; 0 for the
@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from locust import HttpUser, constant_throughput, task
 
-from service.loadtest import SHED_CODES, RequestSpec, make_requests
+from tools.loadtest import SHED_CODES, RequestSpec, make_requests
 
 
 def _int(name: str, default: int) -> int:

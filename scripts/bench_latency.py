@@ -18,10 +18,10 @@ from pathlib import Path
 
 import torch
 
-from cddm.cost import example_batch
-from cddm.machine import describe
+from cddm.eval.cost import example_batch
+from cddm.eval.evaluate import autocast
+from cddm.eval.machine import describe
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
-from cddm.train import autocast
 
 
 def time_once(model: TrajectoryModel, steps: int, precision: str) -> float:

@@ -28,10 +28,10 @@ import numpy as np
 import torch
 
 from cddm.data.features import batch_from_positions
-from cddm.machine import describe
+from cddm.eval.machine import describe
 from cddm.model.inference import InferencePlan
-from cddm.registry import Registry
-from service.loadtest import GrpcTransport, RequestSpec, RestTransport, make_scene, run_step, sweep
+from cddm.store.registry import Registry
+from tools.loadtest import GrpcTransport, RequestSpec, RestTransport, make_scene, run_step, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 

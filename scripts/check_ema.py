@@ -14,10 +14,10 @@ from pathlib import Path
 
 import torch
 
-from cddm import checkpoint
 from cddm.data.ethucy import resolve_data_root
 from cddm.data.windows import load_windows
-from cddm.train import evaluate_windows, val_subset
+from cddm.eval.evaluate import evaluate_windows, val_subset
+from cddm.store import checkpoint
 
 
 def main(run: Path, out: Path) -> None:

@@ -5,7 +5,7 @@
 # training resumes from its state/. Run it in the background:
 #   nohup scripts/run_cpu_benchmark.sh > runs/cpu_benchmark.log 2>&1 &
 # Results: results/cpu/{scene}/{teacher,student}{.json,_train.json,_card.json,_log.jsonl};
-# then `cddm report` regenerates docs/results.md.
+# then `python -m tools.report` regenerates docs/results.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -17,7 +17,7 @@ TEACHER_WINDOWS="${TEACHER_WINDOWS:-128}"   # H=256 at K=128 costs ~1 s per step
 
 stamp() { date -u +%H:%M:%S; }
 mkdir -p results/cpu
-"$PY" -m cddm.machine results/cpu/machine.json > /dev/null
+"$PY" -m cddm.eval.machine results/cpu/machine.json > /dev/null
 keep() {  # copy a finished run's summary, log and best card next to the results
   local run="$1" res="$2" role="$3"
   cp "$run/$role/summary.json" "$res/${role}_train.json"

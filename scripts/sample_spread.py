@@ -3,7 +3,7 @@
 Tests the hypothesis that the data-regularisation term (its minimiser is the
 posterior mean) shrinks the spread of the few-step student's samples, which
 min-of-20 errors punish. One seed, a fixed subset of test windows; writes
-results/cpu/<scene>/distill/spread.json, rendered by `cddm report`.
+results/cpu/<scene>/distill/spread.json, rendered by `python -m tools.report`.
 
     CDDM_DATA_ROOT=... python scripts/sample_spread.py [--scene eth] [--max-windows 128]
 """
@@ -18,12 +18,11 @@ from pathlib import Path
 
 import torch
 
-from cddm import checkpoint
 from cddm.data.features import collate
 from cddm.data.windows import load_windows
-from cddm.evaluate import window_subset
-from cddm.metrics import best_of_n, displacement, endpoint_spread
-from cddm.train import autocast
+from cddm.eval.evaluate import autocast, window_subset
+from cddm.eval.metrics import best_of_n, displacement, endpoint_spread
+from cddm.store import checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 

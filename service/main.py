@@ -22,7 +22,7 @@ import torch
 import uvicorn
 from prometheus_client import CollectorRegistry
 
-from cddm.registry import Registry
+from cddm.store.registry import Registry
 from service.dataplane import DataPlane
 from service.grpc_server import build_server, set_serving
 from service.metrics import Metrics

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 
 import torch
 
-from cddm.cost import example_batch
+from cddm.eval.cost import example_batch
 from cddm.model.inference import InferencePlan
-from cddm.registry import Registry
+from cddm.store.registry import Registry
 from service.errors import ServiceError
 from service.schemas import ModelSummary
 

@@ -7,11 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cddm.config import PRESETS
 from cddm.data.ethucy import read_recording
 from cddm.data.windows import WindowSet, build_windows
 from cddm.model.trajectory import TrajectoryModel
-from cddm.train import model_config
+from cddm.training.config import PRESETS, model_config
 
 # The smoke preset without dropout, so that runs are exactly reproducible.
 TINY = PRESETS["smoke"].teacher.override(decoder_dropout=0.0, encoder_dropout=0.0)

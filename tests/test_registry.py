@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from cddm import checkpoint
 from cddm.cli import main
-from cddm.registry import Registry, RegistryError
+from cddm.store import checkpoint
+from cddm.store.registry import Registry, RegistryError
 
 
 def _publish(reg: Registry, model, version: str, role: str, steps: int) -> Path:

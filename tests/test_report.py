@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from cddm.report import write_results
+from tools.report.results import write_results
 
 
 def _eval(steps: list[int], ade: float, windows: int = 10) -> dict:
@@ -86,7 +86,7 @@ def test_report_val_section_and_budget(tmp_path: Path) -> None:
 
 def test_distill_target_check_says_met_or_not(tmp_path: Path) -> None:
     from cddm.data.ethucy import SCENES
-    from cddm.report_distill import _target_check
+    from tools.report.distill import _target_check
 
     tmp_path = tmp_path / "cpu"  # distill_section reads <results>/cpu
     for s in SCENES:
@@ -104,7 +104,7 @@ def test_distill_target_check_says_met_or_not(tmp_path: Path) -> None:
     assert "128-step 0.278 / 0.300 (-23% / +40%): NOT met;" in k4
     assert "ahead of PD: met; ahead of DDIM: met." in k4
     assert "paper's CDDM row 0.27 / 0.45: met" in k2
-    from cddm.report_distill import distill_section
+    from tools.report.distill import distill_section
 
     text = "\n".join(distill_section(tmp_path.parent, tmp_path / "docs"))
     assert "(fig4_avg_steps.png)" in text

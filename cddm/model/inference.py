@@ -17,7 +17,7 @@ plan removes ops rather than FLOPs:
   linear and is slower at 64 agents);
 * the DDIM update for a v-predicting network is linear in (z, v) at fixed
   (t, s): z_s = c_z z + c_v v. The two coefficients per step come from
-  ``cddm.sampler.ddim_update`` itself (probed with unit inputs), so the plan
+  ``cddm.diffusion.sampler.ddim_update`` itself (probed with unit inputs), so the plan
   follows whichever sampler convention the weights were trained for;
 * denoiser layers are called as functions on detached copies of their
   weights (no module call overhead, and independent of later training of the
@@ -34,8 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from cddm import sampler, schedule
 from cddm.data.features import Batch, integrate_velocity
+from cddm.diffusion import sampler, schedule
 from cddm.model.layers import MIN_KEYS, ConcatSquashLinear, EncoderLayer, sinusoidal_time_embedding
 from cddm.model.trajectory import TrajectoryModel
 

@@ -9,10 +9,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from cddm import sampler
 from cddm.data.ethucy import DT
 from cddm.data.features import Batch, integrate_velocity
 from cddm.data.windows import OBS_LEN, PRED_LEN
+from cddm.diffusion import sampler
 from cddm.model.denoiser import Denoiser, DenoiserConfig
 from cddm.model.encoder import ContextEncoder, EncoderConfig
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cddm import param, sampler, schedule
-from cddm.distill_target import distillation_target
+from cddm.diffusion import param, sampler, schedule
+from cddm.diffusion.target import distillation_target
 from cddm.model.denoiser import Denoiser, DenoiserConfig
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cddm.metrics import best_of_n
+from cddm.eval.metrics import best_of_n
 
 
 def test_hand_computed_best_of_n() -> None:
@@ -40,7 +40,7 @@ def test_per_agent_and_shape_checks() -> None:
 
 
 def test_endpoint_spread_is_rms_distance_from_the_mean_endpoint() -> None:
-    from cddm.metrics import endpoint_spread
+    from cddm.eval.metrics import endpoint_spread
 
     pred = torch.zeros(2, 4, 3, 2)
     # Agent 0: endpoints at (+-1, 0) and (0, +-1): RMS distance 1 from the mean (0, 0).

@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from cddm import param, sampler, schedule
+from cddm.diffusion import param, sampler, schedule
 
 MU, STD = 1.5, 0.3  # data y0 ~ N(MU, STD^2) per coordinate
 

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from cddm import param, schedule
+from cddm.diffusion import param, schedule
 
 
 def test_alpha_sigma_unit_norm_and_endpoints() -> None:

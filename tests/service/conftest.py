@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from cddm.model.trajectory import TrajectoryModel
-from cddm.registry import Registry
-from cddm.train import model_config
+from cddm.store.registry import Registry
+from cddm.training.config import model_config
 from service.main import Running, serve
 from service.settings import Settings
 from tests.conftest import TINY

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 from prometheus_client import CollectorRegistry, generate_latest
 
-from service import loadtest as lt
 from service.metrics import Metrics
 from tests.service.conftest import LiveService, settings_for
+from tools import loadtest as lt
 
 SERVER_DELAY_S = 0.1  # per batch, on the slow server (one request per batch)
 

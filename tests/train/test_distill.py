@@ -11,14 +11,21 @@ import numpy as np
 import pytest
 import torch
 
-from cddm import checkpoint, losses
 from cddm.cli import main
 from cddm.data.features import collate
-from cddm.distill import DistillConfig, apply_ablation, distill, distill_round, round_schedule
-from cddm.distill_target import distillation_target
+from cddm.diffusion import losses
+from cddm.diffusion.target import distillation_target
 from cddm.model.trajectory import TrajectoryModel
-from cddm.registry import Registry
-from cddm.train import model_config
+from cddm.store import checkpoint
+from cddm.store.registry import Registry
+from cddm.training.config import model_config
+from cddm.training.distill import (
+    DistillConfig,
+    apply_ablation,
+    distill,
+    distill_round,
+    round_schedule,
+)
 from tests.conftest import TINY
 
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from cddm import checkpoint
 from cddm.cli import main
 from cddm.data.features import collate
-from cddm.evaluate import evaluate_checkpoint
-from cddm.train import pretrain
+from cddm.eval.evaluate import evaluate_checkpoint
+from cddm.store import checkpoint
+from cddm.training.pretrain import pretrain
 from tests.conftest import TINY
 
 CARD = {"data": {"dataset": "synthetic"}}
@@ -242,7 +242,7 @@ def test_cli_pretrain_and_evaluate_smoke(tmp_path: Path, synthetic_root) -> None
 
 
 def test_window_subsets_nest(synthetic_windows) -> None:
-    from cddm.evaluate import window_subset
+    from cddm.eval.evaluate import window_subset
 
     train, _ = synthetic_windows
     small, large = window_subset(train, 16), window_subset(train, 64)
@@ -275,7 +275,7 @@ def test_resume_from_an_interrupted_state_swap(tmp_path: Path, synthetic_windows
 def test_ema_warmup_forgets_the_initial_weights() -> None:
     from torch import nn
 
-    from cddm.train import ema_decay_at, ema_update
+    from cddm.training.pretrain import ema_decay_at, ema_update
 
     assert ema_decay_at(0.995, 0) == pytest.approx(0.1)
     assert ema_decay_at(0.995, 10_000) == 0.995

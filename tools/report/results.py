@@ -2,7 +2,7 @@
 
 Nothing here is typed by hand: every number comes from a results file written
 by ``cddm evaluate`` / ``cddm train`` (via ``scripts/run_cpu_benchmark.sh``),
-``scripts/bench_latency.py`` or ``cddm.cost``. Regenerate with ``cddm report``.
+``scripts/bench_latency.py`` or ``cddm.eval.cost``. Regenerate with ``cddm report``.
 """
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ import statistics
 from pathlib import Path
 from typing import Any
 
-from cddm.config import get_preset
-from cddm.cost import cost_report
 from cddm.data.ethucy import SCENES
-from cddm.paper_numbers import paper_value
-from cddm.report_distill import distill_section
+from cddm.eval.cost import cost_report
+from cddm.training.config import get_preset
+from tools.report.distill import distill_section
+from tools.report.paper_numbers import paper_value
 
 STEPS = (128, 32, 8, 4, 2)
 

@@ -1,12 +1,16 @@
-"""Training objectives."""
+"""Training objectives of the diffusion model (no networks: the model enters as a function)."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
 
-from cddm import param, schedule
-from cddm.model.trajectory import TrajectoryModel
+from cddm.diffusion import param, schedule
+
+ConditionedVelocityFn = Callable[[Tensor, Tensor, Tensor], Tensor]
+"""(y_t [B, S, P, 2], t [B], f [B, F]) -> v_hat [B, S, P, 2], e.g. ``TrajectoryModel.velocity``."""
 
 
 def discrete_times(batch: int, steps: int, generator: torch.Generator | None) -> Tensor:
@@ -16,7 +20,7 @@ def discrete_times(batch: int, steps: int, generator: torch.Generator | None) ->
 
 
 def v_loss(
-    model: TrajectoryModel,
+    velocity: ConditionedVelocityFn,
     y0: Tensor,
     f: Tensor,
     t: Tensor,
@@ -30,5 +34,5 @@ def v_loss(
     s = schedule.sigma(t)[:, None, None]
     z = param.noisy_from_x_eps(x=y0, eps=eps, alpha=a, sigma=s)
     target = param.v_from_x_eps(x=y0, eps=eps, alpha=a, sigma=s)
-    v_hat = model.velocity(z[:, None], t, f)[:, 0]
+    v_hat = velocity(z[:, None], t, f)[:, 0]
     return torch.mean((v_hat - target) ** 2)

@@ -10,9 +10,9 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
-from cddm.cost import cost_report
 from cddm.data.ethucy import SCENES
-from cddm.paper_numbers import PAPER_STEPS, paper_value
+from cddm.eval.cost import cost_report
+from tools.report.paper_numbers import PAPER_STEPS, paper_value
 
 METHODS = ("Baseline", "DDIM", "PD", "CDDM")
 PAPER_TABLE_V = {  # ablation -> (ADE, FDE) on ETH, H=16, K=4

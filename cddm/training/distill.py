@@ -42,13 +42,15 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from cddm import checkpoint, losses
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet
-from cddm.distill_target import TARGETS, Target, distillation_target
+from cddm.diffusion import losses
+from cddm.diffusion.target import TARGETS, Target, distillation_target
+from cddm.eval.evaluate import evaluate_windows, val_subset
 from cddm.model.trajectory import TrajectoryModel
-from cddm.registry import Registry
-from cddm.train import ema_update, evaluate_windows, val_subset
+from cddm.store import checkpoint
+from cddm.store.registry import Registry
+from cddm.training.pretrain import ema_update
 
 Method = Literal["cpd", "pd"]
 

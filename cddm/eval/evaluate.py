@@ -15,12 +15,62 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from cddm import checkpoint
+from cddm.data.features import collate
 from cddm.data.windows import WindowSet, load_windows
-from cddm.train import evaluate_windows
+from cddm.eval.metrics import best_of_n
+from cddm.model.trajectory import TrajectoryModel
+from cddm.store import checkpoint
 
 METRICS = ("min_ade", "min_fde", "joint_fde")
+
+
+def val_subset(val: WindowSet, count: int, seed: int) -> np.ndarray:
+    """A fixed, seeded subset of the val windows used for checkpoint selection."""
+    rng = np.random.default_rng(seed + 7919)  # independent of the training stream
+    n = len(val)
+    return np.sort(rng.choice(n, size=min(count, n), replace=False))
+
+
+def autocast(precision: str) -> torch.autocast:
+    """fp32 (exact) or bf16 autocast for sampling; bf16 runs the H=256 matmuls
+    on the CPU's bf16 units (~3x faster here); its effect on the metrics is
+    measured in docs/results.md. Noise, dynamics and metrics stay fp32."""
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+@torch.no_grad()
+def evaluate_windows(
+    model: TrajectoryModel,
+    ws: WindowSet,
+    idx: np.ndarray,
+    *,
+    num_samples: int,
+    steps: int,
+    seed: int,
+    batch_size: int = 256,
+    precision: str = "fp32",
+) -> dict[str, float]:
+    """Mean best-of-N errors (metres) of ``model`` on windows ``idx`` (no rotation)."""
+    model.eval()
+    gen = torch.Generator().manual_seed(seed)
+    ade, fde, joint = [], [], []
+    for start in range(0, len(idx), batch_size):
+        batch = collate(ws, idx[start : start + batch_size], rotate=False, generator=None)
+        with autocast(precision):
+            pred = model.sample(batch, num_samples=num_samples, steps=steps, generator=gen)
+        res = best_of_n(pred, batch.fut_pos)
+        ade.append(res.min_ade)
+        fde.append(res.min_fde)
+        joint.append(res.joint_fde)
+    return {
+        "min_ade": float(torch.cat(ade).mean()),
+        "min_fde": float(torch.cat(fde).mean()),
+        "joint_fde": float(torch.cat(joint).mean()),
+    }
 
 
 def window_subset(ws: WindowSet, max_windows: int | None, seed: int = 0) -> np.ndarray:

@@ -24,10 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cddm import checkpoint
-from cddm.cost import count_flops
 from cddm.data import features
+from cddm.eval.cost import count_flops
 from cddm.model.trajectory import TrajectoryModel
+from cddm.store import checkpoint
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 TMP_PREFIX = ".tmp-"

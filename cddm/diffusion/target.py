@@ -34,7 +34,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from cddm import param, sampler, schedule
+from cddm.diffusion import param, sampler, schedule
 
 Target = Literal["exact", "paper"]
 TARGETS: tuple[Target, ...] = ("exact", "paper")

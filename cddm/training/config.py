@@ -13,6 +13,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
+from cddm.model.denoiser import DenoiserConfig
+from cddm.model.encoder import EncoderConfig
+from cddm.model.trajectory import ModelConfig
+
 Role = Literal["teacher", "student"]
 
 
@@ -134,3 +138,14 @@ def get_preset(name: str) -> Preset:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+def model_config(cfg: TrainConfig) -> ModelConfig:
+    return ModelConfig(
+        encoder=EncoderConfig(
+            history_hidden=cfg.encoder_history_hidden,
+            edge_hidden=cfg.encoder_edge_hidden,
+            dropout=cfg.encoder_dropout,
+        ),
+        denoiser=DenoiserConfig(hidden=cfg.hidden, dropout=cfg.decoder_dropout),
+    )

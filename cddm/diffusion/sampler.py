@@ -14,7 +14,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from cddm import param, schedule
+from cddm.diffusion import param, schedule
 
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
 """(z [A, N, P, 2], t [A]) -> v_hat [A, N, P, 2]; all rows share one t per call."""
@@ -64,7 +64,7 @@ def readout_time(t: Tensor, s: Tensor, convention: str) -> Tensor:
 
     ``standard``: t. ``paper``: s, except on the last step (s = 0), where
     sigma_0 = 0 would ignore the network; there it is t (and that step is
-    trained with the exact target, see ``cddm.distill_target``).
+    trained with the exact target, see ``cddm.diffusion.target``).
     """
     _check(convention)
     return t if convention == "standard" else torch.where(s > 0, s, t)

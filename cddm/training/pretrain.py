@@ -22,82 +22,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 from tqdm import tqdm
 
-from cddm import checkpoint, losses
-from cddm.config import Role, TrainConfig
 from cddm.data.ethucy import DT
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet
-from cddm.metrics import best_of_n
-from cddm.model.denoiser import DenoiserConfig
-from cddm.model.encoder import EncoderConfig
+from cddm.diffusion import losses
+from cddm.eval.evaluate import evaluate_windows, val_subset
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
+from cddm.store import checkpoint
+from cddm.training.config import Role, TrainConfig, model_config
 
 STATE_DIR = "state"
 BEST_DIR = "best"
 LOG_FILE = "log.jsonl"
-
-
-def model_config(cfg: TrainConfig) -> ModelConfig:
-    return ModelConfig(
-        encoder=EncoderConfig(
-            history_hidden=cfg.encoder_history_hidden,
-            edge_hidden=cfg.encoder_edge_hidden,
-            dropout=cfg.encoder_dropout,
-        ),
-        denoiser=DenoiserConfig(hidden=cfg.hidden, dropout=cfg.decoder_dropout),
-    )
-
-
-def val_subset(val: WindowSet, count: int, seed: int) -> np.ndarray:
-    """A fixed, seeded subset of the val windows used for checkpoint selection."""
-    rng = np.random.default_rng(seed + 7919)  # independent of the training stream
-    n = len(val)
-    return np.sort(rng.choice(n, size=min(count, n), replace=False))
-
-
-def autocast(precision: str) -> torch.autocast:
-    """fp32 (exact) or bf16 autocast for sampling; bf16 runs the H=256 matmuls
-    on the CPU's bf16 units (~3x faster here); its effect on the metrics is
-    measured in docs/results.md. Noise, dynamics and metrics stay fp32."""
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
-
-
-@torch.no_grad()
-def evaluate_windows(
-    model: TrajectoryModel,
-    ws: WindowSet,
-    idx: np.ndarray,
-    *,
-    num_samples: int,
-    steps: int,
-    seed: int,
-    batch_size: int = 256,
-    precision: str = "fp32",
-) -> dict[str, float]:
-    """Mean best-of-N errors (metres) of ``model`` on windows ``idx`` (no rotation)."""
-    model.eval()
-    gen = torch.Generator().manual_seed(seed)
-    ade, fde, joint = [], [], []
-    for start in range(0, len(idx), batch_size):
-        batch = collate(ws, idx[start : start + batch_size], rotate=False, generator=None)
-        with autocast(precision):
-            pred = model.sample(batch, num_samples=num_samples, steps=steps, generator=gen)
-        res = best_of_n(pred, batch.fut_pos)
-        ade.append(res.min_ade)
-        fde.append(res.min_fde)
-        joint.append(res.joint_fde)
-    return {
-        "min_ade": float(torch.cat(ade).mean()),
-        "min_fde": float(torch.cat(fde).mean()),
-        "joint_fde": float(torch.cat(joint).mean()),
-    }
 
 
 def ema_decay_at(decay: float, step: int) -> float:
@@ -290,7 +230,7 @@ def pretrain(
                 f = model.encode(batch)
             t = losses.discrete_times(len(idx), cfg.steps, gen)
             eps = torch.randn(batch.fut_vel.shape, generator=gen)
-            loss = losses.v_loss(model, batch.fut_vel, f, t, eps)
+            loss = losses.v_loss(model.velocity, batch.fut_vel, f, t, eps)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)

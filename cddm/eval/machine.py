@@ -1,6 +1,6 @@
 """Describe this machine (CPU, cores, torch, threads) for results files.
 
-``python -m cddm.machine out.json`` writes it as JSON."""
+``python -m cddm.eval.machine out.json`` writes it as JSON."""
 
 from __future__ import annotations
 

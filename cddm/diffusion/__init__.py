@@ -1,0 +1,2 @@
+"""Diffusion maths with no networks: noise schedule, parameterisations,
+DDIM sampler, training objectives and the distillation target."""

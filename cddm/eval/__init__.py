@@ -1,0 +1,1 @@
+"""Evaluation: best-of-N metrics, checkpoint evaluation, model cost and the machine description."""

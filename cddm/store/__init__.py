@@ -1,0 +1,1 @@
+"""Model storage: self-describing checkpoints, typed cards and the model registry."""

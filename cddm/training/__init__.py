@@ -1,0 +1,2 @@
+"""Training: configurations, the Learner (optimiser, schedule, EMA, resumable
+state), pretraining and distillation."""

@@ -1,0 +1,1 @@
+"""Developer tools outside the shipped packages: report generation and the load tester."""

@@ -1,0 +1,1 @@
+"""Generators of docs/results.md and docs/benchmarks.md from results/."""

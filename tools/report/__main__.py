@@ -1,0 +1,27 @@
+"""``python -m tools.report``: regenerate docs/results.md and docs/benchmarks.md from results/."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tools.report.bench import write_benchmarks
+from tools.report.results import write_results
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tools.report", description=__doc__)
+    p.add_argument("--results", default="results", help="results root (default: ./results)")
+    p.add_argument("--out", default="docs/results.md", help="the results page to write")
+    args = p.parse_args(argv)
+    path = write_results(Path(args.results), Path(args.out))
+    print(f"wrote {path}")
+    bench = write_benchmarks(Path(args.results), Path(args.out).parent / "benchmarks.md")
+    if bench is not None:
+        print(f"wrote {bench}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
