@@ -9,13 +9,16 @@ import sys
 from dataclasses import replace
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from cddm.data.ethucy import ALL_SCENES, SCENES, DataError, resolve_data_root
-from cddm.data.windows import WindowSet, load_windows
-from cddm.training.config import Role, get_preset
+from cddm.store.card import Role
+from cddm.training.config import get_preset
+
+if TYPE_CHECKING:
+    from cddm.training.data import TrainingData
 
 COMMAND_PLUGINS = "cddm.commands"
 """Entry-point group of subcommands other packages add (``service`` adds ``serve``), so
@@ -36,20 +39,10 @@ def _common_data(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _load_data(args: argparse.Namespace) -> tuple[WindowSet, WindowSet, dict[str, Any]]:
-    """Train windows (short histories allowed), full val windows, and their card entry."""
-    root = resolve_data_root(args.data_root)
-    train_set = load_windows(root, args.scene, "train", full_only=False)
-    val_set = load_windows(root, args.scene, "val", full_only=True)
-    data = {
-        "dataset": "eth_ucy",
-        "scene": args.scene,
-        "train_split": "train",
-        "selection_split": "val",
-        "train_windows": len(train_set),
-        "val_windows": len(val_set),
-    }
-    return train_set, val_set, data
+def _load_data(args: argparse.Namespace) -> TrainingData:
+    from cddm.training.data import load_training_data
+
+    return load_training_data(resolve_data_root(args.data_root), args.scene)
 
 
 def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Path | None) -> Any:
@@ -57,15 +50,15 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
 
     cfg = get_preset(args.preset).for_role(role)
     cfg = cfg.override(epochs=args.epochs, seed=args.seed)
-    train_set, val_set, data = _load_data(args)
-    card = {"data": data, "preset": args.preset, "method": "pretrain"}
+    data = _load_data(args)
     info = pretrain(
         cfg,
         role=role,
-        train_set=train_set,
-        val_set=val_set,
+        train_set=data.train,
+        val_set=data.val,
         out=out,
-        card=card,
+        data=data.info,
+        preset=args.preset,
         encoder_from=encoder_from,
         progress=not args.no_progress,
     )
@@ -119,14 +112,31 @@ def _seed_list(s: str) -> list[int]:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from cddm.eval.evaluate import evaluate_checkpoint
+    from cddm.eval.manifest import (
+        append_entries,
+        entries_for_result,
+        entry_method,
+        manifest_relative,
+    )
+    from cddm.store.checkpoint import read_card
 
+    if (args.manifest is None) != (args.run is None):
+        raise ValueError("--manifest and --run go together (the entry needs the run's name)")
+    if args.manifest is not None and args.out is None:
+        raise ValueError("--manifest needs --out (the manifest points at the result file)")
+    ckpt = Path(args.checkpoint)
+    card = read_card(ckpt)  # K for --steps card, method and role for the manifest
+    steps = [card.steps] if args.steps == "card" else args.steps
+    manifest = None if args.manifest is None else Path(args.manifest)
+    # checked before the evaluation, which can take hours
+    file = None if manifest is None else manifest_relative(manifest, Path(args.out))
     torch.set_num_threads(args.threads) if args.threads else None
     res = evaluate_checkpoint(
-        Path(args.checkpoint),
+        ckpt,
         data_root=resolve_data_root(args.data_root),
         scene=args.scene,
         split=args.split,
-        steps=args.steps,
+        steps=steps,
         seeds=args.seeds,
         num_samples=args.num_samples,
         max_windows=args.max_windows,
@@ -136,6 +146,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text)
+    if manifest is not None and file is not None:
+        method = entry_method(card.method, card.ablation)
+        entries = entries_for_result(res, run=args.run, method=method, role=card.role, file=file)
+        append_entries(manifest, entries)
     print(text)
     return 0
 
@@ -150,13 +164,12 @@ def cmd_cost(args: argparse.Namespace) -> int:
 def cmd_distill(args: argparse.Namespace) -> int:
     from cddm.store import checkpoint
     from cddm.store.registry import Registry
-    from cddm.training.distill import PRESETS, apply_ablation, distill
+    from cddm.training.distill import PRESETS, Provenance, apply_ablation, distill
 
     if args.preset not in PRESETS:
         raise ValueError(f"unknown distill preset {args.preset!r}; choose one of {sorted(PRESETS)}")
     teacher, t_card = checkpoint.load_checkpoint(Path(args.teacher))
-    student = None
-    s_card: dict[str, Any] = {}
+    student, s_card = None, None
     if args.student:
         student, s_card = checkpoint.load_checkpoint(Path(args.student))
     cfg = PRESETS[args.preset]
@@ -169,20 +182,20 @@ def cmd_distill(args: argparse.Namespace) -> int:
         "seed": args.seed,
     }
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
-    cfg = apply_ablation(cfg, args.ablation, int(t_card["steps"]))
+    cfg = apply_ablation(cfg, args.ablation, t_card.steps)
     if cfg.method == "pd" and args.student:
         raise ValueError(
             "--method pd distils the --teacher model into itself; --student is "
             "not used (pass the small model as --teacher)"
         )
-    train_set, val_set, data = _load_data(args)
-    card = {
-        "data": data,
-        "preset": args.preset,
-        "ablation": args.ablation,
-        "student_parent": s_card.get("weights_sha256"),
-        "teacher_source": t_card.get("weights_sha256"),
-    }
+    data = _load_data(args)
+    provenance = Provenance(
+        data=data.info,
+        preset=args.preset,
+        ablation=args.ablation,
+        student_parent=s_card.weights_sha256 if s_card else None,
+        teacher_source=t_card.weights_sha256,
+    )
     if args.registry and not args.model_name:
         raise ValueError("--registry needs --model-name (the registry model to publish under)")
     registry = Registry(args.registry) if args.registry else None
@@ -191,10 +204,10 @@ def cmd_distill(args: argparse.Namespace) -> int:
         teacher=teacher,
         teacher_card=t_card,
         student=student,
-        train_set=train_set,
-        val_set=val_set,
+        train_set=data.train,
+        val_set=data.val,
         out=Path(args.out),
-        card=card,
+        provenance=provenance,
         registry=registry,
         model_name=args.model_name,
         progress=not args.no_progress,
@@ -229,12 +242,11 @@ def cmd_registry(args: argparse.Namespace) -> int:
                 for v in reg.versions(m):
                     c = reg.card(m, v)
                     print(
-                        f"  {v:28s} {c.get('role', '?'):8s} {c.get('method', '?'):9s} "
-                        f"H={c.get('hidden', '?'):<4} K={c.get('steps', '?'):<4} "
-                        f"round={c.get('round', '?')}"
+                        f"  {v:28s} {c.role:8s} {c.method:9s} H={c.hidden or '?':<4} "
+                        f"K={c.steps:<4} round={'?' if c.round is None else c.round}"
                     )
         elif args.action == "show":
-            print(json.dumps(reg.card(args.model, args.version), indent=2))
+            print(reg.card(args.model, args.version).to_json(), end="")
         elif args.action == "verify":
             problems = reg.verify()
             for p in problems:
@@ -282,7 +294,12 @@ def build_parser() -> argparse.ArgumentParser:
     _common_data(p)
     p.add_argument("--checkpoint", required=True, help="checkpoint dir (card.json + weights)")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
-    p.add_argument("--steps", type=_int_list, default=[128, 32, 8, 4, 2])
+    p.add_argument(
+        "--steps",
+        type=lambda s: "card" if s == "card" else _int_list(s),
+        default=[128, 32, 8, 4, 2],
+        help="comma-separated K, or 'card': the K on the checkpoint's card (a round's own K)",
+    )
     p.add_argument("--seeds", type=_seed_list, default=[0, 1, 2])
     p.add_argument("--num-samples", type=int, default=20)
     p.add_argument(
@@ -294,6 +311,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default=None, help="write the JSON here too")
+    p.add_argument(
+        "--manifest",
+        default=None,
+        help="also record the result here, one entry per K (a JSON-lines results "
+        "manifest, e.g. results/cpu/manifest.jsonl; --out must lie under its directory)",
+    )
+    p.add_argument(
+        "--run",
+        default=None,
+        help="with --manifest: the experiment's name (pretrain, ddim, cpd-exact, ...)",
+    )
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("cost", help="parameters and FLOPs per sampling step")

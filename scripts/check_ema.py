@@ -26,14 +26,14 @@ def main(run: Path, out: Path) -> None:
     state = checkpoint.load_tensors(run / "state" / "state.safetensors")
     raw.load_state_dict({k[len("model.") :]: v for k, v in state.items() if k.startswith("model.")})
     raw.eval()
-    scene = card["data"]["scene"]
+    scene = card.data["scene"]
     val = load_windows(resolve_data_root(None), scene, "val", full_only=True)
     idx = val_subset(val, 128, 0)
     res = {
         name: evaluate_windows(m, val, idx, num_samples=20, steps=8, seed=0, precision="bf16")
         for name, m in (("ema", ema), ("raw_last_epoch", raw))
     }
-    res["ema_decay"] = card["train_config"]["ema_decay"]
+    res["ema_decay"] = (card.train_config or {})["ema_decay"]
     res["scene"], res["windows"] = scene, len(idx)
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res))

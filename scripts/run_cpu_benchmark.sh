@@ -4,12 +4,14 @@
 # evaluate on test. Resumable: finished steps are skipped, interrupted
 # training resumes from its state/. Run it in the background:
 #   nohup scripts/run_cpu_benchmark.sh > runs/cpu_benchmark.log 2>&1 &
-# Results: results/cpu/{scene}/{teacher,student}{.json,_train.json,_card.json,_log.jsonl};
+# Results: results/cpu/{scene}/{teacher,student}{.json,_train.json,_card.json,_log.jsonl},
+# every evaluation recorded in results/cpu/manifest.jsonl (run "pretrain");
 # then `python -m tools.report` regenerates docs/results.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
 PY="${PY:-.venv/bin/python}"
+MANIFEST="results/cpu/manifest.jsonl"
 SCENES="${SCENES:-eth hotel zara1 zara2 univ}"
 STUDENT_WINDOWS="${STUDENT_WINDOWS:-512}"   # test windows per scene for H=16 (all if fewer)
 TEACHER_WINDOWS="${TEACHER_WINDOWS:-128}"   # H=256 at K=128 costs ~1 s per step for 128x20 here
@@ -35,7 +37,8 @@ for scene in $SCENES; do
   if [ ! -f "$res/student.json" ]; then
     echo "$(stamp) evaluate student $scene"
     "$CDDM" evaluate --scene "$scene" --checkpoint "$run/student/best" \
-      --max-windows "$STUDENT_WINDOWS" --out "$res/student.json" > /dev/null
+      --max-windows "$STUDENT_WINDOWS" --manifest "$MANIFEST" --run pretrain \
+      --out "$res/student.json" > /dev/null
   fi
 done
 for scene in $SCENES; do
@@ -43,7 +46,8 @@ for scene in $SCENES; do
   if [ ! -f "$res/teacher.json" ]; then
     echo "$(stamp) evaluate teacher $scene"
     "$CDDM" evaluate --scene "$scene" --checkpoint "$run/teacher/best" \
-      --max-windows "$TEACHER_WINDOWS" --precision bf16 --out "$res/teacher.json" > /dev/null
+      --max-windows "$TEACHER_WINDOWS" --precision bf16 --manifest "$MANIFEST" --run pretrain \
+      --out "$res/teacher.json" > /dev/null
   fi
 done
 echo "$(stamp) done"

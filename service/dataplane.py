@@ -1,5 +1,7 @@
 """The protocol-free core: validation -> registry lookup -> batcher ->
-sampler -> response types. REST and gRPC only translate and delegate here."""
+sampler -> response types. REST and gRPC only translate and delegate here;
+the core also counts and times every request (by protocol, model, steps and
+outcome), including those a front end rejects before they get here."""
 
 from __future__ import annotations
 
@@ -8,20 +10,39 @@ import logging
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 import torch
 
-from cddm.data.features import batch_from_positions
+from cddm.data.features import Batch, batch_from_positions
 from service.batching import Batcher
 from service.errors import ServiceError
 from service.metrics import Metrics
-from service.models import ModelStore
+from service.models import ModelState, ModelStore
 from service.schemas import ModelSummary, PredictRequest, PredictResult, Work
 from service.settings import Settings
 from service.validation import validate
 
 log = logging.getLogger("cddm.service")
+
+
+def work_batch(works: list[Work], dt: float) -> Batch:
+    """The encoder inputs of ``works`` merged into one batch (neighbour slots
+    padded to the largest request's)."""
+    m = max(w.nbr.shape[1] for w in works)
+
+    def pad(a: np.ndarray) -> np.ndarray:
+        extra = m - a.shape[1]
+        if extra == 0:
+            return a
+        return np.concatenate([a, np.zeros((a.shape[0], extra, *a.shape[2:]), a.dtype)], axis=1)
+
+    ego = torch.from_numpy(np.concatenate([w.ego for w in works]))
+    ego_mask = torch.from_numpy(np.concatenate([w.ego_mask for w in works]))
+    nbr = torch.from_numpy(np.concatenate([pad(w.nbr) for w in works]))
+    nbr_mask = torch.from_numpy(np.concatenate([pad(w.nbr_mask) for w in works]))
+    return batch_from_positions(ego, ego_mask, nbr, nbr_mask, dt=dt)
 
 
 class DataPlane:
@@ -45,6 +66,10 @@ class DataPlane:
         )
         self.draining = False
         self.inflight = 0
+        # Metric children by label values (labels() takes a lock and checks per call).
+        self._counted: dict[tuple[str, str, str, str], Any] = {}
+        self._timed: dict[tuple[str, str, str], Any] = {}
+        self._batch_children: dict[tuple[str, str], tuple[Any, ...]] = {}
 
     @contextlib.contextmanager
     def tracking(self) -> Iterator[None]:
@@ -73,22 +98,76 @@ class DataPlane:
     def ready(self) -> bool:
         return self.store.ready and not self.draining
 
+    @property
+    def status(self) -> str:
+        """/readyz says: ready, draining, loading, or failed (the default model failed to load)."""
+        if self.draining:
+            return "draining"
+        if self.store.ready:
+            return "ready"
+        failed = self.store.state(self.settings.default_model) is ModelState.FAILED
+        return "failed" if self.store.loaded and failed else "loading"
+
     def models(self) -> list[ModelSummary]:
         return self.store.summaries()
 
-    async def predict(self, req: PredictRequest) -> PredictResult:
-        """Validate, queue and answer ``req``; every failure is a ServiceError."""
+    # -- request accounting --------------------------------------------------
+    def _count(self, protocol: str, model: str, steps: str, code: str) -> None:
+        key = (protocol, model, steps, code)
+        child = self._counted.get(key)
+        if child is None:
+            child = self._counted[key] = self.metrics.requests.labels(*key)
+        child.inc()
+
+    def _count_failure(self, protocol: str, req: PredictRequest, code: str) -> None:
+        model = req.model or self.settings.default_model
+        known = model in self.store.models
+        steps = self.steps_label(model, req.steps)
+        self._count(protocol, model if known else "unknown", steps, code)
+
+    def _count_success(self, protocol: str, res: PredictResult, seconds: float) -> None:
+        key = (protocol, res.model, str(res.steps))
+        self._count(*key, "ok")
+        child = self._timed.get(key)
+        if child is None:
+            child = self._timed[key] = self.metrics.request_duration.labels(*key)
+        child.observe(seconds)
+
+    def record_rejection(self, protocol: str, code: str, req: PredictRequest | None = None) -> None:
+        """Count a request a front end refused before it reached :meth:`predict`:
+        without ``req`` (the body was too large or could not be parsed) as model
+        "unknown", steps "invalid"; with it (e.g. a bad header) like a failed predict."""
+        if req is None:
+            self._count(protocol, "unknown", "invalid", code)
+        else:
+            self._count_failure(protocol, req, code)
+
+    # -- predict ---------------------------------------------------------------
+    async def predict(
+        self, req: PredictRequest, *, protocol: str, received: float | None = None
+    ) -> PredictResult:
+        """Validate, queue and answer ``req``; every failure is a ServiceError.
+
+        Tracks it as in flight (the drain waits for it), counts it under
+        ``protocol`` by outcome and, on success, times it from ``received``
+        (``time.monotonic()`` at arrival; default: now).
+        """
+        t0 = time.monotonic() if received is None else received
         try:
-            return await self._predict(req)
-        except ServiceError:
+            with self.tracking():
+                res = await self._predict(req)
+        except ServiceError as exc:
+            self._count_failure(protocol, req, exc.code)
             raise
         except Exception as exc:  # a bug, never the client's input: log it, answer "internal"
             log.exception("predict failed")
+            self._count_failure(protocol, req, "internal")
             raise ServiceError("internal", f"internal error ({type(exc).__name__})") from exc
+        self._count_success(protocol, res, time.monotonic() - t0)
+        return res
 
     async def _predict(self, req: PredictRequest) -> PredictResult:
-        if not self.store.ready:
-            raise ServiceError("unavailable", "models are still loading", retry_after_s=1.0)
+        self.store.check_available(req.model or self.settings.default_model)
         if self.draining:
             raise ServiceError("unavailable", "server is shutting down", retry_after_s=1.0)
         work = validate(req, self.store, self.settings)
@@ -108,36 +187,33 @@ class DataPlane:
     def _observe_batch(self, works: list[Work], seconds: float) -> None:
         w0 = works[0]
         labels = (w0.model, str(w0.steps))
+        children = self._batch_children.get(labels)
+        if children is None:
+            m = self.metrics
+            children = self._batch_children[labels] = tuple(
+                metric.labels(*labels)
+                for metric in (
+                    m.inference_duration,
+                    m.batch_agents,
+                    m.predicted_agents,
+                    m.samples,
+                    m.queue_duration,
+                )
+            )
+        inference, batch_agents, predicted, sampled, queued = children
         now = time.monotonic()
         agents = sum(w.agents for w in works)
-        self.metrics.inference_duration.labels(*labels).observe(seconds)
-        self.metrics.batch_agents.labels(*labels).observe(agents)
-        self.metrics.predicted_agents.labels(*labels).inc(agents)
-        self.metrics.samples.labels(*labels).inc(agents * w0.num_samples)
+        inference.observe(seconds)
+        batch_agents.observe(agents)
+        predicted.inc(agents)
+        sampled.inc(agents * w0.num_samples)
         for w in works:
-            waited = max(0.0, now - seconds - w.enqueued)
-            self.metrics.queue_duration.labels(*labels).observe(waited)
+            queued.observe(max(0.0, now - seconds - w.enqueued))
 
     def _compute(self, works: list[Work]) -> list[np.ndarray]:
         """One sampler call for all target agents x samples of ``works`` (worker thread)."""
         w0 = works[0]
         _, plan = self.store.get(w0.model).by_steps[w0.steps]
-        m = max(w.nbr.shape[1] for w in works)
-
-        def pad(a: np.ndarray) -> np.ndarray:
-            extra = m - a.shape[1]
-            return (
-                a
-                if extra == 0
-                else np.concatenate(
-                    [a, np.zeros((a.shape[0], extra, *a.shape[2:]), a.dtype)], axis=1
-                )
-            )
-
-        ego = torch.from_numpy(np.concatenate([w.ego for w in works]))
-        ego_mask = torch.from_numpy(np.concatenate([w.ego_mask for w in works]))
-        nbr = torch.from_numpy(np.concatenate([pad(w.nbr) for w in works]))
-        nbr_mask = torch.from_numpy(np.concatenate([pad(w.nbr_mask) for w in works]))
         # Noise per request from its own seed, drawn here so that every torch op of
         # a request runs on the compute thread (none on the event loop's).
         horizon = plan.config.horizon
@@ -150,7 +226,7 @@ class DataPlane:
                 for w in works
             ]
         )
-        batch = batch_from_positions(ego, ego_mask, nbr, nbr_mask, dt=plan.config.dt)
+        batch = work_batch(works, plan.config.dt)
         out = plan.sample(batch, steps=w0.steps, noise=noise)
         arr = np.ascontiguousarray(out.numpy(), dtype=np.float32)
         bounds = np.cumsum([0] + [w.agents for w in works])

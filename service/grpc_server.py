@@ -26,8 +26,6 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
 
     async def Predict(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         t0 = time.monotonic()
-        m = self.plane.metrics
-        model_l = request.model or self.plane.settings.default_model
         remaining = context.time_remaining()
         req = PredictRequest(
             agents=[(a.id, list(a.history)) for a in request.agents],
@@ -38,24 +36,13 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
             targets=list(request.targets) or None,
             deadline=None if remaining is None else t0 + remaining,
         )
-        with self.plane.tracking():
-            try:
-                res = await self.plane.predict(req)
-            except ServiceError as exc:
-                known = model_l in self.plane.store.models
-                m.requests.labels(
-                    "grpc",
-                    model_l if known else "unknown",
-                    self.plane.steps_label(model_l, request.steps),
-                    exc.code,
-                ).inc()
-                if exc.field:
-                    context.set_trailing_metadata((("field", exc.field),))
-                await context.abort(exc.grpc_code, exc.message)
-                raise  # unreachable: abort raises
-        labels = ("grpc", res.model, str(res.steps))
-        m.requests.labels(*labels, "ok").inc()
-        m.request_duration.labels(*labels).observe(time.monotonic() - t0)
+        try:
+            res = await self.plane.predict(req, protocol="grpc", received=t0)
+        except ServiceError as exc:
+            if exc.field:
+                context.set_trailing_metadata((("field", exc.field),))
+            await context.abort(exc.grpc_code, exc.message)
+            raise  # unreachable: abort raises
         return pb2.PredictResponse(
             model=res.model,
             version=res.version,

@@ -2,9 +2,10 @@
 DataPlane, one copy of each model and one batch queue.
 
 Start-up: both servers bind first (liveness answers at once), models load and
-warm up off the loop, then readiness turns true. SIGTERM/SIGINT: readiness
-goes false, new requests get 503 / UNAVAILABLE, in-flight ones finish, and the
-process exits within ``drain_seconds``.
+warm up off the loop one by one, then readiness turns true once the default
+model is served (a model that fails to load is logged and left out).
+SIGTERM/SIGINT: readiness goes false, new requests get 503 / UNAVAILABLE,
+in-flight ones finish, and the process exits within ``drain_seconds``.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ class _HTTPServer(uvicorn.Server):
 
 def build_plane(settings: Settings) -> DataPlane:
     torch.set_num_threads(settings.torch_threads)
-    store = ModelStore(Registry(settings.registry))
+    store = ModelStore(Registry(settings.registry), default_model=settings.default_model)
     return DataPlane(store, settings, Metrics(CollectorRegistry()))
 
 
@@ -102,10 +103,19 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
     waiting: set[asyncio.Future[Any]] = {loading, stopping}
     await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
     if loading.done() and not stop.is_set():
-        loading.result()  # re-raise a load failure
+        loading.result()  # re-raise a failure of the pass itself (one model's is recorded)
         plane.publish_model_info()
-        await set_serving(health, True)
-        log.info("ready: %s", sorted(plane.store.models))
+        if plane.store.ready:
+            await set_serving(health, True)
+            log.info("ready: %s", sorted(plane.store.models))
+        else:
+            status = plane.store.status.get(settings.default_model)
+            log.error(
+                "not ready: default model %s is not served (%s); serving %s",
+                settings.default_model,
+                status.reason if status is not None else "not in the registry",
+                sorted(plane.store.models),
+            )
     await stopping
     log.info("draining (grace %.1f s)", settings.drain_seconds)
     plane.draining = True

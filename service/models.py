@@ -1,10 +1,17 @@
-"""Model lifecycle over the registry: load every servable version, warm up
-one dummy batch per step count, then mark ready."""
+"""Model lifecycle over the registry, one model at a time: register (LOADING),
+load every servable version, warm up one dummy batch per step count
+(WARMING), then swap it in (READY); a model that cannot be loaded is FAILED
+with the reason and the others are served regardless. A model loaded again
+(a reload) keeps serving its previous versions until the new ones are warm."""
 
 from __future__ import annotations
 
+import enum
 import logging
+import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -19,67 +26,164 @@ log = logging.getLogger("cddm.service")
 PREFERRED_DEFAULT_STEPS = 4  # the paper's headline student; else the fewest served
 
 
+class ModelState(enum.Enum):
+    LOADING = "loading"
+    WARMING = "warming"
+    READY = "ready"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class ModelStatus:
+    state: ModelState
+    reason: str | None = None  # why it FAILED
+
+
 @dataclass
 class LoadedModel:
     summary: ModelSummary
     by_steps: dict[int, tuple[str, InferencePlan]]  # steps -> (version, frozen sampler)
 
 
-class ModelStore:
-    """Every model of a registry, loaded once and shared by both front ends."""
+def _card_metrics(card: Any) -> dict[str, Any]:
+    """The validation metrics of a registry card (a dict today, a typed Card soon).
 
-    def __init__(self, registry: Registry) -> None:
+    The only place the service reads a card."""
+    metrics = card.get("metrics") if isinstance(card, Mapping) else card.metrics
+    return dict(metrics or {})
+
+
+def _warm_up(loaded: LoadedModel) -> None:
+    """One dummy batch per step count (first-call allocations and kernel choices)."""
+    for steps, (_, plan) in loaded.by_steps.items():
+        plan.sample(example_batch(5), steps=steps, noise=torch.randn(1, 20, plan.config.horizon, 2))
+
+
+class ModelStore:
+    """Every model of a registry, loaded once and shared by both front ends.
+
+    ``models`` holds the served models only (swapped in when READY); ``status``
+    the lifecycle state of every model the store has tried to load. Both are
+    replaced, never mutated, so the event loop can read them while the compute
+    thread loads."""
+
+    def __init__(self, registry: Registry, *, default_model: str | None = None) -> None:
         self.registry = registry
+        self.default_model = default_model
         self.models: dict[str, LoadedModel] = {}
-        self.ready = False
+        self.status: dict[str, ModelStatus] = {}
+        self.loaded = False  # a load pass (load_all) has finished
+        self._lock = threading.Lock()
+
+    # -- lifecycle ---------------------------------------------------------
+    def _set(self, name: str, state: ModelState, reason: str | None = None) -> None:
+        with self._lock:
+            self.status = {**self.status, name: ModelStatus(state, reason)}
+
+    def load_model(self, name: str, *, warmup: bool = True) -> LoadedModel | None:
+        """Load and warm up every servable version of ``name``, then serve it.
+
+        The previous versions of ``name`` (if any) keep serving until the new
+        ones are READY. Returns None (and serves nothing new) when the registry
+        has no student version of ``name``; raises, with the model FAILED,
+        when loading or warming up fails.
+        """
+        self._set(name, ModelState.LOADING)
+        try:
+            loaded = self._load(name)
+            if loaded is not None:
+                self._set(name, ModelState.WARMING)
+                if warmup:
+                    _warm_up(loaded)
+        except Exception as exc:
+            self._set(name, ModelState.FAILED, f"{type(exc).__name__}: {exc}")
+            raise
+        with self._lock:
+            if loaded is not None:
+                self.models = {**self.models, name: loaded}
+            if name in self.models:  # the new versions, or the old ones if none is servable
+                self.status = {**self.status, name: ModelStatus(ModelState.READY)}
+            else:  # nothing servable: not a model of this store
+                self.status = {k: v for k, v in self.status.items() if k != name}
+        if loaded is not None:
+            log.info("loaded %s: steps %s", name, sorted(loaded.by_steps))
+        return loaded
 
     def load_all(self, *, warmup: bool = True) -> None:
-        models: dict[str, LoadedModel] = {}
-        for name in self.registry.models():
-            servable = self.registry.servable(name)
-            if not servable:
-                log.warning("model %s has no student versions; not served", name)
-                continue
-            by_steps: dict[int, tuple[str, InferencePlan]] = {}
-            cards = {}
-            parameters = 0
-            for steps, version in servable.items():
-                model, card = self.registry.load(name, version)
-                model.eval()
-                for p in model.parameters():
-                    p.requires_grad_(False)
-                parameters = sum(p.numel() for p in model.parameters())
-                by_steps[steps] = (version, InferencePlan(model))
-                cards[steps] = card
-            default = (
-                PREFERRED_DEFAULT_STEPS if PREFERRED_DEFAULT_STEPS in servable else min(servable)
-            )
-            card = cards[default]
-            first = next(iter(by_steps.values()))[1]
-            models[name] = LoadedModel(
-                summary=ModelSummary(
-                    name=name,
-                    versions=self.registry.versions(name),
-                    servable=servable,
-                    default_steps=default,
-                    dt=float(first.config.dt),
-                    history=int(first.config.history),
-                    horizon=int(first.config.horizon),
-                    parameters=parameters,
-                    metrics=dict(card.get("metrics", {})),
-                ),
-                by_steps=by_steps,
-            )
-            if warmup:
-                for steps, (_, plan) in by_steps.items():
-                    plan.sample(
-                        example_batch(5),
-                        steps=steps,
-                        noise=torch.randn(1, 20, plan.config.horizon, 2),
-                    )
-            log.info("loaded %s: steps %s", name, sorted(by_steps))
-        self.models = models
-        self.ready = True
+        """Load every model of the registry; a model that fails is logged and
+        recorded as FAILED, and the others are loaded regardless."""
+        names = self.registry.models()
+        for name in names:  # registered, not ready
+            if name not in self.status:
+                self._set(name, ModelState.LOADING)
+        for name in names:
+            try:
+                self.load_model(name, warmup=warmup)
+            except Exception:
+                still = (
+                    "still serving its previous versions" if name in self.models else "not served"
+                )
+                log.exception("model %s failed to load; %s", name, still)
+        self.loaded = True
+
+    def _load(self, name: str) -> LoadedModel | None:
+        servable = self.registry.servable(name)
+        if not servable:
+            log.warning("model %s has no student versions; not served", name)
+            return None
+        by_steps: dict[int, tuple[str, InferencePlan]] = {}
+        cards = {}
+        parameters = 0
+        for steps, version in servable.items():
+            model, card = self.registry.load(name, version)
+            model.eval()
+            for p in model.parameters():
+                p.requires_grad_(False)
+            parameters = sum(p.numel() for p in model.parameters())
+            by_steps[steps] = (version, InferencePlan(model))
+            cards[steps] = card
+        default = PREFERRED_DEFAULT_STEPS if PREFERRED_DEFAULT_STEPS in servable else min(servable)
+        first = next(iter(by_steps.values()))[1]
+        return LoadedModel(
+            summary=ModelSummary(
+                name=name,
+                versions=self.registry.versions(name),
+                servable=servable,
+                default_steps=default,
+                dt=float(first.config.dt),
+                history=int(first.config.history),
+                horizon=int(first.config.horizon),
+                parameters=parameters,
+                metrics=_card_metrics(cards[default]),
+            ),
+            by_steps=by_steps,
+        )
+
+    # -- state -------------------------------------------------------------
+    def state(self, name: str) -> ModelState | None:
+        s = self.status.get(name)
+        return None if s is None else s.state
+
+    @property
+    def ready(self) -> bool:
+        """The load pass has finished and the default model (else any model) is served."""
+        if not self.loaded:
+            return False
+        if self.default_model is None:
+            return bool(self.models)
+        return self.default_model in self.models
+
+    def check_available(self, name: str) -> None:
+        """Raise "unavailable" when ``name`` is not served yet because it is
+        loading or failed to load; unknown and served models pass (``get`` then
+        answers them)."""
+        if name in self.models:
+            return
+        status = self.status.get(name)
+        if status is not None and status.state is ModelState.FAILED:
+            raise ServiceError("unavailable", f"model {name!r} failed to load: {status.reason}")
+        if status is not None or not self.loaded:
+            raise ServiceError("unavailable", "models are still loading", retry_after_s=1.0)
 
     def get(self, name: str) -> LoadedModel:
         try:

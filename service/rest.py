@@ -18,7 +18,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.dataplane import DataPlane
 from service.errors import ServiceError
-from service.schemas import PredictRequest
+from service.schemas import PredictRequest, PredictResult
 
 TIMEOUT_HEADER = "x-request-timeout-ms"
 log = logging.getLogger("cddm.service")
@@ -126,15 +126,55 @@ def _field(loc: tuple[Any, ...]) -> str:
     return out or "body"
 
 
-def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
-    app = FastAPI(
-        title="cddm",
-        version="1",
-        description="Trajectory prediction with "
-        "Collaborative-Distilled Diffusion Models: N sampled futures per agent.",
-    )
-    metrics = plane.metrics
+def _deadline(raw: str | None, t0: float) -> float | None:
+    """The compute deadline (``time.monotonic()``) that an X-Request-Timeout-Ms header sets."""
+    if raw is None:
+        return None
+    try:
+        ms = float(raw)
+    except ValueError:
+        raise ServiceError(
+            "bad_request",
+            "X-Request-Timeout-Ms must be a number of milliseconds",
+            "X-Request-Timeout-Ms",
+        ) from None
+    if not math.isfinite(ms) or ms <= 0:
+        raise ServiceError(
+            "bad_request", "X-Request-Timeout-Ms must be > 0", "X-Request-Timeout-Ms"
+        )
+    return t0 + ms / 1000.0
 
+
+def _request(body: PredictJSON, deadline: float | None = None) -> PredictRequest:
+    return PredictRequest(
+        agents=[(a.id, a.history) for a in body.agents],
+        model=body.model,
+        steps=body.steps,
+        num_samples=body.num_samples,
+        seed=body.seed,
+        targets=body.targets,
+        deadline=deadline,
+    )
+
+
+def _answer(res: PredictResult) -> Response:
+    payload = {
+        "model": res.model,
+        "version": res.version,
+        "steps": res.steps,
+        "num_samples": res.num_samples,
+        "dt": res.dt,
+        "horizon": res.horizon,
+        "predictions": [{"id": i, "samples": s} for i, s in zip(res.ids, res.samples, strict=True)],
+    }
+    # orjson writes the float32 samples straight from the array, each as the
+    # shortest decimal that reads back to the same float32 (exact, like gRPC's
+    # floats), ~50x faster than FastAPI's encoder on 20 x 12 x 2 values.
+    body_out = orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)
+    return Response(body_out, media_type="application/json")
+
+
+def _add_error_handlers(app: FastAPI, plane: DataPlane) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return _error(exc)
@@ -143,7 +183,7 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
         first = exc.errors()[0] if exc.errors() else {"loc": ("body",), "msg": "invalid body"}
         field = _field(tuple(first.get("loc", ("body",))))
-        metrics.requests.labels("rest", "unknown", "invalid", "invalid_argument").inc()
+        plane.record_rejection("rest", "invalid_argument")
         return _error(ServiceError("invalid_argument", f"{field}: {first.get('msg')}", field))
 
     @app.exception_handler(Exception)
@@ -153,23 +193,8 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
         log.exception("unhandled error in a REST handler", exc_info=exc)
         return _error(ServiceError("internal", f"internal error ({type(exc).__name__})"))
 
-    def _deadline(raw: str | None, t0: float) -> float | None:
-        if raw is None:
-            return None
-        try:
-            ms = float(raw)
-        except ValueError:
-            raise ServiceError(
-                "bad_request",
-                "X-Request-Timeout-Ms must be a number of milliseconds",
-                "X-Request-Timeout-Ms",
-            ) from None
-        if not math.isfinite(ms) or ms <= 0:
-            raise ServiceError(
-                "bad_request", "X-Request-Timeout-Ms must be > 0", "X-Request-Timeout-Ms"
-            )
-        return t0 + ms / 1000.0
 
+def _add_predict(app: FastAPI, plane: DataPlane) -> None:
     @app.post(
         "/v1/predict",
         response_model=None,
@@ -177,48 +202,16 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
     )
     async def predict(body: PredictJSON, request: Request) -> Response:
         t0 = time.monotonic()
-        model_l = body.model or plane.settings.default_model
-        with plane.tracking():
-            try:
-                req = PredictRequest(
-                    agents=[(a.id, a.history) for a in body.agents],
-                    model=body.model,
-                    steps=body.steps,
-                    num_samples=body.num_samples,
-                    seed=body.seed,
-                    targets=body.targets,
-                    deadline=_deadline(request.headers.get(TIMEOUT_HEADER), t0),
-                )
-                res = await plane.predict(req)
-            except ServiceError as exc:
-                known = model_l in plane.store.models
-                metrics.requests.labels(
-                    "rest",
-                    model_l if known else "unknown",
-                    plane.steps_label(model_l, body.steps),
-                    exc.code,
-                ).inc()
-                raise
-        labels = ("rest", res.model, str(res.steps))
-        metrics.requests.labels(*labels, "ok").inc()
-        metrics.request_duration.labels(*labels).observe(time.monotonic() - t0)
-        payload = {
-            "model": res.model,
-            "version": res.version,
-            "steps": res.steps,
-            "num_samples": res.num_samples,
-            "dt": res.dt,
-            "horizon": res.horizon,
-            "predictions": [
-                {"id": i, "samples": s} for i, s in zip(res.ids, res.samples, strict=True)
-            ],
-        }
-        # orjson writes the float32 samples straight from the array, each as the
-        # shortest decimal that reads back to the same float32 (exact, like gRPC's
-        # floats), ~50x faster than FastAPI's encoder on 20 x 12 x 2 values.
-        body_out = orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)
-        return Response(body_out, media_type="application/json")
+        try:
+            deadline = _deadline(request.headers.get(TIMEOUT_HEADER), t0)
+        except ServiceError as exc:
+            plane.record_rejection("rest", exc.code, _request(body))
+            raise
+        res = await plane.predict(_request(body, deadline), protocol="rest", received=t0)
+        return _answer(res)
 
+
+def _add_models(app: FastAPI, plane: DataPlane) -> None:
     @app.get("/v1/models")
     async def models() -> dict[str, Any]:
         return {
@@ -233,29 +226,47 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
                     "horizon": s.horizon,
                     "parameters": s.parameters,
                     "metrics": s.metrics,
+                    "state": _state(plane, s.name),
                 }
                 for s in plane.models()
             ]
         }
 
+
+def _state(plane: DataPlane, name: str) -> str:
+    state = plane.store.state(name)
+    return "ready" if state is None else state.value
+
+
+def _add_health(app: FastAPI, plane: DataPlane) -> None:
     @app.get("/healthz")
     async def healthz() -> dict[str, str]:
         return {"status": "ok"}
 
     @app.get("/readyz")
     async def readyz() -> JSONResponse:
-        if plane.ready:
-            return JSONResponse({"status": "ready"})
-        why = "draining" if plane.draining else "loading"
-        return JSONResponse({"status": why}, 503)
+        status = plane.status
+        return JSONResponse({"status": status}, 200 if status == "ready" else 503)
 
     @app.get("/metrics")
     async def prometheus() -> Response:
-        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+        return Response(generate_latest(plane.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
+
+def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
+    app = FastAPI(
+        title="cddm",
+        version="1",
+        description="Trajectory prediction with "
+        "Collaborative-Distilled Diffusion Models: N sampled futures per agent.",
+    )
+    _add_error_handlers(app, plane)
+    _add_predict(app, plane)
+    _add_models(app, plane)
+    _add_health(app, plane)
     app.add_middleware(
         BodyLimit,
         limit=max_body_bytes,
-        on_reject=metrics.requests.labels("rest", "unknown", "invalid", "payload_too_large").inc,
+        on_reject=lambda: plane.record_rejection("rest", "payload_too_large"),
     )
     return app

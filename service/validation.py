@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from cddm.data.windows import NEIGHBOUR_RADIUS
+from cddm.data.neighbours import NEIGHBOUR_RADIUS, pad_histories, scene_neighbours
 from service.errors import ServiceError, invalid
-from service.models import ModelStore
+from service.models import LoadedModel, ModelStore
 from service.schemas import PredictRequest, Work
 from service.settings import Settings
 
@@ -46,12 +46,14 @@ def _history(raw: Any, field: str, max_len: int) -> np.ndarray:
     return arr
 
 
-def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work:
-    """Check every field and build the model inputs (no torch model call here)."""
+def _scalars(
+    req: PredictRequest, store: ModelStore, settings: Settings
+) -> tuple[str, LoadedModel, int, int]:
+    """The model, its loaded versions, the step count and the sample count of ``req``."""
     name = req.model or settings.default_model
     loaded = store.get(name)
-    summ = loaded.summary
-    steps = summ.default_steps if req.steps in (None, 0) else int(req.steps)  # type: ignore[arg-type]
+    default = loaded.summary.default_steps
+    steps = default if req.steps in (None, 0) else int(req.steps)  # type: ignore[arg-type]
     if steps not in loaded.by_steps:
         served = ", ".join(str(k) for k in sorted(loaded.by_steps, reverse=True))
         raise invalid("steps", f"model {name!r} does not serve {steps} steps; it serves {served}")
@@ -62,7 +64,13 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
         isinstance(req.seed, bool) or not isinstance(req.seed, int) or not 0 <= req.seed <= MAX_SEED
     ):
         raise invalid("seed", f"seed must be an integer in 0..2^64-1, got {req.seed!r}")
+    return name, loaded, steps, n
 
+
+def _agents(
+    req: PredictRequest, settings: Settings, max_len: int
+) -> tuple[list[str], list[np.ndarray]]:
+    """The agent ids and their [n, 2] float64 histories, in request order."""
     agents = list(req.agents)
     if not agents:
         raise invalid("agents", "agents must not be empty")
@@ -70,59 +78,75 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
         raise invalid("agents", f"{len(agents)} agents exceed the limit of {settings.max_agents}")
     ids: list[str] = []
     hists: list[np.ndarray] = []
+    seen: set[str] = set()
     for i, (aid, hist) in enumerate(agents):
         if not isinstance(aid, str) or not aid:
             raise invalid(f"agents[{i}].id", f"agents[{i}].id must be a non-empty string")
-        if aid in ids:
+        if aid in seen:
             raise invalid(f"agents[{i}].id", f"duplicate agent id {aid!r}")
+        seen.add(aid)
         ids.append(aid)
-        hists.append(_history(hist, f"agents[{i}].history", summ.history))
+        hists.append(_history(hist, f"agents[{i}].history", max_len))
+    return ids, hists
 
-    if req.targets:
-        targets: list[str] = []
-        for j, tid in enumerate(req.targets):
-            if tid not in ids:
-                raise invalid(f"targets[{j}]", f"unknown target {tid!r}: not an agent id")
-            if tid in targets:
-                raise invalid(f"targets[{j}]", f"duplicate target {tid!r}")
-            targets.append(tid)
-    else:
-        targets = ids
 
-    t = summ.history
-    pos = np.zeros((len(ids), t, 2), np.float32)
-    mask = np.zeros((len(ids), t), bool)
-    for i, h in enumerate(hists):
-        pos[i, t - len(h) :] = h
-        pos[i, : t - len(h)] = h[0]  # left padding repeats the earliest point (masked anyway)
-        mask[i, t - len(h) :] = True
-    now = pos[:, -1]
+def _targets(req: PredictRequest, ids: list[str]) -> list[str]:
+    if not req.targets:
+        return ids
+    known = set(ids)
+    targets: list[str] = []
+    for j, tid in enumerate(req.targets):
+        if not isinstance(tid, str) or tid not in known:
+            raise invalid(f"targets[{j}]", f"unknown target {tid!r}: not an agent id")
+        if tid in targets:
+            raise invalid(f"targets[{j}]", f"duplicate target {tid!r}")
+        targets.append(tid)
+    return targets
+
+
+def _scene(
+    hists: list[np.ndarray], targets: np.ndarray, length: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Model inputs of one scene, by the rules training windows use (cddm.data.neighbours).
+
+    ``hists``: every agent present now, in request order (float64 ``[n_i, 2]``);
+    ``targets``: int ``[A]`` rows of the agents to predict. Returns ego float32
+    ``[A, length, 2]``, ego_mask ``[A, length]``, nbr float32 ``[A, M, length, 2]``
+    (``M >= 1``, nearest first) and nbr_mask ``[A, M, length]``.
+    """
+    pos, mask = pad_histories(hists, length)
+    now = np.array([h[-1] for h in hists])  # float64, as given
+    offsets, rows = scene_neighbours(now, targets, NEIGHBOUR_RADIUS)
+    counts = offsets[1:] - offsets[:-1]
+    a = np.repeat(np.arange(len(targets)), counts)  # the target of each neighbour row
+    k = np.arange(rows.shape[0]) - offsets[a]  # its slot, nearest first
+    m = max(int(counts.max()), 1)
+    nbr = np.zeros((len(targets), m, length, 2), np.float32)
+    nbr_mask = np.zeros((len(targets), m, length), bool)
+    nbr[a, k] = pos[rows]
+    nbr_mask[a, k] = mask[rows]
+    return pos[targets], mask[targets], nbr, nbr_mask
+
+
+def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work:
+    """Check every field and build the model inputs (no torch model call here)."""
+    name, loaded, steps, n = _scalars(req, store, settings)
+    ids, hists = _agents(req, settings, loaded.summary.history)
+    targets = _targets(req, ids)
     index = {aid: i for i, aid in enumerate(ids)}
-    tidx = np.array([index[x] for x in targets])
-    # Neighbours as in training: the other agents within the radius at the current step.
-    dist = np.linalg.norm(now[tidx][:, None, :] - now[None, :, :], axis=-1)  # [A, all]
-    near = (dist <= NEIGHBOUR_RADIUS) & (tidx[:, None] != np.arange(len(ids))[None, :])
-    m = max(int(near.sum(axis=1).max()), 1)
-    nbr = np.zeros((len(targets), m, t, 2), np.float32)
-    nbr_mask = np.zeros((len(targets), m, t), bool)
-    for a in range(len(targets)):
-        js = np.nonzero(near[a])[0]
-        js = js[np.argsort(dist[a, js], kind="stable")]
-        nbr[a, : len(js)] = pos[js]
-        nbr_mask[a, : len(js)] = mask[js]
-
+    tidx = np.array([index[x] for x in targets], dtype=np.int64)
+    ego, ego_mask, nbr, nbr_mask = _scene(hists, tidx, loaded.summary.history)
     seed = req.seed if req.seed is not None else int.from_bytes(os.urandom(8), "little")
-    version = loaded.by_steps[steps][0]
     if req.deadline is not None and math.isnan(req.deadline):
         raise ServiceError("bad_request", "invalid deadline", "X-Request-Timeout-Ms")
     return Work(
         model=name,
-        version=version,
+        version=loaded.by_steps[steps][0],
         steps=steps,
         num_samples=n,
         target_ids=targets,
-        ego=pos[tidx],
-        ego_mask=mask[tidx],
+        ego=ego,
+        ego_mask=ego_mask,
         nbr=nbr,
         nbr_mask=nbr_mask,
         seed=seed,

@@ -8,13 +8,12 @@ import pytest
 
 from cddm.cli import main
 from cddm.store import checkpoint
+from cddm.store.card import Card
 from cddm.store.registry import Registry, RegistryError
 
 
 def _publish(reg: Registry, model, version: str, role: str, steps: int) -> Path:
-    return reg.publish(
-        "ped", version, model, {"role": role, "steps": steps, "method": "cpd", "round": 0}
-    )
+    return reg.publish("ped", version, model, Card(role=role, steps=steps, method="cpd", round=0))
 
 
 def test_publish_list_and_servable(tmp_path: Path, tiny_model) -> None:
@@ -27,9 +26,10 @@ def test_publish_list_and_servable(tmp_path: Path, tiny_model) -> None:
     assert reg.versions("ped") == ["r1-student-k4", "r2-student-k2", "r2-teacher-k2"]
     assert reg.servable("ped") == {4: "r1-student-k4", 2: "r2-student-k2"}
     card = reg.card("ped", "r1-student-k4")
-    assert card["dt"] == pytest.approx(0.4) and card["horizon"] == 12 and card["history"] == 8
-    assert card["standardisation"]["vel_scale_m_s"] == 2.0
-    assert card["flops"]["denoiser_step"] > 0 and card["flops"]["encoder"] > 0
+    assert card.dt == pytest.approx(0.4) and card.horizon == 12 and card.history == 8
+    assert card.standardisation is not None and card.standardisation["vel_scale_m_s"] == 2.0
+    assert card.flops is not None
+    assert card.flops["denoiser_step"] > 0 and card.flops["encoder"] > 0
     model, _ = reg.load("ped", "r2-student-k2")
     assert sum(p.numel() for p in model.parameters()) == sum(
         p.numel() for p in tiny_model.parameters()

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from cddm.eval.manifest import MANIFEST_NAME, ManifestEntry, append_entries
+from tools.report.index import ResultIndex
 from tools.report.results import write_results
 
 
@@ -29,13 +31,37 @@ def _eval(steps: list[int], ade: float, windows: int = 10) -> dict:
     }
 
 
+def _put(
+    cpu: Path,
+    file: str,
+    res: dict,
+    run: str,
+    *,
+    role: str = "student",
+    split: str = "test",
+    num_samples: int = 20,
+) -> None:
+    """Write a result under ``cpu`` and record it in the manifest, one entry per K
+    (method "x": the report does not read it)."""
+    (cpu / file).parent.mkdir(parents=True, exist_ok=True)
+    (cpu / file).write_text(json.dumps(res))
+    scene = file.split("/")[0]
+    entries = [
+        ManifestEntry(run, "x", role, scene, split, int(k), (0, 1, 2), num_samples, 10, file)
+        for k in res["results"]
+    ]
+    append_entries(cpu / MANIFEST_NAME, entries)
+
+
 def test_report_tables_from_results(tmp_path: Path) -> None:
-    cpu = tmp_path / "results" / "cpu" / "eth"
-    (cpu / "distill").mkdir(parents=True)
-    (cpu / "student.json").write_text(json.dumps(_eval([128, 32, 8, 4, 2], 0.5)))
-    (cpu / "teacher.json").write_text(json.dumps(_eval([128, 32, 8, 4, 2], 0.4)))
-    (cpu / "distill" / "cpd-exact-student-k4.json").write_text(json.dumps(_eval([4], 0.45)))
-    (cpu / "distill" / "cpd-exact-teacher-k4.json").write_text(json.dumps(_eval([4], 0.42)))
+    root = tmp_path / "results" / "cpu"
+    cpu = root / "eth"
+    _put(root, "eth/student.json", _eval([128, 32, 8, 4, 2], 0.5), "pretrain")
+    _put(root, "eth/teacher.json", _eval([128, 32, 8, 4, 2], 0.4), "pretrain", role="teacher")
+    _put(root, "eth/distill/cpd-exact-student-k4.json", _eval([4], 0.45), "cpd-exact")
+    _put(
+        root, "eth/distill/cpd-exact-teacher-k4.json", _eval([4], 0.42), "cpd-exact", role="teacher"
+    )
     (cpu / "teacher_log.jsonl").write_text(
         json.dumps({"event": "epoch", "epoch": 1, "val_min_ade": 0.5, "val_min_fde": 0.9}) + "\n"
     )
@@ -51,17 +77,27 @@ def test_report_tables_from_results(tmp_path: Path) -> None:
 
 
 def test_report_val_section_and_budget(tmp_path: Path) -> None:
-    d = tmp_path / "results" / "cpu" / "eth" / "distill"
-    d.mkdir(parents=True)
-    (d.parent / "student.json").write_text(json.dumps(_eval([128, 4, 2], 0.5)))
-    (d / "ddim-student.json").write_text(json.dumps(_eval([4, 2], 0.5)))
-    (d / "val-ddim-student.json").write_text(json.dumps(_eval([128, 4, 2], 0.3)))
+    cpu = tmp_path / "results" / "cpu"
+    d = cpu / "eth" / "distill"
+    _put(cpu, "eth/student.json", _eval([128, 4, 2], 0.5), "pretrain")
+    _put(cpu, "eth/distill/ddim-student.json", _eval([4, 2], 0.5), "ddim")
+    _put(cpu, "eth/distill/val-ddim-student.json", _eval([128, 4, 2], 0.3), "ddim", split="val")
     for k in (4, 2):
-        (d / f"cpd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.6)))
-        (d / f"pd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.55)))
-        (d / f"val-cpd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.2)))
-        (d / f"val-pd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.25)))
-        (d / f"cpd-exact-it480-student-k{k}.json").write_text(json.dumps(_eval([k], 0.52)))
+        _put(cpu, f"eth/distill/cpd-exact-student-k{k}.json", _eval([k], 0.6), "cpd-exact")
+        _put(cpu, f"eth/distill/pd-exact-student-k{k}.json", _eval([k], 0.55), "pd-exact")
+        val = {"split": "val"}
+        _put(
+            cpu, f"eth/distill/val-cpd-exact-student-k{k}.json", _eval([k], 0.2), "cpd-exact", **val
+        )
+        _put(
+            cpu, f"eth/distill/val-pd-exact-student-k{k}.json", _eval([k], 0.25), "pd-exact", **val
+        )
+        _put(
+            cpu,
+            f"eth/distill/cpd-exact-it480-student-k{k}.json",
+            _eval([k], 0.52),
+            "cpd-exact-it480",
+        )
     cfg = {"config": {"iterations": 480, "batch_size": 128}, "rounds": [{"seconds": 60.0}]}
     (d / "cpd-exact-it480-train.json").write_text(json.dumps(cfg))
     row = {"label": "PD H=16", "steps": 2, "min_ade": 0.5, "min_fde": 1.0}
@@ -90,14 +126,14 @@ def test_distill_target_check_says_met_or_not(tmp_path: Path) -> None:
 
     tmp_path = tmp_path / "cpu"  # distill_section reads <results>/cpu
     for s in SCENES:
-        d = tmp_path / s / "distill"
-        d.mkdir(parents=True)
-        (d.parent / "teacher.json").write_text(json.dumps(_eval([128], 0.15)))
-        (d.parent / "student.json").write_text(json.dumps(_eval([128, 4, 2], 0.3)))
+        _put(tmp_path, f"{s}/teacher.json", _eval([128], 0.15), "pretrain", role="teacher")
+        _put(tmp_path, f"{s}/student.json", _eval([128, 4, 2], 0.3), "pretrain")
         for k in (4, 2):
-            (d / f"cpd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.21)))
-            (d / f"pd-exact-student-k{k}.json").write_text(json.dumps(_eval([k], 0.25)))
-    k4, k2 = _target_check(tmp_path)
+            _put(
+                tmp_path, f"{s}/distill/cpd-exact-student-k{k}.json", _eval([k], 0.21), "cpd-exact"
+            )
+            _put(tmp_path, f"{s}/distill/pd-exact-student-k{k}.json", _eval([k], 0.25), "pd-exact")
+    k4, k2 = _target_check(ResultIndex.open(tmp_path))
     # CDDM 0.214 / 0.42 vs paper 0.26 / 0.44: met; vs our baseline 0.278 / 0.3: FDE +40%.
     assert k4.startswith("- Target at K=4, five-scene average 0.214 / 0.420:")
     assert "paper's CDDM row 0.26 / 0.44: met" in k4
@@ -109,3 +145,24 @@ def test_distill_target_check_says_met_or_not(tmp_path: Path) -> None:
     text = "\n".join(distill_section(tmp_path.parent, tmp_path / "docs"))
     assert "(fig4_avg_steps.png)" in text
     assert (tmp_path / "docs" / "fig4_avg_steps.png").is_file()
+
+
+def test_report_finds_results_through_the_manifest_not_names(tmp_path: Path) -> None:
+    cpu = tmp_path / "results" / "cpu"
+    _put(cpu, "eth/pretrained-h16.json", _eval([128, 32, 8, 4, 2], 0.5), "pretrain")
+    _put(cpu, "eth/big.json", _eval([128, 32, 8, 4, 2], 0.4), "pretrain", role="teacher")
+    _put(cpu, "eth/runs/first.json", _eval([4], 0.45), "cpd-exact")
+    _put(cpu, "eth/runs/second.json", _eval([2], 0.47), "pd-exact")
+    _put(cpu, "eth/runs/n5.json", _eval([4], 0.7), "cpd-exact", num_samples=5)
+    _put(cpu, "eth/runs/ablation.json", _eval([4], 0.61), "abl-no-init")
+    # An old-style name the manifest does not list: never read.
+    (cpu / "eth" / "distill").mkdir(parents=True)
+    (cpu / "eth" / "distill" / "cpd-exact-student-k2.json").write_text(json.dumps(_eval([2], 9.0)))
+    text = write_results(tmp_path / "results", tmp_path / "docs" / "results.md").read_text()
+    assert "| eth | ours H=16 | 10/364 | 0.628±0.010 / 1.000±0.010 |" in text
+    assert "| eth | ours H=256 | 10/364 | 0.528±0.010 / 0.800±0.010 |" in text
+    cddm = next(line for line in text.splitlines() if line.startswith("| eth | ours CDDM |"))
+    assert "0.454 / 0.900" in cddm and "9.002" not in text
+    assert "| eth | ours PD | 0.628 / 1.000 | – | – | – | – | – | 0.472 / 0.940 |" in text
+    assert "| 5 | 0.704 / 1.400 | 0.71 / 1.28 |" in text  # best-of-N: N from the entry
+    assert "random init, one round from the 8-step teacher) | 0.614 / 1.220 |" in text

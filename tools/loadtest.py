@@ -443,6 +443,89 @@ class StepReport:
     server_error: str | None = None
 
 
+@dataclass
+class _Sends:
+    """What happened to each request of a step, by index (loop times in seconds)."""
+
+    t0: float  # the step's start: intended send times are t0 + offset
+    end: float  # when the step stopped waiting for answers
+    codes: list[str | None]
+    sent_at: list[float | None]
+    done_at: list[float | None]
+
+
+@dataclass
+class _Tally:
+    """A step's outcomes by code and its latency and lateness samples (ms)."""
+
+    outcomes: Counter[str]
+    latencies_ms: list[float]
+    lateness_ms: list[float]
+    last_done: float
+
+
+async def _scrape(metrics_url: str | None, when: str) -> tuple[_Samples | None, str | None]:
+    """The server's ``/metrics`` (None without a URL), or why it could not be read."""
+    if metrics_url is None:
+        return None, None
+    try:
+        return await scrape_metrics(metrics_url), None
+    except (httpx.HTTPError, OSError, ValueError) as exc:
+        return None, f"scrape {when}: {exc!r}"
+
+
+async def _send_all(
+    transport: Transport, bodies: list[Any], offsets: list[float], hard_after_s: float
+) -> _Sends:
+    """One task per request at its intended time; wait for all until the hard limit
+    (``hard_after_s`` after the start), then cancel what is still open."""
+    loop = asyncio.get_running_loop()
+    n = len(offsets)
+    sends = _Sends(0.0, 0.0, [None] * n, [None] * n, [None] * n)
+
+    async def one(i: int) -> None:
+        sends.sent_at[i] = loop.time()
+        code = await transport.send(bodies[i % len(bodies)])
+        sends.done_at[i] = loop.time()
+        sends.codes[i] = code
+
+    sends.t0 = t0 = loop.time() + _START_LEAD_S
+    hard_limit = t0 + hard_after_s
+    tasks: list[asyncio.Task[None]] = []
+    for i, off in enumerate(offsets):
+        wait = t0 + off - loop.time()
+        if wait > 0:
+            await asyncio.sleep(wait)
+        if loop.time() > hard_limit:  # the client itself is hopelessly behind
+            break
+        tasks.append(asyncio.create_task(one(i)))
+    if tasks:
+        _, pending = await asyncio.wait(tasks, timeout=max(0.0, hard_limit - loop.time()))
+        for t in pending:
+            t.cancel()
+        await asyncio.gather(*pending, return_exceptions=True)
+    sends.end = loop.time()
+    return sends
+
+
+def _tally(offsets: list[float], sends: _Sends) -> _Tally:
+    """Classify every request (never sent, timed out, answered) and measure it."""
+    tally = _Tally(Counter(), [], [], sends.t0)
+    for i, off in enumerate(offsets):
+        intended = sends.t0 + off
+        sent = sends.sent_at[i]
+        if sent is not None:
+            tally.lateness_ms.append(max(0.0, sent - intended) * 1000.0)
+        code = sends.codes[i] or (NOT_SENT if sent is None else TIMEOUT)
+        answered = sends.done_at[i]
+        finished = sends.end if answered is None else answered
+        tally.last_done = max(tally.last_done, finished if sent is not None else sends.t0)
+        tally.outcomes[code] += 1
+        if code == OK:
+            tally.latencies_ms.append((finished - intended) * 1000.0)
+    return tally
+
+
 async def run_step(
     transport: Transport,
     rate_per_s: float,
@@ -468,80 +551,59 @@ async def run_step(
     rng = np.random.default_rng(seed)
     offsets = schedule(rate_per_s, duration_s, poisson=poisson, rng=rng)
     bodies = [transport.prepare(b) for b in make_requests(rng, spec)]
-    before: _Samples | None = None
-    server_error: str | None = None
-    if metrics_url is not None:
-        try:
-            before = await scrape_metrics(metrics_url)
-        except (httpx.HTTPError, OSError, ValueError) as exc:
-            server_error = f"scrape before: {exc!r}"
-
-    loop = asyncio.get_running_loop()
-    n = len(offsets)
-    codes: list[str | None] = [None] * n
-    sent_at: list[float | None] = [None] * n
-    done_at: list[float | None] = [None] * n
-
-    async def one(i: int) -> None:
-        sent_at[i] = loop.time()
-        code = await transport.send(bodies[i % len(bodies)])
-        done_at[i] = loop.time()
-        codes[i] = code
-
-    t0 = loop.time() + _START_LEAD_S
-    hard_limit = t0 + duration_s + timeout_s + _DRAIN_GRACE_S
-    tasks: list[asyncio.Task[None]] = []
-    for i, off in enumerate(offsets):
-        wait = t0 + off - loop.time()
-        if wait > 0:
-            await asyncio.sleep(wait)
-        if loop.time() > hard_limit:  # the client itself is hopelessly behind
-            break
-        tasks.append(asyncio.create_task(one(i)))
-    if tasks:
-        _, pending = await asyncio.wait(tasks, timeout=max(0.0, hard_limit - loop.time()))
-        for t in pending:
-            t.cancel()
-        await asyncio.gather(*pending, return_exceptions=True)
-    end = loop.time()
-
-    outcomes: Counter[str] = Counter()
-    latencies_ms: list[float] = []
-    lateness_ms: list[float] = []
-    last_done = t0
-    for i, off in enumerate(offsets):
-        intended = t0 + off
-        sent = sent_at[i]
-        if sent is not None:
-            lateness_ms.append(max(0.0, sent - intended) * 1000.0)
-        code = codes[i] or (NOT_SENT if sent is None else TIMEOUT)
-        answered = done_at[i]
-        finished = end if answered is None else answered
-        last_done = max(last_done, finished if sent is not None else t0)
-        outcomes[code] += 1
-        if code == OK:
-            latencies_ms.append((finished - intended) * 1000.0)
-
+    before, server_error = await _scrape(metrics_url, "before")
+    sends = await _send_all(transport, bodies, offsets, duration_s + timeout_s + _DRAIN_GRACE_S)
+    tally = _tally(offsets, sends)
     figures: ServerFigures | None = None
-    if metrics_url is not None and before is not None:
-        try:
-            after = await scrape_metrics(metrics_url)
+    if before is not None:
+        after, error = await _scrape(metrics_url, "after")
+        if after is not None:
             figures = server_figures(before, after, transport.protocol)
-        except (httpx.HTTPError, OSError, ValueError) as exc:
-            server_error = f"scrape after: {exc!r}"
+        else:
+            server_error = error
+    return _step_report(
+        transport.protocol,
+        rate_per_s,
+        duration_s,
+        poisson=poisson,
+        spec=spec,
+        late_threshold_ms=late_threshold_ms,
+        sends=sends,
+        tally=tally,
+        figures=figures,
+        server_error=server_error,
+    )
 
+
+def _step_report(
+    protocol: str,
+    rate_per_s: float,
+    duration_s: float,
+    *,
+    poisson: bool,
+    spec: RequestSpec,
+    late_threshold_ms: float,
+    sends: _Sends,
+    tally: _Tally,
+    figures: ServerFigures | None,
+    server_error: str | None,
+) -> StepReport:
+    """The rates, percentiles and counts of one step from its tally."""
+    n = len(sends.codes)
+    outcomes = Counter(tally.outcomes)
     ok = outcomes.pop(OK, 0)
-    wall = max(duration_s, last_done - t0)
+    wall = max(duration_s, tally.last_done - sends.t0)
+    latencies_ms, lateness_ms = tally.latencies_ms, tally.lateness_ms
     pct = _percentiles(latencies_ms)
-    sends = [s for s in sent_at if s is not None]
+    sent = [s for s in sends.sent_at if s is not None]
     return StepReport(
-        protocol=transport.protocol,
+        protocol=protocol,
         rate_per_s=float(rate_per_s),
         duration_s=float(duration_s),
         poisson=poisson,
         targets=spec.targets,
         scheduled=n,
-        sent=len(sends),
+        sent=len(sent),
         ok=ok,
         offered_per_s=n / duration_s,
         achieved_per_s=ok / wall,
@@ -559,7 +621,7 @@ async def run_step(
         late_threshold_ms=late_threshold_ms,
         late_sends=sum(1 for x in lateness_ms if x > late_threshold_ms),
         late_max_ms=max(lateness_ms, default=0.0),
-        last_send_s=max(sends) - t0 if sends else 0.0,
+        last_send_s=max(sent) - sends.t0 if sent else 0.0,
         server=figures,
         server_error=server_error,
     )
@@ -745,7 +807,7 @@ def _rates(text: str) -> list[float]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="cddm loadtest",
+        prog="python -m tools.loadtest",
         description="Open-loop load test of the prediction service (latency from the "
         "intended send time; stops at the knee of a rate sweep).",
     )
@@ -780,17 +842,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """CLI entry point; returns 0 when at least one request succeeded, 1 when
-    none did, 2 on bad arguments."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    protocol = args.protocol or ("grpc" if args.grpc and not args.url else "rest")
-    if protocol == "grpc" and not args.grpc:
-        parser.error("--protocol grpc needs --grpc host:port")
-    url = args.url or (None if protocol == "grpc" else "http://127.0.0.1:8000")
+def _rates_of(args: argparse.Namespace, parser: argparse.ArgumentParser) -> list[float]:
+    """The step rates: --rates, a geometric sweep, or one --rate (default 10/s)."""
     if args.rates:
-        rates = args.rates
+        rates: list[float] = args.rates
     elif args.sweep_start is not None:
         try:
             rates = geometric_rates(args.sweep_start, args.sweep_factor, args.sweep_steps)
@@ -807,6 +862,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("rate x duration must be at least one request")
     if biggest > args.max_requests:
         parser.error(f"a step of {biggest:.0f} requests exceeds --max-requests")
+    return rates
+
+
+def _spec_of(
+    args: argparse.Namespace, parser: argparse.ArgumentParser, url: str | None
+) -> RequestSpec:
+    """The request shape from the arguments (and a check of the REST URL)."""
     try:
         spec = RequestSpec(
             agents=args.agents,
@@ -819,6 +881,69 @@ def main(argv: list[str] | None = None) -> int:
             _check_url(url)
     except ValueError as exc:
         parser.error(str(exc))
+    return spec
+
+
+def _progress(s: StepReport) -> None:
+    print(
+        f"{s.protocol} {s.offered_per_s:.1f}/s: ok {s.ok}/{s.scheduled}, "
+        f"achieved {s.achieved_per_s:.1f}/s, p99 {_f(s.p99_ms)} ms",
+        file=sys.stderr,
+    )
+
+
+async def _run_sweep(
+    args: argparse.Namespace,
+    protocol: str,
+    url: str | None,
+    rates: list[float],
+    spec: RequestSpec,
+) -> SweepResult:
+    """The sweep on a transport of ``protocol``, closed afterwards."""
+    transport: Transport
+    if protocol == "grpc":
+        transport = GrpcTransport(
+            args.grpc, timeout_s=args.timeout, request_timeout_ms=args.request_timeout_ms
+        )
+    else:
+        assert url is not None
+        transport = RestTransport(
+            url,
+            timeout_s=args.timeout,
+            request_timeout_ms=args.request_timeout_ms,
+            max_connections=args.max_connections,
+        )
+    try:
+        return await sweep(
+            transport,
+            rates,
+            duration_s=args.duration,
+            spec=spec,
+            poisson=args.poisson,
+            seed=args.seed,
+            metrics_url=url,
+            max_p99_ms=args.max_p99_ms,
+            late_threshold_ms=args.late_ms,
+            timeout_s=args.timeout,
+            pause_s=args.pause,
+            warmup=args.warmup,
+            on_step=_progress,
+        )
+    finally:
+        await transport.aclose()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; returns 0 when at least one request succeeded, 1 when
+    none did, 2 on bad arguments."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    protocol = args.protocol or ("grpc" if args.grpc and not args.url else "rest")
+    if protocol == "grpc" and not args.grpc:
+        parser.error("--protocol grpc needs --grpc host:port")
+    url = args.url or (None if protocol == "grpc" else "http://127.0.0.1:8000")
+    rates = _rates_of(args, parser)
+    spec = _spec_of(args, parser, url)
     config = {
         "url": url,
         "grpc": args.grpc,
@@ -832,48 +957,7 @@ def main(argv: list[str] | None = None) -> int:
         "timeout_s": args.timeout,
         "request_timeout_ms": args.request_timeout_ms,
     }
-
-    def progress(s: StepReport) -> None:
-        print(
-            f"{s.protocol} {s.offered_per_s:.1f}/s: ok {s.ok}/{s.scheduled}, "
-            f"achieved {s.achieved_per_s:.1f}/s, p99 {_f(s.p99_ms)} ms",
-            file=sys.stderr,
-        )
-
-    async def go() -> SweepResult:
-        transport: Transport
-        if protocol == "grpc":
-            transport = GrpcTransport(
-                args.grpc, timeout_s=args.timeout, request_timeout_ms=args.request_timeout_ms
-            )
-        else:
-            assert url is not None
-            transport = RestTransport(
-                url,
-                timeout_s=args.timeout,
-                request_timeout_ms=args.request_timeout_ms,
-                max_connections=args.max_connections,
-            )
-        try:
-            return await sweep(
-                transport,
-                rates,
-                duration_s=args.duration,
-                spec=spec,
-                poisson=args.poisson,
-                seed=args.seed,
-                metrics_url=url,
-                max_p99_ms=args.max_p99_ms,
-                late_threshold_ms=args.late_ms,
-                timeout_s=args.timeout,
-                pause_s=args.pause,
-                warmup=args.warmup,
-                on_step=progress,
-            )
-        finally:
-            await transport.aclose()
-
-    result = asyncio.run(go())
+    result = asyncio.run(_run_sweep(args, protocol, url, rates, spec))
     print(markdown_table(result))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:

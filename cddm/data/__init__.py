@@ -1,4 +1,5 @@
-"""ETH-UCY data: raw reader, prediction windows and model features."""
+"""ETH-UCY data: raw reader, the neighbour and padding rules, prediction windows and
+model features."""
 
 from cddm.data.ethucy import (
     DT,
@@ -20,9 +21,15 @@ from cddm.data.features import (
     integrate_velocity,
     state_features,
 )
+from cddm.data.neighbours import (
+    NEIGHBOUR_RADIUS,
+    left_pad,
+    pad_histories,
+    scene_neighbours,
+    select_neighbours,
+)
 from cddm.data.windows import (
     MIN_OBS,
-    NEIGHBOUR_RADIUS,
     OBS_LEN,
     PRED_LEN,
     WindowSet,
@@ -49,9 +56,13 @@ __all__ = [
     "collate",
     "future_velocity",
     "integrate_velocity",
+    "left_pad",
     "load_split",
     "load_windows",
+    "pad_histories",
     "read_recording",
     "resolve_data_root",
+    "scene_neighbours",
+    "select_neighbours",
     "state_features",
 ]

@@ -8,9 +8,8 @@ training epoch only indexes arrays.
 Histories use only the contiguous run of presence that ends at ``t0``; steps
 before a gap are masked out even if annotated. This is applied identically to
 ego and neighbours, so every history is "left-padded" (masked prefix, observed
-suffix), which is also the form the serving path produces. Padded entries hold
-the earliest observed position so finite differences across the padding
-boundary are zero.
+suffix), which is also the form the serving path produces. Padding and the
+neighbour rule are :mod:`cddm.data.neighbours`, shared with the service.
 """
 
 from __future__ import annotations
@@ -22,6 +21,7 @@ from typing import Final
 import numpy as np
 
 from cddm.data.ethucy import Recording, load_split
+from cddm.data.neighbours import NEIGHBOUR_RADIUS, csr_gather, left_pad, select_neighbours
 
 OBS_LEN: Final = 8
 """Observed steps including the current one (3.2 s at DT = 0.4 s), standard ETH-UCY protocol."""
@@ -32,9 +32,15 @@ PRED_LEN: Final = 12
 MIN_OBS: Final = 2
 """Minimum observed steps for a training window: two points are needed for a velocity."""
 
-NEIGHBOUR_RADIUS: Final = 3.0
-"""Metres; neighbours are agents present at t0 within this distance of the ego at t0
-(the MID / Trajectron++ pedestrian attention radius)."""
+__all__ = [
+    "MIN_OBS",
+    "NEIGHBOUR_RADIUS",
+    "OBS_LEN",
+    "PRED_LEN",
+    "WindowSet",
+    "build_windows",
+    "load_windows",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,7 +110,7 @@ class WindowSet:
     def subset(self, idx: np.ndarray) -> WindowSet:
         """Windows ``idx`` (int array ``[K]``, any order, repeats allowed) as a new set."""
         idx = np.asarray(idx, dtype=np.int64).reshape(-1)
-        edges, offsets = _csr_gather(self.nbr_offsets, idx)
+        edges, offsets = csr_gather(self.nbr_offsets, idx)
         return WindowSet(
             hist=self.hist[idx],
             hist_mask=self.hist_mask[idx],
@@ -130,16 +136,6 @@ class WindowSet:
             "neighbours_max": int(counts.max()) if n else 0,
             "obs_steps_mean": float(self.hist_mask.sum(axis=1).mean()) if n else 0.0,
         }
-
-
-def _csr_gather(offsets: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row indices of the CSR segments ``idx`` and the new offsets ``[len(idx)+1]``."""
-    starts = offsets[idx]
-    counts = offsets[idx + 1] - starts
-    new_offsets = np.zeros(idx.shape[0] + 1, dtype=np.int64)
-    np.cumsum(counts, out=new_offsets[1:])
-    within = np.arange(new_offsets[-1], dtype=np.int64) - np.repeat(new_offsets[:-1], counts)
-    return np.repeat(starts, counts) + within, new_offsets
 
 
 def _run_lengths(present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -175,14 +171,8 @@ def _gather_hist(
         float32 ``[N, OBS_LEN, 2]`` positions left-padded with the earliest
         observed one, and bool ``[N, OBS_LEN]`` mask.
     """
-    n_obs = np.minimum(bwd[t, p], OBS_LEN)
     steps = t[:, None] + np.arange(-OBS_LEN + 1, 1)
-    hist = pos[np.maximum(steps, 0), p[:, None]]
-    first = OBS_LEN - n_obs
-    mask = np.arange(OBS_LEN)[None, :] >= first[:, None]
-    earliest = hist[np.arange(t.shape[0]), first]
-    hist = np.where(mask[:, :, None], hist, earliest[:, None, :])
-    return hist.astype(np.float32), mask
+    return left_pad(pos[np.maximum(steps, 0), p[:, None]], np.minimum(bwd[t, p], OBS_LEN))
 
 
 @dataclass(frozen=True, eq=False)
@@ -216,23 +206,19 @@ def _recording_windows(rec: Recording, need_obs: int, radius: float) -> _Part:
     hist, hist_mask = _gather_hist(pos, bwd, t, p)
     fut = pos[t[:, None] + np.arange(1, PRED_LEN + 1), p[:, None]].astype(np.float32)
 
-    # Candidate neighbours: every agent present at t0 (CSR over steps).
+    # Every agent present at a step, in agent order (CSR over steps): the candidates.
     pt, pp = np.nonzero(present)
-    step_start = np.searchsorted(pt, np.arange(n_steps + 1))
-    cand_rows, cand_offsets = _csr_gather(step_start, t)
-    win = np.repeat(np.arange(t.shape[0]), np.diff(cand_offsets))
-    cand = pp[cand_rows]
-    dist = np.linalg.norm(pos[t[win], cand] - pos[t[win], p[win]], axis=-1)
-    keep = (cand != p[win]) & (dist <= radius)
-    win, cand, dist = win[keep], cand[keep], dist[keep]
-    order = np.lexsort((dist, win))  # by window, nearest first
-    win, cand = win[order], cand[order]
-    nbr_hist, nbr_mask = _gather_hist(pos, bwd, t[win], cand)
+    row = np.full(present.shape, -1, dtype=np.int64)
+    row[pt, pp] = np.arange(pt.shape[0])
+    nbr_offsets, nbr_rows = select_neighbours(
+        pos[pt, pp], np.searchsorted(pt, np.arange(n_steps + 1)), t, row[t, p], radius
+    )
+    nbr_hist, nbr_mask = _gather_hist(pos, bwd, pt[nbr_rows], pp[nbr_rows])
     return _Part(
         hist=hist,
         hist_mask=hist_mask,
         fut=fut,
-        nbr_counts=np.bincount(win, minlength=t.shape[0]).astype(np.int64),
+        nbr_counts=np.diff(nbr_offsets),
         nbr_hist=nbr_hist,
         nbr_mask=nbr_mask,
         ped_id=peds[p].astype(np.int64),

@@ -1,17 +1,26 @@
-"""Model cost: parameters and FLOPs per sampling step (``cddm cost``).
+"""Model cost: parameters and FLOPs per sampling step (``cddm cost``, and every card).
 
-FLOPs are counted by ``torch.utils.flop_counter.FlopCounterMode`` (matmuls and
-attention; it counts a multiply-add as 2 FLOPs) for one agent and one sample,
-so numbers compare with the paper's Table II per trajectory. The encoder runs
-once per agent; the denoiser once per sample per step.
+FLOPs are counted by ``torch.utils.flop_counter.FlopCounterMode`` (a
+multiply-add is 2 FLOPs; element-wise work is not counted) for one agent and
+one sample, so numbers compare with the paper's Table II per trajectory. The
+encoder runs once per agent; the denoiser once per sample per step.
+
+FlopCounterMode has no formula for two kernels this model runs on the CPU,
+so it would silently leave them out: the fused LSTM (``aten.mkldnn_rnn_layer``,
+which is most of the encoder's arithmetic) and the CPU flash attention
+(``aten._scaled_dot_product_flash_attention_for_cpu``). :data:`EXTRA_FORMULAS`
+counts them from their operands' shapes (attention as it runs: over the keys
+padded to ``MIN_KEYS``); ``tests/model/test_cost.py`` checks the totals against
+a count by hand.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from cddm.data.features import batch_from_positions
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
@@ -33,6 +42,43 @@ PAPER_TABLE_II: dict[int, dict[str, float]] = {
 }
 
 
+def _lstm_layer_flops(
+    input_shape: tuple[int, ...],
+    w_ih_shape: tuple[int, ...],
+    w_hh_shape: tuple[int, ...],
+    *args: Any,
+    **kwargs: Any,
+) -> int:
+    """One LSTM layer: the input and recurrent products of every gate, every row, every step.
+
+    input [T, B, D] (or [B, T, D]), W_ih [4H, D], W_hh [4H, H]: 2 * T * B * 4H * (D + H).
+    """
+    rows_times_steps = math.prod(input_shape) // input_shape[-1]
+    return 2 * rows_times_steps * (math.prod(w_ih_shape) + math.prod(w_hh_shape))
+
+
+def _sdpa_cpu_flops(
+    query_shape: tuple[int, ...],
+    key_shape: tuple[int, ...],
+    value_shape: tuple[int, ...],
+    *args: Any,
+    **kwargs: Any,
+) -> int:
+    """Scaled dot-product attention: Q K^T and the weighted sum of V (torch's own formula)."""
+    return int(sdpa_flop_count(query_shape, key_shape, value_shape))
+
+
+EXTRA_FORMULAS: dict[Any, Any] = {
+    torch.ops.aten.mkldnn_rnn_layer: _lstm_layer_flops,
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_cpu_flops,
+}
+
+
+def flop_counter() -> FlopCounterMode:
+    """A FlopCounterMode that also counts the fused LSTM and the CPU attention kernel."""
+    return FlopCounterMode(display=False, custom_mapping=EXTRA_FORMULAS)
+
+
 def example_batch(neighbours: int = 5) -> Any:
     gen = torch.Generator().manual_seed(0)
     ego = torch.cumsum(torch.randn(1, 8, 2, generator=gen) * 0.4, dim=1)
@@ -49,10 +95,10 @@ def count_flops(model: TrajectoryModel, neighbours: int = 5) -> dict[str, int]:
     model.eval()
     batch = example_batch(neighbours)
     with torch.no_grad():
-        with FlopCounterMode(display=False) as enc:
+        with flop_counter() as enc:
             f = model.encode(batch)
         y = torch.zeros(1, 1, model.config.horizon, 2)
-        with FlopCounterMode(display=False) as dec:
+        with flop_counter() as dec:
             model.velocity(y, torch.full((1,), 0.5), f)
     model.train(was_training)
     return {"encoder": int(enc.get_total_flops()), "denoiser_step": int(dec.get_total_flops())}

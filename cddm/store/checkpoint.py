@@ -7,16 +7,15 @@ rebuilds its own model; the sha256 of the weights file is checked on load.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from pathlib import Path
-from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
 
 from cddm import __version__
-from cddm.model.trajectory import ModelConfig, TrajectoryModel
+from cddm.model.trajectory import TrajectoryModel
+from cddm.store.card import Card, CardError
 
 WEIGHTS = "weights.safetensors"
 CARD = "card.json"
@@ -41,42 +40,37 @@ def _fsync_write(path: Path, text: str) -> None:
         os.fsync(fh.fileno())
 
 
-def save_checkpoint(
-    directory: Path, model: TrajectoryModel, card: dict[str, Any]
-) -> dict[str, Any]:
-    """Write weights + card into ``directory`` (created). Returns the full card."""
+def save_checkpoint(directory: Path, model: TrajectoryModel, card: Card) -> Card:
+    """Write weights + card into ``directory`` (created). Returns the completed card
+    (model config, hidden size, parameter counts, package version, weights sha256)."""
     directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     save_file(state, str(directory / WEIGHTS))
-    full = {
-        **card,
-        "config": model.config.to_dict(),
-        "hidden": model.config.denoiser.hidden,
-        "parameters": {
+    full = card.with_(
+        config=model.config,
+        hidden=model.config.denoiser.hidden,
+        parameters={
             "encoder": sum(p.numel() for p in model.encoder.parameters()),
             "denoiser": sum(p.numel() for p in model.denoiser.parameters()),
         },
-        "package_version": __version__,
-        "weights_sha256": sha256_file(directory / WEIGHTS),
-    }
-    _fsync_write(directory / CARD, json.dumps(full, indent=2, sort_keys=True) + "\n")
+        package_version=__version__,
+        weights_sha256=sha256_file(directory / WEIGHTS),
+    )
+    _fsync_write(directory / CARD, full.to_json())
     return full
 
 
-def read_card(directory: Path) -> dict[str, Any]:
+def read_card(directory: Path) -> Card:
     path = directory / CARD
     if not path.is_file():
         raise CheckpointError(f"{path}: no card.json")
     try:
-        card: dict[str, Any] = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}: invalid JSON ({exc})") from exc
-    return card
+        return Card.from_json(path.read_text())
+    except CardError as exc:
+        raise CheckpointError(f"{path}: {exc}") from exc
 
 
-def load_checkpoint(
-    directory: Path, *, verify: bool = True
-) -> tuple[TrajectoryModel, dict[str, Any]]:
+def load_checkpoint(directory: Path, *, verify: bool = True) -> tuple[TrajectoryModel, Card]:
     """Rebuild the model from its card and load its weights (eval mode)."""
     card = read_card(directory)
     weights = directory / WEIGHTS
@@ -84,11 +78,13 @@ def load_checkpoint(
         raise CheckpointError(f"{weights}: missing")
     if verify:
         digest = sha256_file(weights)
-        if digest != card.get("weights_sha256"):
+        if digest != card.weights_sha256:
             raise CheckpointError(
-                f"{weights}: sha256 {digest} does not match the card's {card.get('weights_sha256')}"
+                f"{weights}: sha256 {digest} does not match the card's {card.weights_sha256}"
             )
-    model = TrajectoryModel(ModelConfig.from_dict(card["config"]))
+    if card.config is None:
+        raise CheckpointError(f"{directory / CARD}: no model config")
+    model = TrajectoryModel(card.config)
     model.load_state_dict(load_file(str(weights)))
     model.eval()
     return model, card

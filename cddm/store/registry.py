@@ -22,12 +22,12 @@ import shutil
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from cddm.data import features
 from cddm.eval.cost import count_flops
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
+from cddm.store.card import Card
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 TMP_PREFIX = ".tmp-"
@@ -91,10 +91,11 @@ class Registry:
         self.root = Path(text)
 
     # -- writing -----------------------------------------------------------
-    def publish(
-        self, model_name: str, version: str, model: TrajectoryModel, card: dict[str, Any]
-    ) -> Path:
-        """Atomically add ``version`` of ``model_name``; refuses to overwrite one."""
+    def publish(self, model_name: str, version: str, model: TrajectoryModel, card: Card) -> Path:
+        """Atomically add ``version`` of ``model_name``; refuses to overwrite one.
+
+        The card gains the registry name and version, the serving contract
+        (dt, history, horizon, standardisation), FLOPs and the creation time."""
         _check_name("model", model_name)
         _check_name("version", version)
         parent = self.root / model_name
@@ -103,17 +104,16 @@ class Registry:
             raise RegistryError(f"{model_name}/{version} already exists in {self.root}")
         parent.mkdir(parents=True, exist_ok=True)
         tmp = parent / f"{TMP_PREFIX}{version}-{uuid.uuid4().hex[:8]}"
-        full = {
-            **card,
-            "model": model_name,
-            "version": version,
-            "dt": model.config.dt,
-            "history": model.config.history,
-            "horizon": model.config.horizon,
-            "standardisation": standardisation(),
-            "flops": count_flops(model),
-            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        }
+        full = card.with_(
+            model=model_name,
+            version=version,
+            dt=model.config.dt,
+            history=model.config.history,
+            horizon=model.config.horizon,
+            standardisation=standardisation(),
+            flops=count_flops(model),
+            created=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        )
         try:
             checkpoint.save_checkpoint(tmp, model, full)
             _fsync_file(tmp / checkpoint.WEIGHTS)
@@ -141,14 +141,14 @@ class Registry:
             )
         return sorted(p.name for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
 
-    def card(self, model_name: str, version: str) -> dict[str, Any]:
+    def card(self, model_name: str, version: str) -> Card:
         path = self._path(model_name, version)
         try:
             return checkpoint.read_card(path)
         except checkpoint.CheckpointError as exc:
             raise RegistryError(str(exc)) from exc
 
-    def load(self, model_name: str, version: str) -> tuple[TrajectoryModel, dict[str, Any]]:
+    def load(self, model_name: str, version: str) -> tuple[TrajectoryModel, Card]:
         """Load a version; refuses one whose weights do not match the card's sha256."""
         try:
             return checkpoint.load_checkpoint(self._path(model_name, version), verify=True)
@@ -163,10 +163,10 @@ class Registry:
                 card = self.card(model_name, v)
             except RegistryError:
                 continue
-            if card.get("role") != "student":
+            if card.role != "student":
                 continue
-            steps = int(card["steps"])
-            key = (str(card.get("created", "")), v)
+            steps = card.steps
+            key = (card.created or "", v)
             if steps not in best or key > best[steps]:
                 best[steps] = key
         return {k: best[k][1] for k in sorted(best, reverse=True)}
@@ -195,13 +195,13 @@ class Registry:
                     problems.append(Problem(m, v, "incomplete: weights.safetensors missing"))
                     continue
                 digest = checkpoint.sha256_file(weights)
-                if digest != card.get("weights_sha256"):
+                if digest != card.weights_sha256:
                     problems.append(
                         Problem(
                             m,
                             v,
                             f"corrupt: sha256 {digest[:12]}... != card "
-                            f"{str(card.get('weights_sha256'))[:12]}...",
+                            f"{str(card.weights_sha256)[:12]}...",
                         )
                     )
         return problems

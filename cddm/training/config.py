@@ -11,13 +11,12 @@ Presets (sized by measured seconds per epoch, see docs/results.md):
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
-from typing import Any, Literal
+from typing import Any
 
 from cddm.model.denoiser import DenoiserConfig
 from cddm.model.encoder import EncoderConfig
 from cddm.model.trajectory import ModelConfig
-
-Role = Literal["teacher", "student"]
+from cddm.store.card import Role
 
 
 @dataclass(frozen=True)

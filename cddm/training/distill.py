@@ -32,10 +32,10 @@ from __future__ import annotations
 import copy
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import Any, Literal
+from typing import IO, Any, Literal
 
 import numpy as np
 import torch
@@ -49,8 +49,9 @@ from cddm.diffusion.target import TARGETS, Target, distillation_target
 from cddm.eval.evaluate import evaluate_windows, val_subset
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
+from cddm.store.card import Card, version_name
 from cddm.store.registry import Registry
-from cddm.training.pretrain import ema_update
+from cddm.training.learner import Learner, OptimConfig, freeze, frozen_copy
 
 Method = Literal["cpd", "pd"]
 
@@ -102,21 +103,12 @@ def round_schedule(teacher_steps: int, final_steps: int) -> list[int]:
     return out
 
 
-def _frozen(model: TrajectoryModel) -> TrajectoryModel:
-    m = copy.deepcopy(model).eval()
-    for p in m.parameters():
-        p.requires_grad_(False)
-    return m
-
-
 def _trainable(model: TrajectoryModel, convention: str) -> TrajectoryModel:
     """A copy whose denoiser trains and whose encoder stays frozen (eval)."""
     m = copy.deepcopy(model)
     m.config = replace(m.config, sampler=convention)
     m.train()
-    m.encoder.eval()
-    for p in m.encoder.parameters():
-        p.requires_grad_(False)
+    freeze(m.encoder)
     for p in m.denoiser.parameters():
         p.requires_grad_(True)
     return m
@@ -129,23 +121,16 @@ def _reinit(model: TrajectoryModel, seed: int) -> None:
             mod.reset_parameters()
 
 
-class _Learner:
-    """A trained denoiser with its optimiser, EMA and linear lr decay."""
-
-    def __init__(self, model: TrajectoryModel, cfg: DistillConfig, total: int) -> None:
-        self.model, self.cfg, self.total = model, cfg, total
-        self.params = [p for p in model.denoiser.parameters()]
-        self.opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.ema = _frozen(model)
-
-    def step(self, loss: torch.Tensor, it: int) -> None:
-        for g in self.opt.param_groups:
-            g["lr"] = self.cfg.lr * (1.0 - it / self.total)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.params, self.cfg.grad_clip)
-        self.opt.step()
-        ema_update(self.ema, self.model, self.cfg.ema_decay, it)
+def _learner(model: TrajectoryModel, cfg: DistillConfig) -> Learner[TrajectoryModel]:
+    """The round's optimiser: the learning rate decays to 0 within the round."""
+    optim = OptimConfig(
+        lr=cfg.lr,
+        weight_decay=cfg.weight_decay,
+        grad_clip=cfg.grad_clip,
+        ema_decay=cfg.ema_decay,
+        total_steps=cfg.iterations,
+    )
+    return Learner(model, optim)
 
 
 def _velocity(
@@ -164,22 +149,25 @@ def distill_round(
     train_set: WindowSet,
     gen: torch.Generator,
     progress: bool = False,
-    log: Any = None,
+    log: IO[str] | None = None,
 ) -> tuple[TrajectoryModel, TrajectoryModel | None, dict[str, float]]:
-    """One round; returns the EMA student, the EMA accelerated teacher and mean losses."""
-    s_learn = _Learner(student, cfg, cfg.iterations)
-    a_learn = _Learner(accelerate, cfg, cfg.iterations) if accelerate is not None else None
+    """One round (Algorithm 1, lines 11-27); returns the EMA student, the EMA
+    accelerated teacher and the mean losses."""
+    s_learn = _learner(student, cfg)
+    a_learn = _learner(accelerate, cfg) if accelerate is not None else None
     conv = teacher.config.sampler
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
     n = len(train_set)
     bar = tqdm(range(cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False)
     for it in bar:
+        # 1. a batch, its shared context and the noisy input at a student grid time
         idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).numpy()
         batch = collate(train_set, idx, rotate=True, generator=gen)
         with torch.no_grad():
             f = teacher.encode(batch)
         t = losses.discrete_times(len(idx), student_steps, gen)
         eps = torch.randn(batch.fut_vel.shape, generator=gen)
+        # 2. the frozen teacher's two half-steps give the target
         tgt = distillation_target(
             partial(_velocity, teacher, f=f),
             y0=batch.fut_vel,
@@ -189,34 +177,26 @@ def distill_round(
             target=cfg.target,
             teacher_convention=conv,
         )
+        # 3. the student regresses the teacher's v and the data's v
         v_s = student.velocity(tgt.z_t, tgt.label, f)
         l_teacher = torch.mean((v_s - tgt.v_teacher) ** 2)
         l_true = torch.mean((v_s - tgt.v_true) ** 2)
         loss = (1.0 - cfg.lam) * l_teacher + cfg.lam * l_true
-        s_learn.step(loss, it)
+        s_learn.step(loss)
         sums["student"] += loss.item()
         sums["student_teacher"] += l_teacher.item()
         sums["student_true"] += l_true.item()
+        # 4. collaborative acceleration: a copy of the teacher regresses the same target
         if a_learn is not None and accelerate is not None:
             v_a = accelerate.velocity(tgt.z_t, tgt.label, f)
             l_a = torch.mean((v_a - tgt.v_teacher) ** 2)
-            a_learn.step(l_a, it)
+            a_learn.step(l_a)
             sums["accelerate"] += l_a.item()
         bar.set_postfix(loss=f"{loss.item():.4f}")
         if log is not None and it % 25 == 0:
-            log.write(
-                json.dumps(
-                    {
-                        "event": "iter",
-                        "steps": student_steps,
-                        "iter": it,
-                        "loss": loss.item(),
-                        "l_teacher": l_teacher.item(),
-                        "l_true": l_true.item(),
-                    }
-                )
-                + "\n"
-            )
+            rec = {"event": "iter", "steps": student_steps, "iter": it, "loss": loss.item()}
+            log.write(json.dumps({**rec, "l_teacher": l_teacher.item(), "l_true": l_true.item()}))
+            log.write("\n")
     means = {k: v / cfg.iterations for k, v in sums.items()}
     return s_learn.ema, (a_learn.ema if a_learn is not None else None), means
 
@@ -240,32 +220,222 @@ def _val(
     )
 
 
-def _publish_round(
-    registry: Registry, model_name: str, rdir: Path, versions: dict[str, str]
+@dataclass(frozen=True)
+class Provenance:
+    """Where a distillation run's models come from, recorded in every card it writes."""
+
+    data: dict[str, Any] = field(default_factory=dict)
+    preset: str | None = None
+    ablation: str | None = None
+    student_parent: str | None = None  # weights sha256 of the pretrained small model
+    teacher_source: str | None = None  # weights sha256 of the large teacher
+
+
+@dataclass
+class _Chain:
+    """The state handed from round to round."""
+
+    cfg: DistillConfig
+    conv: str  # the sampler convention the students are trained for
+    template: Card  # the fields every card of the run shares
+    teacher: TrajectoryModel
+    student: TrajectoryModel
+    gen: torch.Generator
+    parent: dict[str, str | None]  # role -> weights sha256 the next round starts from
+    teachers_from: Path | None
+
+
+def _template(cfg: DistillConfig, origin: Provenance, teacher_steps: int) -> Card:
+    """The fields every card of the run shares; each round sets its role, steps and round."""
+    return Card(
+        role="student",
+        steps=teacher_steps,
+        method=cfg.method,
+        data=origin.data,
+        preset=origin.preset,
+        ablation=origin.ablation,
+        student_parent=origin.student_parent,
+        teacher_source=origin.teacher_source,
+        lam=cfg.lam,
+        target=cfg.target,
+        distill_config=cfg.to_dict(),
+        ema_warmup=True,
+    )
+
+
+def _round0(template: Card) -> Card:
+    """The pretrained small model, published as round 0 at the teacher's step count."""
+    return template.with_(
+        method="pretrain", round=0, lam=None, target=None, distill_config=None, ema_warmup=None
+    )
+
+
+def _round_dir(out: Path, n: int, k: int) -> Path:
+    return out / f"round{n:02d}-k{k}"
+
+
+def _check_inputs(
+    cfg: DistillConfig, teacher: TrajectoryModel, student: TrajectoryModel | None
+) -> TrajectoryModel:
+    """The small model to distil; CPD needs one pretrained on the teacher's frozen encoder."""
+    if cfg.method == "pd":
+        return teacher
+    if student is None:
+        raise ValueError("method cpd needs a student (the pretrained small model)")
+    for (name, a), b in zip(
+        teacher.encoder.state_dict().items(), student.encoder.state_dict().values(), strict=True
+    ):
+        if not torch.equal(a, b):
+            raise ValueError(
+                f"student and teacher encoders differ ({name}): the student "
+                "must be pretrained with the teacher's frozen encoder"
+            )
+    return student
+
+
+def _check_record(out: Path, wanted: dict[str, Any]) -> None:
+    """Refuse to continue a run directory that holds another configuration."""
+    record = out / "config.json"
+    if not record.is_file():
+        record.write_text(json.dumps(wanted, indent=2) + "\n")
+    elif json.loads(record.read_text()) != wanted:
+        raise ValueError(
+            f"{out} holds a run with another configuration ({record}); use a new --out directory"
+        )
+
+
+def _check_clash(
+    out: Path, schedule_k: list[int], registry: Registry | None, model_name: str | None
 ) -> None:
+    """Refuse, before training, rounds whose versions the registry model already has."""
+    if registry is None or model_name is None or model_name not in registry.models():
+        return
+    have = set(registry.versions(model_name))
+    clash = [
+        version_name(n, role, k)
+        for n, k in enumerate(schedule_k, start=1)
+        for role in ("student", "teacher")
+        if not (_round_dir(out, n, k) / "report.json").is_file()
+        and version_name(n, role, k) in have
+    ]
+    if clash:
+        raise ValueError(
+            f"registry model {model_name!r} already has {clash}; choose another --model-name"
+        )
+
+
+def _publish(registry: Registry, model_name: str, model: TrajectoryModel, card: Card) -> None:
+    """Publish ``card.version_name()`` unless the registry has it already (a resumed run)."""
+    have = registry.versions(model_name) if model_name in registry.models() else []
+    if card.version_name() not in have:
+        registry.publish(model_name, card.version_name(), model, card)
+
+
+def _publish_round(registry: Registry, model_name: str, rdir: Path, roles: list[str]) -> None:
     """Publish a finished round's checkpoints (those not in the registry yet)."""
-    have = set(registry.versions(model_name)) if model_name in registry.models() else set()
-    for role, version in versions.items():
-        if version not in have:
-            model, card = checkpoint.load_checkpoint(rdir / role)
-            keep = {
-                k: v
-                for k, v in card.items()
-                if k not in ("config", "hidden", "parameters", "package_version", "weights_sha256")
-            }
-            registry.publish(model_name, version, model, keep)
+    for role in roles:
+        model, card = checkpoint.load_checkpoint(rdir / role)
+        _publish(registry, model_name, model, card)
+
+
+def _resume_round(chain: _Chain, rdir: Path) -> dict[str, Any]:
+    """Load a round finished earlier and hand over from it as if it had just run."""
+    done: dict[str, Any] = json.loads((rdir / "report.json").read_text())
+    chain.parent = done["parents_after"]
+    student_m, _ = checkpoint.load_checkpoint(rdir / "student")
+    chain.student = _trainable(student_m, chain.conv)
+    if (rdir / "teacher").is_dir():
+        chain.teacher = frozen_copy(checkpoint.load_checkpoint(rdir / "teacher")[0])
+    elif chain.cfg.method == "pd":
+        chain.teacher = frozen_copy(student_m)
+    elif chain.teachers_from is not None:
+        path = chain.teachers_from / rdir.name / "teacher"
+        chain.teacher = frozen_copy(checkpoint.load_checkpoint(path)[0])
+    chain.gen.set_state(checkpoint.load_tensors(rdir / "rng.safetensors")["rng"])
+    return done
+
+
+def _run_round(
+    chain: _Chain,
+    n: int,
+    k: int,
+    rdir: Path,
+    sets: tuple[WindowSet, WindowSet, np.ndarray],
+    log: IO[str],
+    progress: bool,
+) -> dict[str, Any]:
+    """Train round ``n`` (student steps ``k``), save its checkpoints and report, hand over."""
+    cfg = chain.cfg
+    train_set, val_set, val_idx = sets
+    t0 = time.perf_counter()
+    co_distil = cfg.method == "cpd" and cfg.accelerate and chain.teachers_from is None
+    accel = _trainable(chain.teacher, chain.conv) if co_distil else None
+    s_ema, a_ema, means = distill_round(
+        cfg,
+        teacher=chain.teacher,
+        student=chain.student,
+        accelerate=accel,
+        student_steps=k,
+        train_set=train_set,
+        gen=chain.gen,
+        progress=progress,
+        log=log,
+    )
+    seconds = time.perf_counter() - t0
+    s_val = _val(s_ema, val_set, val_idx, k, cfg, "fp32")
+    rep: dict[str, Any] = {
+        "round": n,
+        "steps": k,
+        "seconds": seconds,
+        "losses": means,
+        "student_val": s_val,
+    }
+    common = chain.template.with_(round=n, steps=k)
+    s_card = common.with_(
+        role="student",
+        parent=chain.parent["student"],
+        metrics={f"val_{m}@{k}": v for m, v in s_val.items()},
+    )
+    s_full = checkpoint.save_checkpoint(rdir / "student", s_ema, s_card)
+    versions = {"student": s_full.version_name()}
+    if a_ema is not None:
+        a_val = _val(a_ema, val_set, val_idx, k, cfg, cfg.eval_precision)
+        rep["teacher_val"] = a_val
+        a_card = common.with_(
+            role="teacher",
+            parent=chain.parent["teacher"],
+            metrics={f"val_{m}@{k}": v for m, v in a_val.items()},
+        )
+        a_full = checkpoint.save_checkpoint(rdir / "teacher", a_ema, a_card)
+        versions["teacher"] = a_full.version_name()
+        chain.parent["teacher"] = a_full.weights_sha256
+    chain.parent["student"] = s_full.weights_sha256
+    checkpoint.save_tensors(rdir / "rng.safetensors", {"rng": chain.gen.get_state()})
+    rep["versions"] = versions
+    rep["parents_after"] = dict(chain.parent)
+    (rdir / "report.json").write_text(json.dumps(rep, indent=2) + "\n")
+    # Hand over to the next round.
+    if a_ema is not None:
+        chain.teacher = frozen_copy(a_ema)
+    elif cfg.method == "pd":
+        chain.teacher = frozen_copy(s_ema)
+    elif chain.teachers_from is not None:
+        path = chain.teachers_from / rdir.name / "teacher"
+        chain.teacher = frozen_copy(checkpoint.load_checkpoint(path)[0])
+    chain.student = _trainable(s_ema, chain.conv)
+    return rep
 
 
 def distill(
     cfg: DistillConfig,
     *,
     teacher: TrajectoryModel,
-    teacher_card: dict[str, Any],
+    teacher_card: Card,
     student: TrajectoryModel | None,
     train_set: WindowSet,
     val_set: WindowSet,
     out: Path,
-    card: dict[str, Any],
+    provenance: Provenance | None = None,
     registry: Registry | None = None,
     model_name: str | None = None,
     progress: bool = True,
@@ -278,177 +448,57 @@ def distill(
     the student trains; for lambda sweeps and target variants on a budget).
     """
     out.mkdir(parents=True, exist_ok=True)
-    teacher_steps = int(teacher_card["steps"])
+    # Dropout draws from torch's global generator, which is seeded at random per
+    # process: seed it, or two runs of one configuration differ.
+    torch.manual_seed(cfg.seed)
+    origin = provenance or Provenance()
+    teacher_steps = teacher_card.steps  # the schedule starts from the card, never a file name
     schedule_k = round_schedule(teacher_steps, cfg.final_steps)
+    student = _check_inputs(cfg, teacher, student)
+    _check_record(
+        out,
+        {
+            "distill_config": cfg.to_dict(),
+            "teacher": teacher_card.weights_sha256,
+            "teachers_from": str(teachers_from) if teachers_from else None,
+        },
+    )
+    _check_clash(out, schedule_k, registry, model_name)
+    template = _template(cfg, origin, teacher_steps)
     conv = "paper" if cfg.target == "paper" else "standard"
-    if cfg.method == "pd":
-        student = teacher
-    if student is None:
-        raise ValueError("method cpd needs a student (the pretrained small model)")
-    if cfg.method == "cpd":
-        for (name, a), b in zip(
-            teacher.encoder.state_dict().items(), student.encoder.state_dict().values(), strict=True
-        ):
-            if not torch.equal(a, b):
-                raise ValueError(
-                    f"student and teacher encoders differ ({name}): the student "
-                    "must be pretrained with the teacher's frozen encoder"
-                )
-    record = out / "config.json"
-    wanted = {
-        "distill_config": cfg.to_dict(),
-        "teacher": teacher_card.get("weights_sha256"),
-        "teachers_from": str(teachers_from) if teachers_from else None,
-    }
-    if record.is_file():
-        had = json.loads(record.read_text())
-        if had != wanted:
-            raise ValueError(
-                f"{out} holds a run with another configuration ({record}); "
-                "use a new --out directory"
-            )
-    else:
-        record.write_text(json.dumps(wanted, indent=2) + "\n")
-    if registry is not None and model_name is not None and model_name in registry.models():
-        have = set(registry.versions(model_name))
-        clash = [
-            f"r{n:02d}-{role}-k{k}"
-            for n, k in enumerate(schedule_k, start=1)
-            for role in ("student", "teacher")
-            if not (out / f"round{n:02d}-k{k}" / "report.json").is_file()
-            and f"r{n:02d}-{role}-k{k}" in have
-        ]
-        if clash:
-            raise ValueError(
-                f"registry model {model_name!r} already has {clash}; choose another --model-name"
-            )
-    teacher = _frozen(teacher)
-    initial_student = student
-    student = _trainable(student, conv)
+    chain = _Chain(
+        cfg=cfg,
+        conv=conv,
+        template=template,
+        teacher=frozen_copy(teacher),
+        student=_trainable(student, conv),
+        gen=torch.Generator().manual_seed(cfg.seed),
+        parent={"student": origin.student_parent, "teacher": teacher_card.weights_sha256},
+        teachers_from=teachers_from,
+    )
     if not cfg.init_student:
-        _reinit(student, cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
-    parent = {"student": card.get("student_parent"), "teacher": teacher_card.get("weights_sha256")}
-    reports: list[dict[str, Any]] = []
+        _reinit(chain.student, cfg.seed)
     full_chain = cfg.method == "cpd" and cfg.accelerate and cfg.init_student
     if registry is not None and model_name is not None and full_chain and teachers_from is None:
         # Round 0: the pretrained small model serves the teacher's step count.
-        v0 = f"r00-student-k{teacher_steps}"
-        if v0 not in (registry.versions(model_name) if model_name in registry.models() else []):
-            registry.publish(
-                model_name,
-                v0,
-                initial_student,
-                {
-                    **card,
-                    "method": "pretrain",
-                    "role": "student",
-                    "round": 0,
-                    "steps": teacher_steps,
-                    "parent": None,
-                    "lambda": None,
-                },
-            )
-    log = (out / "log.jsonl").open("a")
-    for n, k in enumerate(schedule_k, start=1):
-        rdir = out / f"round{n:02d}-k{k}"
-        if (rdir / "report.json").is_file():  # finished earlier: resume after it
-            done = json.loads((rdir / "report.json").read_text())
-            parent = done["parents_after"]
-            student_m, _ = checkpoint.load_checkpoint(rdir / "student")
-            student = _trainable(student_m, conv)
-            if (rdir / "teacher").is_dir():
-                teacher = _frozen(checkpoint.load_checkpoint(rdir / "teacher")[0])
-            elif cfg.method == "pd":
-                teacher = _frozen(student_m)
-            elif teachers_from is not None:
-                teacher = _frozen(
-                    checkpoint.load_checkpoint(teachers_from / rdir.name / "teacher")[0]
-                )
-            gen.set_state(checkpoint.load_tensors(rdir / "rng.safetensors")["rng"])
-            if registry is not None and model_name is not None:  # a crash after the report
-                _publish_round(registry, model_name, rdir, done["versions"])
-            reports.append(done)
-            continue
-        t0 = time.perf_counter()
-        co_distil = cfg.method == "cpd" and cfg.accelerate and teachers_from is None
-        accel = _trainable(teacher, conv) if co_distil else None
-        s_ema, a_ema, means = distill_round(
-            cfg,
-            teacher=teacher,
-            student=student,
-            accelerate=accel,
-            student_steps=k,
-            train_set=train_set,
-            gen=gen,
-            progress=progress,
-            log=log,
-        )
-        seconds = time.perf_counter() - t0
-        s_val = _val(s_ema, val_set, val_idx, k, cfg, "fp32")
-        rep: dict[str, Any] = {
-            "round": n,
-            "steps": k,
-            "seconds": seconds,
-            "losses": means,
-            "student_val": s_val,
-        }
-        common = {
-            **card,
-            "method": cfg.method,
-            "round": n,
-            "steps": k,
-            "lambda": cfg.lam,
-            "target": cfg.target,
-            "distill_config": cfg.to_dict(),
-            "ema_warmup": True,
-        }
-        s_card = {
-            **common,
-            "role": "student",
-            "parent": parent["student"],
-            "metrics": {f"val_{m}@{k}": v for m, v in s_val.items()},
-        }
-        s_full = checkpoint.save_checkpoint(rdir / "student", s_ema, s_card)
-        versions = {"student": f"r{n:02d}-student-k{k}"}
-        if a_ema is not None:
-            a_val = _val(a_ema, val_set, val_idx, k, cfg, cfg.eval_precision)
-            rep["teacher_val"] = a_val
-            a_card = {
-                **common,
-                "role": "teacher",
-                "parent": parent["teacher"],
-                "metrics": {f"val_{m}@{k}": v for m, v in a_val.items()},
-            }
-            a_full = checkpoint.save_checkpoint(rdir / "teacher", a_ema, a_card)
-            versions["teacher"] = f"r{n:02d}-teacher-k{k}"
-            parent["teacher"] = a_full["weights_sha256"]
-        parent["student"] = s_full["weights_sha256"]
-        checkpoint.save_tensors(rdir / "rng.safetensors", {"rng": gen.get_state()})
-        rep["versions"] = versions
-        rep["parents_after"] = dict(parent)
-        (rdir / "report.json").write_text(json.dumps(rep, indent=2) + "\n")
-        if registry is not None and model_name is not None:
-            _publish_round(registry, model_name, rdir, versions)
-        log.write(json.dumps({"event": "round", **rep}) + "\n")
-        log.flush()
-        if progress:
-            tqdm.write(
-                json.dumps(
-                    {"round": n, "steps": k, "seconds": round(seconds, 1), "student_val": s_val}
-                )
-            )
-        reports.append(rep)
-        # Hand over to the next round.
-        if a_ema is not None:
-            teacher = _frozen(a_ema)
-        elif cfg.method == "pd":
-            teacher = _frozen(s_ema)
-        elif teachers_from is not None:
-            teacher = _frozen(checkpoint.load_checkpoint(teachers_from / rdir.name / "teacher")[0])
-        student = _trainable(s_ema, conv)
-    log.close()
+        _publish(registry, model_name, student, _round0(template))
+    val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
+    reports: list[dict[str, Any]] = []
+    with (out / "log.jsonl").open("a") as log:
+        for n, k in enumerate(schedule_k, start=1):
+            rdir = _round_dir(out, n, k)
+            if (rdir / "report.json").is_file():  # finished earlier: resume after it
+                rep = _resume_round(chain, rdir)
+            else:
+                rep = _run_round(chain, n, k, rdir, (train_set, val_set, val_idx), log, progress)
+                log.write(json.dumps({"event": "round", **rep}) + "\n")
+                log.flush()
+                if progress:
+                    brief = {"round": n, "steps": k, "seconds": round(rep["seconds"], 1)}
+                    tqdm.write(json.dumps({**brief, "student_val": rep["student_val"]}))
+            if registry is not None and model_name is not None:  # also after a crash
+                _publish_round(registry, model_name, rdir, list(rep["versions"]))
+            reports.append(rep)
     return reports
 
 

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from cddm.model.trajectory import TrajectoryModel
+from cddm.store.card import Card
 from cddm.store.registry import Registry
 from cddm.training.config import model_config
 from service.main import Running, serve
@@ -29,20 +30,16 @@ def tiny_registry(tmp_path_factory: pytest.TempPathFactory) -> Path:
             "ped",
             f"r0{seed}-student-k{steps}",
             model,
-            {
-                "role": "student",
-                "steps": steps,
-                "method": "cpd",
-                "round": seed,
-                "metrics": {"val_min_ade": 0.5},
-            },
+            Card(
+                role="student", steps=steps, method="cpd", round=seed, metrics={"val_min_ade": 0.5}
+            ),
         )
     torch.manual_seed(3)
     reg.publish(
         "ped",
         "r02-teacher-k2",
         TrajectoryModel(model_config(TINY)).eval(),
-        {"role": "teacher", "steps": 2, "method": "cpd", "round": 2},
+        Card(role="teacher", steps=2, method="cpd", round=2),
     )
     return root
 

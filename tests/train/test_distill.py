@@ -17,6 +17,7 @@ from cddm.diffusion import losses
 from cddm.diffusion.target import distillation_target
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
+from cddm.store.card import Card
 from cddm.store.registry import Registry
 from cddm.training.config import model_config
 from cddm.training.distill import (
@@ -88,11 +89,13 @@ def test_a_tiny_round_lowers_the_distillation_loss(synthetic_windows) -> None:
 @pytest.fixture
 def pretrained(tmp_path: Path, tiny_model):
     t_dir = tmp_path / "teacher"
-    checkpoint.save_checkpoint(t_dir, tiny_model, {"role": "teacher", "steps": 8})
+    checkpoint.save_checkpoint(t_dir, tiny_model, Card(role="teacher", steps=8, method="pretrain"))
     small = TrajectoryModel(model_config(TINY.override(hidden=4)))
     small.encoder.load_state_dict(tiny_model.encoder.state_dict())
     s_dir = tmp_path / "student"
-    checkpoint.save_checkpoint(s_dir, small.eval(), {"role": "student", "steps": 8})
+    checkpoint.save_checkpoint(
+        s_dir, small.eval(), Card(role="student", steps=8, method="pretrain")
+    )
     return t_dir, s_dir
 
 
@@ -112,20 +115,21 @@ def test_rounds_publish_and_resume(tmp_path: Path, pretrained, synthetic_windows
         train_set=train,
         val_set=val,
         out=tmp_path / "run",
-        card={},
         registry=reg,
         model_name="ped",
         progress=False,
     )
     assert [r["steps"] for r in reports] == [4, 2]
     assert reg.servable("ped") == {8: "r00-student-k8", 4: "r01-student-k4", 2: "r02-student-k2"}
-    assert reg.card("ped", "r00-student-k8")["method"] == "pretrain"
-    assert reg.card("ped", "r00-student-k8")["config"]["sampler"] == "standard"
+    r0 = reg.card("ped", "r00-student-k8")
+    assert r0.method == "pretrain"
+    assert r0.config is not None and r0.config.sampler == "standard"
     card = reg.card("ped", "r02-student-k2")
-    assert card["role"] == "student" and card["round"] == 2 and card["lambda"] == 0.5
-    assert card["parent"] == reg.card("ped", "r01-student-k4")["weights_sha256"]
-    assert card["config"]["sampler"] == ("paper" if target == "paper" else "standard")
-    assert reg.card("ped", "r02-teacher-k2")["role"] == "teacher"
+    assert card.role == "student" and card.round == 2 and card.lam == 0.5
+    assert card.parent == reg.card("ped", "r01-student-k4").weights_sha256
+    assert card.config is not None
+    assert card.config.sampler == ("paper" if target == "paper" else "standard")
+    assert reg.card("ped", "r02-teacher-k2").role == "teacher"
     assert reg.verify() == []
     # Running again skips finished rounds (and does not re-publish).
     again = distill(
@@ -136,7 +140,6 @@ def test_rounds_publish_and_resume(tmp_path: Path, pretrained, synthetic_windows
         train_set=train,
         val_set=val,
         out=tmp_path / "run",
-        card={},
         registry=reg,
         model_name="ped",
         progress=False,
@@ -165,7 +168,6 @@ def test_pd_and_ablations(tmp_path: Path, pretrained, synthetic_windows) -> None
         train_set=train,
         val_set=val,
         out=tmp_path / "pd",
-        card={},
         progress=False,
     )
     assert [r["steps"] for r in reports] == [4] and "teacher_val" not in reports[0]
@@ -222,7 +224,6 @@ def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_wind
         train_set=train,
         val_set=val,
         out=tmp_path / "main",
-        card={},
         progress=False,
     )
     reports = distill(
@@ -233,7 +234,6 @@ def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_wind
         train_set=train,
         val_set=val,
         out=tmp_path / "lam0",
-        card={},
         progress=False,
         teachers_from=tmp_path / "main",
     )
@@ -294,7 +294,6 @@ def test_resume_republishes_and_refuses_changed_config(
         student=student,
         train_set=train,
         val_set=val,
-        card={},
         registry=reg,
         progress=False,
     )

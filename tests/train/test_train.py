@@ -13,10 +13,11 @@ from cddm.cli import main
 from cddm.data.features import collate
 from cddm.eval.evaluate import evaluate_checkpoint
 from cddm.store import checkpoint
+from cddm.store.card import Card
 from cddm.training.pretrain import pretrain
 from tests.conftest import TINY
 
-CARD = {"data": {"dataset": "synthetic"}}
+DATA = {"dataset": "synthetic"}
 
 
 def _epochs(run: Path) -> list[dict]:
@@ -33,7 +34,7 @@ def test_smoke_training_lowers_the_loss(tmp_path: Path, synthetic_windows) -> No
         train_set=train,
         val_set=val,
         out=tmp_path / "t",
-        card=CARD,
+        data=DATA,
         progress=False,
     )
     losses = [r["train_loss"] for r in _epochs(tmp_path / "t")]
@@ -41,8 +42,8 @@ def test_smoke_training_lowers_the_loss(tmp_path: Path, synthetic_windows) -> No
     assert losses[-1] < 0.8 * losses[0]
     assert (info.best_dir / "weights.safetensors").is_file()
     card = checkpoint.read_card(info.best_dir)
-    assert card["role"] == "teacher" and card["hidden"] == 8 and card["steps"] == 8
-    assert card["metrics"]["val_windows"] == min(16, len(val))
+    assert card.role == "teacher" and card.hidden == 8 and card.steps == 8
+    assert card.metrics is not None and card.metrics["val_windows"] == min(16, len(val))
 
 
 def test_resume_reproduces_uninterrupted_run(tmp_path: Path, synthetic_windows) -> None:
@@ -54,7 +55,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path: Path, synthetic_windows) 
         train_set=train,
         val_set=val,
         out=tmp_path / "a",
-        card=CARD,
+        data=DATA,
         progress=False,
     )
     # The same run interrupted after 2 of 3 epochs, then resumed.
@@ -65,13 +66,13 @@ def test_resume_reproduces_uninterrupted_run(tmp_path: Path, synthetic_windows) 
         train_set=train,
         val_set=val,
         out=out_c,
-        card=CARD,
+        data=DATA,
         progress=False,
         stop_after=2,
     )
     assert json.loads((out_c / "state" / "state.json").read_text())["epoch"] == 2
     pretrain(
-        cfg, role="teacher", train_set=train, val_set=val, out=out_c, card=CARD, progress=False
+        cfg, role="teacher", train_set=train, val_set=val, out=out_c, data=DATA, progress=False
     )
     a = checkpoint.load_tensors(tmp_path / "a" / "state" / "state.safetensors")
     c = checkpoint.load_tensors(out_c / "state" / "state.safetensors")
@@ -89,7 +90,7 @@ def test_student_shares_the_frozen_teacher_encoder(tmp_path: Path, synthetic_win
         train_set=train,
         val_set=val,
         out=tmp_path / "t",
-        card=CARD,
+        data=DATA,
         progress=False,
     )
     student = pretrain(
@@ -98,7 +99,7 @@ def test_student_shares_the_frozen_teacher_encoder(tmp_path: Path, synthetic_win
         train_set=train,
         val_set=val,
         out=tmp_path / "s",
-        card=CARD,
+        data=DATA,
         encoder_from=teacher.best_dir,
         progress=False,
     )
@@ -108,8 +109,8 @@ def test_student_shares_the_frozen_teacher_encoder(tmp_path: Path, synthetic_win
         t_model.encoder.state_dict().items(), s_model.encoder.state_dict().items(), strict=True
     ):
         assert torch.equal(a, b), k
-    assert s_card["encoder_from"] == t_card["weights_sha256"]
-    assert s_card["hidden"] == 4 and s_card["role"] == "student"
+    assert s_card.encoder_from == t_card.weights_sha256
+    assert s_card.hidden == 4 and s_card.role == "student"
     with pytest.raises(ValueError, match="encoder_from"):
         pretrain(
             TINY,
@@ -117,7 +118,7 @@ def test_student_shares_the_frozen_teacher_encoder(tmp_path: Path, synthetic_win
             train_set=train,
             val_set=val,
             out=tmp_path / "x",
-            card=CARD,
+            data=DATA,
             progress=False,
         )
 
@@ -127,15 +128,16 @@ def test_checkpoint_round_trip_is_bit_identical(
 ) -> None:
     train, _ = synthetic_windows
     batch = collate(train, np.arange(4), rotate=False, generator=None)
-    checkpoint.save_checkpoint(tmp_path / "ck", tiny_model, {"role": "teacher"})
+    checkpoint.save_checkpoint(
+        tmp_path / "ck", tiny_model, Card(role="teacher", steps=8, method="pretrain")
+    )
     loaded, card = checkpoint.load_checkpoint(tmp_path / "ck")
     noise = torch.randn(4, 3, 12, 2, generator=torch.Generator().manual_seed(0))
     a = tiny_model.sample(batch, num_samples=3, steps=4, noise=noise)
     b = loaded.sample(batch, num_samples=3, steps=4, noise=noise)
     assert torch.equal(a, b)
-    assert card["parameters"]["denoiser"] == sum(
-        p.numel() for p in tiny_model.denoiser.parameters()
-    )
+    assert card.parameters is not None
+    assert card.parameters["denoiser"] == sum(p.numel() for p in tiny_model.denoiser.parameters())
     # A corrupted weights file is refused with a clear error.
     w = tmp_path / "ck" / "weights.safetensors"
     data = bytearray(w.read_bytes())
@@ -148,7 +150,9 @@ def test_checkpoint_round_trip_is_bit_identical(
 def test_evaluate_checkpoint_reports_seeds_and_windows(
     tmp_path: Path, tiny_model, synthetic_root
 ) -> None:
-    checkpoint.save_checkpoint(tmp_path / "ck", tiny_model, {"role": "teacher"})
+    checkpoint.save_checkpoint(
+        tmp_path / "ck", tiny_model, Card(role="teacher", steps=8, method="pretrain")
+    )
     res = evaluate_checkpoint(
         tmp_path / "ck",
         data_root=synthetic_root,
@@ -260,30 +264,13 @@ def test_resume_from_an_interrupted_state_swap(tmp_path: Path, synthetic_windows
         train_set=train,
         val_set=val,
         out=out,
-        card=CARD,
+        data=DATA,
         progress=False,
         stop_after=2,
     )
     # Killed between the two renames of the next save: only state.old/ is left.
     (out / "state").rename(out / "state.old")
     (out / "state.tmp").mkdir()  # and a half-written temporary directory
-    pretrain(cfg, role="teacher", train_set=train, val_set=val, out=out, card=CARD, progress=False)
+    pretrain(cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False)
     assert [r["epoch"] for r in _epochs(out)] == [1, 2, 3]
     assert (out / "state").is_dir() and not (out / "state.old").exists()
-
-
-def test_ema_warmup_forgets_the_initial_weights() -> None:
-    from torch import nn
-
-    from cddm.training.pretrain import ema_decay_at, ema_update
-
-    assert ema_decay_at(0.995, 0) == pytest.approx(0.1)
-    assert ema_decay_at(0.995, 10_000) == 0.995
-    ema, model = nn.Linear(1, 1, bias=False), nn.Linear(1, 1, bias=False)
-    with torch.no_grad():
-        ema.weight.fill_(100.0)  # the initial weights
-        model.weight.fill_(1.0)
-    for step in range(320):  # a cpu-preset teacher run
-        ema_update(ema, model, 0.995, step)
-    # Without warm-up 0.995**320 ~ 20% of the initial 100 would remain (~21).
-    assert abs(ema.weight.item() - 1.0) < 1.0

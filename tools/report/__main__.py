@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from cddm.eval.manifest import MANIFEST_NAME
 from tools.report.bench import write_benchmarks
 from tools.report.results import write_results
 
@@ -15,6 +16,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results", default="results", help="results root (default: ./results)")
     p.add_argument("--out", default="docs/results.md", help="the results page to write")
     args = p.parse_args(argv)
+    manifest = Path(args.results) / "cpu" / MANIFEST_NAME
+    if not manifest.is_file():
+        print(
+            f"note: no {manifest}, so no evaluation results are shown "
+            "(python -m tools.migrate_manifest records results evaluated before it existed)",
+            file=sys.stderr,
+        )
     path = write_results(Path(args.results), Path(args.out))
     print(f"wrote {path}")
     bench = write_benchmarks(Path(args.results), Path(args.out).parent / "benchmarks.md")

@@ -1,6 +1,7 @@
-"""The distillation part of ``docs/results.md`` (issue 3): Table III layout,
-Table V ablations, Table VI best-of-N, target variants, lambda sweep, the
-headline ratio and the Figure 4 plot, all from ``results/cpu/*/distill``."""
+"""The distillation part of ``docs/results.md``: Table III layout, Table V
+ablations, Table VI best-of-N, target variants, lambda sweep, the headline
+ratio and the Figure 4 plot. Every evaluation result is found through the
+results manifest (:class:`tools.report.index.ResultIndex`)."""
 
 from __future__ import annotations
 
@@ -12,9 +13,12 @@ from typing import Any
 
 from cddm.data.ethucy import SCENES
 from cddm.eval.cost import cost_report
+from cddm.training.distill import PRESETS
+from tools.report.index import ResultIndex, Summary
 from tools.report.paper_numbers import PAPER_STEPS, paper_value
 
 METHODS = ("Baseline", "DDIM", "PD", "CDDM")
+RUN_OF = {"PD": "pd-exact", "CDDM": "cpd-exact"}  # Table III's distilled methods: their runs
 PAPER_TABLE_V = {  # ablation -> (ADE, FDE) on ETH, H=16, K=4
     "no-collab-accel": (0.49, 0.78),
     "no-collab-compress": (0.76, 0.81),
@@ -29,45 +33,37 @@ PAPER_TABLE_VI = {  # N -> ((ADE, FDE) at K=4, (ADE, FDE) at K=2)
     20: ((0.46, 0.69), (0.49, 0.74)),
     40: ((0.42, 0.52), (0.43, 0.56)),
 }
+Cell = tuple[Summary, Summary] | None
 
 
 def _load(path: Path) -> Any:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def _metric(res: Any, k: int) -> tuple[dict[str, Any], dict[str, Any]] | None:
-    if res is None or str(k) not in res["results"]:
-        return None
-    r = res["results"][str(k)]
-    return r["min_ade"], r["min_fde"]
+def _train_summary(idx: ResultIndex, scene: str, run: str) -> Path:
+    """Where scripts/run_distill_cpu.sh keeps a distillation run's training summary."""
+    return idx.cpu / scene / "distill" / f"{run}-train.json"
 
 
-def lookup(
-    cpu: Path, scene: str, method: str, k: int, split: str = "test"
-) -> tuple[dict[str, Any], dict[str, Any]] | None:
+def lookup(idx: ResultIndex, scene: str, method: str, k: int, split: str = "test") -> Cell:
     """(ADE summary, FDE summary) of one Table III cell of ours, or None.
 
+    Baseline: the pretrained H=256 model at K=128, below that the accelerated
+    teachers of the CPD run. DDIM (and every method at K=128): the pretrained
+    H=16 model, evaluated by the pretraining benchmark or the ``ddim`` run.
     ``split="val"``: the H=16 cells that scripts/run_distill_cpu.sh also
     evaluates on the validation split (DDIM at 128, 4 and 2; PD and CDDM at 4, 2).
     """
-    d = cpu / scene / "distill"
-    tag = "" if split == "test" else f"{split}-"
     if method == "Baseline":
-        if tag:
-            return None
-        return (
-            _metric(_load(cpu / scene / "teacher.json"), k)
-            if k == 128
-            else _metric(_load(d / f"cpd-exact-teacher-k{k}.json"), k)
-        )
+        run = "pretrain" if k == 128 else "cpd-exact"
+        return idx.metric(run, scene, k, role="teacher", split=split)
     if k == 128 or method == "DDIM":
-        pretrained = None if tag else _metric(_load(cpu / scene / "student.json"), k)
-        return pretrained or _metric(_load(d / f"{tag}ddim-student.json"), k)
-    name = "pd-exact" if method == "PD" else "cpd-exact"
-    return _metric(_load(d / f"{tag}{name}-student-k{k}.json"), k)
+        pretrained = idx.metric("pretrain", scene, k, split=split)
+        return pretrained or idx.metric("ddim", scene, k, split=split)
+    return idx.metric(RUN_OF[method], scene, k, split=split)
 
 
-def _val_section(cpu: Path, have: list[str]) -> list[str]:
+def _val_section(idx: ResultIndex, have: list[str]) -> list[str]:
     """Table III's H=16 rows at K = 4 and 2 on the validation split, beside test."""
     methods = ("DDIM", "PD", "CDDM")
     keys = [("DDIM", 128)] + [(m, k) for k in (4, 2) for m in methods]
@@ -85,7 +81,7 @@ def _val_section(cpu: Path, have: list[str]) -> list[str]:
     rows = [*have, "average"] if len(have) == len(SCENES) else have
     for s in rows:
         for split in ("val", "test"):
-            cells = [_pair(cpu, "avg" if s == "average" else s, m, k, split) for m, k in keys]
+            cells = [_pair(idx, "avg" if s == "average" else s, m, k, split) for m, k in keys]
             lines.append(
                 f"| {s} | {split} | "
                 + " | ".join("–" if c is None else f"{c[0]:.3f} / {c[1]:.3f}" for c in cells)
@@ -96,7 +92,7 @@ def _val_section(cpu: Path, have: list[str]) -> list[str]:
         for k in (4, 2):
             wins = []
             for s in have:
-                c, p, d = (_pair(cpu, s, m, k, split) for m in methods[::-1])
+                c, p, d = (_pair(idx, s, m, k, split) for m in methods[::-1])
                 if c is None or p is None or d is None:
                     continue
                 best = all(c[i] < o[i] for o in (p, d) for i in (0, 1))
@@ -110,9 +106,15 @@ def _val_section(cpu: Path, have: list[str]) -> list[str]:
     return lines
 
 
-def _budget_section(eth: Path) -> list[str]:
-    """ETH: CPD (same teacher chain) and PD at the preset's iterations and at 4x."""
-    runs = sorted(f.name[: -len("-train.json")] for f in eth.glob("*-it*-train.json"))
+def _iterations(idx: ResultIndex, scene: str, run: str) -> int | None:
+    train = _load(_train_summary(idx, scene, run))
+    return None if train is None else int(train["config"]["iterations"])
+
+
+def _budget_section(idx: ResultIndex) -> list[str]:
+    """ETH: CPD (same teacher chain) and PD at the preset's iterations and at more."""
+    preset = PRESETS["cpu"].iterations
+    runs = sorted(r for r in idx.runs("eth") if (_iterations(idx, "eth", r) or preset) > preset)
     if not runs:
         return []
     lines = [
@@ -126,20 +128,19 @@ def _budget_section(eth: Path) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for name in ("cpd-exact", "pd-exact", *runs):
-        train = _load(eth / f"{name}-train.json")
-        it = "–" if train is None else str(train["config"]["iterations"])
+        it = _iterations(idx, "eth", name)
         cells = [
-            _fmt(_metric(_load(eth / f"{tag}{name}-student-k{k}.json"), k))
-            for tag in ("", "val-")
+            _fmt(idx.metric(name, "eth", k, split=split))
+            for split in ("test", "val")
             for k in (4, 2)
         ]
-        lines.append(f"| {name} | {it} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {'–' if it is None else it} | " + " | ".join(cells) + " |")
     return lines
 
 
-def _spread_section(eth: Path) -> list[str]:
+def _spread_section(idx: ResultIndex) -> list[str]:
     """scripts/sample_spread.py: best-of-N errors beside how far the samples scatter."""
-    sp = _load(eth / "spread.json")
+    sp = _load(idx.cpu / "eth" / "distill" / "spread.json")
     if sp is None:
         return []
     lines = [
@@ -199,8 +200,8 @@ def _paper(scene: str, method: str, k: int) -> str:
     return "–" if v is None else f"{v[0]:.2f} / {v[1]:.2f}"
 
 
-def _avg(cpu: Path, method: str, k: int, split: str = "test") -> tuple[float, float] | None:
-    cells = [lookup(cpu, s, method, k, split) for s in SCENES]
+def _avg(idx: ResultIndex, method: str, k: int, split: str = "test") -> tuple[float, float] | None:
+    cells = [lookup(idx, s, method, k, split) for s in SCENES]
     if any(c is None for c in cells):
         return None
     return (
@@ -210,21 +211,21 @@ def _avg(cpu: Path, method: str, k: int, split: str = "test") -> tuple[float, fl
 
 
 def _pair(
-    cpu: Path, scene: str, method: str, k: int, split: str = "test"
+    idx: ResultIndex, scene: str, method: str, k: int, split: str = "test"
 ) -> tuple[float, float] | None:
     """Mean (ADE, FDE) of one cell, or of the five-scene average for scene 'avg'."""
     if scene == "avg":
-        return _avg(cpu, method, k, split)
-    cell = lookup(cpu, scene, method, k, split)
+        return _avg(idx, method, k, split)
+    cell = lookup(idx, scene, method, k, split)
     return None if cell is None else (cell[0]["mean"], cell[1]["mean"])
 
 
-def _verdict(cpu: Path, have: list[str]) -> list[str]:
+def _verdict(idx: ResultIndex, have: list[str]) -> list[str]:
     """Says plainly, per scene and K, whether CDDM beats PD and DDIM (ADE and FDE)."""
     out = []
     for s in have + (["avg"] if len(have) == len(SCENES) else []):
         for k in (4, 2):
-            cells = {m: _pair(cpu, s, m, k) for m in ("CDDM", "PD", "DDIM")}
+            cells = {m: _pair(idx, s, m, k) for m in ("CDDM", "PD", "DDIM")}
             c = cells["CDDM"]
             if c is None:
                 continue
@@ -245,17 +246,17 @@ def _verdict(cpu: Path, have: list[str]) -> list[str]:
     return out
 
 
-def _target_check(cpu: Path) -> list[str]:
-    """Issue 3's target on the five-scene test average, each part met or not."""
-    b = _avg(cpu, "Baseline", 128)
+def _target_check(idx: ResultIndex) -> list[str]:
+    """The distillation target on the five-scene test average, each part met or not."""
+    b = _avg(idx, "Baseline", 128)
     out = []
     for k in (4, 2):
-        c = _avg(cpu, "CDDM", k)
+        c = _avg(idx, "CDDM", k)
         paper = paper_value("avg", "CDDM", k)
         if c is None or b is None or paper is None:
             out.append(f"- Target at K={k}: not checkable yet (five-scene average incomplete).")
             continue
-        others = {m: _avg(cpu, m, k) for m in ("PD", "DDIM")}
+        others = {m: _avg(idx, m, k) for m in ("PD", "DDIM")}
         parts = [
             f"at or below the paper's CDDM row {paper[0]:.2f} / {paper[1]:.2f}: "
             + ("met" if c[0] <= paper[0] and c[1] <= paper[1] else "NOT met"),
@@ -274,7 +275,7 @@ def _target_check(cpu: Path) -> list[str]:
     return out
 
 
-def _tried(eth: Path) -> list[str]:
+def _tried(idx: ResultIndex) -> list[str]:
     """What else was run on ETH to look for CDDM's edge, each at K = 4 / 2 (test)."""
     runs = (
         ("the paper's target as written", "cpd-paper"),
@@ -285,7 +286,7 @@ def _tried(eth: Path) -> list[str]:
     )
     parts = []
     for label, name in runs:
-        cells = [_metric(_load(eth / f"{name}-student-k{k}.json"), k) for k in (4, 2)]
+        cells = [idx.metric(name, "eth", k) for k in (4, 2)]
         if all(c is None for c in cells):
             continue
         parts.append(f"{label} {_fmt(cells[0])} at K=4, {_fmt(cells[1])} at K=2")
@@ -298,7 +299,7 @@ def _tried(eth: Path) -> list[str]:
     ]
 
 
-def _plot_fig4(cpu: Path, scene: str, png: Path) -> bool:
+def _plot_fig4(idx: ResultIndex, scene: str, png: Path) -> bool:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -308,7 +309,7 @@ def _plot_fig4(cpu: Path, scene: str, png: Path) -> bool:
     drawn = False
     for i, (ax, name) in enumerate(zip(axes, ("minADE20", "minFDE20"), strict=True)):
         for method, style in zip(METHODS, ("k--", "o-", "s-", "D-"), strict=True):
-            pts = [(k, p[i]) for k in PAPER_STEPS if (p := _pair(cpu, scene, method, k))]
+            pts = [(k, p[i]) for k in PAPER_STEPS if (p := _pair(idx, scene, method, k))]
             if not pts:
                 continue
             ks, vals = [k for k, _ in pts], [v for _, v in pts]
@@ -347,13 +348,14 @@ def _run_seconds(path: Path, train_windows: int | None) -> str:
     )
 
 
-def distill_section(results_root: Path, docs: Path) -> list[str]:
-    cpu = results_root / "cpu"
-    have = [s for s in SCENES if (cpu / s / "distill").is_dir()]
-    lines = ["", "## Distillation: CPD vs PD vs DDIM (issue 3, Table III layout)", ""]
-    if not have:
-        return [*lines, "No distillation run yet."]
-    lines += [
+def _scenes_with_distillation(idx: ResultIndex) -> list[str]:
+    """Scenes with any result besides the pretraining benchmark's."""
+    return [s for s in SCENES if any(r != "pretrain" for r in idx.runs(s))]
+
+
+def _table_iii(idx: ResultIndex, have: list[str]) -> list[str]:
+    """Ours beside the paper, per scene, method and K."""
+    lines = [
         "Ours: the `cpu` preset (`scripts/run_distill_cpu.sh`), CPD with the exact target",
         "(`--target exact`), lambda = 0.5; PD is the usual Salimans & Ho method on the H=16",
         "model (lambda = 0, exact target); DDIM is the pretrained H=16 model at fewer steps.",
@@ -371,13 +373,17 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
         for m in METHODS:
             lines.append(
                 f"| {s} | ours {m} | "
-                + " | ".join(_fmt(lookup(cpu, s, m, k)) for k in PAPER_STEPS)
+                + " | ".join(_fmt(lookup(idx, s, m, k)) for k in PAPER_STEPS)
                 + " |"
             )
             lines.append(
                 f"| {s} | paper {m} | " + " | ".join(_paper(s, m, k) for k in PAPER_STEPS) + " |"
             )
-    lines += [
+    return lines
+
+
+def _average_table(idx: ResultIndex) -> list[str]:
+    lines = [
         "",
         "Five-scene average:",
         "",
@@ -387,22 +393,25 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
     for m in METHODS:
         cells = []
         for k in PAPER_STEPS:
-            v = _avg(cpu, m, k)
+            v = _avg(idx, m, k)
             cells.append("incomplete" if v is None else f"{v[0]:.3f} / {v[1]:.3f}")
         lines.append(f"| ours {m} | " + " | ".join(cells) + " |")
         lines.append(
             f"| paper {m} | " + " | ".join(_paper("avg", m, k) for k in PAPER_STEPS) + " |"
         )
+    return lines
 
-    # Headline.
+
+def _headline(idx: ResultIndex, have: list[str]) -> list[str]:
+    """CDDM's accuracy relative to our baseline, the verdicts, the target and the sizes."""
     cost = cost_report([256, 16])["models"]
     enc = cost["16"]["encoder_params"]
     dec256, dec16 = cost["256"]["decoder_params"], cost["16"]["decoder_params"]
-    lines += ["", "### Headline", ""]
+    lines = ["", "### Headline", ""]
     for s in have + (["avg"] if len(have) == len(SCENES) else []):
-        b = _pair(cpu, s, "Baseline", 128)
+        b = _pair(idx, s, "Baseline", 128)
         for k in (4, 2):
-            v = _pair(cpu, s, "CDDM", k)
+            v = _pair(idx, s, "CDDM", k)
             if b is None or v is None:
                 continue
             lines.append(
@@ -410,27 +419,31 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
                 f"{b[0] / v[0]:.1%} (ADE) / {b[1] / v[1]:.1%} (FDE) of our H=256 "
                 f"128-step baseline ({b[0]:.3f} / {b[1]:.3f}); paper: 96.2% / 95.5%."
             )
-    lines += _verdict(cpu, have)
-    lines += _target_check(cpu)
-    lines += _tried(cpu / "eth" / "distill")
+    lines += _verdict(idx, have)
+    lines += _target_check(idx)
+    lines += _tried(idx)
     lines.append(
         f"- Parameters: H=16 student {enc + dec16:,} ({enc:,} encoder + {dec16:,} "
         f"decoder) vs H=256 {enc + dec256:,}; decoder compression {dec256 / dec16:.0f}x "
         "(paper 161x, whose 9,043K decoder count includes MID's feed-forward 4H and a "
         "registered-but-unused layer; we count what runs)."
     )
+    return lines
 
-    lines += _val_section(cpu, have)
 
-    # Figure 4.
-    if _plot_fig4(cpu, "eth", docs / "fig4_eth_steps.png"):
+def _figures(idx: ResultIndex, have: list[str], docs: Path) -> list[str]:
+    """Figure 4: accuracy against K on ETH, and on the average once all scenes ran."""
+    lines = []
+    if _plot_fig4(idx, "eth", docs / "fig4_eth_steps.png"):
         lines += ["", "![accuracy vs steps on ETH](fig4_eth_steps.png)"]
-    if len(have) == len(SCENES) and _plot_fig4(cpu, "avg", docs / "fig4_avg_steps.png"):
+    if len(have) == len(SCENES) and _plot_fig4(idx, "avg", docs / "fig4_avg_steps.png"):
         lines += ["", "![accuracy vs steps, five-scene average](fig4_avg_steps.png)"]
+    return lines
 
-    eth = cpu / "eth" / "distill"
-    # Table V.
-    lines += [
+
+def _table_v(idx: ResultIndex) -> list[str]:
+    """The ablations on ETH, each an ``abl-<name>`` run evaluated at K=4."""
+    lines = [
         "",
         "### Ablations on ETH (Table V; H=16, K=4)",
         "",
@@ -449,13 +462,16 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
             "without weight initialisation (random init, one round from the 8-step teacher)",
         ),
     ):
-        cell = _metric(_load(eth / f"abl-{key}-student-k4.json"), 4)
+        cell = idx.metric(f"abl-{key}", "eth", 4)
         p = PAPER_TABLE_V[key]
         lines.append(f"| {label} | {_fmt(cell)} | {p[0]:.2f} / {p[1]:.2f} |")
-    lines.append(f"| CDDM (all components) | {_fmt(lookup(cpu, 'eth', 'CDDM', 4))} | 0.46 / 0.69 |")
+    lines.append(f"| CDDM (all components) | {_fmt(lookup(idx, 'eth', 'CDDM', 4))} | 0.46 / 0.69 |")
+    return lines
 
-    # Table VI.
-    lines += [
+
+def _table_vi(idx: ResultIndex) -> list[str]:
+    """Best-of-N on ETH: the CPD run's K = 4 and 2 students sampled N times."""
+    lines = [
         "",
         "### Best-of-N on ETH (Table VI)",
         "",
@@ -465,17 +481,17 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
     for n in (1, 5, 10, 20, 40):
         cells = []
         for i, k in enumerate((4, 2)):
-            res = (
-                lookup(cpu, "eth", "CDDM", k)
-                if n == 20
-                else _metric(_load(eth / f"bestof-n{n}-k{k}.json"), k)
-            )
             p = PAPER_TABLE_VI[n][i]
-            cells += [_fmt(res), f"{p[0]:.2f} / {p[1]:.2f}"]
+            cells += [
+                _fmt(idx.metric("cpd-exact", "eth", k, num_samples=n)),
+                f"{p[0]:.2f} / {p[1]:.2f}",
+            ]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
 
-    # Target variants and lambda sweep.
-    lines += [
+
+def _target_variants(idx: ResultIndex) -> list[str]:
+    lines = [
         "",
         "### Distillation target: exact vs the paper's lines (ETH)",
         "",
@@ -489,15 +505,17 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
         "| target | " + " | ".join(f"K={k}" for k in PAPER_STEPS[1:]) + " |",
         "|---|" + "---|" * (len(PAPER_STEPS) - 1),
     ]
-    for name in ("cpd-exact", "cpd-paper"):
+    for name, label in (("cpd-exact", "exact"), ("cpd-paper", "paper")):
         lines.append(
-            f"| {name.split('-')[1]} | "
-            + " | ".join(
-                _fmt(_metric(_load(eth / f"{name}-student-k{k}.json"), k)) for k in PAPER_STEPS[1:]
-            )
+            f"| {label} | "
+            + " | ".join(_fmt(idx.metric(name, "eth", k)) for k in PAPER_STEPS[1:])
             + " |"
         )
-    lines += [
+    return lines
+
+
+def _lambda_sweep(idx: ResultIndex) -> list[str]:
+    lines = [
         "",
         "### lambda sweep (ETH, exact target, same teacher chain)",
         "",
@@ -511,14 +529,14 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
         ("0.75", "cpd-exact-lam0.75"),
     ):
         lines.append(
-            f"| {lam} | "
-            + " | ".join(_fmt(_metric(_load(eth / f"{name}-student-k{k}.json"), k)) for k in (4, 2))
-            + " |"
+            f"| {lam} | " + " | ".join(_fmt(idx.metric(name, "eth", k)) for k in (4, 2)) + " |"
         )
+    return lines
 
-    lines += _budget_section(eth)
-    lines += _spread_section(eth)
-    lines += [
+
+def _runs_table(idx: ResultIndex, have: list[str]) -> list[str]:
+    """Budget and wall time of every distillation run with a training summary."""
+    lines = [
         "",
         "### Distillation runs",
         "",
@@ -531,9 +549,31 @@ def distill_section(results_root: Path, docs: Path) -> list[str]:
         "|---|---|---|",
     ]
     for s in have:
-        card = _load(cpu / s / "teacher_card.json")
+        card = _load(idx.cpu / s / "teacher_card.json")
         train = card["data"]["train_windows"] if card else None
-        for f in sorted((cpu / s / "distill").glob("*-train.json")):
-            name = f.name[: -len("-train.json")]
-            lines.append(f"| {s} | {name} | {_run_seconds(f, train)} |")
+        summaries = [(_train_summary(idx, s, r), r) for r in idx.runs(s)]
+        for path, run in sorted((p, r) for p, r in summaries if p.is_file()):
+            lines.append(f"| {s} | {run} | {_run_seconds(path, train)} |")
+    return lines
+
+
+def distill_section(results_root: Path, docs: Path) -> list[str]:
+    """The page's distillation part, top to bottom; figures are written to ``docs``."""
+    idx = ResultIndex.open(results_root / "cpu")
+    have = _scenes_with_distillation(idx)
+    lines = ["", "## Distillation: CPD vs PD vs DDIM (issue 3, Table III layout)", ""]
+    if not have:
+        return [*lines, "No distillation run yet."]
+    lines += _table_iii(idx, have)
+    lines += _average_table(idx)
+    lines += _headline(idx, have)
+    lines += _val_section(idx, have)
+    lines += _figures(idx, have, docs)
+    lines += _table_v(idx)
+    lines += _table_vi(idx)
+    lines += _target_variants(idx)
+    lines += _lambda_sweep(idx)
+    lines += _budget_section(idx)
+    lines += _spread_section(idx)
+    lines += _runs_table(idx, have)
     return lines
