@@ -262,22 +262,19 @@ def cmd_registry(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cddm", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+def _training_args(p: argparse.ArgumentParser) -> None:
+    _common_data(p)
+    p.add_argument("--preset", default="cpu", help="smoke | cpu | paper")
+    p.add_argument("--out", required=True, help="run directory (resumes if it has state/)")
+    p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still written)")
 
-    def training_args(p: argparse.ArgumentParser) -> None:
-        _common_data(p)
-        p.add_argument("--preset", default="cpu", help="smoke | cpu | paper")
-        p.add_argument("--out", required=True, help="run directory (resumes if it has state/)")
-        p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
-        p.add_argument("--seed", type=int, default=None)
-        p.add_argument(
-            "--no-progress", action="store_true", help="no tqdm bar (logs still written)"
-        )
 
+def _add_training(sub: Any) -> None:
+    """cddm train | pretrain"""
     p = sub.add_parser("train", help="pretrain one model (teacher or student)")
-    training_args(p)
+    _training_args(p)
     p.add_argument("--role", choices=("teacher", "student"), required=True)
     p.add_argument(
         "--encoder-from",
@@ -287,9 +284,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("pretrain", help="teacher (H=256) then student (H=16, frozen encoder)")
-    training_args(p)
+    _training_args(p)
     p.set_defaults(func=cmd_pretrain)
 
+
+def _add_evaluate(sub: Any) -> None:
+    """cddm evaluate | cost"""
     p = sub.add_parser("evaluate", help="best-of-N minADE/minFDE of a checkpoint")
     _common_data(p)
     p.add_argument("--checkpoint", required=True, help="checkpoint dir (card.json + weights)")
@@ -328,6 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden", type=_int_list, default=[256, 16])
     p.set_defaults(func=cmd_cost)
 
+
+def _add_distill(sub: Any) -> None:
+    """cddm distill"""
     p = sub.add_parser("distill", help="CPD / PD rounds from a teacher checkpoint (and ablations)")
     _common_data(p)
     p.add_argument(
@@ -360,6 +363,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_distill)
 
+
+def _add_registry(sub: Any) -> None:
+    """cddm registry"""
     p = sub.add_parser("registry", help="list | show | verify | export registry versions")
     p.add_argument("action", choices=("list", "show", "verify", "export"))
     p.add_argument("--root", default="registry", help="registry directory (default: ./registry)")
@@ -368,6 +374,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dest", default=None, help="export: destination registry root")
     p.set_defaults(func=cmd_registry)
 
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cddm", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_training, _add_evaluate, _add_distill, _add_registry):
+        add(sub)
     for plugin in entry_points(group=COMMAND_PLUGINS):
         plugin.load()(sub)
     return parser
