@@ -9,7 +9,6 @@ from __future__ import annotations
 import enum
 import logging
 import threading
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,6 +16,7 @@ import torch
 
 from cddm.eval.cost import example_batch
 from cddm.model.inference import InferencePlan
+from cddm.store.card import Card
 from cddm.store.registry import Registry
 from service.errors import ServiceError
 from service.schemas import ModelSummary
@@ -45,12 +45,10 @@ class LoadedModel:
     by_steps: dict[int, tuple[str, InferencePlan]]  # steps -> (version, frozen sampler)
 
 
-def _card_metrics(card: Any) -> dict[str, Any]:
-    """The validation metrics of a registry card (a dict today, a typed Card soon).
-
-    The only place the service reads a card."""
-    metrics = card.get("metrics") if isinstance(card, Mapping) else card.metrics
-    return dict(metrics or {})
+def _card_metrics(card: Card) -> dict[str, Any]:
+    """The validation metrics of a registry card (the only field the service reads
+    from a card: the serving contract comes from the model's own config)."""
+    return dict(card.metrics or {})
 
 
 def _warm_up(loaded: LoadedModel) -> None:
