@@ -72,6 +72,8 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         "seconds": round(info.seconds, 1),
         "seconds_per_epoch": round(info.seconds_per_epoch, 1),
         "epochs": info.epochs,
+        "epochs_run": info.epochs_run,
+        "stopped_early": info.stopped_early,
         # what the wall time was measured under: torch threads, and the machine's
         # 1-minute load average at the end (above the thread count: it was shared)
         "threads": torch.get_num_threads(),

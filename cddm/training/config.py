@@ -41,6 +41,9 @@ class TrainConfig:
     decoder_dropout: float = 0.1
     encoder_dropout: float = 0.25
     eval_precision: str = "fp32"  # sampling precision of the val metric: fp32 or bf16
+    # Early stopping: end the run when the val score has not improved for this many
+    # epochs (None: run every epoch). The learning-rate schedule still spans ``epochs``.
+    patience: int | None = None
 
     def __post_init__(self) -> None:
         positive = (
@@ -67,6 +70,8 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.eval_precision must be fp32 or bf16, got {self.eval_precision!r}"
             )
+        if self.patience is not None and self.patience < 1:
+            raise ValueError(f"TrainConfig.patience must be >= 1, got {self.patience}")
         if self.windows_per_epoch is not None and self.windows_per_epoch < 1:
             raise ValueError(
                 f"TrainConfig.windows_per_epoch must be >= 1, got {self.windows_per_epoch}"

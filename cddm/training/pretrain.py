@@ -48,7 +48,9 @@ class RunInfo:
     best_val: dict[str, float]
     seconds: float
     seconds_per_epoch: float
-    epochs: int
+    epochs: int  # the schedule's length
+    epochs_run: int = 0  # fewer when the run stopped early
+    stopped_early: bool = False
 
 
 @dataclass
@@ -190,6 +192,13 @@ def _select(run: _Run, val_set: WindowSet, epoch: int, out: Path) -> tuple[dict[
     return val, improved
 
 
+def _patience_ran_out(cfg: TrainConfig, meta: dict[str, Any]) -> bool:
+    """No val improvement in the last ``cfg.patience`` epochs (epochs counted from 1)."""
+    if cfg.patience is None:
+        return False
+    return int(meta["epoch"]) - (int(meta["best_epoch"]) + 1) >= cfg.patience
+
+
 def pretrain(
     cfg: TrainConfig,
     *,
@@ -227,6 +236,8 @@ def pretrain(
     run = _start(cfg, card, train_set, val_set, out, encoder_from)
     t_run = time.perf_counter() - float(run.meta["seconds"])
     last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
+    if run.meta.get("stopped_early"):  # resumed after an early stop: nothing left to do
+        last_epoch = 0
     with (out / LOG_FILE).open("a") as log:
         for epoch in range(int(run.meta["epoch"]), last_epoch):
             t0 = time.perf_counter()
@@ -248,13 +259,21 @@ def pretrain(
                 tqdm.write(json.dumps(record))
             run.meta["epoch"] = epoch + 1
             run.meta["seconds"] = time.perf_counter() - t_run
+            if _patience_ran_out(cfg, run.meta):
+                run.meta["stopped_early"] = epoch + 1
+                log.write(json.dumps({"event": "early_stop", "epoch": epoch + 1}) + "\n")
             _save(run, out)
+            if run.meta.get("stopped_early"):
+                break
     seconds = float(run.meta["seconds"])
+    epochs_run = int(run.meta["epoch"])
     return RunInfo(
         best_dir=out / BEST_DIR,
         best_epoch=int(run.meta["best_epoch"]) + 1,
         best_val=run.meta["best_val"] or {},
         seconds=seconds,
-        seconds_per_epoch=seconds / max(cfg.epochs, 1),
+        seconds_per_epoch=seconds / max(epochs_run, 1),
         epochs=cfg.epochs,
+        epochs_run=epochs_run,
+        stopped_early=run.meta.get("stopped_early") is not None,
     )

@@ -274,3 +274,24 @@ def test_resume_from_an_interrupted_state_swap(tmp_path: Path, synthetic_windows
     pretrain(cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False)
     assert [r["epoch"] for r in _epochs(out)] == [1, 2, 3]
     assert (out / "state").is_dir() and not (out / "state.old").exists()
+
+
+def test_early_stopping_ends_the_run_after_patience_epochs_without_improvement(
+    tmp_path: Path, synthetic_windows
+) -> None:
+    train, val = synthetic_windows
+    # lr ~ 0: the model never improves after its first epoch's checkpoint
+    cfg = TINY.override(epochs=6, lr=1e-12, patience=2)
+    out = tmp_path / "es"
+    info = pretrain(
+        cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False
+    )
+    epochs = _epochs(out)
+    best = max(r["epoch"] for r in epochs if r["best"])
+    assert info.stopped_early and info.epochs_run == best + 2 < 6
+    assert [r["epoch"] for r in epochs] == list(range(1, best + 3))
+    # Resuming a run that stopped early trains nothing more.
+    again = pretrain(
+        cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False
+    )
+    assert again.epochs_run == info.epochs_run and len(_epochs(out)) == len(epochs)
