@@ -15,6 +15,7 @@ from cddm.data.ethucy import SCENES
 from cddm.eval.cost import cost_report
 from cddm.training.distill import PRESETS
 from tools.report.index import ResultIndex, Summary
+from tools.report.markdown import table_head
 from tools.report.paper_numbers import PAPER_STEPS, paper_value
 
 METHODS = ("Baseline", "DDIM", "PD", "CDDM")
@@ -363,8 +364,7 @@ def _table_iii(idx: ResultIndex, have: list[str]) -> list[str]:
         "teachers of the CPD run (PD on the large model). Cells: mean over 3 seeds,",
         "minADE20 / minFDE20 (m); H=16 on up to 512 test windows per scene, H=256 on 128.",
         "",
-        "| scene | method | " + " | ".join(f"K={k}" for k in PAPER_STEPS) + " |",
-        "|---|---|" + "---|" * len(PAPER_STEPS),
+        *table_head(["scene", "method"], PAPER_STEPS),
     ]
     for s in SCENES:
         if s not in have:
@@ -387,8 +387,7 @@ def _average_table(idx: ResultIndex) -> list[str]:
         "",
         "Five-scene average:",
         "",
-        "| method | " + " | ".join(f"K={k}" for k in PAPER_STEPS) + " |",
-        "|---|" + "---|" * len(PAPER_STEPS),
+        *table_head(["method"], PAPER_STEPS),
     ]
     for m in METHODS:
         cells = []
@@ -502,8 +501,7 @@ def _target_variants(idx: ResultIndex) -> list[str]:
         "(t'' = 0) divides by sigma = 0 and uses the exact target. The paper variant here "
         "reuses the exact run's accelerated teachers.",
         "",
-        "| target | " + " | ".join(f"K={k}" for k in PAPER_STEPS[1:]) + " |",
-        "|---|" + "---|" * (len(PAPER_STEPS) - 1),
+        *table_head(["target"], PAPER_STEPS[1:]),
     ]
     for name, label in (("cpd-exact", "exact"), ("cpd-paper", "paper")):
         lines.append(

@@ -19,6 +19,7 @@ from cddm.eval.cost import cost_report
 from cddm.training.config import get_preset
 from tools.report.distill import distill_section
 from tools.report.index import ResultIndex
+from tools.report.markdown import table_head
 from tools.report.paper_numbers import paper_value
 
 STEPS = (128, 32, 8, 4, 2)
@@ -188,8 +189,7 @@ def _pretrained_table(idx: ResultIndex) -> list[str]:
         "Baseline (H=256) and DDIM (H=16) rows. The paper's Baseline below 128 steps is",
         "PD-accelerated, ours is plain DDIM (distillation is issue 3).",
         "",
-        "| scene | model | windows | " + " | ".join(f"K={k}" for k in STEPS) + " |",
-        "|---|---|---|" + "---|" * len(STEPS),
+        *table_head(["scene", "model", "windows"], STEPS),
     ]
     for s in SCENES:
         for role, size, method in MODELS:
@@ -218,8 +218,7 @@ def _pretrained_average(idx: ResultIndex) -> list[str]:
         "",
         "### Five-scene average",
         "",
-        "| model | " + " | ".join(f"K={k}" for k in STEPS) + " |",
-        "|---|" + "---|" * len(STEPS),
+        *table_head(["model"], STEPS),
     ]
     for role, size, method in MODELS:
         cells = []
@@ -288,8 +287,7 @@ def _joint_table(idx: ResultIndex) -> list[str]:
         "",
         "minADE20 as above with the FDE of the min-ADE sample (one sample chosen per agent).",
         "",
-        "| scene | model | " + " | ".join(f"K={k}" for k in STEPS) + " |",
-        "|---|---|" + "---|" * len(STEPS),
+        *table_head(["scene", "model"], STEPS),
     ]
     for s in SCENES:
         for role, size, _ in MODELS:
