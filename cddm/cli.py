@@ -61,6 +61,7 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         preset=args.preset,
         encoder_from=encoder_from,
         progress=not args.no_progress,
+        device=args.device,
     )
     summary = {
         "role": role,
@@ -143,6 +144,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         num_samples=args.num_samples,
         max_windows=args.max_windows,
         precision=args.precision,
+        device=args.device,
     )
     text = json.dumps(res, indent=2) + "\n"
     if args.out:
@@ -213,6 +215,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
         registry=registry,
         model_name=args.model_name,
         progress=not args.no_progress,
+        device=args.device,
         teachers_from=Path(args.teachers_from) if args.teachers_from else None,
     )
     summary = {"config": cfg.to_dict(), "rounds": reports, "teachers_from": args.teachers_from}
@@ -271,6 +274,7 @@ def _training_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still written)")
+    p.add_argument("--device", default="cpu", help="where to train: cpu (default) or cuda")
 
 
 def _add_training(sub: Any) -> None:
@@ -311,6 +315,7 @@ def _add_evaluate(sub: Any) -> None:
         help="evaluate a fixed seeded subset of this many windows (reported)",
     )
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--device", default="cpu", help="where to sample: cpu (default) or cuda")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default=None, help="write the JSON here too")
     p.add_argument(
@@ -363,6 +368,7 @@ def _add_distill(sub: Any) -> None:
     p.add_argument("--registry", default=None, help="publish every round here")
     p.add_argument("--model-name", default=None, help="registry model name")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--device", default="cpu", help="where to train: cpu (default) or cuda")
     p.set_defaults(func=cmd_distill)
 
 

@@ -33,13 +33,14 @@ def val_subset(val: WindowSet, count: int, seed: int) -> np.ndarray:
     return np.sort(rng.choice(n, size=min(count, n), replace=False))
 
 
-def autocast(precision: str) -> torch.autocast:
-    """fp32 (exact) or bf16 autocast for sampling; bf16 runs the H=256 matmuls
-    on the CPU's bf16 units (~3x faster here); its effect on the metrics is
+def autocast(precision: str, device: torch.device | str = "cpu") -> torch.autocast:
+    """fp32 (exact) or bf16 autocast on ``device``; on this CPU bf16 runs the
+    H=256 matmuls on its AMX units (~3x faster); its effect on the metrics is
     measured in docs/results.md. Noise, dynamics and metrics stay fp32."""
     if precision not in ("fp32", "bf16"):
         raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+    kind = torch.device(device).type
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 @torch.no_grad()
@@ -54,13 +55,16 @@ def evaluate_windows(
     batch_size: int = 256,
     precision: str = "fp32",
 ) -> dict[str, float]:
-    """Mean best-of-N errors (metres) of ``model`` on windows ``idx`` (no rotation)."""
+    """Mean best-of-N errors (metres) of ``model`` on windows ``idx`` (no rotation),
+    on the device the model is on (noise drawn on the CPU: the same on every device)."""
     model.eval()
+    device = next(model.parameters()).device
     gen = torch.Generator().manual_seed(seed)
     ade, fde, joint = [], [], []
     for start in range(0, len(idx), batch_size):
         batch = collate(ws, idx[start : start + batch_size], rotate=False, generator=None)
-        with autocast(precision):
+        batch = batch.to(device)
+        with autocast(precision, device):
             pred = model.sample(batch, num_samples=num_samples, steps=steps, generator=gen)
         res = best_of_n(pred, batch.fut_pos)
         ade.append(res.min_ade)
@@ -105,9 +109,11 @@ def evaluate_checkpoint(
     max_windows: int | None = None,
     precision: str = "fp32",
     batch_size: int = 256,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Evaluate one checkpoint; returns a JSON-ready dict."""
     model, card = checkpoint.load_checkpoint(ckpt)
+    model.to(device)
     ws = load_windows(data_root, scene, split, full_only=True)
     idx = window_subset(ws, max_windows)
     results: dict[str, Any] = {}

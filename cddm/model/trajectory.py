@@ -104,7 +104,10 @@ class TrajectoryModel(nn.Module):
         b = f.shape[0]
         shape = (b, num_samples, self.config.horizon, 2)
         if noise is None:
-            noise = torch.randn(shape, generator=generator, device=f.device)
+            # Drawn where the generator lives (the CPU's in training and evaluation), so a
+            # seed gives the same samples on every device.
+            gen_device = generator.device if generator is not None else f.device
+            noise = torch.randn(shape, generator=generator, device=gen_device).to(f.device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {shape}")
         vel = sampler.ddim_sample(

@@ -156,17 +156,18 @@ def distill_round(
     s_learn = _learner(student, cfg)
     a_learn = _learner(accelerate, cfg) if accelerate is not None else None
     conv = teacher.config.sampler
+    device = next(teacher.parameters()).device
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
     n = len(train_set)
     bar = tqdm(range(cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False)
     for it in bar:
         # 1. a batch, its shared context and the noisy input at a student grid time
         idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).numpy()
-        batch = collate(train_set, idx, rotate=True, generator=gen)
+        batch = collate(train_set, idx, rotate=True, generator=gen).to(device)
         with torch.no_grad():
             f = teacher.encode(batch)
-        t = losses.discrete_times(len(idx), student_steps, gen)
-        eps = torch.randn(batch.fut_vel.shape, generator=gen)
+        t = losses.discrete_times(len(idx), student_steps, gen).to(device)
+        eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
         # 2. the frozen teacher's two half-steps give the target
         tgt = distillation_target(
             partial(_velocity, teacher, f=f),
@@ -243,6 +244,11 @@ class _Chain:
     gen: torch.Generator
     parent: dict[str, str | None]  # role -> weights sha256 the next round starts from
     teachers_from: Path | None
+    device: torch.device
+
+    def load(self, path: Path) -> TrajectoryModel:
+        """A checkpoint of this run (or of ``teachers_from``), on the run's device."""
+        return checkpoint.load_checkpoint(path)[0].to(self.device)
 
 
 def _template(cfg: DistillConfig, origin: Provenance, teacher_steps: int) -> Card:
@@ -342,15 +348,14 @@ def _resume_round(chain: _Chain, rdir: Path) -> dict[str, Any]:
     """Load a round finished earlier and hand over from it as if it had just run."""
     done: dict[str, Any] = json.loads((rdir / "report.json").read_text())
     chain.parent = done["parents_after"]
-    student_m, _ = checkpoint.load_checkpoint(rdir / "student")
+    student_m = chain.load(rdir / "student")
     chain.student = _trainable(student_m, chain.conv)
     if (rdir / "teacher").is_dir():
-        chain.teacher = frozen_copy(checkpoint.load_checkpoint(rdir / "teacher")[0])
+        chain.teacher = frozen_copy(chain.load(rdir / "teacher"))
     elif chain.cfg.method == "pd":
         chain.teacher = frozen_copy(student_m)
     elif chain.teachers_from is not None:
-        path = chain.teachers_from / rdir.name / "teacher"
-        chain.teacher = frozen_copy(checkpoint.load_checkpoint(path)[0])
+        chain.teacher = frozen_copy(chain.load(chain.teachers_from / rdir.name / "teacher"))
     chain.gen.set_state(checkpoint.load_tensors(rdir / "rng.safetensors")["rng"])
     return done
 
@@ -420,8 +425,7 @@ def _run_round(
     elif cfg.method == "pd":
         chain.teacher = frozen_copy(s_ema)
     elif chain.teachers_from is not None:
-        path = chain.teachers_from / rdir.name / "teacher"
-        chain.teacher = frozen_copy(checkpoint.load_checkpoint(path)[0])
+        chain.teacher = frozen_copy(chain.load(chain.teachers_from / rdir.name / "teacher"))
     chain.student = _trainable(s_ema, chain.conv)
     return rep
 
@@ -440,12 +444,14 @@ def distill(
     model_name: str | None = None,
     progress: bool = True,
     teachers_from: Path | None = None,
+    device: str = "cpu",
 ) -> list[dict[str, Any]]:
     """Run every round from the teacher's steps / 2 down to ``cfg.final_steps``.
 
     ``teachers_from``: an earlier CPD run directory whose accelerated teachers
     supervise the rounds instead of co-distilling new ones (same chain, only
     the student trains; for lambda sweeps and target variants on a budget).
+    ``device``: where the models train ("cpu", "cuda"); checkpoints are saved from the CPU.
     """
     out.mkdir(parents=True, exist_ok=True)
     # Dropout draws from torch's global generator, which is seeded at random per
@@ -470,11 +476,12 @@ def distill(
         cfg=cfg,
         conv=conv,
         template=template,
-        teacher=frozen_copy(teacher),
-        student=_trainable(student, conv),
+        teacher=frozen_copy(teacher).to(device),
+        student=_trainable(student, conv).to(device),
         gen=torch.Generator().manual_seed(cfg.seed),
         parent={"student": origin.student_parent, "teacher": teacher_card.weights_sha256},
         teachers_from=teachers_from,
+        device=torch.device(device),
     )
     if not cfg.init_student:
         _reinit(chain.student, cfg.seed)

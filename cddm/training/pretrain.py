@@ -62,6 +62,7 @@ class _Run:
     learner: Learner[TrajectoryModel]
     gen: torch.Generator
     frozen_encoder: bool
+    device: torch.device
     per_epoch: int
     batches_per_epoch: int
     val_idx: np.ndarray
@@ -91,8 +92,10 @@ def _start(
     val_set: WindowSet,
     out: Path,
     encoder_from: Path | None,
+    device: torch.device,
 ) -> _Run:
     model, card = _build_model(cfg, card, encoder_from)
+    model.to(device)
     per_epoch = (
         len(train_set)
         if cfg.windows_per_epoch is None
@@ -112,6 +115,7 @@ def _start(
         learner=Learner(model, optim),
         gen=torch.Generator().manual_seed(cfg.seed),
         frozen_encoder=encoder_from is not None,
+        device=device,
         per_epoch=per_epoch,
         batches_per_epoch=batches,
         val_idx=val_subset(val_set, cfg.val_windows, cfg.seed),
@@ -152,11 +156,12 @@ def _train_epoch(
     for b in bar:
         step, lr = learner.step_count, learner.lr
         idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-        batch = collate(train_set, idx, rotate=True, generator=gen)
+        # Random draws on the CPU generator, then moved: one stream on every device.
+        batch = collate(train_set, idx, rotate=True, generator=gen).to(run.device)
         with torch.set_grad_enabled(not run.frozen_encoder):
             f = model.encode(batch)
-        t = losses.discrete_times(len(idx), cfg.steps, gen)
-        eps = torch.randn(batch.fut_vel.shape, generator=gen)
+        t = losses.discrete_times(len(idx), cfg.steps, gen).to(run.device)
+        eps = torch.randn(batch.fut_vel.shape, generator=gen).to(run.device)
         loss = losses.v_loss(model.velocity, batch.fut_vel, f, t, eps)
         grad_norm = learner.step(loss)
         loss_sum += loss.item()
@@ -211,13 +216,14 @@ def pretrain(
     encoder_from: Path | None = None,
     progress: bool = True,
     stop_after: int | None = None,
+    device: str = "cpu",
 ) -> RunInfo:
     """Train one model; resumes from ``out/state`` if present. Returns the best run info.
 
     ``data`` describes the training data for the card (dataset, scene, splits,
     window counts). ``stop_after`` ends the call after that many epochs in
     total (the schedule still spans ``cfg.epochs``), like an interruption;
-    calling again resumes.
+    calling again resumes. ``device``: where the model trains ("cpu", "cuda").
     """
     if role == "student" and encoder_from is None:
         raise ValueError(
@@ -233,7 +239,7 @@ def pretrain(
         train_config=cfg.to_dict(),
         ema_warmup=True,  # cards without this key predate the EMA warm-up
     )
-    run = _start(cfg, card, train_set, val_set, out, encoder_from)
+    run = _start(cfg, card, train_set, val_set, out, encoder_from, torch.device(device))
     t_run = time.perf_counter() - float(run.meta["seconds"])
     last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
     if run.meta.get("stopped_early"):  # resumed after an early stop: nothing left to do
