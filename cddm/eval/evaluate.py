@@ -12,7 +12,7 @@ from __future__ import annotations
 import statistics
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import torch
@@ -33,14 +33,37 @@ def val_subset(val: WindowSet, count: int, seed: int) -> np.ndarray:
     return np.sort(rng.choice(n, size=min(count, n), replace=False))
 
 
-def autocast(precision: str, device: torch.device | str = "cpu") -> torch.autocast:
-    """fp32 (exact) or bf16 autocast on ``device``; on this CPU bf16 runs the
-    H=256 matmuls on its AMX units (~3x faster); its effect on the metrics is
-    measured in docs/results.md. Noise, dynamics and metrics stay fp32."""
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+PRECISIONS: Final = ("fp32", "bf16", "auto")
+
+
+def native_bf16(device: torch.device | str = "cpu") -> bool:
+    """Whether ``device`` multiplies bf16 matrices in hardware (a CPU with AMX or
+    AVX512-BF16, or a CUDA GPU). Elsewhere torch emulates bf16, which was 10-50x
+    slower than fp32 on an AVX2-only CPU here."""
     kind = torch.device(device).type
-    return torch.autocast(kind, dtype=torch.bfloat16, enabled=precision == "bf16")
+    if kind == "cuda":
+        return True
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
+def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:
+    """``"auto"`` -> bf16 where it is native on ``device``, else fp32; others unchanged."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return precision
+
+
+def autocast(precision: str, device: torch.device | str = "cpu") -> torch.autocast:
+    """fp32 (exact) or bf16 autocast on ``device`` (``"auto"``: see :func:`resolve_precision`).
+
+    On a CPU with AMX, bf16 runs the H=256 matmuls ~3x faster; its effect on
+    the metrics is measured in docs/results.md. Noise, dynamics and metrics
+    stay fp32."""
+    resolved = resolve_precision(precision, device)
+    kind = torch.device(device).type
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=resolved == "bf16")
 
 
 @torch.no_grad()

@@ -40,7 +40,9 @@ class TrainConfig:
     encoder_edge_hidden: int = 64
     decoder_dropout: float = 0.1
     encoder_dropout: float = 0.25
-    eval_precision: str = "fp32"  # sampling precision of the val metric: fp32 or bf16
+    # Sampling precision of the val metric: fp32, bf16, or auto (bf16 where the
+    # hardware has it, see cddm.eval.evaluate.resolve_precision).
+    eval_precision: str = "fp32"
     # Early stopping: end the run when the val score has not improved for this many
     # epochs (None: run every epoch). The learning-rate schedule still spans ``epochs``.
     patience: int | None = None
@@ -66,9 +68,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.grad_clip <= 0:
             raise ValueError(f"TrainConfig.grad_clip must be > 0, got {self.grad_clip}")
-        if self.eval_precision not in ("fp32", "bf16"):
+        if self.eval_precision not in ("fp32", "bf16", "auto"):
             raise ValueError(
-                f"TrainConfig.eval_precision must be fp32 or bf16, got {self.eval_precision!r}"
+                f"TrainConfig.eval_precision must be fp32, bf16 or auto, "
+                f"got {self.eval_precision!r}"
             )
         if self.patience is not None and self.patience < 1:
             raise ValueError(f"TrainConfig.patience must be >= 1, got {self.patience}")
@@ -120,7 +123,7 @@ PRESETS: dict[str, Preset] = {
             windows_per_epoch=8192,
             ema_decay=0.995,
             val_windows=128,
-            eval_precision="bf16",
+            eval_precision="auto",
         ),
         student=TrainConfig(
             hidden=16,

@@ -46,7 +46,7 @@ from cddm.data.features import collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
 from cddm.diffusion.target import TARGETS, Target, distillation_target
-from cddm.eval.evaluate import evaluate_windows, val_subset
+from cddm.eval.evaluate import PRECISIONS, evaluate_windows, val_subset
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
@@ -73,13 +73,18 @@ class DistillConfig:
     init_student: bool = True
     val_windows: int = 256
     val_samples: int = 20
-    eval_precision: str = "fp32"  # for the large model's val metrics
+    eval_precision: str = "fp32"  # for the large model's val metrics (fp32, bf16 or auto)
 
     def __post_init__(self) -> None:
         if self.method not in ("cpd", "pd"):
             raise ValueError(f"DistillConfig.method must be cpd or pd, got {self.method!r}")
         if self.target not in TARGETS:
             raise ValueError(f"DistillConfig.target must be one of {TARGETS}, got {self.target!r}")
+        if self.eval_precision not in PRECISIONS:
+            raise ValueError(
+                f"DistillConfig.eval_precision must be one of {PRECISIONS}, "
+                f"got {self.eval_precision!r}"
+            )
         if not 0.0 <= self.lam <= 1.0:
             raise ValueError(f"DistillConfig.lam must be in [0, 1], got {self.lam}")
         for name in ("final_steps", "iterations", "batch_size", "val_windows", "val_samples"):
@@ -513,7 +518,7 @@ PRESETS: dict[str, DistillConfig] = {
     "smoke": DistillConfig(iterations=3, batch_size=16, val_windows=8, val_samples=4),
     # ~0.8 s per CPD iteration here (two H=256 teacher passes, one H=256 and one
     # H=16 training pass at batch 128): ~2 min per round, ~12 min for 128 -> 2.
-    "cpu": DistillConfig(iterations=120, batch_size=128, val_windows=128, eval_precision="bf16"),
+    "cpu": DistillConfig(iterations=120, batch_size=128, val_windows=128, eval_precision="auto"),
     "paper": DistillConfig(iterations=4000),
 }
 

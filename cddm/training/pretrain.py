@@ -27,7 +27,7 @@ from tqdm import tqdm
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
-from cddm.eval.evaluate import evaluate_windows, val_subset
+from cddm.eval.evaluate import evaluate_windows, resolve_precision, val_subset
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card, Role
@@ -257,6 +257,7 @@ def pretrain(
                 "seconds": train_seconds,
                 "val_seconds": time.perf_counter() - t0 - train_seconds,
                 **{f"val_{k}": v for k, v in val.items()},
+                "val_precision": resolve_precision(cfg.eval_precision, run.device),
                 "best": improved,
             }
             log.write(json.dumps(record) + "\n")

@@ -51,3 +51,22 @@ def test_endpoint_spread_is_rms_distance_from_the_mean_endpoint() -> None:
     assert torch.allclose(out, torch.tensor([1.0, 0.0]))
     with pytest.raises(ValueError, match="B, N, P, 2"):
         endpoint_spread(pred[0])
+
+
+def test_auto_precision_is_bf16_only_where_the_hardware_has_it(monkeypatch) -> None:
+    import pytest
+    import torch
+
+    from cddm.eval import evaluate
+
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    assert evaluate.resolve_precision("auto") == "fp32"
+    with evaluate.autocast("auto"):
+        assert not torch.is_autocast_enabled("cpu")
+    assert evaluate.resolve_precision("bf16") == "bf16"  # explicit stays explicit
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
+    assert evaluate.resolve_precision("auto") == "bf16"
+    assert evaluate.resolve_precision("auto", "cuda") == "bf16"
+    with pytest.raises(ValueError, match="precision"):
+        evaluate.resolve_precision("fp16")
