@@ -269,7 +269,7 @@ def cmd_registry(args: argparse.Namespace) -> int:
 
 def _training_args(p: argparse.ArgumentParser) -> None:
     _common_data(p)
-    p.add_argument("--preset", default="cpu", help="smoke | cpu | paper")
+    p.add_argument("--preset", default="cpu", help="smoke | cpu | full | paper")
     p.add_argument("--out", required=True, help="run directory (resumes if it has state/)")
     p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
     p.add_argument("--seed", type=int, default=None)

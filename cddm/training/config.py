@@ -6,6 +6,7 @@ Presets (sized by measured seconds per epoch, see docs/results.md):
 * ``cpu``: what fits a 2-core machine: H=256 teacher and H=16 student with
   few epochs over a per-epoch sample of the training windows.
 * ``paper``: H=256, 128 steps, MID-scale epochs, for a GPU.
+* ``full``: the paper's schedule sized for a CPU (val subset, early stopping).
 """
 
 from __future__ import annotations
@@ -136,6 +137,18 @@ PRESETS: dict[str, Preset] = {
     "paper": Preset(
         teacher=TrainConfig(hidden=256, epochs=90, batch_size=256),
         student=TrainConfig(hidden=16, epochs=90, batch_size=256),
+    ),
+    # The paper's schedule (90 epochs over every training window, AdamW 1e-3 decaying
+    # linearly, EMA) sized for a CPU: the H=256 val metric on 128 windows (256 take
+    # ~45 s an epoch here, a third of the epoch), bf16 sampling only where native, and
+    # early stopping after 20 epochs without a better val score: the EMA (0.999 over
+    # ~150 steps an epoch) averages ~7 epochs, so 20 is about three of its horizons,
+    # long enough that a noisy val subset does not stop a run that is still improving.
+    "full": Preset(
+        teacher=TrainConfig(
+            hidden=256, epochs=90, val_windows=128, eval_precision="auto", patience=20
+        ),
+        student=TrainConfig(hidden=16, epochs=90, val_windows=256, patience=20),
     ),
 }
 
