@@ -152,5 +152,9 @@ class Learner(Generic[M]):
             if k.startswith("opt."):
                 _, pid, name = k.split(".", 2)
                 state.setdefault(int(pid), {})[name] = v
-        self.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
         self.schedule.load_state_dict({**meta["schedule"], "lr_lambdas": [None]})
+        if state:
+            self.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+        else:  # a snapshot without AdamW moments: a warm restart where the schedule is
+            for group, lr in zip(self.opt.param_groups, self.schedule.get_last_lr(), strict=True):
+                group["lr"] = lr
