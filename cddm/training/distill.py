@@ -32,6 +32,7 @@ from __future__ import annotations
 import copy
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -74,6 +75,12 @@ class DistillConfig:
     val_windows: int = 256
     val_samples: int = 20
     eval_precision: str = "fp32"  # for the large model's val metrics (fp32, bf16 or auto)
+    # Round length by val: every ``val_every`` iterations the EMA student is scored
+    # (val minADE + minFDE at the round's K, on ``val_windows`` windows); the round
+    # ends after ``round_patience`` scores without improvement (``iterations`` is then
+    # the most a round may run) and keeps the EMA weights of its best score.
+    val_every: int | None = None
+    round_patience: int = 3
 
     def __post_init__(self) -> None:
         if self.method not in ("cpd", "pd"):
@@ -87,7 +94,16 @@ class DistillConfig:
             )
         if not 0.0 <= self.lam <= 1.0:
             raise ValueError(f"DistillConfig.lam must be in [0, 1], got {self.lam}")
-        for name in ("final_steps", "iterations", "batch_size", "val_windows", "val_samples"):
+        if self.val_every is not None and self.val_every < 1:
+            raise ValueError(f"DistillConfig.val_every must be >= 1, got {self.val_every}")
+        for name in (
+            "final_steps",
+            "iterations",
+            "batch_size",
+            "val_windows",
+            "val_samples",
+            "round_patience",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"DistillConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -155,16 +171,23 @@ def distill_round(
     gen: torch.Generator,
     progress: bool = False,
     log: IO[str] | None = None,
+    score: Callable[[TrajectoryModel], float] | None = None,
 ) -> tuple[TrajectoryModel, TrajectoryModel | None, dict[str, float]]:
     """One round (Algorithm 1, lines 11-27); returns the EMA student, the EMA
-    accelerated teacher and the mean losses."""
+    accelerated teacher and the mean losses (and ``iterations`` run).
+
+    With ``score`` (lower is better) and ``cfg.val_every``, the round ends once
+    ``cfg.round_patience`` scores of the EMA student in a row have not improved,
+    and both EMAs are returned as they were at the best score."""
     s_learn = _learner(student, cfg)
     a_learn = _learner(accelerate, cfg) if accelerate is not None else None
+    stop = _RoundStop(cfg, score, s_learn, a_learn)
     conv = teacher.config.sampler
     device = next(teacher.parameters()).device
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
     n = len(train_set)
     bar = tqdm(range(cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False)
+    done = 0
     for it in bar:
         # 1. a batch, its shared context and the noisy input at a student grid time
         idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).numpy()
@@ -203,8 +226,50 @@ def distill_round(
             rec = {"event": "iter", "steps": student_steps, "iter": it, "loss": loss.item()}
             log.write(json.dumps({**rec, "l_teacher": l_teacher.item(), "l_true": l_true.item()}))
             log.write("\n")
-    means = {k: v / cfg.iterations for k, v in sums.items()}
+        done = it + 1
+        if stop.check(done, log):
+            break
+    means = {k: v / done for k, v in sums.items()}
+    stop.restore_best()
+    means["iterations"] = float(done)
     return s_learn.ema, (a_learn.ema if a_learn is not None else None), means
+
+
+class _RoundStop:
+    """Scores the EMA student every ``cfg.val_every`` iterations and keeps the best EMAs."""
+
+    def __init__(
+        self,
+        cfg: DistillConfig,
+        score: Callable[[TrajectoryModel], float] | None,
+        *learners: Learner[TrajectoryModel] | None,
+    ) -> None:
+        self.cfg, self.score = cfg, score
+        self.learners = [lr for lr in learners if lr is not None]
+        self.best: float | None = None
+        self.best_states: list[dict[str, torch.Tensor]] = []
+        self.stale = 0
+
+    def check(self, done: int, log: IO[str] | None) -> bool:
+        """After ``done`` iterations: score if due; True when the round should end."""
+        every = self.cfg.val_every
+        if self.score is None or every is None or done % every:
+            return False
+        value = self.score(self.learners[0].ema)
+        if log is not None:
+            log.write(json.dumps({"event": "round_val", "iter": done, "score": value}) + "\n")
+        if self.best is None or value < self.best:
+            self.best, self.stale = value, 0
+            self.best_states = [
+                {k: v.clone() for k, v in lr.ema.state_dict().items()} for lr in self.learners
+            ]
+            return False
+        self.stale += 1
+        return self.stale >= self.cfg.round_patience
+
+    def restore_best(self) -> None:
+        for learner, state in zip(self.learners, self.best_states, strict=False):
+            learner.ema.load_state_dict(state)
 
 
 def _val(
@@ -380,6 +445,11 @@ def _run_round(
     t0 = time.perf_counter()
     co_distil = cfg.method == "cpd" and cfg.accelerate and chain.teachers_from is None
     accel = _trainable(chain.teacher, chain.conv) if co_distil else None
+
+    def score(model: TrajectoryModel) -> float:
+        res = _val(model, val_set, val_idx, k, cfg, "fp32")
+        return res["min_ade"] + res["min_fde"]
+
     s_ema, a_ema, means = distill_round(
         cfg,
         teacher=chain.teacher,
@@ -390,13 +460,16 @@ def _run_round(
         gen=chain.gen,
         progress=progress,
         log=log,
+        score=score if cfg.val_every is not None else None,
     )
     seconds = time.perf_counter() - t0
+    iterations = int(means.pop("iterations"))
     s_val = _val(s_ema, val_set, val_idx, k, cfg, "fp32")
     rep: dict[str, Any] = {
         "round": n,
         "steps": k,
         "seconds": seconds,
+        "iterations": iterations,
         "losses": means,
         "student_val": s_val,
     }

@@ -86,6 +86,37 @@ def test_a_tiny_round_lowers_the_distillation_loss(synthetic_windows) -> None:
         assert torch.equal(a, b)
 
 
+def test_a_round_ends_when_val_stops_improving_and_keeps_its_best(synthetic_windows) -> None:
+    train, _ = synthetic_windows
+    torch.manual_seed(0)
+    teacher = TrajectoryModel(model_config(TINY)).eval()
+    student = TrajectoryModel(model_config(TINY.override(hidden=4)))
+    student.encoder.load_state_dict(teacher.encoder.state_dict())
+    for p in student.encoder.parameters():
+        p.requires_grad_(False)
+    cfg = DistillConfig(iterations=40, batch_size=16, val_every=2, round_patience=3)
+    scores = iter([5.0, 4.0, 4.5, 4.2, 4.1, 3.0, 2.0])  # best at the 2nd check (iteration 4)
+    seen: list[torch.Tensor] = []
+
+    def score(model: TrajectoryModel) -> float:
+        seen.append(next(model.denoiser.parameters()).detach().clone())
+        return next(scores)
+
+    s_ema, _, means = distill_round(
+        cfg,
+        teacher=teacher,
+        student=student,
+        accelerate=None,
+        student_steps=4,
+        train_set=train,
+        gen=torch.Generator().manual_seed(1),
+        score=score,
+    )
+    assert means["iterations"] == 10  # checks at 2, 4 (best), 6, 8, 10: three without gain
+    assert len(seen) == 5
+    assert torch.equal(next(s_ema.denoiser.parameters()), seen[1])
+
+
 @pytest.fixture
 def pretrained(tmp_path: Path, tiny_model):
     t_dir = tmp_path / "teacher"
