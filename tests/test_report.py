@@ -166,3 +166,42 @@ def test_report_finds_results_through_the_manifest_not_names(tmp_path: Path) -> 
     assert "| eth | ours PD | 0.628 / 1.000 | – | – | – | – | – | 0.472 / 0.940 |" in text
     assert "| 5 | 0.704 / 1.400 | 0.71 / 1.28 |" in text  # best-of-N: N from the entry
     assert "random init, one round from the 8-step teacher) | 0.614 / 1.220 |" in text
+
+
+def test_training_speed_verdicts_follow_the_measured_ratios(tmp_path: Path) -> None:
+    from tools.report.training_speed import training_speed_section
+
+    def step(s: float, x: float) -> dict:
+        return {
+            "status": "ok",
+            "median_s": s,
+            "speedup": x,
+            "gflops": 10.0,
+            "frac_gemm_own_dtype": 0.5,
+            "loss_rel_diff": 0.0,
+        }
+
+    bench = {
+        "machine": {"cpu": "test cpu"},
+        "threads": 2,
+        "cpu_flags": {"amx_bf16": True},
+        "data": {"source": "synthetic"},
+        "settings": {"rounds_done": 3},
+        "wall_s": 60.0,
+        "load": {"start": [0.1], "end": [2.0]},
+        "gemm": [{"shape": "[1x1] @ [1x1]", "dtype": "float32", "gflops": 100.0}],
+        "gemm_peak_gflops": {"float32": 100.0},
+        "flops": {"teacher": {"used": 20e9}},
+        "variants": {
+            "eager-fp32": {"steps": {"teacher": step(0.9, 1.0), "student": step(0.06, 1.0)}},
+            "compile-bf16": {"steps": {"teacher": step(0.28, 3.2), "student": step(0.04, 1.5)}},
+            "no-dropout": {"steps": {"teacher": step(0.8, 1.1), "student": step(0.02, 3.0)}},
+        },
+    }
+    (tmp_path / "bench_train.json").write_text(json.dumps(bench))
+    text = "\n".join(training_speed_section(tmp_path))
+    assert "teacher step >= 3x eager fp32: **met**" in text
+    # the student's 3x comes from dropping dropout (another recipe): not adoptable as is
+    assert "student step >= 2x eager fp32: **NOT met**" in text and "no-dropout 3.00x" in text
+    assert "amx_bf16" in text and "0.20 s at the fp32 GEMM rate" in text
+    assert training_speed_section(tmp_path / "none") == []

@@ -21,6 +21,7 @@ from tools.report.distill import distill_section
 from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
 from tools.report.paper_numbers import paper_value
+from tools.report.training_speed import training_speed_section
 
 STEPS = (128, 32, 8, 4, 2)
 MODELS = (("teacher", "H=256", "Baseline"), ("student", "H=16", "DDIM"))  # role, size, paper row
@@ -501,5 +502,6 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += _cost_section()
     lines += distill_section(results_root, out.parent)
     lines += _latency_section(results_root)
+    lines += training_speed_section(results_root)
     out.write_text("\n".join(lines) + "\n")
     return out

@@ -1,0 +1,119 @@
+"""The training-speed section of ``docs/results.md`` from ``results/bench_train.json``
+(written by ``scripts/bench_train.py``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+KINDS = (("teacher", "teacher H=256 step"), ("student", "student H=16 step"), ("cpd", "CPD iter"))
+# The targets: a training step this many times faster than eager fp32, same threads.
+TARGET_SPEEDUP = {"teacher": 3.0, "student": 2.0}
+# Variants that train the same model on the same data recipe (dropout, batch size and
+# the frozen-context cache change what is trained, so they cannot be adopted silently).
+SAME_RECIPE = (
+    "bf16-autocast",
+    "compile-bf16",
+    "compile-fp32",
+    "pretensor-data",
+    "adamw-foreach",
+    "adamw-fused",
+    "flush-denormal",
+)
+
+
+def _cell(step: dict[str, Any]) -> str:
+    if step.get("status") != "ok" and "median_s" not in step:
+        status = str(step.get("status", "–"))
+        return "n/a" if status.startswith("n/a") else status.split(":")[0]
+    star = "*" if step.get("status") != "ok" else ""
+    gf, frac = step.get("gflops"), step.get("frac_gemm_own_dtype")
+    rate = f"{gf:.0f} ({100 * frac:.0f}%)" if gf is not None and frac is not None else "–"
+    return f"{step['median_s']:.3f}{star} ({step['speedup']:.2f}x), {rate}"
+
+
+def _table(bench: dict[str, Any]) -> list[str]:
+    lines = [
+        "| variant | " + " | ".join(label for _, label in KINDS) + " | loss diff (first batch) |",
+        "|---|" + "---|" * (len(KINDS) + 1),
+    ]
+    for name, v in bench["variants"].items():
+        steps = v["steps"]
+        diffs = [steps.get(k, {}).get("loss_rel_diff") for k, _ in KINDS]
+        diff = " / ".join("–" if d is None else f"{d:.0e}" for d in diffs)
+        cells = " | ".join(_cell(steps.get(k, {})) for k, _ in KINDS)
+        lines.append(f"| {name} | {cells} | {diff} |")
+    return lines
+
+
+def _best(bench: dict[str, Any], kind: str, names: tuple[str, ...] | None) -> tuple[str, float]:
+    best = ("eager-fp32", 1.0)
+    for name, v in bench["variants"].items():
+        step = v["steps"].get(kind, {})
+        eligible = step.get("status") == "ok" and (names is None or name in names)
+        if eligible and step["speedup"] > best[1]:
+            best = (name, step["speedup"])
+    return best
+
+
+def _targets(bench: dict[str, Any]) -> list[str]:
+    lines = []
+    for kind, goal in TARGET_SPEEDUP.items():
+        same, same_x = _best(bench, kind, SAME_RECIPE)
+        any_name, any_x = _best(bench, kind, None)
+        verdict = "met" if same_x >= goal else "NOT met"
+        lines.append(
+            f"* {kind} step >= {goal:.0f}x eager fp32: **{verdict}**: best with the same "
+            f"training recipe {same} {same_x:.2f}x; best of all variants {any_name} {any_x:.2f}x."
+        )
+    eager = bench["variants"]["eager-fp32"]["steps"]["teacher"]
+    floor = bench["flops"]["teacher"]["used"] / 1e9 / bench["gemm_peak_gflops"]["float32"]
+    lines.append(
+        f"* The teacher step's matrix products alone take {floor:.2f} s at the fp32 GEMM rate "
+        f"measured in the same run, against {eager['median_s']:.2f} s for the whole step: no "
+        f"fp32 variant can be faster than {eager['median_s'] / floor:.2f}x on this machine."
+    )
+    prep = bench.get("pretensor_prep", {}).get("student", {})
+    if "context_s" in prep:
+        per_batch = prep["context_s"] / prep["batches"]
+        lines.append(
+            f"* The student's frozen-context cache saves its encoder calls only if the contexts "
+            f"are reused: computing them costs {1e3 * per_batch:.0f} ms per batch, what the step "
+            f"saves, so with a fresh rotation per window every epoch nothing is gained; reusing "
+            f"them means a fixed pool of rotations, a change of augmentation to check on val."
+        )
+    return lines
+
+
+def training_speed_section(results_root: Path) -> list[str]:
+    path = results_root / "bench_train.json"
+    if not path.is_file():
+        return []
+    bench = json.loads(path.read_text())
+    m, flags = bench["machine"], bench["cpu_flags"]
+    native = [f for f in ("amx_bf16", "avx512_bf16") if flags.get(f)]
+    gemm = ", ".join(f"{g['shape']} {g['dtype']} {g['gflops']:.0f}" for g in bench["gemm"])
+    load = bench["load"]
+    lines = [
+        "",
+        "## Training speed (issue 11)",
+        "",
+        f"`python scripts/bench_train.py`: {m['cpu']}, {bench['threads']} torch threads, "
+        f"{bench['data']['source']}; every variant built from the training code, interleaved "
+        f"over {bench['settings']['rounds_done']} rounds (median s per batch, speed-up against "
+        f"eager fp32 in the same run, GFLOP/s counted by `cddm.eval.cost.flop_counter` over "
+        f"forward and backward, and its fraction of the GEMM rate of its dtype); wall time "
+        f"{bench['wall_s'] / 60:.1f} min; load average {load['start'][0]:.2f} at the start, "
+        f"{load['end'][0]:.2f} at the end (the benchmark's own 2 threads).",
+        "",
+        f"GEMM rates at the teacher's shapes, same run (GFLOP/s): {gemm}. Native bf16 on this "
+        f"CPU: {', '.join(native) if native else 'none (AVX2 only: torch emulates bf16)'}.",
+        "",
+        *_table(bench),
+        "",
+        "`*`: far slower than eager, timed on one batch and left out of later rounds.",
+        "",
+        *_targets(bench),
+    ]
+    return lines
