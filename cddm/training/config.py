@@ -7,6 +7,7 @@ Presets (sized by measured seconds per epoch, see docs/results.md):
   few epochs over a per-epoch sample of the training windows.
 * ``paper``: H=256, 128 steps, MID-scale epochs, for a GPU.
 * ``full``: the paper's schedule sized for a CPU (val subset, early stopping).
+* ``gpu``: ``full`` in mixed precision for a GPU (``scripts/gpu_full.sh``).
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ class TrainConfig:
     # Sampling precision of the val metric: fp32, bf16, or auto (bf16 where the
     # hardware has it, see cddm.eval.evaluate.resolve_precision).
     eval_precision: str = "fp32"
+    # Training precision: fp32, bf16 (autocast around forward and loss; weights,
+    # optimiser and EMA stay fp32) or auto (bf16 where the device has it natively).
+    precision: str = "fp32"
     # Early stopping: end the run when the val score has not improved for this many
     # epochs (None: run every epoch). The learning-rate schedule still spans ``epochs``.
     patience: int | None = None
@@ -69,6 +73,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.grad_clip <= 0:
             raise ValueError(f"TrainConfig.grad_clip must be > 0, got {self.grad_clip}")
+        if self.precision not in ("fp32", "bf16", "auto"):
+            raise ValueError(
+                f"TrainConfig.precision must be fp32, bf16 or auto, got {self.precision!r}"
+            )
         if self.eval_precision not in ("fp32", "bf16", "auto"):
             raise ValueError(
                 f"TrainConfig.eval_precision must be fp32, bf16 or auto, "
@@ -149,6 +157,18 @@ PRESETS: dict[str, Preset] = {
             hidden=256, epochs=90, val_windows=128, eval_precision="auto", patience=20
         ),
         student=TrainConfig(hidden=16, epochs=90, val_windows=256, patience=20),
+    ),
+    # `full` on a GPU: mixed precision (bf16 autocast) and the whole val split subset.
+    "gpu": Preset(
+        teacher=TrainConfig(
+            hidden=256,
+            epochs=90,
+            val_windows=512,
+            precision="auto",
+            eval_precision="auto",
+            patience=20,
+        ),
+        student=TrainConfig(hidden=16, epochs=90, val_windows=512, precision="auto", patience=20),
     ),
 }
 

@@ -47,7 +47,7 @@ from cddm.data.features import collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
 from cddm.diffusion.target import TARGETS, Target, distillation_target
-from cddm.eval.evaluate import PRECISIONS, evaluate_windows, val_subset
+from cddm.eval.evaluate import PRECISIONS, autocast, evaluate_windows, val_subset
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
@@ -75,6 +75,7 @@ class DistillConfig:
     val_windows: int = 256
     val_samples: int = 20
     eval_precision: str = "fp32"  # for the large model's val metrics (fp32, bf16 or auto)
+    precision: str = "fp32"  # training: fp32, bf16 autocast, or auto (bf16 where native)
     # Round length by val: every ``val_every`` iterations the EMA student is scored
     # (val minADE + minFDE at the round's K, on ``val_windows`` windows); the round
     # ends after ``round_patience`` scores without improvement (``iterations`` is then
@@ -87,6 +88,10 @@ class DistillConfig:
             raise ValueError(f"DistillConfig.method must be cpd or pd, got {self.method!r}")
         if self.target not in TARGETS:
             raise ValueError(f"DistillConfig.target must be one of {TARGETS}, got {self.target!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(
+                f"DistillConfig.precision must be one of {PRECISIONS}, got {self.precision!r}"
+            )
         if self.eval_precision not in PRECISIONS:
             raise ValueError(
                 f"DistillConfig.eval_precision must be one of {PRECISIONS}, "
@@ -192,33 +197,35 @@ def distill_round(
         # 1. a batch, its shared context and the noisy input at a student grid time
         idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).numpy()
         batch = collate(train_set, idx, rotate=True, generator=gen).to(device)
-        with torch.no_grad():
-            f = teacher.encode(batch)
         t = losses.discrete_times(len(idx), student_steps, gen).to(device)
         eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
-        # 2. the frozen teacher's two half-steps give the target
-        tgt = distillation_target(
-            partial(_velocity, teacher, f=f),
-            y0=batch.fut_vel,
-            eps=eps,
-            t=t,
-            student_steps=student_steps,
-            target=cfg.target,
-            teacher_convention=conv,
-        )
-        # 3. the student regresses the teacher's v and the data's v
-        v_s = student.velocity(tgt.z_t, tgt.label, f)
-        l_teacher = torch.mean((v_s - tgt.v_teacher) ** 2)
-        l_true = torch.mean((v_s - tgt.v_true) ** 2)
-        loss = (1.0 - cfg.lam) * l_teacher + cfg.lam * l_true
+        with autocast(cfg.precision, device):
+            with torch.no_grad():
+                f = teacher.encode(batch)
+                # 2. the frozen teacher's two half-steps give the target
+                tgt = distillation_target(
+                    partial(_velocity, teacher, f=f),
+                    y0=batch.fut_vel,
+                    eps=eps,
+                    t=t,
+                    student_steps=student_steps,
+                    target=cfg.target,
+                    teacher_convention=conv,
+                )
+            # 3. the student regresses the teacher's v and the data's v
+            v_s = student.velocity(tgt.z_t, tgt.label, f)
+            l_teacher = torch.mean((v_s.float() - tgt.v_teacher) ** 2)
+            l_true = torch.mean((v_s.float() - tgt.v_true) ** 2)
+            loss = (1.0 - cfg.lam) * l_teacher + cfg.lam * l_true
         s_learn.step(loss)
         sums["student"] += loss.item()
         sums["student_teacher"] += l_teacher.item()
         sums["student_true"] += l_true.item()
         # 4. collaborative acceleration: a copy of the teacher regresses the same target
         if a_learn is not None and accelerate is not None:
-            v_a = accelerate.velocity(tgt.z_t, tgt.label, f)
-            l_a = torch.mean((v_a - tgt.v_teacher) ** 2)
+            with autocast(cfg.precision, device):
+                v_a = accelerate.velocity(tgt.z_t, tgt.label, f)
+            l_a = torch.mean((v_a.float() - tgt.v_teacher) ** 2)
             a_learn.step(l_a)
             sums["accelerate"] += l_a.item()
         bar.set_postfix(loss=f"{loss.item():.4f}")
@@ -593,6 +600,18 @@ PRESETS: dict[str, DistillConfig] = {
     # H=16 training pass at batch 128): ~2 min per round, ~12 min for 128 -> 2.
     "cpu": DistillConfig(iterations=120, batch_size=128, val_windows=128, eval_precision="auto"),
     "paper": DistillConfig(iterations=4000),
+    # Rounds as long as val keeps improving (scored every 100 iterations, up to 4,000).
+    "full": DistillConfig(
+        iterations=4000, val_every=100, round_patience=5, val_windows=256, eval_precision="auto"
+    ),
+    "gpu": DistillConfig(
+        iterations=4000,
+        val_every=100,
+        round_patience=5,
+        val_windows=512,
+        precision="auto",
+        eval_precision="auto",
+    ),
 }
 
 ABLATIONS = ("none", "no-collab-accel", "no-collab-compress", "no-data-reg", "no-init")

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
-from cddm.eval.evaluate import evaluate_windows, resolve_precision, val_subset
+from cddm.eval.evaluate import autocast, evaluate_windows, resolve_precision, val_subset
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card, Role
@@ -158,11 +158,12 @@ def _train_epoch(
         idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
         # Random draws on the CPU generator, then moved: one stream on every device.
         batch = collate(train_set, idx, rotate=True, generator=gen).to(run.device)
-        with torch.set_grad_enabled(not run.frozen_encoder):
-            f = model.encode(batch)
         t = losses.discrete_times(len(idx), cfg.steps, gen).to(run.device)
         eps = torch.randn(batch.fut_vel.shape, generator=gen).to(run.device)
-        loss = losses.v_loss(model.velocity, batch.fut_vel, f, t, eps)
+        with autocast(cfg.precision, run.device):
+            with torch.set_grad_enabled(not run.frozen_encoder):
+                f = model.encode(batch)
+            loss = losses.v_loss(model.velocity, batch.fut_vel, f, t, eps)
         grad_norm = learner.step(loss)
         loss_sum += loss.item()
         bar.set_postfix(loss=f"{loss.item():.4f}", lr=f"{lr:.2e}")
@@ -257,6 +258,7 @@ def pretrain(
                 "seconds": train_seconds,
                 "val_seconds": time.perf_counter() - t0 - train_seconds,
                 **{f"val_{k}": v for k, v in val.items()},
+                "precision": resolve_precision(cfg.precision, run.device),
                 "val_precision": resolve_precision(cfg.eval_precision, run.device),
                 "best": improved,
             }

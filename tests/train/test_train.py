@@ -295,3 +295,22 @@ def test_early_stopping_ends_the_run_after_patience_epochs_without_improvement(
         cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False
     )
     assert again.epochs_run == info.epochs_run and len(_epochs(out)) == len(epochs)
+
+
+def test_bf16_training_runs_and_is_logged(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=1, precision="bf16")
+    info = pretrain(
+        cfg,
+        role="teacher",
+        train_set=train,
+        val_set=val,
+        out=tmp_path / "b",
+        data=DATA,
+        progress=False,
+    )
+    (rec,) = _epochs(tmp_path / "b")
+    assert rec["precision"] == "bf16" and np.isfinite(rec["train_loss"])
+    # weights, EMA and checkpoints stay fp32
+    model, _ = checkpoint.load_checkpoint(info.best_dir)
+    assert {p.dtype for p in model.parameters()} == {torch.float32}
