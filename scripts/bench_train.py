@@ -681,8 +681,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def main(argv: list[str] | None = None) -> None:
-    args = parse_args(argv)
+@dataclass
+class Start:
+    """The set-up before any measurement: threads, compile cache, the quiet wait."""
+
+    t_script: float  # when main began
+    compile_cache: str  # which torch.compile cache, in words
+    fresh_cache: str | None  # the temporary cache directory, removed at the end
+    wait: dict[str, Any]  # wait_for_quiet's record
+    load_start: list[float]
+    t_start: float  # when the quiet wait ended: the budget counts from here
+
+
+def set_up(args: argparse.Namespace) -> Start:
+    """Threads, a fresh torch.compile cache (unless kept), then wait for a quiet machine."""
     t_script = time.perf_counter()
     torch.set_num_threads(args.threads)
     compile_cache = "default on-disk cache (may be warm)"
@@ -697,7 +709,11 @@ def main(argv: list[str] | None = None) -> None:
     load_start = list(os.getloadavg())
     t_start = time.perf_counter()
     print(f"load at start {load_start}, waited {wait['waited_s']:.0f} s", flush=True)
+    return Start(t_script, compile_cache, fresh_cache, wait, load_start, t_start)
 
+
+def load_data(args: argparse.Namespace) -> tuple[WindowSet, dict[str, Any]]:
+    """The ETH train windows and a record of where they came from."""
     default_root = REPO.parent / "shared" / "data" / "eth_ucy"
     root = Path(args.data_root or os.environ.get(DATA_ROOT_ENV) or default_root)
     with tempfile.TemporaryDirectory() as tmp:
@@ -705,7 +721,19 @@ def main(argv: list[str] | None = None) -> None:
     data["windows"] = len(ws)
     data["summary"] = ws.summary()
     print(f"data: {data['source']}, {len(ws)} windows", flush=True)
+    return ws, data
 
+
+@dataclass
+class GemmRates:
+    """The machine's GEMM rates at the teacher's shapes."""
+
+    rates: list[dict[str, Any]]  # one per shape and dtype
+    peak: dict[str, float]  # dtype name -> best GFLOP/s
+    native_bf16: bool  # bf16 GEMMs beat fp32 ones
+
+
+def measure_gemm() -> GemmRates:
     gemm = [
         gemm_rate(m, k, n, dt) for m, k, n in GEMM_SHAPES for dt in (torch.float32, torch.bfloat16)
     ]
@@ -715,16 +743,21 @@ def main(argv: list[str] | None = None) -> None:
     native_bf16 = peak["bfloat16"] > peak["float32"]
     for g in gemm:
         print(f"GEMM {g['shape']} {g['dtype']}: {g['gflops']:.1f} GFLOP/s", flush=True)
+    return GemmRates(gemm, peak, native_bf16)
 
-    bench = Bench(ws, args, native_bf16)
+
+def select(args: argparse.Namespace) -> tuple[list[Variant], list[str]]:
+    """The variants (eager-fp32 always first) and step kinds asked for."""
     kinds = [k for k in args.kinds.split(",") if k]
     chosen = {s for s in args.variants.split(",") if s}
     variants = [v for v in VARIANTS if not chosen or v.name in chosen or v is VARIANTS[0]]
-    t0 = time.perf_counter()
-    flops = count_flops(bench)
-    print(f"FLOPs counted in {time.perf_counter() - t0:.1f} s: {json.dumps(flops)}", flush=True)
+    return variants, kinds
 
-    guard = Guard(args.probe_tolerance, args.contention_wait_s)
+
+def build_runs(
+    variants: list[Variant], kinds: list[str], args: argparse.Namespace, native_bf16: bool
+) -> dict[tuple[str, str], Run]:
+    """One Run per (variant, kind); those that will not run are marked done with why."""
     runs: dict[tuple[str, str], Run] = {}
     for v in variants:
         for kind in kinds:
@@ -736,7 +769,28 @@ def main(argv: list[str] | None = None) -> None:
             elif v.compile and v.bf16 and not native_bf16 and kind != "teacher":
                 run.status, run.done = "skipped: no native bf16 (teacher step only)", True
             runs[(v.name, kind)] = run
+    return runs
 
+
+@dataclass
+class Rounds:
+    """What the interleaved rounds leave besides the runs' own measurements."""
+
+    load_per_round: list[list[float]]
+    done: int
+    load_end: list[float]
+
+
+def time_rounds(
+    bench: Bench,
+    guard: Guard,
+    runs: dict[tuple[str, str], Run],
+    variants: list[Variant],
+    kinds: list[str],
+    args: argparse.Namespace,
+    t_start: float,
+) -> Rounds:
+    """The interleaved rounds: each round, every step kind, every variant still running."""
     load_rounds: list[list[float]] = []
     rounds_done = 0
     for r in range(args.rounds):
@@ -748,75 +802,128 @@ def main(argv: list[str] | None = None) -> None:
             ref = runs[(VARIANTS[0].name, kind)]
             for v in variants:
                 run = runs[(v.name, kind)]
-                if run.done:
-                    continue
-                eager_ref = _median(ref.times[0]) if ref.times else None
-                times: list[float] = []
-                contended = not guard.wait(f"round {r + 1} {kind} {v.name}")
-                for b in range(args.warm + args.timed):
-                    warm = b < args.warm
-                    k = run.next_k
-                    seconds, out = bench.one_batch(run)
-                    if r == 0:
-                        run.losses[k] = out
-                        if b == 0:
-                            run.first_batch_s = seconds
-                    if not warm:
-                        times.append(seconds)
-                        if r == 0 and run.first_timed_k is None:
-                            run.first_timed_k = k
-                    compiling = v.compile and r == 0 and b == 0
-                    slow = eager_ref is not None and seconds > args.slow_factor * eager_ref
-                    if slow and not compiling and not guard.quiet():
-                        contended = True  # another process, not the variant: keep going
-                        guard.wait(f"round {r + 1} {kind} {v.name} batch {k}")
-                    elif slow and not compiling:
-                        if not times:  # a warm batch: it is the single (cold) measurement
-                            times.append(seconds)
-                            run.first_timed_k = k
-                        ratio = seconds / eager_ref if eager_ref else math.nan
-                        run.status = (
-                            f"demoted: {ratio:.0f}x eager-fp32, measured on {len(times)} batch(es)"
-                        )
-                        run.done = True
-                        break
-                contended = contended or not guard.quiet()
-                run.times.append(times)
-                run.contended.append(contended)
-                med = _median(times)
-                flag = ", CONTENDED" if contended else ""
-                print(
-                    f"round {r + 1} {kind:7s} {v.name:18s} {med:.4f} s/batch  ({run.status}{flag})",
-                    flush=True,
-                )
+                if not run.done:
+                    time_block(bench, guard, run, ref, r, args)
         rounds_done = r + 1
-    load_end = list(os.getloadavg())
+    return Rounds(load_rounds, rounds_done, list(os.getloadavg()))
 
+
+def time_block(
+    bench: Bench, guard: Guard, run: Run, ref: Run, r: int, args: argparse.Namespace
+) -> None:
+    """Round r's warm and timed batches of one run, demoting it if it is too slow."""
+    v, kind = run.variant, run.kind
+    eager_ref = _median(ref.times[0]) if ref.times else None
+    times: list[float] = []
+    contended = not guard.wait(f"round {r + 1} {kind} {v.name}")
+    for b in range(args.warm + args.timed):
+        warm = b < args.warm
+        k = run.next_k
+        seconds, out = bench.one_batch(run)
+        if r == 0:
+            run.losses[k] = out
+            if b == 0:
+                run.first_batch_s = seconds
+        if not warm:
+            times.append(seconds)
+            if r == 0 and run.first_timed_k is None:
+                run.first_timed_k = k
+        compiling = v.compile and r == 0 and b == 0
+        slow = eager_ref is not None and seconds > args.slow_factor * eager_ref
+        if slow and not compiling and not guard.quiet():
+            contended = True  # another process, not the variant: keep going
+            guard.wait(f"round {r + 1} {kind} {v.name} batch {k}")
+        elif slow and not compiling:
+            if not times:  # a warm batch: it is the single (cold) measurement
+                times.append(seconds)
+                run.first_timed_k = k
+            ratio = seconds / eager_ref if eager_ref else math.nan
+            run.status = f"demoted: {ratio:.0f}x eager-fp32, measured on {len(times)} batch(es)"
+            run.done = True
+            break
+    contended = contended or not guard.quiet()
+    run.times.append(times)
+    run.contended.append(contended)
+    med = _median(times)
+    flag = ", CONTENDED" if contended else ""
+    print(
+        f"round {r + 1} {kind:7s} {v.name:18s} {med:.4f} s/batch  ({run.status}{flag})",
+        flush=True,
+    )
+
+
+PROFILED = (
+    ("eager-fp32", "teacher"),
+    ("no-dropout", "teacher"),
+    ("compile-fp32", "teacher"),
+    ("eager-fp32", "student"),
+    ("eager-fp32", "cpd"),
+)
+
+
+def profile_runs(
+    bench: Bench, runs: dict[tuple[str, str], Run], args: argparse.Namespace
+) -> dict[str, Any]:
+    """Per-op profiles of the PROFILED runs that ran to the end (none with --no-profile)."""
     profiles: dict[str, Any] = {}
     if not args.no_profile:
-        for name, kind in (
-            ("eager-fp32", "teacher"),
-            ("no-dropout", "teacher"),
-            ("compile-fp32", "teacher"),
-            ("eager-fp32", "student"),
-            ("eager-fp32", "cpd"),
-        ):
+        for name, kind in PROFILED:
             run_p = runs.get((name, kind))
             if run_p is not None and run_p.step is not None and not run_p.done:
                 profiles[f"{name}/{kind}"] = profile_step(bench, run_p)
+    return profiles
 
-    result = summarise(runs, variants, kinds, flops, peak)
-    wall = time.perf_counter() - t_script
-    report = {
+
+def _settings(
+    args: argparse.Namespace, start: Start, bench: Bench, rounds: Rounds
+) -> dict[str, Any]:
+    return {
+        "rounds_requested": args.rounds,
+        "rounds_done": rounds.done,
+        "warm": args.warm,
+        "timed": args.timed,
+        "slow_factor": args.slow_factor,
+        "batch_sizes": {k: p.batch_size for k, p in bench.plans.items()},
+        "compile_cache": start.compile_cache,
+        "compile_s": "first batch (compiles) minus the median batch",
+        "cpd_student_steps": bench.student_steps,
+        "ratio": "speedup = eager-fp32 median / variant median (> 1: faster)",
+        "loss_rel_diff": "first timed batch vs eager-fp32 at the same batch, max over the "
+        "step's losses (CPD: student, accelerated teacher)",
+    }
+
+
+def assemble_report(
+    *,
+    args: argparse.Namespace,
+    argv: list[str] | None,
+    start: Start,
+    data: dict[str, Any],
+    gemm: GemmRates,
+    bench: Bench,
+    flops: dict[str, dict[str, Any]],
+    guard: Guard,
+    rounds: Rounds,
+    result: dict[str, Any],
+    profiles: dict[str, Any],
+) -> dict[str, Any]:
+    """The JSON report: the machine, the load, the settings and every measurement."""
+    wall = time.perf_counter() - start.t_script
+    return {
         "script": "scripts/bench_train.py",
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "argv": sys.argv[1:] if argv is None else argv,
         "machine": describe(),
         "cpu_flags": cpu_flags(),
         "mkldnn_bf16_supported": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
-        "native_bf16_by_gemm": native_bf16,
+        "native_bf16_by_gemm": gemm.native_bf16,
         "threads": torch.get_num_threads(),
-        "load": {"wait": wait, "start": load_start, "per_round": load_rounds, "end": load_end},
+        "load": {
+            "wait": start.wait,
+            "start": start.load_start,
+            "per_round": rounds.load_per_round,
+            "end": rounds.load_end,
+        },
         "contention": {
             "probe": "F.linear [3072x512] x [1536x512]^T fp32, min of 3",
             "quiet_probe_s": guard.baseline,
@@ -825,38 +932,65 @@ def main(argv: list[str] | None = None) -> None:
             "events": guard.events,
         },
         "data": data,
-        "settings": {
-            "rounds_requested": args.rounds,
-            "rounds_done": rounds_done,
-            "warm": args.warm,
-            "timed": args.timed,
-            "slow_factor": args.slow_factor,
-            "batch_sizes": {k: p.batch_size for k, p in bench.plans.items()},
-            "compile_cache": compile_cache,
-            "compile_s": "first batch (compiles) minus the median batch",
-            "cpd_student_steps": bench.student_steps,
-            "ratio": "speedup = eager-fp32 median / variant median (> 1: faster)",
-            "loss_rel_diff": "first timed batch vs eager-fp32 at the same batch, max over the "
-            "step's losses (CPD: student, accelerated teacher)",
-        },
-        "gemm": gemm,
-        "gemm_peak_gflops": peak,
+        "settings": _settings(args, start, bench, rounds),
+        "gemm": gemm.rates,
+        "gemm_peak_gflops": gemm.peak,
         "flops": flops,
         "pretensor_prep": bench.prep_info,
         "variants": result,
         "profiles": profiles,
         "wall_s": wall,
-        "timed_part_s": time.perf_counter() - t_start,
+        "timed_part_s": time.perf_counter() - start.t_start,
     }
-    out_path = Path(args.out)
+
+
+def write_report(
+    report: dict[str, Any], out: str, variants: list[Variant], kinds: list[str]
+) -> None:
+    """Write the JSON and print the markdown table and a closing summary."""
+    out_path = Path(out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(report, indent=2) + "\n")
     print()
     print(markdown(report, variants, kinds))
-    print(f"\nwall time {wall:.0f} s; load start {load_start}, end {load_end}")
+    load = report["load"]
+    print(f"\nwall time {report['wall_s']:.0f} s; load start {load['start']}, end {load['end']}")
     print(f"wrote {os.path.relpath(out_path, Path.cwd())}")
-    if fresh_cache is not None:
-        shutil.rmtree(fresh_cache, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    start = set_up(args)
+    ws, data = load_data(args)
+    gemm = measure_gemm()
+
+    bench = Bench(ws, args, gemm.native_bf16)
+    variants, kinds = select(args)
+    t0 = time.perf_counter()
+    flops = count_flops(bench)
+    print(f"FLOPs counted in {time.perf_counter() - t0:.1f} s: {json.dumps(flops)}", flush=True)
+
+    guard = Guard(args.probe_tolerance, args.contention_wait_s)
+    runs = build_runs(variants, kinds, args, gemm.native_bf16)
+    rounds = time_rounds(bench, guard, runs, variants, kinds, args, start.t_start)
+    profiles = profile_runs(bench, runs, args)
+
+    report = assemble_report(
+        args=args,
+        argv=argv,
+        start=start,
+        data=data,
+        gemm=gemm,
+        bench=bench,
+        flops=flops,
+        guard=guard,
+        rounds=rounds,
+        result=summarise(runs, variants, kinds, flops, gemm.peak),
+        profiles=profiles,
+    )
+    write_report(report, args.out, variants, kinds)
+    if start.fresh_cache is not None:
+        shutil.rmtree(start.fresh_cache, ignore_errors=True)
 
 
 def summarise(
