@@ -205,3 +205,31 @@ def test_training_speed_verdicts_follow_the_measured_ratios(tmp_path: Path) -> N
     assert "student step >= 2x eager fp32: **NOT met**" in text and "no-dropout 3.00x" in text
     assert "amx_bf16" in text and "0.20 s at the fp32 GEMM rate" in text
     assert training_speed_section(tmp_path / "none") == []
+
+
+def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
+    from tools.report.full_runs import full_runs_section
+
+    def epoch(n: int, ade: float) -> dict:
+        return {
+            "event": "epoch",
+            "epoch": n,
+            "seconds": 100.0,
+            "val_seconds": 20.0,
+            "val_min_ade": ade,
+            "val_min_fde": 2 * ade,
+        }
+
+    d = tmp_path / "full" / "eth"
+    d.mkdir(parents=True)
+    events = [
+        epoch(1, 0.5),
+        epoch(2, 0.3),
+        {"event": "restored_from_snapshot", "epoch": 2},
+        epoch(3, 0.4),
+    ]
+    (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
+    assert "3 / 90 (running)" in row and "| 2 |" in row and "0.300 / 0.600" in row
+    assert "0.400 / 0.800" in row and "2.0 min" in row and "snapshot after epoch [2]" in row
+    assert full_runs_section(tmp_path / "nothing") == []

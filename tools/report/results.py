@@ -18,6 +18,7 @@ from cddm.data.ethucy import SCENES
 from cddm.eval.cost import cost_report
 from cddm.training.config import get_preset
 from tools.report.distill import distill_section
+from tools.report.full_runs import full_runs_section
 from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
 from tools.report.paper_numbers import paper_value
@@ -503,5 +504,6 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += distill_section(results_root, out.parent)
     lines += _latency_section(results_root)
     lines += training_speed_section(results_root)
+    lines += full_runs_section(results_root)
     out.write_text("\n".join(lines) + "\n")
     return out

@@ -1,0 +1,64 @@
+"""The progress of the paper-budget (`full` preset) runs, from their logs under
+``results/full/<scene>/<role>_log.jsonl`` (copied there by ``scripts/run_full_cpu.sh``
+when a model finishes, and by hand, with its snapshot, when a session ends mid-run)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from cddm.training.config import get_preset
+
+ROLES = ("teacher", "student")
+
+
+def _events(log: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+
+
+def _row(scene: str, role: str, events: list[dict[str, Any]]) -> str | None:
+    epochs = [e for e in events if e.get("event") == "epoch"]
+    if not epochs:
+        return None
+    cfg = get_preset("full").for_role(role)  # type: ignore[arg-type]
+    best = min(epochs, key=lambda e: e["val_min_ade"] + e["val_min_fde"])
+    per_epoch = sum(e["seconds"] + e.get("val_seconds", 0.0) for e in epochs) / len(epochs)
+    stopped = any(e.get("event") == "early_stop" for e in events)
+    restored = [e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"]
+    state = "stopped early" if stopped else ("done" if len(epochs) >= cfg.epochs else "running")
+    note = f"; restored from a snapshot after epoch {restored}" if restored else ""
+    return (
+        f"| {scene} | {role} | {len(epochs)} / {cfg.epochs} ({state}) | {best['epoch']} | "
+        f"{best['val_min_ade']:.3f} / {best['val_min_fde']:.3f} | "
+        f"{epochs[-1]['val_min_ade']:.3f} / {epochs[-1]['val_min_fde']:.3f} | "
+        f"{per_epoch / 60:.1f} min{note} |"
+    )
+
+
+def full_runs_section(results_root: Path) -> list[str]:
+    root = results_root / "full"
+    rows = []
+    for scene_dir in sorted(p for p in root.glob("*") if p.is_dir()):
+        for role in ROLES:
+            log = scene_dir / f"{role}_log.jsonl"
+            if log.is_file():
+                row = _row(scene_dir.name, role, _events(log))
+                if row is not None:
+                    rows.append(row)
+    if not rows:
+        return []
+    return [
+        "",
+        "## Paper-budget runs (`full` preset, issue 11)",
+        "",
+        "`SCENE=<s> scripts/run_full_cpu.sh` (90 epochs over every training window, early",
+        "stopping after 20 epochs without a better val score), two scenes at a time with one",
+        "torch thread each; val = minADE20 / minFDE20 at K=8 on the fixed val subset (selection",
+        "only; test numbers come when a model is done). Minutes per epoch include the val",
+        "metric.",
+        "",
+        "| scene | model | epochs | best epoch | best val | last val | per epoch |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+    ]
