@@ -95,7 +95,11 @@ class Learner(Generic[M]):
         self.params = [p for p in model.parameters() if p.requires_grad]
         if not self.params:
             raise ValueError("the model has no parameter that requires a gradient")
-        self.opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        # The fused AdamW kernel: the fastest optimiser step measured here, same loss
+        # (results/bench_train.json, "adamw-fused": 1.03-1.04x per training step).
+        self.opt = torch.optim.AdamW(
+            self.params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
+        )
         total = cfg.total_steps
         self.schedule = LambdaLR(self.opt, lambda step: 1.0 - step / total)
         self._average = AveragedModel(model, multi_avg_fn=warmup_ema(cfg.ema_decay))
