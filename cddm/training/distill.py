@@ -3,7 +3,7 @@ Table V ablations (``cddm distill``).
 
 Round n halves the student's steps K. In every iteration (Algorithm 1):
 the frozen teacher takes two DDIM half-steps to build the target
-(``distill_target.distillation_target``); the student (H=16) regresses
+(``cddm.diffusion.target.distillation_target``); the student (H=16) regresses
 (1 - lambda) ||v_s - v_teacher||^2 + lambda ||v_s - v_true||^2; in the same
 iteration a copy of the teacher (the "accelerated" teacher) regresses
 ||v_a - v_teacher||^2 and becomes the next round's teacher (CPD). The encoder
@@ -433,7 +433,10 @@ def _resume_round(chain: _Chain, rdir: Path) -> dict[str, Any]:
         chain.teacher = frozen_copy(student_m)
     elif chain.teachers_from is not None:
         chain.teacher = frozen_copy(chain.load(chain.teachers_from / rdir.name / "teacher"))
-    chain.gen.set_state(checkpoint.load_tensors(rdir / "rng.safetensors")["rng"])
+    rng = checkpoint.load_tensors(rdir / "rng.safetensors")
+    chain.gen.set_state(rng["rng"])
+    if "global_rng" in rng:  # dropout's generator, as the round left it
+        torch.set_rng_state(rng["global_rng"])
     return done
 
 
@@ -500,7 +503,10 @@ def _run_round(
         versions["teacher"] = a_full.version_name()
         chain.parent["teacher"] = a_full.weights_sha256
     chain.parent["student"] = s_full.weights_sha256
-    checkpoint.save_tensors(rdir / "rng.safetensors", {"rng": chain.gen.get_state()})
+    checkpoint.save_tensors(
+        rdir / "rng.safetensors",
+        {"rng": chain.gen.get_state(), "global_rng": torch.get_rng_state()},
+    )
     rep["versions"] = versions
     rep["parents_after"] = dict(chain.parent)
     (rdir / "report.json").write_text(json.dumps(rep, indent=2) + "\n")

@@ -124,16 +124,30 @@ def _start(
     where = run_state.latest_state(out)
     if where is not None:
         tensors, meta = run_state.load_state(where)
+        if "learner" not in meta:
+            raise ValueError(
+                f"{where} is training state of an older layout (before the Learner); "
+                "start a new --out directory"
+            )
+        if meta.get("train_config", cfg.to_dict()) != cfg.to_dict():
+            raise ValueError(
+                f"{out} holds a run with another training configuration; "
+                "use a new --out directory"
+            )
         run.learner.load_state(tensors, meta.pop("learner"))
         run.gen.set_state(tensors["rng"])
-        run.meta = meta
+        if "global_rng" in tensors:  # dropout's generator
+            torch.set_rng_state(tensors["global_rng"])
+        run.meta = {k: v for k, v in meta.items() if k != "train_config"}
     return run
 
 
 def _save(run: _Run, out: Path) -> None:
     tensors, learner_meta = run.learner.state()
     tensors["rng"] = run.gen.get_state()
-    run_state.save_state(out, tensors, {**run.meta, "learner": learner_meta})
+    tensors["global_rng"] = torch.get_rng_state()  # dropout draws from torch's global generator
+    meta = {**run.meta, "train_config": run.cfg.to_dict(), "learner": learner_meta}
+    run_state.save_state(out, tensors, meta)
 
 
 def _train_epoch(

@@ -37,7 +37,7 @@ META = "snapshot.json"
 BEST = "best"
 LOG = "log.jsonl"
 KEPT_PREFIXES = ("model.", "ema.")
-KEPT_KEYS = ("rng", "ema_updates")
+KEPT_KEYS = ("rng", "global_rng", "ema_updates")
 
 
 def save_snapshot(run: Path, dest: Path) -> Path:

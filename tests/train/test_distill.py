@@ -337,3 +337,35 @@ def test_resume_republishes_and_refuses_changed_config(
         distill(replace(cfg, lam=0.1), out=tmp_path / "run", model_name="ped", **kw)
     with pytest.raises(ValueError, match="already has"):
         distill(cfg, out=tmp_path / "other", model_name="ped", **kw)
+
+
+def test_resume_with_dropout_reproduces_the_next_round(tmp_path: Path, synthetic_windows) -> None:
+    """Dropout draws from torch's global generator: a resumed run restores it per round."""
+    import shutil
+
+    from cddm.training.config import PRESETS
+
+    train, val = synthetic_windows
+    cfg_t = PRESETS["smoke"].teacher  # dropout on
+    torch.manual_seed(0)
+    teacher = TrajectoryModel(model_config(cfg_t)).eval()
+    student = TrajectoryModel(model_config(cfg_t.override(hidden=4)))
+    student.encoder.load_state_dict(teacher.encoder.state_dict())
+    t_card = Card(role="teacher", steps=8, method="pretrain", weights_sha256="t")
+    cfg = DistillConfig(iterations=3, batch_size=16, val_windows=4, val_samples=2)
+    kw = dict(
+        teacher=teacher,
+        teacher_card=t_card,
+        student=student,
+        train_set=train,
+        val_set=val,
+        progress=False,
+    )
+    distill(cfg, out=tmp_path / "a", **kw)  # type: ignore[arg-type]
+    b = tmp_path / "b"
+    distill(cfg, out=b, **kw)  # type: ignore[arg-type]
+    shutil.rmtree(b / "round02-k2")  # interrupted during round 2
+    distill(cfg, out=b, **kw)  # type: ignore[arg-type]
+    wa = checkpoint.load_tensors(tmp_path / "a" / "round02-k2" / "student" / "weights.safetensors")
+    wb = checkpoint.load_tensors(b / "round02-k2" / "student" / "weights.safetensors")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)

@@ -14,6 +14,7 @@ from cddm.data.features import collate
 from cddm.eval.evaluate import evaluate_checkpoint
 from cddm.store import checkpoint
 from cddm.store.card import Card
+from cddm.training.config import PRESETS
 from cddm.training.pretrain import pretrain
 from tests.conftest import TINY
 
@@ -46,9 +47,13 @@ def test_smoke_training_lowers_the_loss(tmp_path: Path, synthetic_windows) -> No
     assert card.metrics is not None and card.metrics["val_windows"] == min(16, len(val))
 
 
-def test_resume_reproduces_uninterrupted_run(tmp_path: Path, synthetic_windows) -> None:
+@pytest.mark.parametrize("dropout", [False, True])
+def test_resume_reproduces_uninterrupted_run(
+    tmp_path: Path, synthetic_windows, dropout: bool
+) -> None:
     train, val = synthetic_windows
-    cfg = TINY.override(epochs=3)
+    # with dropout on, the global generator's state must be part of the saved state
+    cfg = (PRESETS["smoke"].teacher if dropout else TINY).override(epochs=3)
     pretrain(
         cfg,
         role="teacher",
@@ -80,6 +85,17 @@ def test_resume_reproduces_uninterrupted_run(tmp_path: Path, synthetic_windows) 
         if k.startswith("model."):
             torch.testing.assert_close(a[k], c[k], msg=f"{k} differs after resume")
     assert [r["epoch"] for r in _epochs(out_c)] == [1, 2, 3]
+    # a changed configuration does not silently continue the run
+    with pytest.raises(ValueError, match="another training configuration"):
+        pretrain(
+            cfg.override(epochs=4),
+            role="teacher",
+            train_set=train,
+            val_set=val,
+            out=out_c,
+            data=DATA,
+            progress=False,
+        )
 
 
 def test_student_shares_the_frozen_teacher_encoder(tmp_path: Path, synthetic_windows) -> None:
