@@ -159,7 +159,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_cost(args: argparse.Namespace) -> int:
-    from cddm.eval.cost import cost_report
+    from cddm.model.cost import cost_report
 
     print(json.dumps(cost_report(hiddens=args.hidden), indent=2))
     return 0

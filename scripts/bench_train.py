@@ -26,7 +26,7 @@ Other work on the cores is watched with a GEMM probe (``Guard``): the run
 waits it out, and blocks measured while it ran are flagged and left out of
 the medians where clean rounds exist.
 
-FLOPs: one step of each kind counted by ``cddm.eval.cost.flop_counter()`` with
+FLOPs: one step of each kind counted by ``cddm.model.cost.flop_counter()`` with
 forward AND backward under the counter (reported next to the forward count);
 GFLOP/s = those model FLOPs / s per batch, against the machine's GEMM rate at
 the teacher's shapes measured in the same run.
@@ -68,7 +68,7 @@ from cddm.data.features import Batch, collate
 from cddm.data.windows import WindowSet, load_windows
 from cddm.diffusion import losses
 from cddm.diffusion.target import distillation_target
-from cddm.eval.cost import flop_counter
+from cddm.model.cost import flop_counter
 from cddm.eval.machine import describe
 from cddm.model.layers import EncoderLayer
 from cddm.model.trajectory import TrajectoryModel

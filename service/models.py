@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from cddm.eval.cost import example_batch
+from cddm.model.cost import example_batch
 from cddm.model.inference import InferencePlan
 from cddm.store.card import Card
 from cddm.store.registry import Registry

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cddm.data import features
-from cddm.eval.cost import count_flops
+from cddm.model.cost import count_flops
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card

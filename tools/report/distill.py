@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from cddm.data.ethucy import SCENES
-from cddm.eval.cost import cost_report
+from cddm.model.cost import cost_report
 from cddm.training.distill import PRESETS
 from tools.report.index import ResultIndex, Summary
 from tools.report.markdown import table_head

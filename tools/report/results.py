@@ -2,7 +2,7 @@
 
 Nothing here is typed by hand: every number comes from a results file written
 by ``cddm evaluate`` / ``cddm train`` (via ``scripts/run_cpu_benchmark.sh``),
-``scripts/bench_latency.py`` or ``cddm.eval.cost``. Evaluation results are found
+``scripts/bench_latency.py`` or ``cddm.model.cost``. Evaluation results are found
 through the results manifest (``results/cpu/manifest.jsonl``), the pretraining
 artifacts beside them by their fixed names. Regenerate with ``python -m tools.report``.
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from cddm.data.ethucy import SCENES
-from cddm.eval.cost import cost_report
+from cddm.model.cost import cost_report
 from cddm.training.config import get_preset
 from tools.report.distill import distill_section
 from tools.report.full_runs import full_runs_section
@@ -437,7 +437,7 @@ def _cost_section() -> list[str]:
         "paper's FLOPs look like multiply-adds, so compare our FLOPs / 2 with them). One",
         "agent with 5 neighbours; decoder FLOPs per sample per step. Matrix products,",
         "the LSTMs and attention are counted (FlopCounterMode alone misses the fused LSTM",
-        "and the CPU attention kernel: `cddm/eval/cost.py`, checked against a hand count);",
+        "and the CPU attention kernel: `cddm/model/cost.py`, checked against a hand count);",
         "element-wise work is not.",
         "",
         "| component | ours H=256 params | paper | ours H=256 FLOPs | paper | "

@@ -102,7 +102,7 @@ def training_speed_section(results_root: Path) -> list[str]:
         f"`python scripts/bench_train.py`: {m['cpu']}, {bench['threads']} torch threads, "
         f"{bench['data']['source']}; every variant built from the training code, interleaved "
         f"over {bench['settings']['rounds_done']} rounds (median s per batch, speed-up against "
-        f"eager fp32 in the same run, GFLOP/s counted by `cddm.eval.cost.flop_counter` over "
+        f"eager fp32 in the same run, GFLOP/s counted by `cddm.model.cost.flop_counter` over "
         f"forward and backward, and its fraction of the GEMM rate of its dtype); wall time "
         f"{bench['wall_s'] / 60:.1f} min; load average {load['start'][0]:.2f} at the start, "
         f"{load['end'][0]:.2f} at the end (the benchmark's own 2 threads).",
