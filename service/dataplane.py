@@ -19,7 +19,7 @@ from cddm.data.features import Batch, batch_from_positions
 from service.batching import Batcher
 from service.errors import ServiceError
 from service.metrics import Metrics
-from service.models import ModelState, ModelStore
+from service.models import ModelStore
 from service.schemas import ModelSummary, PredictRequest, PredictResult, Work
 from service.settings import Settings
 from service.validation import validate
@@ -100,13 +100,13 @@ class DataPlane:
 
     @property
     def status(self) -> str:
-        """/readyz says: ready, draining, loading, or failed (the default model failed to load)."""
+        """/readyz says: ready, draining, loading, or failed (the load pass is over and the
+        default model is not served: it failed to load, or the registry has no such model)."""
         if self.draining:
             return "draining"
         if self.store.ready:
             return "ready"
-        failed = self.store.state(self.settings.default_model) is ModelState.FAILED
-        return "failed" if self.store.loaded and failed else "loading"
+        return "failed" if self.store.loaded else "loading"
 
     def models(self) -> list[ModelSummary]:
         return self.store.summaries()

@@ -42,7 +42,10 @@ def native_bf16(device: torch.device | str = "cpu") -> bool:
     slower than fp32 on an AVX2-only CPU here."""
     kind = torch.device(device).type
     if kind == "cuda":
-        return True
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if kind != "cpu":
+        return False
+    # torch has no public query for the CPU's bf16 units; these two are its own checks.
     return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
 
 

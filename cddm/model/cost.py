@@ -9,18 +9,19 @@ FlopCounterMode has no formula for two kernels this model runs on the CPU,
 so it would silently leave them out: the fused LSTM (``aten.mkldnn_rnn_layer``,
 which is most of the encoder's arithmetic) and the CPU flash attention
 (``aten._scaled_dot_product_flash_attention_for_cpu``). :data:`EXTRA_FORMULAS`
-counts them from their operands' shapes (attention as it runs: over the keys
-padded to ``MIN_KEYS``); ``tests/model/test_cost.py`` checks the totals against
-a count by hand.
+counts them and their backward kernels from their operands' shapes (attention
+as it runs: over the keys padded to ``MIN_KEYS``); ``tests/model/test_cost.py``
+checks the totals against a count by hand.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 from cddm.data.features import batch_from_positions
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
@@ -68,9 +69,34 @@ def _sdpa_cpu_flops(
     return int(sdpa_flop_count(query_shape, key_shape, value_shape))
 
 
+def _lstm_layer_backward_flops(
+    input_shape: tuple[int, ...],
+    w_ih_shape: tuple[int, ...],
+    w_hh_shape: tuple[int, ...],
+    *args: Any,
+    **kwargs: Any,
+) -> int:
+    """The layer's backward: gradients of the inputs, the hidden state and both weights,
+    twice the forward's products (as for any linear map)."""
+    return 2 * _lstm_layer_flops(input_shape, w_ih_shape, w_hh_shape)
+
+
+def _sdpa_cpu_backward_flops(
+    grad_out_shape: tuple[int, ...],
+    query_shape: tuple[int, ...],
+    key_shape: tuple[int, ...],
+    value_shape: tuple[int, ...],
+    *args: Any,
+    **kwargs: Any,
+) -> int:
+    return int(sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape))
+
+
 EXTRA_FORMULAS: dict[Any, Any] = {
     torch.ops.aten.mkldnn_rnn_layer: _lstm_layer_flops,
+    torch.ops.aten.mkldnn_rnn_layer_backward: _lstm_layer_backward_flops,
     torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_cpu_flops,
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _sdpa_cpu_backward_flops,
 }
 
 
@@ -91,6 +117,9 @@ def example_batch(neighbours: int = 5) -> Any:
 def count_flops(model: TrajectoryModel, neighbours: int = 5) -> dict[str, int]:
     """FLOPs of one encoder pass (one agent, ``neighbours`` neighbours) and one
     denoiser step (one agent, one sample)."""
+    if next(model.parameters()).device.type != "cpu":
+        # Counted on a CPU copy: the formulas above are for the CPU kernels.
+        model = copy.deepcopy(model).cpu()
     was_training = model.training
     model.eval()
     batch = example_batch(neighbours)

@@ -47,7 +47,13 @@ from cddm.data.features import collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
 from cddm.diffusion.target import TARGETS, Target, distillation_target
-from cddm.eval.evaluate import PRECISIONS, autocast, evaluate_windows, val_subset
+from cddm.eval.evaluate import (
+    PRECISIONS,
+    autocast,
+    evaluate_windows,
+    resolve_precision,
+    val_subset,
+)
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
@@ -199,24 +205,25 @@ def distill_round(
         batch = collate(train_set, idx, rotate=True, generator=gen).to(device)
         t = losses.discrete_times(len(idx), student_steps, gen).to(device)
         eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
+        # 2. the frozen teacher's two half-steps give the target; in fp32 whatever the
+        # training precision: a 2-step target is a small difference of large terms.
+        with torch.no_grad():
+            f = teacher.encode(batch)
+            tgt = distillation_target(
+                partial(_velocity, teacher, f=f),
+                y0=batch.fut_vel,
+                eps=eps,
+                t=t,
+                student_steps=student_steps,
+                target=cfg.target,
+                teacher_convention=conv,
+            )
+        # 3. the student regresses the teacher's v and the data's v
         with autocast(cfg.precision, device):
-            with torch.no_grad():
-                f = teacher.encode(batch)
-                # 2. the frozen teacher's two half-steps give the target
-                tgt = distillation_target(
-                    partial(_velocity, teacher, f=f),
-                    y0=batch.fut_vel,
-                    eps=eps,
-                    t=t,
-                    student_steps=student_steps,
-                    target=cfg.target,
-                    teacher_convention=conv,
-                )
-            # 3. the student regresses the teacher's v and the data's v
             v_s = student.velocity(tgt.z_t, tgt.label, f)
-            l_teacher = torch.mean((v_s.float() - tgt.v_teacher) ** 2)
-            l_true = torch.mean((v_s.float() - tgt.v_true) ** 2)
-            loss = (1.0 - cfg.lam) * l_teacher + cfg.lam * l_true
+        l_teacher = torch.mean((v_s.float() - tgt.v_teacher) ** 2)
+        l_true = torch.mean((v_s.float() - tgt.v_true) ** 2)
+        loss = (1.0 - cfg.lam) * l_teacher + cfg.lam * l_true
         s_learn.step(loss)
         sums["student"] += loss.item()
         sums["student_teacher"] += l_teacher.item()
@@ -328,7 +335,7 @@ class _Chain:
         return checkpoint.load_checkpoint(path)[0].to(self.device)
 
 
-def _template(cfg: DistillConfig, origin: Provenance, teacher_steps: int) -> Card:
+def _template(cfg: DistillConfig, origin: Provenance, teacher_steps: int, device: str) -> Card:
     """The fields every card of the run shares; each round sets its role, steps and round."""
     return Card(
         role="student",
@@ -343,13 +350,24 @@ def _template(cfg: DistillConfig, origin: Provenance, teacher_steps: int) -> Car
         target=cfg.target,
         distill_config=cfg.to_dict(),
         ema_warmup=True,
+        precision={
+            "train": resolve_precision(cfg.precision, device),
+            "val_student": "fp32",
+            "val_teacher": resolve_precision(cfg.eval_precision, device),
+        },
     )
 
 
 def _round0(template: Card) -> Card:
     """The pretrained small model, published as round 0 at the teacher's step count."""
     return template.with_(
-        method="pretrain", round=0, lam=None, target=None, distill_config=None, ema_warmup=None
+        method="pretrain",
+        round=0,
+        lam=None,
+        target=None,
+        distill_config=None,
+        ema_warmup=None,
+        precision=None,
     )
 
 
@@ -456,8 +474,11 @@ def _run_round(
     co_distil = cfg.method == "cpd" and cfg.accelerate and chain.teachers_from is None
     accel = _trainable(chain.teacher, chain.conv) if co_distil else None
 
+    # The round's length is chosen on its own val subset, not on the one reported.
+    select_idx = val_subset(val_set, cfg.val_windows, cfg.seed + 1)
+
     def score(model: TrajectoryModel) -> float:
-        res = _val(model, val_set, val_idx, k, cfg, "fp32")
+        res = _val(model, val_set, select_idx, k, cfg, "fp32")
         return res["min_ade"] + res["min_fde"]
 
     s_ema, a_ema, means = distill_round(
@@ -561,7 +582,7 @@ def distill(
         },
     )
     _check_clash(out, schedule_k, registry, model_name)
-    template = _template(cfg, origin, teacher_steps)
+    template = _template(cfg, origin, teacher_steps, device)
     conv = "paper" if cfg.target == "paper" else "standard"
     chain = _Chain(
         cfg=cfg,

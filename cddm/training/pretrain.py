@@ -131,8 +131,7 @@ def _start(
             )
         if meta.get("train_config", cfg.to_dict()) != cfg.to_dict():
             raise ValueError(
-                f"{out} holds a run with another training configuration; "
-                "use a new --out directory"
+                f"{out} holds a run with another training configuration; use a new --out directory"
             )
         run.learner.load_state(tensors, meta.pop("learner"))
         run.gen.set_state(tensors["rng"])
@@ -253,6 +252,10 @@ def pretrain(
         preset=preset,
         train_config=cfg.to_dict(),
         ema_warmup=True,  # cards without this key predate the EMA warm-up
+        precision={
+            "train": resolve_precision(cfg.precision, device),
+            "val": resolve_precision(cfg.eval_precision, device),
+        },
     )
     run = _start(cfg, card, train_set, val_set, out, encoder_from, torch.device(device))
     t_run = time.perf_counter() - float(run.meta["seconds"])

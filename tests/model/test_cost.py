@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from cddm.data.features import batch_from_positions
-from cddm.eval.cost import cost_report, count_flops, flop_counter
+from cddm.model.cost import cost_report, count_flops, flop_counter
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
 
 
@@ -60,3 +60,19 @@ def test_cost_report_shows_the_complete_encoder() -> None:
     report = cost_report([16])
     assert report["models"]["16"]["encoder_flops"] == encoder_by_hand(5)
     assert report["models"]["16"]["decoder_flops_per_step"] == denoiser_step_by_hand(16)
+
+
+def test_backward_of_the_lstm_and_attention_is_counted() -> None:
+    """Training FLOPs: the encoder's backward (LSTMs included) is about twice its forward."""
+    from cddm.model.cost import example_batch
+
+    model = TrajectoryModel(ModelConfig().with_hidden(16)).train()
+    batch = example_batch(5)
+    with flop_counter() as fwd:
+        f = model.encode(batch)
+    with flop_counter() as both:
+        f = model.encode(batch)
+        f.sum().backward()
+    assert fwd.get_total_flops() == encoder_by_hand(5)
+    ratio = both.get_total_flops() / fwd.get_total_flops()
+    assert 2.9 < ratio <= 3.0  # forward + 2x backward (the first input needs no gradient)

@@ -67,6 +67,8 @@ def test_auto_precision_is_bf16_only_where_the_hardware_has_it(monkeypatch) -> N
     assert evaluate.resolve_precision("bf16") == "bf16"  # explicit stays explicit
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
     assert evaluate.resolve_precision("auto") == "bf16"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: True)
     assert evaluate.resolve_precision("auto", "cuda") == "bf16"
     with pytest.raises(ValueError, match="precision"):
         evaluate.resolve_precision("fp16")

@@ -86,6 +86,13 @@ def test_a_failed_default_model_is_not_ready(two_models: Path) -> None:
     assert [(m["name"], m["state"]) for m in models.json()["models"]] == [("ped", "ready")]
 
 
+def test_a_missing_default_model_is_failed_not_loading_forever(tiny_registry: Path) -> None:
+    plane = build_plane(settings_for(tiny_registry, default_model="typo"))
+    assert plane.status == "loading"
+    plane.store.load_all(warmup=False)
+    assert not plane.ready and plane.status == "failed"
+
+
 def test_reload_keeps_serving_the_old_versions_until_the_new_are_warm(tiny_registry: Path) -> None:
     store = ModelStore(Registry(tiny_registry), default_model="ped")
     store.load_all(warmup=False)
