@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from cddm.data.ethucy import ALL_SCENES, SCENES, DataError, resolve_data_root
+from cddm.eval.evaluate import PRECISIONS
 from cddm.store.card import Role
 from cddm.training.config import get_preset
 
@@ -269,7 +270,7 @@ def cmd_registry(args: argparse.Namespace) -> int:
 
 def _training_args(p: argparse.ArgumentParser) -> None:
     _common_data(p)
-    p.add_argument("--preset", default="cpu", help="smoke | cpu | full | paper")
+    p.add_argument("--preset", default="cpu", help="smoke | cpu | full | gpu | paper")
     p.add_argument("--out", required=True, help="run directory (resumes if it has state/)")
     p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
     p.add_argument("--seed", type=int, default=None)
@@ -314,7 +315,9 @@ def _add_evaluate(sub: Any) -> None:
         default=None,
         help="evaluate a fixed seeded subset of this many windows (reported)",
     )
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument(
+        "--precision", choices=PRECISIONS, default="fp32", help="auto: bf16 where native"
+    )
     p.add_argument("--device", default="cpu", help="where to sample: cpu (default) or cuda")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", default=None, help="write the JSON here too")
@@ -357,7 +360,7 @@ def _add_distill(sub: Any) -> None:
         default="none",
         choices=("none", "no-collab-accel", "no-collab-compress", "no-data-reg", "no-init"),
     )
-    p.add_argument("--preset", default="cpu", help="smoke | cpu | paper")
+    p.add_argument("--preset", default="cpu", help="smoke | cpu | full | gpu | paper")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument(
         "--teachers-from",

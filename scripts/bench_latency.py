@@ -18,9 +18,9 @@ from pathlib import Path
 
 import torch
 
-from cddm.model.cost import example_batch
 from cddm.eval.evaluate import autocast
 from cddm.eval.machine import describe
+from cddm.model.cost import example_batch
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
 
 

@@ -27,13 +27,14 @@ import httpx
 import numpy as np
 import torch
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # tools/ is not installed: run from a checkout
+
 from cddm.data.features import batch_from_positions
 from cddm.eval.machine import describe
 from cddm.model.inference import InferencePlan
 from cddm.store.registry import Registry
 from tools.loadtest import GrpcTransport, RequestSpec, RestTransport, make_scene, run_step, sweep
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _free_port() -> int:

@@ -68,8 +68,8 @@ from cddm.data.features import Batch, collate
 from cddm.data.windows import WindowSet, load_windows
 from cddm.diffusion import losses
 from cddm.diffusion.target import distillation_target
-from cddm.model.cost import flop_counter
 from cddm.eval.machine import describe
+from cddm.model.cost import flop_counter
 from cddm.model.layers import EncoderLayer
 from cddm.model.trajectory import TrajectoryModel
 from cddm.training.config import PRESETS, TrainConfig, model_config

@@ -13,23 +13,30 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tools/: run from a checkout
 
 from cddm.data.features import collate
 from cddm.data.windows import load_windows
 from cddm.eval.evaluate import autocast, window_subset
 from cddm.eval.metrics import best_of_n, displacement, endpoint_spread
 from cddm.store import checkpoint
+from tools.rounds import RoundError, round_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _round(run: Path, k: int, role: str) -> Path | None:
-    hits = sorted(run.glob(f"round*-k{k}"))
-    return hits[0] / role if hits and (hits[0] / role).is_dir() else None
+    """The run's finished round whose card says K steps (never a directory name)."""
+    try:
+        return round_checkpoint(run, role, k)
+    except RoundError:
+        return None
 
 
 def candidates(scene: str) -> list[tuple[str, int, Path | None, str]]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
+from cddm.eval.evaluate import PRECISIONS
 from cddm.model.denoiser import DenoiserConfig
 from cddm.model.encoder import EncoderConfig
 from cddm.model.trajectory import ModelConfig
@@ -73,15 +74,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.grad_clip <= 0:
             raise ValueError(f"TrainConfig.grad_clip must be > 0, got {self.grad_clip}")
-        if self.precision not in ("fp32", "bf16", "auto"):
-            raise ValueError(
-                f"TrainConfig.precision must be fp32, bf16 or auto, got {self.precision!r}"
-            )
-        if self.eval_precision not in ("fp32", "bf16", "auto"):
-            raise ValueError(
-                f"TrainConfig.eval_precision must be fp32, bf16 or auto, "
-                f"got {self.eval_precision!r}"
-            )
+        for name in ("precision", "eval_precision"):
+            if getattr(self, name) not in PRECISIONS:
+                raise ValueError(
+                    f"TrainConfig.{name} must be one of {PRECISIONS}, got {getattr(self, name)!r}"
+                )
         if self.patience is not None and self.patience < 1:
             raise ValueError(f"TrainConfig.patience must be >= 1, got {self.patience}")
         if self.windows_per_epoch is not None and self.windows_per_epoch < 1:
@@ -158,7 +155,7 @@ PRESETS: dict[str, Preset] = {
         ),
         student=TrainConfig(hidden=16, epochs=90, val_windows=256, patience=20),
     ),
-    # `full` on a GPU: mixed precision (bf16 autocast) and the whole val split subset.
+    # `full` on a GPU: mixed precision (bf16 autocast) and a larger val subset (512).
     "gpu": Preset(
         teacher=TrainConfig(
             hidden=256,

@@ -25,8 +25,10 @@ GOLDEN = Path(__file__).parent / "golden"
 SHIPPED = Path(__file__).resolve().parents[2] / "registry"
 REQUEST = json.loads((GOLDEN / "request.json").read_text())
 ANSWERS = json.loads((GOLDEN / "shipped_answers.json").read_text())
-# Same machine kind, same kernels: the answers agree to float32 rounding.
-ATOL_M = 1e-5
+# On the machine that recorded them the answers are bit for bit the same; another CPU
+# (other kernels, other summation order) may differ in the last float32 digits of
+# positions up to ~10 m. 0.1 mm still pins every sample.
+ATOL_M = 1e-4
 
 
 @pytest.fixture(scope="module")

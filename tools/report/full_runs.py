@@ -18,7 +18,9 @@ def _events(log: Path) -> list[dict[str, Any]]:
 
 
 def _row(scene: str, role: str, events: list[dict[str, Any]]) -> str | None:
-    epochs = [e for e in events if e.get("event") == "epoch"]
+    # one record per epoch: a run killed between its log line and its state save
+    # repeats that epoch when it resumes (the later record is the one that counts)
+    epochs = list({e["epoch"]: e for e in events if e.get("event") == "epoch"}.values())
     if not epochs:
         return None
     cfg = get_preset("full").for_role(role)  # type: ignore[arg-type]
