@@ -3,8 +3,11 @@
 One frozen, typed record per checkpoint, written as ``card.json`` beside the
 weights. Its JSON keys are the ones every card has carried (``lambda`` for
 :attr:`Card.lam`); keys this version does not know are kept in
-:attr:`Card.extra` and written back unchanged, so reading and writing a card
-loses nothing. Fields are filled in three stages:
+:attr:`Card.extra` and written back unchanged. The one thing a round trip
+drops is a key whose value is null (``"lambda": null`` reads as "unset" and is
+not written back). Frozen means the fields are not reassigned; the dicts it
+holds are shared by the copies :meth:`Card.with_` makes, so treat them as
+read-only. Fields are filled in three stages:
 
 * by training (:mod:`cddm.training`): role, steps, method, data, provenance
   and the validation metrics;
