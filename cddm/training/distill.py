@@ -399,7 +399,13 @@ def _check_record(out: Path, wanted: dict[str, Any]) -> None:
     record = out / "config.json"
     if not record.is_file():
         record.write_text(json.dumps(wanted, indent=2) + "\n")
-    elif json.loads(record.read_text()) != wanted:
+        return
+    had = json.loads(record.read_text())
+    try:  # a record written before a setting existed has that setting's default
+        had["distill_config"] = DistillConfig(**had["distill_config"]).to_dict()
+    except (TypeError, ValueError, KeyError):
+        pass
+    if had != wanted:
         raise ValueError(
             f"{out} holds a run with another configuration ({record}); use a new --out directory"
         )

@@ -60,6 +60,8 @@ def save_snapshot(run: Path, dest: Path) -> Path:
         shutil.copyfile(run / LOG, tmp / LOG)
     if (run / BEST).is_dir():
         model, card = checkpoint.load_checkpoint(run / BEST)
+        # marked: its weights are rounded (its val metrics were measured before)
+        card = card.with_(extra={**card.extra, "rounded_by_snapshot": "fp16"})
         checkpoint.save_checkpoint(tmp / BEST, model.half(), card)
     shutil.rmtree(dest, ignore_errors=True)
     tmp.rename(dest)

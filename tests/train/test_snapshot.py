@@ -49,6 +49,7 @@ def test_snapshot_restore_and_continue(tmp_path: Path, synthetic_windows) -> Non
     assert info.epochs_run == 3 and (moved / "best" / "card.json").is_file()
     best, card = checkpoint.load_checkpoint(moved / "best")
     assert card.epoch is not None and next(best.parameters()).dtype == torch.float32
+    assert card.extra.get("rounded_by_snapshot") == "fp16" or card.epoch == 3
 
 
 def test_cli_refuses_a_run_without_state(tmp_path: Path, capsys) -> None:
