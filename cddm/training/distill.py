@@ -29,6 +29,7 @@ the command is run again (resume at round granularity).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import time
@@ -46,7 +47,7 @@ from tqdm import tqdm
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
-from cddm.diffusion.target import TARGETS, Target, distillation_target
+from cddm.diffusion.target import TARGETS, DistillTarget, Target, distillation_target
 from cddm.eval.evaluate import (
     PRECISIONS,
     autocast,
@@ -171,6 +172,40 @@ def _velocity(
     return model.velocity(z, label, f)
 
 
+@torch.no_grad()
+def round_inputs(
+    cfg: DistillConfig,
+    teacher: TrajectoryModel,
+    train_set: WindowSet,
+    gen: torch.Generator,
+    student_steps: int,
+    convention: str,
+    device: torch.device,
+) -> tuple[torch.Tensor, DistillTarget]:
+    """Steps 1-2 of an iteration: a batch's shared context f and the teacher's target.
+
+    1. A batch (drawn with replacement, randomly rotated) and the noisy input at a
+       student grid time. 2. The frozen teacher's two DDIM half-steps give the target,
+       in fp32 whatever the training precision: a 2-step target is a small
+       difference of large terms.
+    """
+    idx = torch.randint(0, len(train_set), (cfg.batch_size,), generator=gen).numpy()
+    batch = collate(train_set, idx, rotate=True, generator=gen).to(device)
+    t = losses.discrete_times(len(idx), student_steps, gen).to(device)
+    eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
+    f = teacher.encode(batch)
+    tgt = distillation_target(
+        partial(_velocity, teacher, f=f),
+        y0=batch.fut_vel,
+        eps=eps,
+        t=t,
+        student_steps=student_steps,
+        target=cfg.target,
+        teacher_convention=convention,
+    )
+    return f, tgt
+
+
 def distill_round(
     cfg: DistillConfig,
     *,
@@ -196,28 +231,10 @@ def distill_round(
     conv = teacher.config.sampler
     device = next(teacher.parameters()).device
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
-    n = len(train_set)
     bar = tqdm(range(cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False)
     done = 0
     for it in bar:
-        # 1. a batch, its shared context and the noisy input at a student grid time
-        idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).numpy()
-        batch = collate(train_set, idx, rotate=True, generator=gen).to(device)
-        t = losses.discrete_times(len(idx), student_steps, gen).to(device)
-        eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
-        # 2. the frozen teacher's two half-steps give the target; in fp32 whatever the
-        # training precision: a 2-step target is a small difference of large terms.
-        with torch.no_grad():
-            f = teacher.encode(batch)
-            tgt = distillation_target(
-                partial(_velocity, teacher, f=f),
-                y0=batch.fut_vel,
-                eps=eps,
-                t=t,
-                student_steps=student_steps,
-                target=cfg.target,
-                teacher_convention=conv,
-            )
+        f, tgt = round_inputs(cfg, teacher, train_set, gen, student_steps, conv, device)
         # 3. the student regresses the teacher's v and the data's v
         with autocast(cfg.precision, device):
             v_s = student.velocity(tgt.z_t, tgt.label, f)
@@ -401,10 +418,9 @@ def _check_record(out: Path, wanted: dict[str, Any]) -> None:
         record.write_text(json.dumps(wanted, indent=2) + "\n")
         return
     had = json.loads(record.read_text())
-    try:  # a record written before a setting existed has that setting's default
+    # a record written before a setting existed has that setting's default
+    with contextlib.suppress(TypeError, ValueError, KeyError):
         had["distill_config"] = DistillConfig(**had["distill_config"]).to_dict()
-    except (TypeError, ValueError, KeyError):
-        pass
     if had != wanted:
         raise ValueError(
             f"{out} holds a run with another configuration ({record}); use a new --out directory"
