@@ -201,6 +201,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
         student_parent=s_card.weights_sha256 if s_card else None,
         teacher_source=t_card.weights_sha256,
     )
+    if args.lams:
+        return _distill_lambdas(args, cfg, t_card, student, data, provenance)
     if args.registry and not args.model_name:
         raise ValueError("--registry needs --model-name (the registry model to publish under)")
     registry = Registry(args.registry) if args.registry else None
@@ -226,6 +228,40 @@ def cmd_distill(args: argparse.Namespace) -> int:
             {"rounds": [{"steps": r["steps"], "student_val": r["student_val"]} for r in reports]}
         )
     )
+    return 0
+
+
+def _distill_lambdas(
+    args: argparse.Namespace, cfg: Any, t_card: Any, student: Any, data: Any, provenance: Any
+) -> int:
+    """``cddm distill --lams``: one student per lambda on one teacher chain (a val sweep)."""
+    from cddm.training.sweep import distill_lambdas
+
+    if not args.teachers_from or student is None or args.registry:
+        raise ValueError(
+            "--lams trains one student per lambda on the accelerated teachers of an earlier "
+            "CPD run: give --teachers-from and --student (and no --registry)"
+        )
+    reports = distill_lambdas(
+        cfg,
+        lams=args.lams,
+        teacher_card=t_card,
+        student=student,
+        teachers_from=Path(args.teachers_from),
+        train_set=data.train,
+        val_set=data.val,
+        out=Path(args.out),
+        provenance=provenance,
+        device=args.device,
+    )
+    for lam, reps in reports.items():
+        summary = {"config": {**cfg.to_dict(), "lam": lam}, "rounds": reps}
+        path = Path(args.out) / f"lam{lam:g}" / "summary.json"
+        path.write_text(json.dumps(summary, indent=2) + "\n")
+    brief = {
+        f"{lam:g}": [r["student_val"]["min_fde"] for r in reps] for lam, reps in reports.items()
+    }
+    print(json.dumps({"val_min_fde_by_round": brief}))
     return 0
 
 
@@ -353,6 +389,13 @@ def _add_distill(sub: Any) -> None:
     p.add_argument("--method", choices=("cpd", "pd"), default=None)
     p.add_argument("--target", choices=("exact", "paper"), default=None)
     p.add_argument("--lam", type=float, default=None, help="data regularisation weight lambda")
+    p.add_argument(
+        "--lams",
+        type=lambda v: [float(x) for x in v.split(",") if x.strip()],
+        default=None,
+        help="a lambda sweep: one student per value (comma-separated), trained together on "
+        "the teachers of --teachers-from; written to OUT/lam<value>/",
+    )
     p.add_argument("--iterations", type=int, default=None, help="iterations per round")
     p.add_argument("--final-steps", type=int, default=None)
     p.add_argument(

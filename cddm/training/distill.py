@@ -136,7 +136,7 @@ def round_schedule(teacher_steps: int, final_steps: int) -> list[int]:
     return out
 
 
-def _trainable(model: TrajectoryModel, convention: str) -> TrajectoryModel:
+def trainable_copy(model: TrajectoryModel, convention: str) -> TrajectoryModel:
     """A copy whose denoiser trains and whose encoder stays frozen (eval)."""
     m = copy.deepcopy(model)
     m.config = replace(m.config, sampler=convention)
@@ -154,7 +154,7 @@ def _reinit(model: TrajectoryModel, seed: int) -> None:
             mod.reset_parameters()
 
 
-def _learner(model: TrajectoryModel, cfg: DistillConfig) -> Learner[TrajectoryModel]:
+def make_learner(model: TrajectoryModel, cfg: DistillConfig) -> Learner[TrajectoryModel]:
     """The round's optimiser: the learning rate decays to 0 within the round."""
     optim = OptimConfig(
         lr=cfg.lr,
@@ -225,9 +225,9 @@ def distill_round(
     With ``score`` (lower is better) and ``cfg.val_every``, the round ends once
     ``cfg.round_patience`` scores of the EMA student in a row have not improved,
     and both EMAs are returned as they were at the best score."""
-    s_learn = _learner(student, cfg)
-    a_learn = _learner(accelerate, cfg) if accelerate is not None else None
-    stop = _RoundStop(cfg, score, s_learn, a_learn)
+    s_learn = make_learner(student, cfg)
+    a_learn = make_learner(accelerate, cfg) if accelerate is not None else None
+    stop = RoundStop(cfg, score, s_learn, a_learn)
     conv = teacher.config.sampler
     device = next(teacher.parameters()).device
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
@@ -266,7 +266,7 @@ def distill_round(
     return s_learn.ema, (a_learn.ema if a_learn is not None else None), means
 
 
-class _RoundStop:
+class RoundStop:
     """Scores the EMA student every ``cfg.val_every`` iterations and keeps the best EMAs."""
 
     def __init__(
@@ -303,7 +303,7 @@ class _RoundStop:
             learner.ema.load_state_dict(state)
 
 
-def _val(
+def val_metrics(
     model: TrajectoryModel,
     val_set: WindowSet,
     idx: np.ndarray,
@@ -352,7 +352,7 @@ class _Chain:
         return checkpoint.load_checkpoint(path)[0].to(self.device)
 
 
-def _template(cfg: DistillConfig, origin: Provenance, teacher_steps: int, device: str) -> Card:
+def card_template(cfg: DistillConfig, origin: Provenance, teacher_steps: int, device: str) -> Card:
     """The fields every card of the run shares; each round sets its role, steps and round."""
     return Card(
         role="student",
@@ -388,7 +388,7 @@ def _round0(template: Card) -> Card:
     )
 
 
-def _round_dir(out: Path, n: int, k: int) -> Path:
+def round_dir(out: Path, n: int, k: int) -> Path:
     return out / f"round{n:02d}-k{k}"
 
 
@@ -438,8 +438,7 @@ def _check_clash(
         version_name(n, role, k)
         for n, k in enumerate(schedule_k, start=1)
         for role in ("student", "teacher")
-        if not (_round_dir(out, n, k) / "report.json").is_file()
-        and version_name(n, role, k) in have
+        if not (round_dir(out, n, k) / "report.json").is_file() and version_name(n, role, k) in have
     ]
     if clash:
         raise ValueError(
@@ -466,7 +465,7 @@ def _resume_round(chain: _Chain, rdir: Path) -> dict[str, Any]:
     done: dict[str, Any] = json.loads((rdir / "report.json").read_text())
     chain.parent = done["parents_after"]
     student_m = chain.load(rdir / "student")
-    chain.student = _trainable(student_m, chain.conv)
+    chain.student = trainable_copy(student_m, chain.conv)
     if (rdir / "teacher").is_dir():
         chain.teacher = frozen_copy(chain.load(rdir / "teacher"))
     elif chain.cfg.method == "pd":
@@ -478,6 +477,19 @@ def _resume_round(chain: _Chain, rdir: Path) -> dict[str, Any]:
     if "global_rng" in rng:  # dropout's generator, as the round left it
         torch.set_rng_state(rng["global_rng"])
     return done
+
+
+def _hand_over(
+    chain: _Chain, s_ema: TrajectoryModel, a_ema: TrajectoryModel | None, rdir: Path
+) -> None:
+    """The next round's teacher and student."""
+    if a_ema is not None:
+        chain.teacher = frozen_copy(a_ema)
+    elif chain.cfg.method == "pd":
+        chain.teacher = frozen_copy(s_ema)
+    elif chain.teachers_from is not None:
+        chain.teacher = frozen_copy(chain.load(chain.teachers_from / rdir.name / "teacher"))
+    chain.student = trainable_copy(s_ema, chain.conv)
 
 
 def _run_round(
@@ -494,13 +506,13 @@ def _run_round(
     train_set, val_set, val_idx = sets
     t0 = time.perf_counter()
     co_distil = cfg.method == "cpd" and cfg.accelerate and chain.teachers_from is None
-    accel = _trainable(chain.teacher, chain.conv) if co_distil else None
+    accel = trainable_copy(chain.teacher, chain.conv) if co_distil else None
 
     # The round's length is chosen on its own val subset, not on the one reported.
     select_idx = val_subset(val_set, cfg.val_windows, cfg.seed + 1)
 
     def score(model: TrajectoryModel) -> float:
-        res = _val(model, val_set, select_idx, k, cfg, "fp32")
+        res = val_metrics(model, val_set, select_idx, k, cfg, "fp32")
         return res["min_ade"] + res["min_fde"]
 
     s_ema, a_ema, means = distill_round(
@@ -517,7 +529,7 @@ def _run_round(
     )
     seconds = time.perf_counter() - t0
     iterations = int(means.pop("iterations"))
-    s_val = _val(s_ema, val_set, val_idx, k, cfg, "fp32")
+    s_val = val_metrics(s_ema, val_set, val_idx, k, cfg, "fp32")
     rep: dict[str, Any] = {
         "round": n,
         "steps": k,
@@ -535,7 +547,7 @@ def _run_round(
     s_full = checkpoint.save_checkpoint(rdir / "student", s_ema, s_card)
     versions = {"student": s_full.version_name()}
     if a_ema is not None:
-        a_val = _val(a_ema, val_set, val_idx, k, cfg, cfg.eval_precision)
+        a_val = val_metrics(a_ema, val_set, val_idx, k, cfg, cfg.eval_precision)
         rep["teacher_val"] = a_val
         a_card = common.with_(
             role="teacher",
@@ -553,14 +565,7 @@ def _run_round(
     rep["versions"] = versions
     rep["parents_after"] = dict(chain.parent)
     (rdir / "report.json").write_text(json.dumps(rep, indent=2) + "\n")
-    # Hand over to the next round.
-    if a_ema is not None:
-        chain.teacher = frozen_copy(a_ema)
-    elif cfg.method == "pd":
-        chain.teacher = frozen_copy(s_ema)
-    elif chain.teachers_from is not None:
-        chain.teacher = frozen_copy(chain.load(chain.teachers_from / rdir.name / "teacher"))
-    chain.student = _trainable(s_ema, chain.conv)
+    _hand_over(chain, s_ema, a_ema, rdir)
     return rep
 
 
@@ -604,14 +609,14 @@ def distill(
         },
     )
     _check_clash(out, schedule_k, registry, model_name)
-    template = _template(cfg, origin, teacher_steps, device)
+    template = card_template(cfg, origin, teacher_steps, device)
     conv = "paper" if cfg.target == "paper" else "standard"
     chain = _Chain(
         cfg=cfg,
         conv=conv,
         template=template,
         teacher=frozen_copy(teacher).to(device),
-        student=_trainable(student, conv).to(device),
+        student=trainable_copy(student, conv).to(device),
         gen=torch.Generator().manual_seed(cfg.seed),
         parent={"student": origin.student_parent, "teacher": teacher_card.weights_sha256},
         teachers_from=teachers_from,
@@ -627,7 +632,7 @@ def distill(
     reports: list[dict[str, Any]] = []
     with (out / "log.jsonl").open("a") as log:
         for n, k in enumerate(schedule_k, start=1):
-            rdir = _round_dir(out, n, k)
+            rdir = round_dir(out, n, k)
             if (rdir / "report.json").is_file():  # finished earlier: resume after it
                 rep = _resume_round(chain, rdir)
             else:

@@ -218,6 +218,25 @@ def _patience_ran_out(cfg: TrainConfig, meta: dict[str, Any]) -> bool:
     return int(meta["epoch"]) - (int(meta["best_epoch"]) + 1) >= cfg.patience
 
 
+def _card(
+    cfg: TrainConfig, role: Role, data: dict[str, Any], preset: str | None, device: str
+) -> Card:
+    """What every checkpoint of the run records (its epoch and metrics are added later)."""
+    return Card(
+        role=role,
+        steps=cfg.steps,
+        method="pretrain",
+        data=data,
+        preset=preset,
+        train_config=cfg.to_dict(),
+        ema_warmup=True,  # cards without this key predate the EMA warm-up
+        precision={
+            "train": resolve_precision(cfg.precision, device),
+            "val": resolve_precision(cfg.eval_precision, device),
+        },
+    )
+
+
 def pretrain(
     cfg: TrainConfig,
     *,
@@ -244,19 +263,7 @@ def pretrain(
             "a student needs encoder_from= (the teacher checkpoint whose encoder it shares)"
         )
     out.mkdir(parents=True, exist_ok=True)
-    card = Card(
-        role=role,
-        steps=cfg.steps,
-        method="pretrain",
-        data=data,
-        preset=preset,
-        train_config=cfg.to_dict(),
-        ema_warmup=True,  # cards without this key predate the EMA warm-up
-        precision={
-            "train": resolve_precision(cfg.precision, device),
-            "val": resolve_precision(cfg.eval_precision, device),
-        },
-    )
+    card = _card(cfg, role, data, preset, device)
     run = _start(cfg, card, train_set, val_set, out, encoder_from, torch.device(device))
     t_run = time.perf_counter() - float(run.meta["seconds"])
     last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)

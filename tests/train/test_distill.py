@@ -369,3 +369,53 @@ def test_resume_with_dropout_reproduces_the_next_round(tmp_path: Path, synthetic
     wa = checkpoint.load_tensors(tmp_path / "a" / "round02-k2" / "student" / "weights.safetensors")
     wb = checkpoint.load_tensors(b / "round02-k2" / "student" / "weights.safetensors")
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_lambda_sweep_trains_one_student_per_lambda_on_shared_targets(
+    tmp_path: Path, pretrained, synthetic_root
+) -> None:
+    from tools.rounds import round_checkpoint
+
+    t_dir, s_dir = pretrained
+    common = [
+        "distill",
+        "--scene",
+        "eth",
+        "--data-root",
+        str(synthetic_root),
+        "--teacher",
+        str(t_dir),
+        "--student",
+        str(s_dir),
+        "--preset",
+        "smoke",
+        "--no-progress",
+    ]
+    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    sweep = [
+        *common,
+        "--out",
+        str(tmp_path / "sw"),
+        "--lams",
+        "0,0.5",
+        "--teachers-from",
+        str(tmp_path / "a"),
+    ]
+    assert main(sweep) == 0
+    finals = {}
+    for lam in ("0", "0.5"):
+        run = tmp_path / "sw" / f"lam{lam}"
+        ck = round_checkpoint(run, "student", 2)  # found by its card's K
+        card = checkpoint.read_card(ck)
+        assert card.lam == float(lam) and card.round == 2 and card.steps == 2
+        finals[lam] = checkpoint.load_tensors(ck / "weights.safetensors")
+        summary = json.loads((run / "summary.json").read_text())
+        assert [r["steps"] for r in summary["rounds"]] == [4, 2]
+    # different lambdas, different students (the same batches and targets)
+    assert any(not torch.equal(finals["0"][k], finals["0.5"][k]) for k in finals["0"])
+    # finished rounds are skipped: a second call reproduces the reports
+    before = (tmp_path / "sw" / "lam0" / "round02-k2" / "report.json").read_text()
+    assert main(sweep) == 0
+    assert (tmp_path / "sw" / "lam0" / "round02-k2" / "report.json").read_text() == before
+    # a sweep needs the teacher chain: a clear error, exit code 2
+    assert main([*common, "--out", str(tmp_path / "x"), "--lams", "0,0.5"]) == 2
