@@ -233,3 +233,35 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     assert "3 / 90 (running)" in row and "| 2 |" in row and "0.300 / 0.600" in row
     assert "0.400 / 0.800" in row and "2.0 min" in row and "snapshot after epoch [2]" in row
     assert full_runs_section(tmp_path / "nothing") == []
+
+
+def test_the_cpd_configuration_is_chosen_by_the_stated_val_rule(tmp_path: Path) -> None:
+    from cddm.data.ethucy import SCENES
+    from tools.report.sweep import Candidate, candidates, choose, run_name
+
+    cpu = tmp_path / "cpu"
+    # paper/0.25 has the best val FDE; exact/0.5 is within the 1 mm tie, with a lower ADE
+    fdes = {("exact", 0.5): 0.4405, ("paper", 0.25): 0.440, ("exact", 0.0): 0.47}
+    for (target, lam), fde in fdes.items():
+        for s in SCENES:
+            res = _eval([2], 0.2 if target == "exact" else 0.25)
+            res["results"]["2"]["min_fde"]["mean"] = fde
+            _put(
+                cpu,
+                f"{s}/{run_name(target, lam)}.json",
+                res,
+                run_name(target, lam),
+                split="val",
+            )
+    # an incomplete configuration (one scene missing) takes no part
+    res = _eval([2], 0.1)
+    res["results"]["2"]["min_fde"]["mean"] = 0.1
+    _put(cpu, "eth/inc.json", res, run_name("paper", 0.75), split="val")
+    cands = candidates(ResultIndex.open(cpu))
+    assert {(c.target, c.lam) for c in cands} == set(fdes)
+    best = choose(cands)
+    assert best is not None and (best.target, best.lam) == ("exact", 0.5)
+    assert choose(
+        [Candidate("exact", 0.75, 0.2, 0.4), Candidate("exact", 0.25, 0.2, 0.4)]
+    ) == Candidate("exact", 0.25, 0.2, 0.4)
+    assert choose([]) is None

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# CPD's target and lambda chosen on val (the rule is in tools/report/sweep.py,
+# fixed before any result): for each scene, once its `full` teacher and student
+# exist, the CPD chain (exact target, lambda 0.5, teachers co-distilled), then
+# for target in {exact, paper} one student per lambda in {0, 0.25, 0.5, 0.75}
+# on that chain's teachers (`cddm distill --lams`), and every student's K = 4
+# and 2 rounds evaluated on the **val** split, recorded in the manifest as run
+# `sweep-<target>-lam<lambda>`. Resumable: finished runs are skipped.
+#   SCENES="eth hotel" nohup scripts/run_val_sweep.sh > runs/val_sweep.log 2>&1 &
+set -euo pipefail
+cd "$(dirname "$0")/.."
+CDDM="${CDDM:-.venv/bin/cddm}"
+PY="${PY:-.venv/bin/python}"
+PRESET="${PRESET:-full}"             # distillation preset (rounds by val)
+RUNS="${RUNS:-runs/full}"            # where run_full_cpu.sh trained the models
+RESULTS="${RESULTS:-results/full}"   # the manifest and result files
+SCENES="${SCENES:-eth hotel univ zara1 zara2}"
+LAMS="${LAMS:-0,0.25,0.5,0.75}"
+WINDOWS="${WINDOWS:-512}"            # val windows per evaluation
+: "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
+manifest="$RESULTS/manifest.jsonl"
+stamp() { date -u +%H:%M:%S; }
+for scene in $SCENES; do
+  run="$RUNS/$scene"; res="$RESULTS/$scene/sweep"; mkdir -p "$res"
+  common=(--scene "$scene" --preset "$PRESET" --no-progress
+          --teacher "$run/teacher/best" --student "$run/student/best")
+  echo "$(stamp) chain $scene"
+  "$CDDM" distill "${common[@]}" --method cpd --target exact --lam 0.5 --out "$run/cpd-exact" > /dev/null
+  for target in exact paper; do
+    echo "$(stamp) sweep $scene $target"
+    "$CDDM" distill "${common[@]}" --method cpd --target "$target" --lams "$LAMS" \
+      --teachers-from "$run/cpd-exact" --out "$run/sweep-$target" > /dev/null
+    for lam in ${LAMS//,/ }; do
+      name="sweep-$target-lam$("$PY" -c "import sys; print(f'{float(sys.argv[1]):g}')" "$lam")"
+      for k in 4 2; do
+        out="$res/$name-k$k.json"
+        [ -f "$out" ] && continue
+        ck=$("$PY" -m tools.rounds "$run/sweep-$target/lam${name##*-lam}" --role student --steps "$k")
+        "$CDDM" evaluate --scene "$scene" --checkpoint "$ck" --steps card --split val \
+          --max-windows "$WINDOWS" --manifest "$manifest" --run "$name" --out "$out" > /dev/null
+      done
+    done
+  done
+done
+echo "$(stamp) done"
