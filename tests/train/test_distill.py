@@ -273,22 +273,17 @@ def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_wind
     assert not (tmp_path / "lam0" / "round01-k4" / "teacher").exists()
 
 
+def _cli_distill(t_dir: Path, s_dir: Path, root: Path) -> list[str]:
+    """``cddm distill`` arguments of a smoke CPD run from the pretrained pair."""
+    return [
+        *("distill", "--scene", "eth", "--data-root", str(root), "--preset", "smoke"),
+        *("--teacher", str(t_dir), "--student", str(s_dir), "--no-progress"),
+    ]
+
+
 def test_cli_distill_teachers_from(tmp_path: Path, pretrained, synthetic_root) -> None:
     t_dir, s_dir = pretrained
-    common = [
-        "distill",
-        "--scene",
-        "eth",
-        "--data-root",
-        str(synthetic_root),
-        "--teacher",
-        str(t_dir),
-        "--student",
-        str(s_dir),
-        "--preset",
-        "smoke",
-        "--no-progress",
-    ]
+    common = _cli_distill(t_dir, s_dir, synthetic_root)
     assert main([*common, "--out", str(tmp_path / "a")]) == 0
     assert (
         main(
@@ -377,20 +372,7 @@ def test_lambda_sweep_trains_one_student_per_lambda_on_shared_targets(
     from tools.rounds import round_checkpoint
 
     t_dir, s_dir = pretrained
-    common = [
-        "distill",
-        "--scene",
-        "eth",
-        "--data-root",
-        str(synthetic_root),
-        "--teacher",
-        str(t_dir),
-        "--student",
-        str(s_dir),
-        "--preset",
-        "smoke",
-        "--no-progress",
-    ]
+    common = _cli_distill(t_dir, s_dir, synthetic_root)
     assert main([*common, "--out", str(tmp_path / "a")]) == 0
     sweep = [
         *common,
