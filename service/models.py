@@ -174,7 +174,12 @@ class ModelStore:
     def check_available(self, name: str) -> None:
         """Raise "unavailable" when ``name`` is not served yet because it is
         loading or failed to load; unknown and served models pass (``get`` then
-        answers them)."""
+        answers them). Until the first load pass is over nothing is served: the
+        loading runs on the one compute thread, so a request for a model that is
+        already warm would wait behind the others' loading (503 + Retry-After
+        at once is the better answer)."""
+        if not self.loaded and name in self.models:
+            raise ServiceError("unavailable", "models are still loading", retry_after_s=1.0)
         if name in self.models:
             return
         status = self.status.get(name)

@@ -153,3 +153,14 @@ def test_the_core_counts_and_times_requests_by_protocol(tiny_registry: Path) -> 
     assert _requests(plane, "rest", "unknown", "invalid", "payload_too_large") == 1
     assert _requests(plane, "rest", "ped", "4", "bad_request") == 1
     assert plane.inflight == 0
+
+
+def test_nothing_is_served_before_the_first_load_pass_ends(tiny_registry: Path) -> None:
+    """The loading holds the one compute thread: a model already warm would still wait."""
+    store = ModelStore(Registry(tiny_registry), default_model="ped")
+    store.load_model("ped", warmup=False)  # warm, but the pass (load_all) is not over
+    with pytest.raises(ServiceError, match="still loading") as info:
+        store.check_available("ped")
+    assert info.value.retry_after_s == 1.0
+    store.load_all(warmup=False)
+    store.check_available("ped")
