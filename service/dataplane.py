@@ -121,7 +121,9 @@ class DataPlane:
 
     def _count_failure(self, protocol: str, req: PredictRequest, code: str) -> None:
         model = req.model or self.settings.default_model
-        known = model in self.store.models
+        # a registry model (served, loading or failed) keeps its name; anything else is
+        # "unknown", so a client cannot create label values
+        known = model in self.store.models or model in self.store.status
         steps = self.steps_label(model, req.steps)
         self._count(protocol, model if known else "unknown", steps, code)
 
