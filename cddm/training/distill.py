@@ -655,6 +655,10 @@ PRESETS: dict[str, DistillConfig] = {
     "cpu": DistillConfig(iterations=120, batch_size=128, val_windows=128, eval_precision="auto"),
     "paper": DistillConfig(iterations=4000),
     # Rounds as long as val keeps improving (scored every 100 iterations, up to 4,000).
+    # The learning rate still decays linearly over the 4,000: a round that stops after
+    # ~600 trains at ~85-100% of the peak rate, its EMA (and the pick of its best score)
+    # doing the averaging that a full decay would; whether a decay matched to the round's
+    # real length does better is for the val sweep to show.
     "full": DistillConfig(
         iterations=4000, val_every=100, round_patience=5, val_windows=256, eval_precision="auto"
     ),
