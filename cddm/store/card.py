@@ -77,7 +77,8 @@ class Card:
     epoch: int | None = None
     encoder_from: str | None = None
     ema_warmup: bool | None = None
-    # what training and the val metric actually ran in ("auto" resolved on the device)
+    # what training and the val metric actually ran in ("auto" resolved on the device),
+    # and the compile mode
     precision: dict[str, str] | None = None
     metrics: dict[str, float] | None = None
     # save_checkpoint

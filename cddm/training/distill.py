@@ -371,6 +371,7 @@ def card_template(cfg: DistillConfig, origin: Provenance, teacher_steps: int, de
             "train": resolve_precision(cfg.precision, device),
             "val_student": "fp32",
             "val_teacher": resolve_precision(cfg.eval_precision, device),
+            "compile": "eager",
         },
     )
 

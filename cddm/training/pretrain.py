@@ -233,6 +233,7 @@ def _card(
         precision={
             "train": resolve_precision(cfg.precision, device),
             "val": resolve_precision(cfg.eval_precision, device),
+            "compile": "eager",  # torch.compile was no faster here (results/bench_train.json)
         },
     )
 

@@ -327,6 +327,7 @@ def test_bf16_training_runs_and_is_logged(tmp_path: Path, synthetic_windows) -> 
     )
     (rec,) = _epochs(tmp_path / "b")
     assert rec["precision"] == "bf16" and np.isfinite(rec["train_loss"])
-    # weights, EMA and checkpoints stay fp32
-    model, _ = checkpoint.load_checkpoint(info.best_dir)
+    # weights, EMA and checkpoints stay fp32; the card says what ran
+    model, card = checkpoint.load_checkpoint(info.best_dir)
+    assert card.precision == {"train": "bf16", "val": "fp32", "compile": "eager"}
     assert {p.dtype for p in model.parameters()} == {torch.float32}
