@@ -230,7 +230,7 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     ]
     (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
-    assert "3 / 90 (running)" in row and "| 2 |" in row and "0.300 / 0.600" in row
+    assert "3 / 90 (unfinished)" in row and "| 2 |" in row and "0.300 / 0.600" in row
     assert "0.400 / 0.800" in row and "2.0 min" in row and "snapshot after epoch [2]" in row
     assert full_runs_section(tmp_path / "nothing") == []
 

@@ -3,7 +3,8 @@
 A run's ``state/`` (weights, EMA, AdamW moments, RNG, schedule; about 88 MB
 for an H=256 teacher) is exact but too large to keep in the repository, and a
 CPU run of the paper's budget outlasts one session on one machine. A snapshot
-keeps what the run cannot do without, small enough to commit:
+keeps what the run cannot do without, small enough to copy between machines
+(~32 MB for an H=256 teacher; teachers are not committed to the repository):
 
 * the model and its EMA in fp16 (rounded: ~5e-4 relative, far below what one
   training step changes), the RNG state, the epoch/selection metadata and the

@@ -28,7 +28,7 @@ def _row(scene: str, role: str, events: list[dict[str, Any]]) -> str | None:
     per_epoch = sum(e["seconds"] + e.get("val_seconds", 0.0) for e in epochs) / len(epochs)
     stopped = any(e.get("event") == "early_stop" for e in events)
     restored = [e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"]
-    state = "stopped early" if stopped else ("done" if len(epochs) >= cfg.epochs else "running")
+    state = "stopped early" if stopped else ("done" if len(epochs) >= cfg.epochs else "unfinished")
     note = f"; restored from a snapshot after epoch {restored}" if restored else ""
     return (
         f"| {scene} | {role} | {len(epochs)} / {cfg.epochs} ({state}) | {best['epoch']} | "
@@ -50,6 +50,8 @@ def full_runs_section(results_root: Path) -> list[str]:
                     rows.append(row)
     if not rows:
         return []
+    machine = root / "machine.json"
+    where = json.loads(machine.read_text()) if machine.is_file() else {}
     return [
         "",
         "## Paper-budget runs (`full` preset, issue 11)",
@@ -58,7 +60,7 @@ def full_runs_section(results_root: Path) -> list[str]:
         "stopping after 20 epochs without a better val score), two scenes at a time with one",
         "torch thread each; val = minADE20 / minFDE20 at K=8 on the fixed val subset (selection",
         "only; test numbers come when a model is done). Minutes per epoch include the val",
-        "metric.",
+        f"metric. Machine: {where.get('cpu', 'not recorded')}, {where.get('cores', '?')} cores.",
         "",
         "| scene | model | epochs | best epoch | best val | last val | per epoch |",
         "|---|---|---|---|---|---|---|",
