@@ -24,7 +24,8 @@ each round, EMA of both trained models; the EMA weights end the round.
 
 Every round's student and accelerated teacher are saved under ``out/`` and
 published to the registry as they finish; finished rounds are skipped when
-the command is run again (resume at round granularity).
+the command is run again, and a round interrupted midway continues from its
+last save (every val score, or every 100 iterations; ``round<n>-k<K>/state/``).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -60,6 +62,7 @@ from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
 from cddm.store.registry import Registry
 from cddm.training.learner import Learner, OptimConfig, freeze, frozen_copy
+from cddm.training.state import STATE_DIR, latest_state, load_state, save_state
 
 Method = Literal["cpd", "pd"]
 
@@ -218,21 +221,36 @@ def distill_round(
     progress: bool = False,
     log: IO[str] | None = None,
     score: Callable[[TrajectoryModel], float] | None = None,
+    state_dir: Path | None = None,
 ) -> tuple[TrajectoryModel, TrajectoryModel | None, dict[str, float]]:
     """One round (Algorithm 1, lines 11-27); returns the EMA student, the EMA
     accelerated teacher and the mean losses (and ``iterations`` run).
 
     With ``score`` (lower is better) and ``cfg.val_every``, the round ends once
     ``cfg.round_patience`` scores of the EMA student in a row have not improved,
-    and both EMAs are returned as they were at the best score."""
+    and both EMAs are returned as they were at the best score.
+
+    With ``state_dir``, the round's progress is saved there every
+    :func:`save_every` iterations and a round interrupted earlier continues
+    from its last save, bit for bit as if it had not stopped."""
     s_learn = make_learner(student, cfg)
     a_learn = make_learner(accelerate, cfg) if accelerate is not None else None
     stop = RoundStop(cfg, score, s_learn, a_learn)
+    learners = {"s": s_learn} | ({"a": a_learn} if a_learn is not None else {})
     conv = teacher.config.sampler
     device = next(teacher.parameters()).device
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
-    bar = tqdm(range(cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False)
-    done = 0
+    done, before, t0 = 0, 0.0, time.perf_counter()
+    if state_dir is not None:
+        resumed = load_round_state(state_dir, learners=learners, stops={"s": stop}, gen=gen)
+        if resumed is not None:
+            done, sums, before = resumed[0], resumed[1]["sums"], resumed[1]["seconds"]
+            if log is not None:
+                log.write(json.dumps({"event": "resume", "steps": student_steps, "iter": done}))
+                log.write("\n")
+    bar = tqdm(
+        range(done, cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False
+    )
     for it in bar:
         f, tgt = round_inputs(cfg, teacher, train_set, gen, student_steps, conv, device)
         # 3. the student regresses the teacher's v and the data's v
@@ -260,7 +278,17 @@ def distill_round(
         done = it + 1
         if stop.check(done, log):
             break
-    means = {k: v / done for k, v in sums.items()}
+        if state_dir is not None and done % save_every(cfg) == 0 and done < cfg.iterations:
+            save_round_state(
+                state_dir,
+                done=done,
+                learners=learners,
+                stops={"s": stop},
+                extra={"sums": sums, "seconds": before + time.perf_counter() - t0},
+                gen=gen,
+            )
+    means = {k: v / max(done, 1) for k, v in sums.items()}
+    means["seconds"] = before + time.perf_counter() - t0
     stop.restore_best()
     means["iterations"] = float(done)
     return s_learn.ema, (a_learn.ema if a_learn is not None else None), means
@@ -301,6 +329,90 @@ class RoundStop:
     def restore_best(self) -> None:
         for learner, state in zip(self.learners, self.best_states, strict=False):
             learner.ema.load_state_dict(state)
+
+    def state(self, prefix: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        """The best score, the stale count and the best EMA weights (for a mid-round save)."""
+        tensors = {
+            f"{prefix}best{i}.{k}": v
+            for i, st in enumerate(self.best_states)
+            for k, v in st.items()
+        }
+        return tensors, {"best": self.best, "stale": self.stale, "kept": len(self.best_states)}
+
+    def load_state(
+        self, prefix: str, tensors: dict[str, torch.Tensor], meta: dict[str, Any]
+    ) -> None:
+        self.best, self.stale = meta["best"], meta["stale"]
+        self.best_states = []
+        for i in range(meta["kept"]):
+            head = f"{prefix}best{i}."
+            self.best_states.append(
+                {k[len(head) :]: v for k, v in tensors.items() if k.startswith(head)}
+            )
+
+
+def save_every(cfg: DistillConfig) -> int:
+    """Iterations between mid-round saves: at every val score, else every 100."""
+    return cfg.val_every or 100
+
+
+def save_round_state(
+    where: Path,
+    *,
+    done: int,
+    learners: dict[str, Learner[TrajectoryModel]],
+    stops: dict[str, RoundStop],
+    extra: dict[str, Any],
+    gen: torch.Generator,
+) -> None:
+    """A round's progress after ``done`` iterations, crash-safe (``where/state/``):
+    every learner (weights, EMA, AdamW moments, schedule), every stop rule (best
+    EMA weights so far), the batch generator and torch's global generator (dropout)."""
+    tensors: dict[str, torch.Tensor] = {"rng": gen.get_state(), "global_rng": torch.get_rng_state()}
+    meta: dict[str, Any] = {"done": done, "extra": extra, "learners": {}, "stops": {}}
+    for name, learner in learners.items():
+        t, m = learner.state()
+        tensors.update({f"{name}.{k}": v for k, v in t.items()})
+        meta["learners"][name] = m
+    for name, stop in stops.items():
+        t, m = stop.state(f"{name}.")
+        tensors.update(t)
+        meta["stops"][name] = m
+    save_state(where, tensors, meta)
+
+
+def load_round_state(
+    where: Path,
+    *,
+    learners: dict[str, Learner[TrajectoryModel]],
+    stops: dict[str, RoundStop],
+    gen: torch.Generator,
+) -> tuple[int, dict[str, Any]] | None:
+    """Restore what :func:`save_round_state` wrote; None when there is no saved state.
+    Returns the iterations done and the ``extra`` record."""
+    found = latest_state(where)
+    if found is None:
+        return None
+    tensors, meta = load_state(found)
+    if set(meta["learners"]) != set(learners) or set(meta["stops"]) != set(stops):
+        raise ValueError(f"{found} holds the state of another round (learners {meta['learners']})")
+    for name, learner in learners.items():
+        head = f"{name}."
+        mine = {k[len(head) :]: v for k, v in tensors.items() if k.startswith(head)}
+        learner.load_state(
+            {k: v for k, v in mine.items() if not k.startswith("best")}, meta["learners"][name]
+        )
+    for name, stop in stops.items():
+        stop.load_state(f"{name}.", tensors, meta["stops"][name])
+    gen.set_state(tensors["rng"])
+    torch.set_rng_state(tensors["global_rng"])
+    return int(meta["done"]), meta["extra"]
+
+
+def clear_round_state(where: Path) -> None:
+    """Drop a finished round's mid-round state (its checkpoints hold the result)."""
+    for name in (STATE_DIR, STATE_DIR + ".old", STATE_DIR + ".tmp"):
+        shutil.rmtree(where / name, ignore_errors=True)
 
 
 def val_metrics(
@@ -505,7 +617,6 @@ def _run_round(
     """Train round ``n`` (student steps ``k``), save its checkpoints and report, hand over."""
     cfg = chain.cfg
     train_set, val_set, val_idx = sets
-    t0 = time.perf_counter()
     co_distil = cfg.method == "cpd" and cfg.accelerate and chain.teachers_from is None
     accel = trainable_copy(chain.teacher, chain.conv) if co_distil else None
 
@@ -527,8 +638,9 @@ def _run_round(
         progress=progress,
         log=log,
         score=score if cfg.val_every is not None else None,
+        state_dir=rdir,
     )
-    seconds = time.perf_counter() - t0
+    seconds = means.pop("seconds")  # the round's training time, across restarts
     iterations = int(means.pop("iterations"))
     s_val = val_metrics(s_ema, val_set, val_idx, k, cfg, "fp32")
     rep: dict[str, Any] = {
@@ -566,6 +678,7 @@ def _run_round(
     rep["versions"] = versions
     rep["parents_after"] = dict(chain.parent)
     (rdir / "report.json").write_text(json.dumps(rep, indent=2) + "\n")
+    clear_round_state(rdir)
     _hand_over(chain, s_ema, a_ema, rdir)
     return rep
 

@@ -36,11 +36,15 @@ from cddm.training.distill import (
     Provenance,
     RoundStop,
     card_template,
+    clear_round_state,
     frozen_copy,
+    load_round_state,
     make_learner,
     round_dir,
     round_inputs,
     round_schedule,
+    save_every,
+    save_round_state,
     trainable_copy,
     val_metrics,
 )
@@ -59,8 +63,12 @@ def _round(
     gen: torch.Generator,
     scores: dict[float, Any],
     log: IO[str],
+    state_dir: Path | None = None,
 ) -> tuple[dict[float, TrajectoryModel], dict[float, dict[str, float]]]:
-    """One round for every lambda on shared batches and targets; each stops on its own."""
+    """One round for every lambda on shared batches and targets; each stops on its own.
+
+    With ``state_dir``, progress is saved there every ``save_every`` iterations
+    and an interrupted round continues from its last save."""
     any_cfg = next(iter(cfgs.values()))
     device = next(teacher.parameters()).device
     learners = {lam: make_learner(m, cfgs[lam]) for lam, m in students.items()}
@@ -68,7 +76,23 @@ def _round(
     sums = {lam: 0.0 for lam in students}
     done = {lam: 0 for lam in students}
     active = set(students)
-    for it in range(any_cfg.iterations):
+    start, before, t0 = 0, 0.0, time.perf_counter()
+    names = {f"lam{lam:g}": lam for lam in students}
+    if state_dir is not None:
+        resumed = load_round_state(
+            state_dir,
+            learners={n: learners[lam] for n, lam in names.items()},
+            stops={n: stops[lam] for n, lam in names.items()},
+            gen=gen,
+        )
+        if resumed is not None:
+            start, extra = resumed
+            sums = {names[n]: v for n, v in extra["sums"].items()}
+            done = {names[n]: v for n, v in extra["done"].items()}
+            active = {names[n] for n in extra["active"]}
+            before = extra["seconds"]
+            log.write(json.dumps({"event": "resume", "steps": k, "iter": start}) + "\n")
+    for it in range(start, any_cfg.iterations):
         if not active:
             break
         f, tgt = round_inputs(any_cfg, teacher, train_set, gen, k, teacher.config.sampler, device)
@@ -83,11 +107,29 @@ def _round(
             done[lam] = it + 1
             if stops[lam].check(it + 1, log):
                 active.discard(lam)
+        if state_dir is not None and active and (it + 1) % save_every(any_cfg) == 0:
+            by_name = {lam: n for n, lam in names.items()}
+            extra = {
+                "sums": {by_name[lam]: v for lam, v in sums.items()},
+                "done": {by_name[lam]: v for lam, v in done.items()},
+                "active": sorted(by_name[lam] for lam in active),
+                "seconds": before + time.perf_counter() - t0,
+            }
+            save_round_state(
+                state_dir,
+                done=it + 1,
+                learners={n: learners[lam] for n, lam in names.items()},
+                stops={n: stops[lam] for n, lam in names.items()},
+                extra=extra,
+                gen=gen,
+            )
     for stop in stops.values():
         stop.restore_best()
     means = {
         lam: {"student": sums[lam] / max(done[lam], 1), "iterations": done[lam]} for lam in sums
     }
+    for m in means.values():
+        m["seconds"] = before + time.perf_counter() - t0
     return {lam: learners[lam].ema for lam in students}, means
 
 
@@ -161,11 +203,19 @@ def distill_lambdas(
 
                 return score if cfg.val_every is not None else None
 
-            t0 = time.perf_counter()
+            shared = round_dir(out, n, k)  # the round's mid-round state, shared by the lambdas
             emas, means = _round(
-                cfgs, teacher, students, k, train_set, gen, {lam: scorer() for lam in lams}, log
+                cfgs,
+                teacher,
+                students,
+                k,
+                train_set,
+                gen,
+                {lam: scorer() for lam in lams},
+                log,
+                state_dir=shared,
             )
-            seconds = time.perf_counter() - t0
+            seconds = means[lams[0]]["seconds"]  # training time, across restarts
             for lam in lams:
                 rep = _save_lambda_round(
                     cfgs[lam],
@@ -189,6 +239,7 @@ def distill_lambdas(
                 )
                 reports[lam].append(rep)
                 students[lam] = trainable_copy(emas[lam], conv)
+            clear_round_state(shared)
             log.write(json.dumps({"event": "round", "round": n, "steps": k}) + "\n")
             log.flush()
     return reports

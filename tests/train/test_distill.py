@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -115,6 +116,66 @@ def test_a_round_ends_when_val_stops_improving_and_keeps_its_best(synthetic_wind
     assert means["iterations"] == 10  # checks at 2, 4 (best), 6, 8, 10: three without gain
     assert len(seen) == 5
     assert torch.equal(next(s_ema.denoiser.parameters()), seen[1])
+
+
+def _round_models() -> tuple[TrajectoryModel, TrajectoryModel, TrajectoryModel]:
+    torch.manual_seed(0)
+    teacher = TrajectoryModel(model_config(TINY)).eval()
+    student = TrajectoryModel(model_config(TINY.override(hidden=4)))
+    student.encoder.load_state_dict(teacher.encoder.state_dict())
+    for p in student.encoder.parameters():
+        p.requires_grad_(False)
+    accelerate = copy.deepcopy(teacher).train()
+    for p in accelerate.encoder.parameters():
+        p.requires_grad_(False)
+    torch.manual_seed(7)  # dropout's generator at the round's start
+    return teacher, student.train(), accelerate
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def test_an_interrupted_round_resumes_bit_for_bit(synthetic_windows, tmp_path: Path) -> None:
+    train, _ = synthetic_windows
+    cfg = DistillConfig(iterations=12, batch_size=16, val_every=2, round_patience=100)
+    calls = {"n": 0}
+
+    def score(model: TrajectoryModel, *, fail_at: int | None = None) -> float:
+        calls["n"] += 1
+        if calls["n"] == fail_at:
+            raise _Interrupted  # the process dies inside the 3rd val check (iteration 6)
+        return float(sum(p.double().abs().sum() for p in model.denoiser.parameters()))
+
+    def run(state_dir: Path | None, fail_at: int | None = None):
+        teacher, student, accelerate = _round_models()
+        return distill_round(
+            cfg,
+            teacher=teacher,
+            student=student,
+            accelerate=accelerate,
+            student_steps=4,
+            train_set=train,
+            gen=torch.Generator().manual_seed(1),
+            score=partial(score, fail_at=fail_at),
+            state_dir=state_dir,
+        )
+
+    s_ref, a_ref, m_ref = run(None)
+    calls["n"] = 0
+    with pytest.raises(_Interrupted):
+        run(tmp_path, fail_at=3)
+    assert (tmp_path / "state" / "state.json").is_file()
+    assert json.loads((tmp_path / "state" / "state.json").read_text())["done"] == 4
+    calls["n"] = 0
+    s_res, a_res, m_res = run(tmp_path)
+    assert calls["n"] == 4  # it went on from iteration 4: checks at 6, 8, 10 and 12 only
+    assert a_ref is not None and a_res is not None
+    for ref, res in ((s_ref, s_res), (a_ref, a_res)):
+        for (name, x), y in zip(ref.state_dict().items(), res.state_dict().values(), strict=True):
+            assert torch.equal(x, y), name
+    m_ref.pop("seconds"), m_res.pop("seconds")
+    assert m_res == m_ref
 
 
 @pytest.fixture
@@ -401,3 +462,44 @@ def test_lambda_sweep_trains_one_student_per_lambda_on_shared_targets(
     assert (tmp_path / "sw" / "lam0" / "round02-k2" / "report.json").read_text() == before
     # a sweep needs the teacher chain: a clear error, exit code 2
     assert main([*common, "--out", str(tmp_path / "x"), "--lams", "0,0.5"]) == 2
+
+
+def test_an_interrupted_lambda_sweep_round_resumes_bit_for_bit(
+    synthetic_windows, tmp_path: Path
+) -> None:
+    from cddm.training.sweep import _round
+
+    train, _ = synthetic_windows
+    base = DistillConfig(iterations=8, batch_size=16, val_every=2, round_patience=100)
+    cfgs = {lam: replace(base, lam=lam) for lam in (0.0, 0.5)}
+    calls = {"n": 0, "fail_at": -1}
+
+    def score(model: TrajectoryModel) -> float:
+        calls["n"] += 1
+        if calls["n"] == calls["fail_at"]:
+            raise _Interrupted  # inside iteration 4's checks (after the save at 2)
+        return float(sum(p.double().abs().sum() for p in model.denoiser.parameters()))
+
+    def run(state_dir: Path | None):
+        teacher, student, _ = _round_models()
+        students = {lam: copy.deepcopy(student) for lam in cfgs}
+        gen = torch.Generator().manual_seed(1)
+        with (tmp_path / "log.jsonl").open("a") as log:
+            return _round(
+                cfgs, teacher, students, 4, train, gen, dict.fromkeys(cfgs, score), log, state_dir
+            )
+
+    ref, m_ref = run(None)
+    calls.update(n=0, fail_at=3)
+    with pytest.raises(_Interrupted):
+        run(tmp_path / "round")
+    calls.update(n=0, fail_at=-1)
+    res, m_res = run(tmp_path / "round")
+    assert calls["n"] == 6  # two lambdas scored at 4, 6 and 8: it went on from iteration 2
+    for lam in cfgs:
+        for (name, x), y in zip(
+            ref[lam].state_dict().items(), res[lam].state_dict().values(), strict=True
+        ):
+            assert torch.equal(x, y), (lam, name)
+        m_ref[lam].pop("seconds"), m_res[lam].pop("seconds")
+    assert m_res == m_ref
