@@ -1,0 +1,90 @@
+"""The paper-budget queue (scripts/full_queue.py) runs jobs by priority and dependency."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def queue(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    spec = importlib.util.spec_from_file_location("full_queue", ROOT / "scripts" / "full_queue.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["full_queue"] = mod
+    spec.loader.exec_module(mod)
+    monkeypatch.setattr(mod, "QUEUE", tmp_path / "queue")
+    (tmp_path / "queue").mkdir()
+    yield mod
+    del sys.modules["full_queue"]
+
+
+def _sh(queue, name: str, script: str, after: tuple[str, ...] = ()):
+    return queue.Job(name, ["sh", "-c", script], {}, after)
+
+
+def test_jobs_run_after_their_dependencies_and_a_failure_blocks_its_dependants(
+    queue, tmp_path: Path
+) -> None:
+    order = tmp_path / "order"
+    jobs = [
+        _sh(queue, "a", f"sleep 0.2; echo a >> {order}"),
+        _sh(queue, "b", f"echo b >> {order}", after=("a",)),
+        _sh(queue, "c", f"echo c >> {order}; exit 3"),
+        _sh(queue, "d", f"echo d >> {order}", after=("c",)),
+    ]
+    assert queue.run(jobs, slots=1, threads=1, poll=0.05) == 1  # d never became ready
+    assert order.read_text().split() == ["a", "b", "c"]
+    assert [queue.state(j) for j in jobs] == ["done", "done", "failed", "waiting"]
+    assert "exit 3" in (tmp_path / "queue" / "c.failed").read_text()
+    # run again: done jobs are not repeated, the failed one is not retried
+    assert queue.run(jobs, slots=2, threads=1, poll=0.05) == 1
+    assert order.read_text().split() == ["a", "b", "c"]
+
+
+def test_two_slots_run_two_jobs_at_once(queue, tmp_path: Path) -> None:
+    marks = tmp_path / "m"
+
+    # each job waits until the other has started: only possible with two slots
+    def wait(me: str, other: str) -> str:
+        return (
+            f"touch {marks}.{me}; for i in $(seq 100); do "
+            f"[ -f {marks}.{other} ] && exit 0; sleep 0.05; done; exit 1"
+        )
+
+    jobs = [_sh(queue, "x", wait("x", "y")), _sh(queue, "y", wait("y", "x"))]
+    assert queue.run(jobs, slots=2, threads=1, poll=0.05) == 0
+
+
+def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
+    jobs = queue.jobs()
+    names = [j.name for j in jobs]
+    assert names[:2] == ["pretrain-eth", "pretrain-all"]
+    for scene in queue.SCENES:
+        assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
+    assert all(set(j.after) <= set(names) for j in jobs)
+    assert all((ROOT / j.command[0]).exists() for j in jobs)
+
+
+def test_a_job_started_by_an_earlier_queue_is_adopted_not_started_again(
+    queue, tmp_path: Path
+) -> None:
+    import subprocess
+
+    order = tmp_path / "order"
+    job = _sh(queue, "a", f"echo a >> {order}")
+    other = subprocess.Popen(["sleep", "30"])  # stands for the job an earlier queue started
+    try:
+        (tmp_path / "queue" / "a.pid").write_text(f"{other.pid}\n")
+        assert queue.state(job) == "running"
+        (tmp_path / "queue" / "a.rc").write_text("0\n")  # it ends
+        assert queue.run([job], slots=1, threads=1, poll=0.05) == 0
+    finally:
+        other.kill()
+        other.wait()
+    assert queue.state(job) == "done" and not order.exists()  # never run a second time
