@@ -187,8 +187,13 @@ class InferencePlan:
             want = f"[{f.shape[0]}, N, {self.horizon}, 2]"
             raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
         cond_f = torch.addmm(self._cond_b, f, self._cond_w_f.T)  # [B, C], once per request
+        z = self._denoise(noise, cond_f, steps)
+        return integrate_velocity(z, batch.origin[:, None, :], self.config.dt)
+
+    def _denoise(self, noise: Tensor, cond_f: Tensor, steps: int) -> Tensor:
+        """K DDIM steps from ``noise`` [B, N, P, 2]: standardised future velocities."""
         z = noise
         for step in self._schedule(steps):
             v = self._velocity(z, cond_f + step.cond_t)
             z = torch.add(z * step.c_z, v, alpha=step.c_v)
-        return integrate_velocity(z, batch.origin[:, None, :], self.config.dt)
+        return z

@@ -1,0 +1,373 @@
+// The served students' DDIM sampler as one native call (cddm.model.fused).
+//
+// Why: at serving sizes the H = 16 denoiser is ~1,150 tiny torch ops per call,
+// so its time is dispatch, not arithmetic. Here every sequence (agent x sample)
+// is one SIMD lane: 8 sequences go through all K steps and all layers together,
+// laid out [token][feature][lane], so every operation - the linears, the 12 x 12
+// attention per head, softmax, layer norm, the gates, the DDIM update - is plain
+// lane-parallel arithmetic with no horizontal reductions and no padding of keys.
+// A group's working set (~60 KB) stays in L1/L2 for the whole sampling loop.
+//
+// The math is InferencePlan's (cddm/model/inference.py), in fp32:
+//   x = (W0 z + b0) * g0 + s0 + pos
+//   3 x post-norm encoder layer: x = LN(x + Wo attn(Wqkv x)); x = LN(x + W2 relu(W1 x))
+//   head: ConcatSquash D -> H1 -> H2 -> 2 with leaky ReLU (slope 0.01) between
+//   z = c_z z + c_v v per step
+// with g = sigmoid(cond_f[row] + cond_t[step]) (gates) and s = cond_f + cond_t
+// (shifts) for every ConcatSquash layer, computed once per (row, step).
+//
+// Built at install (setup.py, optional: without a compiler the service falls
+// back to the PyTorch path). target_clones compiles the hot function for
+// x86-64-v4 (AVX-512), x86-64-v3 (AVX2 + FMA) and a baseline, picked at load.
+// The Python wrapper (cddm/model/fused.py) checks every shape, dtype and
+// contiguity before it hands pointers here; this file trusts them.
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <memory>
+#include <new>
+#include <vector>
+
+namespace {
+
+constexpr int kLanes = 8;
+constexpr int kMaxLayers = 8;
+constexpr int kMaxTokens = 64;
+typedef float v8 __attribute__((vector_size(32)));
+typedef int32_t vi8 __attribute__((vector_size(32)));
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define CDDM_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define CDDM_CLONES
+#endif
+#define CDDM_INLINE static inline __attribute__((always_inline))
+
+struct Layer {
+  const float *qkv_w, *qkv_b, *out_w, *out_b, *ff1_w, *ff1_b, *ff2_w, *ff2_b;
+  const float *n1_w, *n1_b, *n2_w, *n2_b;
+  float eps1, eps2;
+};
+
+struct Net {
+  int rows, samples, tokens, steps, d, heads, n_layers, h1, h2, d_ff;
+  const float *noise, *cond_f, *cond_t, *c_z, *c_v;
+  float *out;
+  const float *w0, *b0, *pos;
+  Layer layer[kMaxLayers];
+  const float *wh[3], *bh[3];
+};
+
+CDDM_INLINE v8 splat(float a) { return v8{} + a; }  // a broadcast (vbroadcastss)
+
+// exp for x <= ~88 (Cephes' expf: Cody-Waite reduction, degree-6 polynomial,
+// relative error ~1e-7), lane-parallel.
+CDDM_INLINE v8 vexp(v8 x) {
+  x = x < splat(-87.0f) ? splat(-87.0f) : x;
+  x = x > splat(88.0f) ? splat(88.0f) : x;
+  v8 fx = x * splat(1.44269504088896341f) + splat(0.5f);
+  vi8 ti = __builtin_convertvector(fx, vi8);  // truncation
+  v8 tf = __builtin_convertvector(ti, v8);
+  vi8 over = (vi8)(tf > fx);  // -1 where truncation rounded up (negative fx)
+  ti += over;
+  tf = __builtin_convertvector(ti, v8);
+  v8 r = x - tf * splat(0.693359375f) - tf * splat(-2.12194440e-4f);
+  v8 r2 = r * r;
+  v8 p = splat(1.9875691500e-4f);
+  p = p * r + splat(1.3981999507e-3f);
+  p = p * r + splat(8.3334519073e-3f);
+  p = p * r + splat(4.1665795894e-2f);
+  p = p * r + splat(1.6666665459e-1f);
+  p = p * r + splat(5.0000001201e-1f);
+  p = p * r2 + r + splat(1.0f);
+  vi8 bits = (ti + 127) << 23;
+  v8 scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return p * scale;
+}
+
+// y[t, o] = b[o] + sum_k W[o, k] x[t, k] on tokens [t0, t0 + TB), outputs [o0, o0 + OB).
+template <int TB, int OB>
+CDDM_INLINE void lin_block(const v8* x, int din, const float* w, const float* b, v8* y,
+                           int dout, int t0, int o0) {
+  v8 acc[TB][OB];
+  for (int j = 0; j < OB; j++) {
+    v8 bj = splat(b[o0 + j]);
+    for (int i = 0; i < TB; i++) acc[i][j] = bj;
+  }
+  for (int k = 0; k < din; k++) {
+    v8 xv[TB];
+    for (int i = 0; i < TB; i++) xv[i] = x[(t0 + i) * din + k];
+    for (int j = 0; j < OB; j++) {
+      const float wj = w[(o0 + j) * din + k];
+      for (int i = 0; i < TB; i++) acc[i][j] += xv[i] * wj;
+    }
+  }
+  for (int i = 0; i < TB; i++)
+    for (int j = 0; j < OB; j++) y[(t0 + i) * dout + o0 + j] = acc[i][j];
+}
+
+template <int TB>
+CDDM_INLINE void lin_rows(const v8* x, int din, const float* w, const float* b, v8* y, int dout,
+                          int t0) {
+  int o = 0;
+  for (; o + 4 <= dout; o += 4) lin_block<TB, 4>(x, din, w, b, y, dout, t0, o);
+  for (; o + 2 <= dout; o += 2) lin_block<TB, 2>(x, din, w, b, y, dout, t0, o);
+  for (; o < dout; o++) lin_block<TB, 1>(x, din, w, b, y, dout, t0, o);
+}
+
+// y [tokens, dout] = x [tokens, din] W^T + b, W row-major [dout, din] (torch's layout).
+CDDM_INLINE void linear(const v8* x, int tokens, int din, const float* w, const float* b, v8* y,
+                        int dout) {
+  // 2 tokens x 4 outputs per block: 8 accumulators + 2 inputs + 1 weight in 16 registers
+  int t = 0;
+  for (; t + 2 <= tokens; t += 2) lin_rows<2>(x, din, w, b, y, dout, t);
+  for (; t < tokens; t++) lin_rows<1>(x, din, w, b, y, dout, t);
+}
+
+// x = LN(x + a) over the d features of every token (biased variance, as torch).
+CDDM_INLINE void add_norm(v8* x, const v8* a, int tokens, int d, const float* w, const float* b,
+                          float eps) {
+  const v8 inv_d = splat(1.0f / static_cast<float>(d));
+  for (int t = 0; t < tokens; t++) {
+    v8* xt = x + t * d;
+    const v8* at = a + t * d;
+    v8 mean = splat(0.0f);
+    for (int o = 0; o < d; o++) {
+      xt[o] += at[o];
+      mean += xt[o];
+    }
+    mean *= inv_d;
+    v8 var = splat(0.0f);
+    for (int o = 0; o < d; o++) {
+      v8 c = xt[o] - mean;
+      var += c * c;
+    }
+    var = var * inv_d + splat(eps);
+    v8 rstd;
+    for (int l = 0; l < kLanes; l++) rstd[l] = 1.0f / std::sqrt(var[l]);
+    for (int o = 0; o < d; o++) xt[o] = (xt[o] - mean) * rstd * splat(w[o]) + splat(b[o]);
+  }
+}
+
+// att [tokens, d] = softmax(q k^T / sqrt(dh)) v per head, from qkv [tokens, 3d].
+CDDM_INLINE void attention(const v8* qkv, int tokens, int d, int heads, v8* att) {
+  const int dh = d / heads, stride = 3 * d;
+  const v8 scale = splat(1.0f / std::sqrt(static_cast<float>(dh)));
+  v8 score[kMaxTokens];
+  for (int h = 0; h < heads; h++) {
+    const int qo = h * dh, ko = d + h * dh, vo = 2 * d + h * dh;
+    for (int q = 0; q < tokens; q++) {
+      const v8* qr = qkv + q * stride + qo;
+      v8 mx = splat(-INFINITY);
+      for (int k = 0; k < tokens; k++) {
+        const v8* kr = qkv + k * stride + ko;
+        v8 s = splat(0.0f);
+        for (int c = 0; c < dh; c++) s += qr[c] * kr[c];
+        s *= scale;
+        score[k] = s;
+        mx = s > mx ? s : mx;
+      }
+      v8 sum = splat(0.0f);
+      for (int k = 0; k < tokens; k++) {
+        score[k] = vexp(score[k] - mx);
+        sum += score[k];
+      }
+      const v8 inv = splat(1.0f) / sum;
+      v8* ar = att + q * d + h * dh;
+      for (int c = 0; c < dh; c++) ar[c] = splat(0.0f);
+      for (int k = 0; k < tokens; k++) {
+        const v8* vr = qkv + k * stride + vo;
+        const v8 p = score[k] * inv;
+        for (int c = 0; c < dh; c++) ar[c] += p * vr[c];
+      }
+    }
+  }
+}
+
+// x = x * g[off + o] + g[n_gate + off + o] (ConcatSquash gate and shift), leaky ReLU if asked.
+CDDM_INLINE void gate_shift(v8* x, int tokens, int width, const v8* g, int off, int n_gate,
+                            bool leaky) {
+  for (int t = 0; t < tokens; t++)
+    for (int o = 0; o < width; o++) {
+      v8 y = x[t * width + o] * g[off + o] + g[n_gate + off + o];
+      if (leaky) y = y > splat(0.0f) ? y : y * splat(0.01f);
+      x[t * width + o] = y;
+    }
+}
+
+CDDM_CLONES bool sample_all(const Net* net, const float* table, int n_cond) {
+  const int P = net->tokens, D = net->d, F = net->d_ff, H1 = net->h1, H2 = net->h2;
+  const int n_gate = D + H1 + H2 + 2;
+  const long total = static_cast<long>(net->rows) * net->samples;
+  const long groups = (total + kLanes - 1) / kLanes;
+  const size_t n_buf = static_cast<size_t>(P) * (2 + D + 3 * D + D + F + H1 + H2 + 2) + n_cond;
+  // 64-byte aligned scratch (operator new does not promise 32 for vector types everywhere)
+  std::unique_ptr<void, decltype(&std::free)> mem(std::aligned_alloc(64, (n_buf * sizeof(v8) + 63) / 64 * 64),
+                                                  &std::free);
+  if (!mem) return false;
+  v8* z = static_cast<v8*>(mem.get());
+  v8* x = z + P * 2;
+  v8* qkv = x + P * D;
+  v8* tmp = qkv + P * 3 * D;
+  v8* hid = tmp + P * D;
+  v8* y1 = hid + P * F;
+  v8* y2 = y1 + P * H1;
+  v8* v = y2 + P * H2;
+  v8* g = v + P * 2;
+  for (long grp = 0; grp < groups; grp++) {
+    long seq[kLanes], row[kLanes];
+    for (int l = 0; l < kLanes; l++) {
+      long n = grp * kLanes + l;
+      seq[l] = n < total ? n : -1;
+      row[l] = n < total ? n / net->samples : 0;
+    }
+    for (int e = 0; e < P * 2; e++)
+      for (int l = 0; l < kLanes; l++)
+        z[e][l] = seq[l] >= 0 ? net->noise[seq[l] * P * 2 + e] : 0.0f;
+    for (int step = 0; step < net->steps; step++) {
+      const float* tab = table + static_cast<long>(step) * net->rows * n_cond;
+      for (int c = 0; c < n_cond; c++)
+        for (int l = 0; l < kLanes; l++) g[c][l] = tab[row[l] * n_cond + c];
+      // embed: ConcatSquash 2 -> D, + positions
+      linear(z, P, 2, net->w0, net->b0, x, D);
+      for (int t = 0; t < P; t++)
+        for (int o = 0; o < D; o++)
+          x[t * D + o] = x[t * D + o] * g[o] + g[n_gate + o] + splat(net->pos[t * D + o]);
+      for (int i = 0; i < net->n_layers; i++) {
+        const Layer& a = net->layer[i];
+        linear(x, P, D, a.qkv_w, a.qkv_b, qkv, 3 * D);
+        attention(qkv, P, D, net->heads, hid);  // hid as scratch [P, D] (F >= D checked)
+        linear(hid, P, D, a.out_w, a.out_b, tmp, D);
+        add_norm(x, tmp, P, D, a.n1_w, a.n1_b, a.eps1);
+        linear(x, P, D, a.ff1_w, a.ff1_b, hid, F);
+        for (int e = 0; e < P * F; e++) hid[e] = hid[e] > splat(0.0f) ? hid[e] : splat(0.0f);
+        linear(hid, P, F, a.ff2_w, a.ff2_b, tmp, D);
+        add_norm(x, tmp, P, D, a.n2_w, a.n2_b, a.eps2);
+      }
+      linear(x, P, D, net->wh[0], net->bh[0], y1, H1);
+      gate_shift(y1, P, H1, g, D, n_gate, true);
+      linear(y1, P, H1, net->wh[1], net->bh[1], y2, H2);
+      gate_shift(y2, P, H2, g, D + H1, n_gate, true);
+      linear(y2, P, H2, net->wh[2], net->bh[2], v, 2);
+      gate_shift(v, P, 2, g, D + H1 + H2, n_gate, false);
+      const v8 cz = splat(net->c_z[step]), cv = splat(net->c_v[step]);
+      for (int e = 0; e < P * 2; e++) z[e] = cz * z[e] + cv * v[e];
+    }
+    for (int e = 0; e < P * 2; e++)
+      for (int l = 0; l < kLanes; l++)
+        if (seq[l] >= 0) net->out[seq[l] * P * 2 + e] = z[e][l];
+  }
+  return true;
+}
+
+// The gates (sigmoid) and shifts of every ConcatSquash layer for every (step, row).
+void cond_table(const Net* net, int n_cond, std::vector<float>& table) {
+  const int n_gate = n_cond / 2;
+  table.resize(static_cast<size_t>(net->steps) * net->rows * n_cond);
+  for (int s = 0; s < net->steps; s++)
+    for (int r = 0; r < net->rows; r++) {
+      float* t = table.data() + (static_cast<long>(s) * net->rows + r) * n_cond;
+      const float* f = net->cond_f + static_cast<long>(r) * n_cond;
+      const float* c = net->cond_t + static_cast<long>(s) * n_cond;
+      for (int j = 0; j < n_cond; j++) {
+        const float pre = f[j] + c[j];
+        t[j] = j < n_gate ? 1.0f / (1.0f + std::exp(-pre)) : pre;
+      }
+    }
+}
+
+const float* ptr_at(PyObject* seq, Py_ssize_t i) {
+  return static_cast<const float*>(PyLong_AsVoidPtr(PyTuple_GET_ITEM(seq, i)));
+}
+
+// sample(ptrs: tuple[int, ...], dims: tuple[int, ...], eps: tuple[float, ...]) -> None
+//   dims = (rows, samples, tokens, steps, d, heads, n_layers, h1, h2, d_ff)
+//   ptrs = (noise, out, cond_f, cond_t, c_z, c_v, w0, b0, pos,
+//           12 per layer: qkv_w, qkv_b, out_w, out_b, ff1_w, ff1_b, ff2_w, ff2_b,
+//                         n1_w, n1_b, n2_w, n2_b,
+//           wh1, bh1, wh2, bh2, wh3, bh3)
+//   eps  = (eps1, eps2) per layer
+PyObject* py_sample(PyObject*, PyObject* args) {
+  PyObject *ptrs, *dims, *eps;
+  if (!PyArg_ParseTuple(args, "O!O!O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims,
+                        &PyTuple_Type, &eps))
+    return nullptr;
+  if (PyTuple_GET_SIZE(dims) != 10) {
+    PyErr_SetString(PyExc_ValueError, "dims must have 10 entries");
+    return nullptr;
+  }
+  long dv[10];
+  for (int i = 0; i < 10; i++) {
+    dv[i] = PyLong_AsLong(PyTuple_GET_ITEM(dims, i));
+    if (dv[i] < 1) {
+      if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "dims must be positive");
+      return nullptr;
+    }
+  }
+  Net net{};
+  net.rows = dv[0], net.samples = dv[1], net.tokens = dv[2], net.steps = dv[3], net.d = dv[4];
+  net.heads = dv[5], net.n_layers = dv[6], net.h1 = dv[7], net.h2 = dv[8], net.d_ff = dv[9];
+  if (net.n_layers > kMaxLayers || net.tokens > kMaxTokens || net.d % net.heads ||
+      net.d_ff < net.d) {
+    PyErr_SetString(PyExc_ValueError, "unsupported shape for the fused sampler");
+    return nullptr;
+  }
+  const Py_ssize_t want = 9 + 12 * net.n_layers + 6;
+  if (PyTuple_GET_SIZE(ptrs) != want || PyTuple_GET_SIZE(eps) != 2 * net.n_layers) {
+    PyErr_SetString(PyExc_ValueError, "wrong number of pointers or eps values");
+    return nullptr;
+  }
+  Py_ssize_t i = 0;
+  net.noise = ptr_at(ptrs, i++);
+  net.out = const_cast<float*>(ptr_at(ptrs, i++));
+  net.cond_f = ptr_at(ptrs, i++);
+  net.cond_t = ptr_at(ptrs, i++);
+  net.c_z = ptr_at(ptrs, i++);
+  net.c_v = ptr_at(ptrs, i++);
+  net.w0 = ptr_at(ptrs, i++);
+  net.b0 = ptr_at(ptrs, i++);
+  net.pos = ptr_at(ptrs, i++);
+  for (int l = 0; l < net.n_layers; l++) {
+    Layer& a = net.layer[l];
+    const float** fields[] = {&a.qkv_w, &a.qkv_b, &a.out_w, &a.out_b, &a.ff1_w, &a.ff1_b,
+                              &a.ff2_w, &a.ff2_b, &a.n1_w,  &a.n1_b,  &a.n2_w,  &a.n2_b};
+    for (const float** f : fields) *f = ptr_at(ptrs, i++);
+    a.eps1 = static_cast<float>(PyFloat_AsDouble(PyTuple_GET_ITEM(eps, 2 * l)));
+    a.eps2 = static_cast<float>(PyFloat_AsDouble(PyTuple_GET_ITEM(eps, 2 * l + 1)));
+  }
+  for (int h = 0; h < 3; h++) {
+    net.wh[h] = ptr_at(ptrs, i++);
+    net.bh[h] = ptr_at(ptrs, i++);
+  }
+  if (PyErr_Occurred()) return nullptr;
+  const int n_cond = 2 * (net.d + net.h1 + net.h2 + 2);
+  bool ok = false;
+  Py_BEGIN_ALLOW_THREADS;
+  try {
+    std::vector<float> table;
+    cond_table(&net, n_cond, table);
+    ok = sample_all(&net, table.data(), n_cond);
+  } catch (const std::bad_alloc&) {
+    ok = false;
+  }
+  Py_END_ALLOW_THREADS;
+  if (!ok) return PyErr_NoMemory();
+  Py_RETURN_NONE;
+}
+
+PyMethodDef methods[] = {
+    {"sample", py_sample, METH_VARARGS, "K DDIM steps of the denoiser (see cddm.model.fused)."},
+    {nullptr, nullptr, 0, nullptr},
+};
+
+PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fused", "Native fused sampler.", -1, methods};
+
+}  // namespace
+
+PyMODINIT_FUNC PyInit__fused(void) { return PyModule_Create(&module); }

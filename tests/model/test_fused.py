@@ -1,0 +1,93 @@
+"""The fused native sampler computes what TrajectoryModel.sample computes."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from cddm.data.features import batch_from_positions, collate
+from cddm.model import fused
+from cddm.model.inference import InferencePlan
+from cddm.model.trajectory import ModelConfig, TrajectoryModel
+
+pytestmark = pytest.mark.skipif(not fused.available(), reason="cddm.model._fused not built")
+
+
+def _randomise(model: TrajectoryModel, seed: int) -> TrajectoryModel:
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=gen))
+    return model.eval()
+
+
+def _scene(agents: int, neighbours: int, seed: int):
+    gen = torch.Generator().manual_seed(seed)
+    ego = torch.cumsum(torch.randn(agents, 8, 2, generator=gen) * 0.3, dim=1)
+    nbr = ego[:, None] + torch.randn(agents, neighbours, 8, 2, generator=gen)
+    return batch_from_positions(
+        ego,
+        torch.ones(agents, 8, dtype=torch.bool),
+        nbr,
+        torch.ones(agents, neighbours, 8, dtype=torch.bool),
+    )
+
+
+@pytest.mark.parametrize("convention", ["standard", "paper"])
+@pytest.mark.parametrize("steps", [1, 2, 4, 7])
+def test_fused_matches_model_sample(tiny_model, synthetic_windows, convention, steps) -> None:
+    model = TrajectoryModel(replace(tiny_model.config, sampler=convention))
+    model.load_state_dict(tiny_model.state_dict())
+    model = _randomise(model, steps)
+    train, val = synthetic_windows
+    for ws in (train, val):  # short, masked histories and full ones
+        batch = collate(ws, np.arange(8), rotate=False, generator=None)
+        noise = torch.randn(8, 5, 12, 2, generator=torch.Generator().manual_seed(3))
+        want = model.sample(batch, num_samples=5, steps=steps, noise=noise)
+        got = fused.FusedPlan(model).sample(batch, steps=steps, noise=noise)
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("hidden", "agents", "samples", "steps"),
+    [(16, 1, 20, 2), (16, 1, 1, 4), (16, 3, 7, 2), (16, 64, 20, 2), (8, 5, 13, 3), (32, 2, 9, 4)],
+)
+def test_fused_at_student_sizes(hidden, agents, samples, steps) -> None:
+    """Lane counts that are and are not multiples of 8, widths 16-64, up to a 64-agent scene."""
+    torch.manual_seed(hidden)
+    model = _randomise(TrajectoryModel(ModelConfig().with_hidden(hidden)), agents)
+    batch = _scene(agents, 5, seed=samples)
+    noise = torch.randn(agents, samples, 12, 2, generator=torch.Generator().manual_seed(steps))
+    want = model.sample(batch, num_samples=samples, steps=steps, noise=noise)
+    got = fused.FusedPlan(model).sample(batch, steps=steps, noise=noise)
+    assert (got - want).abs().max().item() < 1e-4  # metres: the service's promise
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(got, InferencePlan(model).sample(batch, steps=steps, noise=noise))
+
+
+def test_fused_with_a_short_horizon_and_no_neighbours() -> None:
+    """Another horizon (nuScenes predicts 6 steps) and agents alone in the scene."""
+    torch.manual_seed(0)
+    cfg = ModelConfig().with_hidden(16)
+    cfg = replace(cfg, horizon=6, denoiser=replace(cfg.denoiser, horizon=6))
+    model = _randomise(TrajectoryModel(cfg), 2)
+    batch = _scene(3, 0, seed=1)
+    noise = torch.randn(3, 11, 6, 2, generator=torch.Generator().manual_seed(0))
+    want = model.sample(batch, num_samples=11, steps=2, noise=noise)
+    got = fused.FusedPlan(model).sample(batch, steps=2, noise=noise)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_fused_is_a_snapshot_and_checks_the_noise_shape(tiny_model) -> None:
+    batch = _scene(2, 1, seed=0)
+    noise = torch.randn(2, 3, 12, 2, generator=torch.Generator().manual_seed(0))
+    plan = fused.FusedPlan(tiny_model)
+    before = plan.sample(batch, steps=2, noise=noise)
+    with torch.no_grad():
+        tiny_model.denoiser.head[-1].layer.bias.add_(1.0)
+    assert torch.equal(before, plan.sample(batch, steps=2, noise=noise))
+    with pytest.raises(ValueError, match="noise has shape"):
+        plan.sample(batch, steps=2, noise=noise[:, :, :6])
