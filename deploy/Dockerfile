@@ -7,17 +7,21 @@
 FROM python:3.11-slim AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
+# g++ builds the fused native sampler (cddm/model/_fused.cpp); it stays in this stage.
+RUN apt-get update && apt-get install -y --no-install-recommends g++ \
+ && rm -rf /var/lib/apt/lists/*
 # The CPU wheel index keeps CUDA libraries out of the image.
 RUN python -m venv /opt/venv \
  && /opt/venv/bin/pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY cddm ./cddm
 COPY service ./service
 COPY protos ./protos
 # gRPC code is generated from the .proto first, then packaged with the service.
 RUN /opt/venv/bin/pip install grpcio-tools \
  && /opt/venv/bin/python -m service.proto \
- && /opt/venv/bin/pip install .
+ && /opt/venv/bin/pip install . \
+ && /opt/venv/bin/python -c "from cddm.model import fused; assert fused.available(), 'fused sampler not built'"
 
 FROM python:3.11-slim AS runtime
 RUN useradd --system --uid 10001 --home-dir /app cddm

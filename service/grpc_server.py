@@ -69,6 +69,7 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
                     horizon=s.horizon,
                     parameters=s.parameters,
                     metrics_json=json.dumps(s.metrics, sort_keys=True),
+                    sampler=s.sampler,
                 )
                 for s in self.plane.models()
             ]

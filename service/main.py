@@ -54,7 +54,11 @@ class _HTTPServer(uvicorn.Server):
 
 def build_plane(settings: Settings) -> DataPlane:
     torch.set_num_threads(settings.torch_threads)
-    store = ModelStore(Registry(settings.registry), default_model=settings.default_model)
+    store = ModelStore(
+        Registry(settings.registry),
+        default_model=settings.default_model,
+        sampler=settings.sampler,
+    )
     return DataPlane(store, settings, Metrics(CollectorRegistry()))
 
 

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from cddm.model.cost import example_batch
+from cddm.model.fused import make_plan
 from cddm.model.inference import InferencePlan
 from cddm.store.card import Card
 from cddm.store.registry import Registry
@@ -65,9 +66,12 @@ class ModelStore:
     replaced, never mutated, so the event loop can read them while the compute
     thread loads."""
 
-    def __init__(self, registry: Registry, *, default_model: str | None = None) -> None:
+    def __init__(
+        self, registry: Registry, *, default_model: str | None = None, sampler: str = "auto"
+    ) -> None:
         self.registry = registry
         self.default_model = default_model
+        self.sampler = sampler  # auto, fused or torch (cddm.model.fused.make_plan)
         self.models: dict[str, LoadedModel] = {}
         self.status: dict[str, ModelStatus] = {}
         self.loaded = False  # a load pass (load_all) has finished
@@ -104,7 +108,12 @@ class ModelStore:
             else:  # nothing servable: not a model of this store
                 self.status = {k: v for k, v in self.status.items() if k != name}
         if loaded is not None:
-            log.info("loaded %s: steps %s", name, sorted(loaded.by_steps))
+            log.info(
+                "loaded %s: steps %s, %s sampler",
+                name,
+                sorted(loaded.by_steps),
+                loaded.summary.sampler,
+            )
         return loaded
 
     def load_all(self, *, warmup: bool = True) -> None:
@@ -132,13 +141,16 @@ class ModelStore:
         by_steps: dict[int, tuple[str, InferencePlan]] = {}
         cards = {}
         parameters = 0
+        kinds = set()
         for steps, version in servable.items():
             model, card = self.registry.load(name, version)
             model.eval()
             for p in model.parameters():
                 p.requires_grad_(False)
             parameters = sum(p.numel() for p in model.parameters())
-            by_steps[steps] = (version, InferencePlan(model))
+            plan, kind = make_plan(model, self.sampler)
+            by_steps[steps] = (version, plan)
+            kinds.add(kind)
             cards[steps] = card
         default = PREFERRED_DEFAULT_STEPS if PREFERRED_DEFAULT_STEPS in servable else min(servable)
         first = next(iter(by_steps.values()))[1]
@@ -153,6 +165,7 @@ class ModelStore:
                 horizon=int(first.config.horizon),
                 parameters=parameters,
                 metrics=_card_metrics(cards[default]),
+                sampler="+".join(sorted(kinds)),
             ),
             by_steps=by_steps,
         )

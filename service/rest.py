@@ -226,6 +226,7 @@ def _add_models(app: FastAPI, plane: DataPlane) -> None:
                     "horizon": s.horizon,
                     "parameters": s.parameters,
                     "metrics": s.metrics,
+                    "sampler": s.sampler,
                     "state": _state(plane, s.name),
                 }
                 for s in plane.models()

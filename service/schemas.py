@@ -80,3 +80,4 @@ class ModelSummary:
     horizon: int
     parameters: int
     metrics: dict[str, Any] = field(default_factory=dict)
+    sampler: str = "torch"  # which sampler serves it: fused (native) or torch

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -32,4 +33,9 @@ class Settings(BaseSettings):
     max_batch_agents: int = Field(default=256, ge=1, description="target agents per sampler call")
     queue_bound: int = Field(default=512, ge=1, description="queued requests before shedding")
     torch_threads: int = Field(default=1, ge=1, description="intra-op threads of the model")
+    sampler: Literal["auto", "fused", "torch"] = Field(
+        default="auto",
+        description="auto: the native fused sampler where built, else PyTorch; fused: "
+        "require it; torch: the PyTorch reference",
+    )
     drain_seconds: float = Field(default=10.0, ge=0.0, description="grace period on SIGTERM")

@@ -156,35 +156,63 @@ CDDM_INLINE void add_norm(v8* x, const v8* a, int tokens, int d, const float* w,
 }
 
 // att [tokens, d] = softmax(q k^T / sqrt(dh)) v per head, from qkv [tokens, 3d].
+// DH > 0: the head width at compile time (query and output rows in registers);
+// DH == 0: any width. Scores of 4 keys at a time keep 4 FMA chains in flight.
+template <int DH>
 CDDM_INLINE void attention(const v8* qkv, int tokens, int d, int heads, v8* att) {
-  const int dh = d / heads, stride = 3 * d;
-  const v8 scale = splat(1.0f / std::sqrt(static_cast<float>(dh)));
+  const int dh = DH > 0 ? DH : d / heads, stride = 3 * d;
+  const float scale = 1.0f / std::sqrt(static_cast<float>(dh));
+  constexpr int R = DH > 0 ? DH : 1;
   v8 score[kMaxTokens];
   for (int h = 0; h < heads; h++) {
     const int qo = h * dh, ko = d + h * dh, vo = 2 * d + h * dh;
     for (int q = 0; q < tokens; q++) {
       const v8* qr = qkv + q * stride + qo;
-      v8 mx = splat(-INFINITY);
-      for (int k = 0; k < tokens; k++) {
-        const v8* kr = qkv + k * stride + ko;
-        v8 s = splat(0.0f);
-        for (int c = 0; c < dh; c++) s += qr[c] * kr[c];
-        s *= scale;
-        score[k] = s;
-        mx = s > mx ? s : mx;
+      int k = 0;
+      for (; k + 4 <= tokens; k += 4) {
+        v8 s0 = {}, s1 = {}, s2 = {}, s3 = {};
+        const v8* k0 = qkv + k * stride + ko;
+        for (int c = 0; c < dh; c++) {
+          const v8 qc = qr[c];
+          s0 += qc * k0[c];
+          s1 += qc * k0[stride + c];
+          s2 += qc * k0[2 * stride + c];
+          s3 += qc * k0[3 * stride + c];
+        }
+        score[k] = s0 * scale, score[k + 1] = s1 * scale;
+        score[k + 2] = s2 * scale, score[k + 3] = s3 * scale;
       }
-      v8 sum = splat(0.0f);
-      for (int k = 0; k < tokens; k++) {
+      for (; k < tokens; k++) {
+        const v8* kr = qkv + k * stride + ko;
+        v8 s = {};
+        for (int c = 0; c < dh; c++) s += qr[c] * kr[c];
+        score[k] = s * scale;
+      }
+      v8 mx = score[0];
+      for (k = 1; k < tokens; k++) mx = score[k] > mx ? score[k] : mx;
+      v8 sum = {};
+      for (k = 0; k < tokens; k++) {
         score[k] = vexp(score[k] - mx);
         sum += score[k];
       }
       const v8 inv = splat(1.0f) / sum;
       v8* ar = att + q * d + h * dh;
-      for (int c = 0; c < dh; c++) ar[c] = splat(0.0f);
-      for (int k = 0; k < tokens; k++) {
-        const v8* vr = qkv + k * stride + vo;
-        const v8 p = score[k] * inv;
-        for (int c = 0; c < dh; c++) ar[c] += p * vr[c];
+      if constexpr (DH > 0) {
+        v8 acc[R] = {};
+        for (k = 0; k < tokens; k++) {
+          const v8* vr = qkv + k * stride + vo;
+          const v8 p = score[k];
+          for (int c = 0; c < R; c++) acc[c] += p * vr[c];
+        }
+        for (int c = 0; c < R; c++) ar[c] = acc[c] * inv;
+      } else {
+        for (int c = 0; c < dh; c++) ar[c] = v8{};
+        for (k = 0; k < tokens; k++) {
+          const v8* vr = qkv + k * stride + vo;
+          const v8 p = score[k];
+          for (int c = 0; c < dh; c++) ar[c] += p * vr[c];
+        }
+        for (int c = 0; c < dh; c++) ar[c] *= inv;
       }
     }
   }
@@ -242,7 +270,12 @@ CDDM_CLONES bool sample_all(const Net* net, const float* table, int n_cond) {
       for (int i = 0; i < net->n_layers; i++) {
         const Layer& a = net->layer[i];
         linear(x, P, D, a.qkv_w, a.qkv_b, qkv, 3 * D);
-        attention(qkv, P, D, net->heads, hid);  // hid as scratch [P, D] (F >= D checked)
+        switch (D / net->heads) {  // hid as scratch [P, D] (F >= D checked)
+          case 4: attention<4>(qkv, P, D, net->heads, hid); break;
+          case 8: attention<8>(qkv, P, D, net->heads, hid); break;  // the H = 16 students
+          case 16: attention<16>(qkv, P, D, net->heads, hid); break;
+          default: attention<0>(qkv, P, D, net->heads, hid);
+        }
         linear(hid, P, D, a.out_w, a.out_b, tmp, D);
         add_norm(x, tmp, P, D, a.n1_w, a.n1_b, a.eps1);
         linear(x, P, D, a.ff1_w, a.ff1_b, hid, F);

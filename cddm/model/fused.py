@@ -131,3 +131,22 @@ class FusedPlan(InferencePlan):
         ptrs = tuple(t.data_ptr() for t in (z0, out, cf, cond_t, c_z, c_v, *self._weights))
         _fused.sample(ptrs, dims, self._eps)
         return out
+
+
+SAMPLERS = ("auto", "fused", "torch")
+
+
+def make_plan(model: TrajectoryModel, sampler: str = "auto") -> tuple[InferencePlan, str]:
+    """The serving sampler of ``model`` and its name ("fused" or "torch").
+
+    ``auto``: the fused sampler where it is built and supports the model, else
+    the PyTorch plan; ``fused``: the fused sampler or an error saying why not;
+    ``torch``: the PyTorch plan (the reference)."""
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+    why = unsupported(model) if sampler != "torch" else "the torch sampler was asked for"
+    if why is None:
+        return FusedPlan(model), "fused"
+    if sampler == "fused":
+        raise RuntimeError(f"fused sampler unavailable: {why}")
+    return InferencePlan(model), "torch"

@@ -91,3 +91,16 @@ def test_fused_is_a_snapshot_and_checks_the_noise_shape(tiny_model) -> None:
     assert torch.equal(before, plan.sample(batch, steps=2, noise=noise))
     with pytest.raises(ValueError, match="noise has shape"):
         plan.sample(batch, steps=2, noise=noise[:, :, :6])
+
+
+def test_make_plan_selects_falls_back_and_names_the_reason(tiny_model, monkeypatch) -> None:
+    plan, kind = fused.make_plan(tiny_model, "auto")
+    assert kind == "fused" and isinstance(plan, fused.FusedPlan)
+    plan, kind = fused.make_plan(tiny_model, "torch")
+    assert kind == "torch" and not isinstance(plan, fused.FusedPlan)
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        fused.make_plan(tiny_model, "gpu")
+    monkeypatch.setattr(fused, "_fused", None)  # as on a machine without a compiler
+    assert fused.make_plan(tiny_model, "auto")[1] == "torch"
+    with pytest.raises(RuntimeError, match="not built"):
+        fused.make_plan(tiny_model, "fused")

@@ -18,6 +18,7 @@ import httpx
 import numpy as np
 import pytest
 
+from cddm.model import fused
 from service.proto import load
 from tests.service.conftest import LiveService, settings_for
 
@@ -29,12 +30,19 @@ ANSWERS = json.loads((GOLDEN / "shipped_answers.json").read_text())
 # (other kernels, other summation order) may differ in the last float32 digits of
 # positions up to ~10 m. 0.1 mm still pins every sample.
 ATOL_M = 1e-4
+FUSED_BUILT = pytest.mark.skipif(not fused.available(), reason="cddm.model._fused not built")
 
 
-@pytest.fixture(scope="module")
-def shipped() -> Iterator[LiveService]:
-    svc = LiveService(settings_for(SHIPPED, default_model="pedestrian"))
+SAMPLERS = ["torch", pytest.param("fused", marks=FUSED_BUILT)]
+
+
+@pytest.fixture(scope="module", params=SAMPLERS)
+def shipped(request: pytest.FixtureRequest) -> Iterator[LiveService]:
+    """The shipped registry served by each sampler: the same answers on both paths."""
+    svc = LiveService(settings_for(SHIPPED, default_model="pedestrian", sampler=request.param))
     svc.wait_ready()
+    r = httpx.get(f"http://127.0.0.1:{svc.running.http_port}/v1/models", timeout=10)
+    assert {m["sampler"] for m in r.json()["models"]} == {request.param}
     yield svc
     svc.stop()
 
