@@ -63,6 +63,10 @@ struct Net {
   const float *wh[3], *bh[3];
 };
 
+typedef float v8u __attribute__((vector_size(32), aligned(4), may_alias));  // unaligned access
+CDDM_INLINE v8 loadu(const float* p) { return *reinterpret_cast<const v8u*>(p); }
+CDDM_INLINE void storeu(float* p, v8 v) { *reinterpret_cast<v8u*>(p) = v; }
+
 CDDM_INLINE v8 splat(float a) { return v8{} + a; }  // a broadcast (vbroadcastss)
 
 // exp for x <= ~88 (Cephes' expf: Cody-Waite reduction, degree-6 polynomial,
@@ -85,10 +89,8 @@ CDDM_INLINE v8 vexp(v8 x) {
   p = p * r + splat(1.6666665459e-1f);
   p = p * r + splat(5.0000001201e-1f);
   p = p * r2 + r + splat(1.0f);
-  vi8 bits = (ti + 127) << 23;
-  v8 scale;
-  std::memcpy(&scale, &bits, sizeof(scale));
-  return p * scale;
+  const vi8 bits = (ti + 127) << 23;
+  return p * reinterpret_cast<const v8&>(bits);  // 2^n
 }
 
 // y[t, o] = b[o] + sum_k W[o, k] x[t, k] on tokens [t0, t0 + TB), outputs [o0, o0 + OB).
@@ -315,6 +317,172 @@ void cond_table(const Net* net, int n_cond, std::vector<float>& table) {
     }
 }
 
+// ---------------------------------------------------------------------------
+// The context encoder (cddm/model/encoder.py) and the per-request projection of
+// f onto every ConcatSquash gate and shift, for the rows of one request. Here the
+// SIMD lanes run along the output features (weights transposed at plan build),
+// and up to 4 sequences share each weight load, so one target with five
+// neighbours (6 short LSTMs) costs a few tens of microseconds instead of ~40
+// torch ops.
+
+// y[n, o] = b[o] + sum_k x[n, k] wt[k, o] for n in [n0, n0 + NB), o in [o0, o0 + 8 NV);
+// wt is [din, dout]. Accumulators stay in registers (NB x NV of them).
+template <int NB, int NV>
+CDDM_INLINE void gemm_block(const float* x, int ldx, int din, const float* wt, const float* b,
+                            float* y, int ldy, int dout, int n0, int o0) {
+  v8 acc[NB][NV];
+  for (int j = 0; j < NV; j++) {
+    const v8 bj = loadu(b + o0 + 8 * j);
+    for (int i = 0; i < NB; i++) acc[i][j] = bj;
+  }
+  for (int k = 0; k < din; k++) {
+    const float* wk = wt + static_cast<long>(k) * dout + o0;
+    v8 w[NV];
+    for (int j = 0; j < NV; j++) w[j] = loadu(wk + 8 * j);
+    for (int i = 0; i < NB; i++) {
+      const float xi = x[static_cast<long>(n0 + i) * ldx + k];
+      for (int j = 0; j < NV; j++) acc[i][j] += w[j] * xi;
+    }
+  }
+  for (int i = 0; i < NB; i++)
+    for (int j = 0; j < NV; j++)
+      storeu(y + static_cast<long>(n0 + i) * ldy + o0 + 8 * j, acc[i][j]);
+}
+
+template <int NB>
+CDDM_INLINE void gemm_rows(const float* x, int ldx, int din, const float* wt, const float* b,
+                           float* y, int ldy, int dout, int n0) {
+  const int d8 = dout / 8 * 8;
+  int o = 0;
+  for (; o + 24 <= d8; o += 24) gemm_block<NB, 3>(x, ldx, din, wt, b, y, ldy, dout, n0, o);
+  for (; o < d8; o += 8) gemm_block<NB, 1>(x, ldx, din, wt, b, y, ldy, dout, n0, o);
+  for (o = d8; o < dout; o++)  // the last dout % 8 outputs, one by one
+    for (int i = 0; i < NB; i++) {
+      float acc = b[o];
+      for (int k = 0; k < din; k++)
+        acc += x[static_cast<long>(n0 + i) * ldx + k] * wt[static_cast<long>(k) * dout + o];
+      y[static_cast<long>(n0 + i) * ldy + o] = acc;
+    }
+}
+
+CDDM_INLINE void gemm(const float* x, int ldx, int rows, int din, const float* wt,
+                      const float* b, float* y, int ldy, int dout) {
+  int n = 0;
+  for (; n + 4 <= rows; n += 4) gemm_rows<4>(x, ldx, din, wt, b, y, ldy, dout, n);
+  for (; n < rows; n++) gemm_rows<1>(x, ldx, din, wt, b, y, ldy, dout, n);
+}
+
+CDDM_INLINE v8 vsigmoid(v8 x) { return splat(1.0f) / (splat(1.0f) + vexp(-x)); }
+CDDM_INLINE v8 vtanh(v8 x) { return splat(2.0f) * vsigmoid(splat(2.0f) * x) - splat(1.0f); }
+
+// Masked LSTM over T steps for n sequences: x [n, T, din] (row stride ldx per sequence,
+// step stride din), mask [n, T] (bytes), state kept where a step is masked. wt is the
+// transposed [W_ih | W_hh] ([din + H, 4H], gates i, f, g, o), b = b_ih + b_hh. Writes
+// the final h [n, H]. Scratch: xh [n, din + H], gates [n, 4H], c [n, H].
+CDDM_INLINE void lstm(const float* x, long ldx, const uint8_t* mask, long ldm, int n, int steps,
+                      int din, int hidden, const float* wt, const float* b, float* h, float* xh,
+                      float* gates, float* c) {
+  const int dxh = din + hidden, g4 = 4 * hidden;
+  std::memset(h, 0, sizeof(float) * n * hidden);
+  std::memset(c, 0, sizeof(float) * n * hidden);
+  for (int t = 0; t < steps; t++) {
+    for (int i = 0; i < n; i++) {
+      std::memcpy(xh + static_cast<long>(i) * dxh, x + i * ldx + static_cast<long>(t) * din,
+                  sizeof(float) * din);
+      std::memcpy(xh + static_cast<long>(i) * dxh + din, h + static_cast<long>(i) * hidden,
+                  sizeof(float) * hidden);
+    }
+    gemm(xh, dxh, n, dxh, wt, b, gates, g4, g4);
+    for (int i = 0; i < n; i++) {
+      if (!mask[i * ldm + t]) continue;
+      const float* gi = gates + static_cast<long>(i) * g4;
+      float* hi = h + static_cast<long>(i) * hidden;
+      float* ci = c + static_cast<long>(i) * hidden;
+      for (int o = 0; o < hidden; o += 8) {
+        const v8 ig = loadu(gi + o), fg = loadu(gi + hidden + o);
+        const v8 gg = loadu(gi + 2 * hidden + o), og = loadu(gi + 3 * hidden + o);
+        const v8 cc = vsigmoid(fg) * loadu(ci + o) + vsigmoid(ig) * vtanh(gg);
+        storeu(ci + o, cc);
+        storeu(hi + o, vsigmoid(og) * vtanh(cc));
+      }
+    }
+  }
+}
+
+struct Enc {
+  int rows, slots, steps, state, hh, he, n_cond;
+  const float *hist, *nbr;
+  const uint8_t *hist_mask, *nbr_mask;
+  const float *hist_wt, *hist_b, *edge_wt, *edge_b;  // transposed [W_ih | W_hh], b_ih + b_hh
+  const float *query_wt, *query_b, *key_wt, *key_b;  // transposed
+  const float *cond_wt, *cond_b;  // (cond_w_f @ out_w)^T [hh + he, C], cond_b + cond_w_f out_b
+  float* cond_f;                  // out: [rows, C]
+};
+
+CDDM_CLONES bool encode_all(const Enc* e) {
+  const int B = e->rows, M = e->slots, T = e->steps, S = e->state, HH = e->hh, HE = e->he;
+  // per request: the present (ego, neighbour) pairs
+  std::vector<int> pair_row, pair_slot;
+  for (int r = 0; r < B; r++)
+    for (int m = 0; m < M; m++) {
+      const uint8_t* mk = e->nbr_mask + (static_cast<long>(r) * M + m) * T;
+      bool any = false;
+      for (int t = 0; t < T; t++) any = any || mk[t];
+      if (any) pair_row.push_back(r), pair_slot.push_back(m);
+    }
+  const int E = static_cast<int>(pair_row.size());
+  const int n_max = B > E ? B : E, w_max = (HH > HE ? HH : HE);
+  std::vector<float> ego(static_cast<size_t>(B) * HH), edges(static_cast<size_t>(E) * HE + 1);
+  std::vector<float> xh(static_cast<size_t>(n_max) * (2 * S + w_max));
+  std::vector<float> gates(static_cast<size_t>(n_max) * 4 * w_max), cstate(ego.size() + edges.size());
+  lstm(e->hist, static_cast<long>(T) * S, e->hist_mask, T, B, T, S, HH, e->hist_wt, e->hist_b,
+       ego.data(), xh.data(), gates.data(), cstate.data());
+  std::vector<float> pair_in(static_cast<size_t>(E) * T * 2 * S + 1);
+  std::vector<uint8_t> pair_mask(static_cast<size_t>(E) * T + 1);
+  for (int p = 0; p < E; p++) {  // [neighbour state, ego state] per step
+    const long r = pair_row[p], m = pair_slot[p];
+    for (int t = 0; t < T; t++) {
+      float* dst = pair_in.data() + (static_cast<long>(p) * T + t) * 2 * S;
+      std::memcpy(dst, e->nbr + ((r * M + m) * T + t) * S, sizeof(float) * S);
+      std::memcpy(dst + S, e->hist + (r * T + t) * S, sizeof(float) * S);
+      pair_mask[static_cast<long>(p) * T + t] = e->nbr_mask[(r * M + m) * T + t];
+    }
+  }
+  if (E > 0)
+    lstm(pair_in.data(), static_cast<long>(T) * 2 * S, pair_mask.data(), T, E, T, 2 * S, HE,
+         e->edge_wt, e->edge_b, edges.data(), xh.data(), gates.data(), cstate.data());
+  // attention of each ego over its present neighbours' edge encodings
+  std::vector<float> query(static_cast<size_t>(B) * HE), key(static_cast<size_t>(E) * HE + 1);
+  std::vector<float> joint(static_cast<size_t>(B) * (HH + HE), 0.0f);
+  gemm(ego.data(), HH, B, HH, e->query_wt, e->query_b, query.data(), HE, HE);
+  if (E > 0) gemm(edges.data(), HE, E, HE, e->key_wt, e->key_b, key.data(), HE, HE);
+  std::vector<float> score(static_cast<size_t>(E) + 1);
+  const float scale = 1.0f / std::sqrt(static_cast<float>(HE));
+  for (int p = 0; p < E; p++) {
+    float s = 0.0f;
+    for (int o = 0; o < HE; o++) s += query[pair_row[p] * HE + o] * key[static_cast<long>(p) * HE + o];
+    score[p] = s * scale;
+  }
+  for (int r = 0, p = 0; r < B; r++) {
+    float* row = joint.data() + static_cast<long>(r) * (HH + HE);
+    std::memcpy(row, ego.data() + static_cast<long>(r) * HH, sizeof(float) * HH);
+    const int p0 = p;
+    while (p < E && pair_row[p] == r) p++;
+    if (p == p0) continue;  // no neighbour: zero influence
+    float mx = score[p0];
+    for (int q = p0 + 1; q < p; q++) mx = score[q] > mx ? score[q] : mx;
+    float sum = 0.0f;
+    for (int q = p0; q < p; q++) sum += (score[q] = std::exp(score[q] - mx));
+    for (int q = p0; q < p; q++) {
+      const float w = score[q] / sum;
+      for (int o = 0; o < HE; o++) row[HH + o] += w * edges[static_cast<long>(q) * HE + o];
+    }
+  }
+  gemm(joint.data(), HH + HE, B, HH + HE, e->cond_wt, e->cond_b, e->cond_f, e->n_cond,
+       e->n_cond);
+  return true;
+}
+
 const float* ptr_at(PyObject* seq, Py_ssize_t i) {
   return static_cast<const float*>(PyLong_AsVoidPtr(PyTuple_GET_ITEM(seq, i)));
 }
@@ -394,8 +562,57 @@ PyObject* py_sample(PyObject*, PyObject* args) {
   Py_RETURN_NONE;
 }
 
+// encode(ptrs, dims) -> None
+//   dims = (rows, slots, steps, state, hist_hidden, edge_hidden, n_cond)
+//   ptrs = (hist, hist_mask, nbr, nbr_mask, hist_wt, hist_b, edge_wt, edge_b,
+//           query_wt, query_b, key_wt, key_b, cond_wt, cond_b, cond_f_out)
+PyObject* py_encode(PyObject*, PyObject* args) {
+  PyObject *ptrs, *dims;
+  if (!PyArg_ParseTuple(args, "O!O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims)) return nullptr;
+  if (PyTuple_GET_SIZE(dims) != 7 || PyTuple_GET_SIZE(ptrs) != 15) {
+    PyErr_SetString(PyExc_ValueError, "encode takes 15 pointers and 7 dims");
+    return nullptr;
+  }
+  long dv[7];
+  for (int i = 0; i < 7; i++) {
+    dv[i] = PyLong_AsLong(PyTuple_GET_ITEM(dims, i));
+    if (dv[i] < 0 || (i != 1 && dv[i] < 1)) {
+      if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "dims must be positive");
+      return nullptr;
+    }
+  }
+  Enc e{};
+  e.rows = dv[0], e.slots = dv[1], e.steps = dv[2], e.state = dv[3], e.hh = dv[4], e.he = dv[5];
+  e.n_cond = dv[6];
+  if (e.hh % 8 || e.he % 8) {
+    PyErr_SetString(PyExc_ValueError, "encoder widths must be multiples of 8");
+    return nullptr;
+  }
+  Py_ssize_t i = 0;
+  e.hist = ptr_at(ptrs, i++);
+  e.hist_mask = reinterpret_cast<const uint8_t*>(ptr_at(ptrs, i++));
+  e.nbr = ptr_at(ptrs, i++);
+  e.nbr_mask = reinterpret_cast<const uint8_t*>(ptr_at(ptrs, i++));
+  const float** fields[] = {&e.hist_wt, &e.hist_b,  &e.edge_wt, &e.edge_b, &e.query_wt,
+                            &e.query_b, &e.key_wt,  &e.key_b,   &e.cond_wt, &e.cond_b};
+  for (const float** f : fields) *f = ptr_at(ptrs, i++);
+  e.cond_f = const_cast<float*>(ptr_at(ptrs, i++));
+  if (PyErr_Occurred()) return nullptr;
+  bool ok = false;
+  Py_BEGIN_ALLOW_THREADS;
+  try {
+    ok = encode_all(&e);
+  } catch (const std::bad_alloc&) {
+    ok = false;
+  }
+  Py_END_ALLOW_THREADS;
+  if (!ok) return PyErr_NoMemory();
+  Py_RETURN_NONE;
+}
+
 PyMethodDef methods[] = {
     {"sample", py_sample, METH_VARARGS, "K DDIM steps of the denoiser (see cddm.model.fused)."},
+    {"encode", py_encode, METH_VARARGS, "Context encoder + gate projection (cddm.model.fused)."},
     {nullptr, nullptr, 0, nullptr},
 };
 

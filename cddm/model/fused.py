@@ -1,10 +1,10 @@
 """The fused sampler: :class:`InferencePlan` with its K denoiser steps in one native call.
 
-The encoder and the per-request context projection stay in torch (a handful
-of ops, one fused LSTM call per history); the K DDIM steps of the denoiser,
-which are ~1,150 tiny torch ops per call at serving sizes, run in
-``cddm/model/_fused.cpp`` with every sequence (agent x sample) as a SIMD lane
-(see that file for the layout). The math is the plan's, in fp32, so results
+Two native calls per batch (``cddm/model/_fused.cpp``): the context encoder
+with the projection of f onto every gate and shift (``encode``: the LSTMs with
+up to 4 sequences sharing each weight load), then the K DDIM steps of the
+denoiser (``sample``: every sequence, agent x sample, a SIMD lane), which are
+~1,150 tiny torch ops per call at serving sizes in the PyTorch plan. The math is the plan's, in fp32, so results
 equal ``TrajectoryModel.sample`` with the same noise to ~1e-6 m
 (``tests/model/test_fused.py``).
 
@@ -19,6 +19,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from cddm.data.features import Batch
 from cddm.model.inference import InferencePlan
 from cddm.model.trajectory import TrajectoryModel
 
@@ -51,6 +52,9 @@ def unsupported(model: TrajectoryModel) -> str | None:
         return f"width {d} is not divisible by {cfg.heads} heads"
     if any(layer.ff1.out_features < d for layer in den.transformer):  # type: ignore[union-attr,operator]
         return "feed-forward narrower than the model width"
+    enc = model.encoder.config
+    if enc.history_hidden % 8 or enc.edge_hidden % 8:
+        return "encoder widths must be multiples of 8"
     return None
 
 
@@ -103,6 +107,63 @@ class FusedPlan(InferencePlan):
             self._d_ff,
         )
         self._tables: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
+        self._encoder_weights = self._fold_encoder(model)
+
+    def _fold_encoder(self, model: TrajectoryModel) -> list[Tensor]:
+        """The encoder's weights as the native encoder reads them: each LSTM's
+        [W_ih | W_hh] transposed with one bias, the attention projections
+        transposed, and the output layer folded into the gate projection
+        (cond_f = cond_b + W_c (W_out [ego, infl] + b_out), one product)."""
+        enc = model.encoder
+        f64 = torch.float64
+
+        def cell(c: torch.nn.LSTMCell) -> list[Tensor]:
+            w = torch.cat([c.weight_ih, c.weight_hh], dim=1).T
+            return [_f32(w), _f32(c.bias_ih + c.bias_hh)]
+
+        w_c = self._cond_w_f.to(f64)
+        cond_wt = (w_c @ enc.out.weight.to(f64)).T
+        cond_b = self._cond_b.to(f64) + w_c @ enc.out.bias.to(f64)
+        self._enc_dims = (
+            enc.config.state_dim,
+            enc.config.history_hidden,
+            enc.config.edge_hidden,
+            int(self._cond_w_f.shape[0]),
+        )
+        return [
+            *cell(enc.history),
+            *cell(enc.edge),
+            _f32(enc.query.weight.T),
+            _f32(enc.query.bias),
+            _f32(enc.key.weight.T),
+            _f32(enc.key.bias),
+            _f32(cond_wt),
+            _f32(cond_b),
+        ]
+
+    def _context(self, batch: Batch) -> Tensor:
+        """The encoder and the gate projection in one native call."""
+        assert _fused is not None  # checked at construction
+        state, hh, he, n_cond = self._enc_dims
+        hist = batch.hist.to(torch.float32).contiguous()
+        rows, steps = hist.shape[:2]
+        nbr = batch.nbr.to(torch.float32).contiguous()
+        hist_mask = batch.hist_mask.to(torch.bool).contiguous()
+        nbr_mask = batch.nbr_mask.to(torch.bool).contiguous()
+        slots = nbr.shape[1]
+        if hist.shape[2] != state or nbr.shape != (rows, slots, steps, state):
+            raise ValueError(f"batch features {tuple(hist.shape)} / {tuple(nbr.shape)} do not fit")
+        if hist_mask.shape != (rows, steps) or nbr_mask.shape != (rows, slots, steps):
+            raise ValueError("batch masks do not fit its features")
+        cond_f = torch.empty(rows, n_cond, dtype=torch.float32)
+        if rows == 0:
+            return cond_f
+        ptrs = tuple(
+            t.data_ptr()
+            for t in (hist, hist_mask, nbr, nbr_mask, *self._encoder_weights, cond_f)
+        )
+        _fused.encode(ptrs, (rows, slots, steps, state, hh, he, n_cond))
+        return cond_f
 
     def _step_tables(self, steps: int) -> tuple[Tensor, Tensor, Tensor]:
         """cond_t [K, C], c_z [K], c_v [K] of a step count, built once."""

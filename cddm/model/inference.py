@@ -182,13 +182,17 @@ class InferencePlan:
     @torch.inference_mode()
     def sample(self, batch: Batch, *, steps: int, noise: Tensor) -> Tensor:
         """World positions [B, N, P, 2] from K = ``steps`` DDIM steps on ``noise`` [B, N, P, 2]."""
-        f = self.encoder(batch)
-        if noise.dim() != 4 or noise.shape[0] != f.shape[0] or noise.shape[2:] != (self.horizon, 2):
-            want = f"[{f.shape[0]}, N, {self.horizon}, 2]"
+        rows = batch.hist.shape[0]
+        if noise.dim() != 4 or noise.shape[0] != rows or noise.shape[2:] != (self.horizon, 2):
+            want = f"[{rows}, N, {self.horizon}, 2]"
             raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
-        cond_f = torch.addmm(self._cond_b, f, self._cond_w_f.T)  # [B, C], once per request
+        cond_f = self._context(batch)
         z = self._denoise(noise, cond_f, steps)
         return integrate_velocity(z, batch.origin[:, None, :], self.config.dt)
+
+    def _context(self, batch: Batch) -> Tensor:
+        """Every layer's gate and shift pre-activations from f: [B, C], once per request."""
+        return torch.addmm(self._cond_b, self.encoder(batch), self._cond_w_f.T)
 
     def _denoise(self, noise: Tensor, cond_f: Tensor, steps: int) -> Tensor:
         """K DDIM steps from ``noise`` [B, N, P, 2]: standardised future velocities."""
