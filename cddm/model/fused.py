@@ -4,9 +4,9 @@ Two native calls per batch (``cddm/model/_fused.cpp``): the context encoder
 with the projection of f onto every gate and shift (``encode``: the LSTMs with
 up to 4 sequences sharing each weight load), then the K DDIM steps of the
 denoiser (``sample``: every sequence, agent x sample, a SIMD lane), which are
-~1,150 tiny torch ops per call at serving sizes in the PyTorch plan. The math is the plan's, in fp32, so results
-equal ``TrajectoryModel.sample`` with the same noise to ~1e-6 m
-(``tests/model/test_fused.py``).
+~1,150 tiny torch ops per call at serving sizes in the PyTorch plan. The math
+is the plan's, in fp32, so results equal ``TrajectoryModel.sample`` with the
+same noise to ~1e-6 m (``tests/model/test_fused.py``).
 
 The native module is built at install (``setup.py``; optional: without a
 compiler the build skips it). :func:`available` says whether it is there;
