@@ -265,3 +265,45 @@ def test_the_cpd_configuration_is_chosen_by_the_stated_val_rule(tmp_path: Path) 
         [Candidate("exact", 0.75, 0.2, 0.4), Candidate("exact", 0.25, 0.2, 0.4)]
     ) == Candidate("exact", 0.25, 0.2, 0.4)
     assert choose([]) is None
+
+
+def test_sampler_benchmark_section_marks_each_goal(tmp_path: Path) -> None:
+    from tools.report.bench import write_benchmarks
+
+    def row(steps: int, agents: int, fused_ms: float, plan_ms: float) -> dict:
+        ms = {"fused": fused_ms, "plan": plan_ms, "module": plan_ms}
+        return {
+            "steps": steps,
+            "agents": agents,
+            "median_ms": ms,
+            "p90_ms": ms,
+            "plan_over_fused": plan_ms / fused_ms,
+            "gflop": 1.0,
+            "limit_ms": 1.0,
+            "fused_gflops": 1.0,
+            "max_abs_diff_m": 1e-6,
+        }
+
+    bench = {
+        "machine": {"cpu": "X", "cores": 2, "torch": "t"},
+        "model": "pedestrian",
+        "registry": "registry",
+        "samples": 20,
+        "neighbours": 5,
+        "gemm_best_gflops": 60.0,
+        "wall_s": 3.0,
+        "load_average": {"start": 0.1, "end": 0.2},
+        # single K=2 met; the scene fast enough but not 3.5x the plan: NOT met
+        "rows": [row(2, 1, 0.5, 3.0), row(2, 64, 20.0, 60.0), row(4, 1, 1.5, 5.0)],
+    }
+    (tmp_path / "bench_sampler.json").write_text(json.dumps(bench))
+    out = write_benchmarks(tmp_path, tmp_path / "benchmarks.md")
+    assert out is not None
+    lines = [
+        ln
+        for ln in out.read_text().splitlines()
+        if ln.startswith("| 2 |") or ln.startswith("| 4 |")
+    ]
+    assert lines[0].endswith("<= 0.6 ms: met |")
+    assert lines[1].endswith("<= 25 ms and >= 3.5x the plan: NOT met |")
+    assert lines[2].endswith("<= 1.1 ms: NOT met |")

@@ -146,16 +146,78 @@ def _overhead_note() -> list[str]:
     ]
 
 
+# Issue 12's raw-model goals: (steps, agents) -> (ms at most, plan/fused ratio at least)
+SAMPLER_GOALS = {(2, 1): (0.6, None), (4, 1): (1.1, None), (2, 64): (25.0, 3.5)}
+
+
+def _sampler_goal(row: dict[str, Any]) -> str:
+    goal = SAMPLER_GOALS.get((row["steps"], row["agents"]))
+    if goal is None:
+        return "–"
+    ms, ratio = goal
+    fused_ms = row["median_ms"]["fused"]
+    ok = fused_ms <= ms and (ratio is None or row["plan_over_fused"] >= ratio)
+    want = f"<= {ms:g} ms" + (f" and >= {ratio:g}x the plan" if ratio else "")
+    return f"{want}: {'met' if ok else 'NOT met'}"
+
+
+def _sampler_section(s: dict[str, Any]) -> list[str]:
+    m = s["machine"]
+    load = s["load_average"]
+    lines = [
+        "## Raw sampler: fused native, `InferencePlan`, `TrajectoryModel.sample` (issue 12)",
+        "",
+        "Generated from `results/bench_sampler.json`, written by `python scripts/bench_sampler.py`"
+        f" ({s['wall_s']:.0f} s wall). Machine: {m['cpu']}, {m['cores']} cores, torch "
+        f"{m['torch']}, one thread; model `{s['model']}` from `{s['registry']}`; N = "
+        f"{s['samples']}, every agent with {s['neighbours']} neighbours. The three paths are "
+        "called in a rotating order on the same inputs in every repeat (medians; ratios of "
+        f"medians). Load average {load['start']:.2f} at the start, {load['end']:.2f} at the end"
+        + (
+            f"; {s['paused_pids']} training processes that share this machine were stopped "
+            "(SIGSTOP) for the run."
+            if s.get("paused_pids")
+            else "."
+        ),
+        "",
+        "Limit: the FLOPs of the call counted completely (`cddm.model.cost.count_flops`: the "
+        "encoder with its LSTMs, attention as the CPU kernel computes it over 16 padded keys, "
+        "so slightly above what the fused path does) over the best matrix-product rate "
+        f"measured in the same run at the model's shapes ({s['gemm_best_gflops']:.0f} GFLOP/s, "
+        "torch, one thread).",
+        "",
+        "| K | agents | fused ms (p90) | `InferencePlan` ms | `TrajectoryModel.sample` ms "
+        "| plan / fused | GFLOP | limit ms | fused GFLOP/s | max diff m | goal |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in s["rows"]:
+        med, p90 = r["median_ms"], r["p90_ms"]
+        lines.append(
+            f"| {r['steps']} | {r['agents']} | {_f(med['fused'])} ({_f(p90['fused'])}) | "
+            f"{_f(med['plan'])} | {_f(med['module'])} | {r['plan_over_fused']:.2f}x | "
+            f"{r['gflop']:.3f} | {_f(r['limit_ms'])} | {r['fused_gflops']:.1f} | "
+            f"{r['max_abs_diff_m']:.1e} | {_sampler_goal(r)} |"
+        )
+    return [*lines, ""]
+
+
 def write_benchmarks(results_root: Path, out: Path) -> Path | None:
-    """Write the service benchmark page; None when there is no benchmark yet."""
+    """Write the benchmark page; None when there is no benchmark yet."""
     path = results_root / "bench_service.json"
-    if not path.is_file():
+    sampler = results_root / "bench_sampler.json"
+    if not path.is_file() and not sampler.is_file():
         return None
-    b = json.loads(path.read_text())
-    lines = _header(b)
-    lines += _low_rate_table(b)
-    lines += _saturation_table(b)
-    lines += _raw_table(b)
-    lines += _overhead_note()
+    lines: list[str] = []
+    if path.is_file():
+        b = json.loads(path.read_text())
+        lines = _header(b)
+        lines += _low_rate_table(b)
+        lines += _saturation_table(b)
+        lines += _raw_table(b)
+        lines += _overhead_note()
+    else:
+        lines = ["# Service benchmarks", ""]
+    if sampler.is_file():
+        lines += ["", *_sampler_section(json.loads(sampler.read_text()))]
     out.write_text("\n".join(lines) + "\n")
     return out
