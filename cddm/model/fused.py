@@ -159,8 +159,7 @@ class FusedPlan(InferencePlan):
         if rows == 0:
             return cond_f
         ptrs = tuple(
-            t.data_ptr()
-            for t in (hist, hist_mask, nbr, nbr_mask, *self._encoder_weights, cond_f)
+            t.data_ptr() for t in (hist, hist_mask, nbr, nbr_mask, *self._encoder_weights, cond_f)
         )
         _fused.encode(ptrs, (rows, slots, steps, state, hh, he, n_cond))
         return cond_f
