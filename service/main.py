@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib.util
 import logging
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,6 +75,7 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         access_log=False,
         # reset to what is left of the grace period when the drain ends (below)
         timeout_graceful_shutdown=max(1, int(settings.drain_seconds)),
+        http=http_parser(settings),
     )
     http = _HTTPServer(config)
     grpc_server, grpc_port, health = build_server(plane, f"{settings.host}:{settings.grpc_port}")
@@ -139,9 +141,34 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
     log.info("stopped")
 
 
+def http_parser(settings: Settings) -> str:
+    """uvicorn's HTTP/1.1 implementation: httptools (C, llhttp) where installed, else h11."""
+    if settings.http_parser != "auto":
+        return settings.http_parser
+    return "httptools" if importlib.util.find_spec("httptools") else "h11"
+
+
+def loop_factory(settings: Settings) -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """uvloop's event loop (libuv) where installed, else asyncio's (None)."""
+    want = settings.event_loop
+    if want == "asyncio" or (want == "auto" and not importlib.util.find_spec("uvloop")):
+        return None
+    import uvloop
+
+    return uvloop.new_event_loop
+
+
 def run(settings: Settings | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    asyncio.run(serve(settings or Settings()))
+    settings = settings or Settings()
+    factory = loop_factory(settings)
+    log.info(
+        "event loop %s, HTTP parser %s",
+        "uvloop" if factory else "asyncio",
+        http_parser(settings),
+    )
+    with asyncio.Runner(loop_factory=factory) as runner:
+        runner.run(serve(settings))
 
 
 if __name__ == "__main__":

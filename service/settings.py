@@ -33,6 +33,12 @@ class Settings(BaseSettings):
     max_batch_agents: int = Field(default=256, ge=1, description="target agents per sampler call")
     queue_bound: int = Field(default=512, ge=1, description="queued requests before shedding")
     torch_threads: int = Field(default=1, ge=1, description="intra-op threads of the model")
+    event_loop: Literal["auto", "uvloop", "asyncio"] = Field(
+        default="auto", description="auto: uvloop where installed, else asyncio's"
+    )
+    http_parser: Literal["auto", "httptools", "h11"] = Field(
+        default="auto", description="auto: httptools where installed, else h11"
+    )
     sampler: Literal["auto", "fused", "torch"] = Field(
         default="auto",
         description="auto: the native fused sampler where built, else PyTorch; fused: "

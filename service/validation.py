@@ -46,6 +46,23 @@ def _history(raw: Any, field: str, max_len: int) -> np.ndarray:
     return arr
 
 
+def _uniform_histories(agents: list[Any], max_len: int) -> np.ndarray | None:
+    """All histories as one float64 ``[A, n, 2]`` array when they have one length and
+    pass every check of :func:`_history` (the usual request: one conversion and one
+    check for all agents); None otherwise, and the per-agent checks name the field."""
+    try:
+        arr = np.asarray([h for _, h in agents], dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):  # ragged, or not numbers
+        return None
+    if arr.ndim == 2 and arr.shape[1] % 2 == 0:  # packed x0, y0, x1, y1, ... (gRPC)
+        arr = arr.reshape(arr.shape[0], -1, 2)
+    if arr.ndim != 3 or arr.shape[2] != 2 or not MIN_HISTORY <= arr.shape[1] <= max_len:
+        return None
+    if not np.isfinite(arr).all() or np.abs(arr).max() > MAX_ABS_COORD:
+        return None
+    return arr
+
+
 def _scalars(
     req: PredictRequest, store: ModelStore, settings: Settings
 ) -> tuple[str, LoadedModel, int, int]:
@@ -79,6 +96,16 @@ def _agents(
     ids: list[str] = []
     hists: list[np.ndarray] = []
     seen: set[str] = set()
+    fast = _uniform_histories(agents, max_len)
+    if fast is not None:  # every check passed on the whole array: only the ids are left
+        for i, (aid, _) in enumerate(agents):
+            if not isinstance(aid, str) or not aid:
+                raise invalid(f"agents[{i}].id", f"agents[{i}].id must be a non-empty string")
+            if aid in seen:
+                raise invalid(f"agents[{i}].id", f"duplicate agent id {aid!r}")
+            seen.add(aid)
+            ids.append(aid)
+        return ids, list(fast)
     for i, (aid, hist) in enumerate(agents):
         if not isinstance(aid, str) or not aid:
             raise invalid(f"agents[{i}].id", f"agents[{i}].id must be a non-empty string")

@@ -101,6 +101,44 @@ def state_features(pos: Tensor, mask: Tensor, origin: Tensor, dt: float = DT) ->
     return torch.where(mask[..., None], feats, torch.zeros_like(feats))
 
 
+def _backward_diff_np(x: np.ndarray, mask: np.ndarray, dt: float) -> np.ndarray:
+    """:func:`_backward_diff` in NumPy, operation for operation (the same float32 results)."""
+    diff = np.zeros_like(x)
+    both = np.zeros_like(mask)
+    diff[..., 1:, :] = (x[..., 1:, :] - x[..., :-1, :]) / np.float32(dt)
+    both[..., 1:] = mask[..., 1:] & mask[..., :-1]
+    out = np.where(both[..., None], diff, np.float32(0.0))
+    if x.shape[-2] > 1:
+        start = mask.copy()
+        start[..., 1:] = mask[..., 1:] & ~mask[..., :-1]
+        borrow = np.zeros_like(mask)
+        borrow[..., :-1] = start[..., :-1] & both[..., 1:]
+        shifted = np.zeros_like(out)
+        shifted[..., :-1, :] = out[..., 1:, :]
+        out = np.where(borrow[..., None], shifted, out)
+    return out
+
+
+def state_features_np(pos: np.ndarray, mask: np.ndarray, origin: np.ndarray, dt: float = DT):
+    """:func:`state_features` in NumPy for serving: bit for bit the same float32 values
+    (tested), in ~20 array operations instead of ~60 tiny torch ops (~10x faster on
+    one request's shapes)."""
+    pos = np.asarray(pos, np.float32)
+    mask = np.asarray(mask, bool)
+    origin = np.asarray(origin, np.float32)
+    safe = np.where(mask[..., None], pos, np.float32(0.0))
+    vel = _backward_diff_np(safe, mask, dt)
+    acc = _backward_diff_np(vel, mask, dt)
+    norm = (vel * vel).sum(-1, keepdims=True) + np.float32(HEADING_EPS**2)
+    # torch's vectorised sqrt is within 1 ulp of IEEE's, not always equal: take torch's
+    heading = vel / torch.from_numpy(norm).sqrt_().numpy()
+    rel = (safe - origin[..., None, :]) / np.float32(POS_SCALE)
+    feats = np.concatenate(
+        [rel, vel / np.float32(VEL_SCALE), acc / np.float32(ACC_SCALE), heading], axis=-1
+    )
+    return np.where(mask[..., None], feats, np.float32(0.0)).astype(np.float32, copy=False)
+
+
 def future_velocity(fut: Tensor, origin: Tensor, dt: float = DT) -> Tensor:
     """Standardised future velocities ``[..., P, 2]`` from positions ``fut [..., P, 2]``.
 
@@ -265,10 +303,10 @@ def collate(
 
 
 def batch_from_positions(
-    ego_hist: Tensor,
-    ego_mask: Tensor,
-    nbr_hist: Tensor,
-    nbr_mask: Tensor,
+    ego_hist: Tensor | np.ndarray,
+    ego_mask: Tensor | np.ndarray,
+    nbr_hist: Tensor | np.ndarray,
+    nbr_mask: Tensor | np.ndarray,
     dt: float = DT,
 ) -> Batch:
     """Inference batch from raw world positions (m); ``fut_vel``/``fut_pos`` are zeros.
@@ -281,31 +319,52 @@ def batch_from_positions(
         dt: seconds per step.
 
     ``T < OBS_LEN`` is left-padded with masked steps; ``T > OBS_LEN`` keeps the
-    last OBS_LEN steps. ``M = 0`` becomes one empty slot.
+    last OBS_LEN steps. ``M = 0`` becomes one empty slot. Computed in NumPy
+    (:func:`state_features_np`, the same float32 values as the torch features that
+    training batches get), since a serving request is a few tiny arrays.
     """
-    b, t = ego_hist.shape[0], ego_hist.shape[1]
-    if ego_mask.shape != (b, t) or nbr_hist.shape[0] != b or nbr_hist.shape[2:] != (t, 2):
+    ego = np.asarray(ego_hist, dtype=np.float32)
+    ego_m = np.asarray(ego_mask, dtype=bool)
+    nbr = np.asarray(nbr_hist, dtype=np.float32)
+    nbr_m = np.asarray(nbr_mask, dtype=bool)
+    b, t = ego.shape[0], ego.shape[1]
+    if ego_m.shape != (b, t) or nbr.shape[0] != b or nbr.shape[2:] != (t, 2):
         raise ValueError(
-            f"inconsistent shapes ego_hist={tuple(ego_hist.shape)} ego_mask="
-            f"{tuple(ego_mask.shape)} nbr_hist={tuple(nbr_hist.shape)}"
+            f"inconsistent shapes ego_hist={tuple(ego.shape)} ego_mask="
+            f"{tuple(ego_m.shape)} nbr_hist={tuple(nbr.shape)}"
         )
-    if nbr_mask.shape != nbr_hist.shape[:3]:
-        raise ValueError(f"nbr_mask {tuple(nbr_mask.shape)} vs nbr_hist {tuple(nbr_hist.shape)}")
-    if t == 0 or not bool(ego_mask[:, -1].all()):
+    if nbr_m.shape != nbr.shape[:3]:
+        raise ValueError(f"nbr_mask {tuple(nbr_m.shape)} vs nbr_hist {tuple(nbr.shape)}")
+    if t == 0 or not bool(ego_m[:, -1].all()):
         raise ValueError("the ego's current (last) step must be observed")
-    ego, nbr = ego_hist.float(), nbr_hist.float()
-    ego_mask, nbr_mask = ego_mask.bool(), nbr_mask.bool()
     if t > OBS_LEN:
-        ego, ego_mask = ego[:, -OBS_LEN:], ego_mask[:, -OBS_LEN:]
-        nbr, nbr_mask = nbr[:, :, -OBS_LEN:], nbr_mask[:, :, -OBS_LEN:]
+        ego, ego_m = ego[:, -OBS_LEN:], ego_m[:, -OBS_LEN:]
+        nbr, nbr_m = nbr[:, :, -OBS_LEN:], nbr_m[:, :, -OBS_LEN:]
     pad = OBS_LEN - ego.shape[1]
     if pad > 0:
         # Pad positions with the earliest given one (ignored anyway: masked).
-        ego = torch.cat([ego[:, :1].expand(b, pad, 2), ego], dim=1)
-        ego_mask = torch.cat([ego_mask.new_zeros(b, pad), ego_mask], dim=1)
-        nbr = torch.cat([nbr[:, :, :1].expand(-1, -1, pad, 2), nbr], dim=2)
-        nbr_mask = torch.cat([nbr_mask.new_zeros(b, nbr.shape[1], pad), nbr_mask], dim=2)
+        ego = np.concatenate([np.repeat(ego[:, :1], pad, axis=1), ego], axis=1)
+        ego_m = np.concatenate([np.zeros((b, pad), bool), ego_m], axis=1)
+        nbr = np.concatenate([np.repeat(nbr[:, :, :1], pad, axis=2), nbr], axis=2)
+        nbr_m = np.concatenate([np.zeros((b, nbr.shape[1], pad), bool), nbr_m], axis=2)
     if nbr.shape[1] == 0:
-        nbr = ego.new_zeros(b, 1, OBS_LEN, 2)
-        nbr_mask = ego_mask.new_zeros(b, 1, OBS_LEN)
-    return _make_batch(ego, ego_mask, nbr, nbr_mask, None, dt)
+        nbr = np.zeros((b, 1, OBS_LEN, 2), np.float32)
+        nbr_m = np.zeros((b, 1, OBS_LEN), bool)
+    origin = np.ascontiguousarray(ego[:, -1, :])
+    fut_pos = torch.zeros(b, PRED_LEN, 2)
+    # ego and neighbours in one pass: the ego as slot 0 (features are per slot)
+    feats = state_features_np(
+        np.concatenate([ego[:, None], nbr], axis=1),
+        np.concatenate([ego_m[:, None], nbr_m], axis=1),
+        origin[:, None, :],
+        dt,
+    )
+    return Batch(
+        hist=torch.from_numpy(np.ascontiguousarray(feats[:, 0])),
+        hist_mask=torch.from_numpy(np.ascontiguousarray(ego_m)),
+        nbr=torch.from_numpy(np.ascontiguousarray(feats[:, 1:])),
+        nbr_mask=torch.from_numpy(np.ascontiguousarray(nbr_m)),
+        fut_vel=torch.zeros_like(fut_pos),
+        fut_pos=fut_pos,
+        origin=torch.from_numpy(origin),
+    )

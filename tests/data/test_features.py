@@ -214,3 +214,23 @@ def test_batch_validates_shapes() -> None:
     )
     with pytest.raises(ValueError, match="fut_vel"):
         Batch(b.hist, b.hist_mask, b.nbr, b.nbr_mask, b.fut_vel[:, :3], b.fut_pos, b.origin)
+
+
+def test_numpy_features_equal_the_torch_features_bit_for_bit() -> None:
+    """Serving computes features in NumPy, training in torch: the same float32 values."""
+    from cddm.data.features import state_features, state_features_np
+
+    rng = np.random.default_rng(0)
+    for it in range(200):
+        b, m = int(rng.integers(1, 6)), int(rng.integers(1, 6))
+        scale = float(rng.choice([0.01, 1.0, 100.0]))
+        pos = (rng.normal(0, 5, (b, m, 8, 2)) * scale).astype(np.float32)
+        mask = rng.random((b, m, 8)) > rng.random()
+        pos[~mask] = np.nan if it % 2 else 3.0  # masked values are ignored, even NaN
+        origin = rng.normal(0, 5, (b, 1, 2)).astype(np.float32)
+        want = state_features(
+            torch.from_numpy(pos), torch.from_numpy(mask), torch.from_numpy(origin), 0.4
+        ).numpy()
+        got = state_features_np(pos, mask, origin, 0.4)
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, want)
