@@ -93,14 +93,40 @@ CDDM_INLINE v8 vexp(v8 x) {
   return p * reinterpret_cast<const v8&>(bits);  // 2^n
 }
 
-// y[t, o] = b[o] + sum_k W[o, k] x[t, k] on tokens [t0, t0 + TB), outputs [o0, o0 + OB).
-template <int TB, int OB>
+// 2^x for x <= 0 (softmax weights in base 2), lane-parallel: round to the nearest
+// integer n with the 1.5 * 2^23 trick, 2^(x - n) by its degree-6 Taylor polynomial
+// (|x - n| <= 1/2: relative error < 2e-7), 2^n in the exponent bits. Below -126
+// the result is clamped to 2^-126 (a weight of ~1e-38: zero for a softmax).
+CDDM_INLINE v8 vexp2(v8 x) {
+  x = x < splat(-126.0f) ? splat(-126.0f) : x;
+  const v8 magic = splat(12582912.0f);  // 1.5 * 2^23
+  const v8 t = x + magic;
+  const v8 r = x - (t - magic);
+  v8 p = splat(1.5403530393381606e-4f);  // ln2^6 / 720
+  p = p * r + splat(1.3333558146428443e-3f);  // ln2^5 / 120
+  p = p * r + splat(9.6181291076284772e-3f);  // ln2^4 / 24
+  p = p * r + splat(5.5504108664821580e-2f);  // ln2^3 / 6
+  p = p * r + splat(2.4022650695910071e-1f);  // ln2^2 / 2
+  p = p * r + splat(6.9314718055994531e-1f);  // ln2
+  p = p * r + splat(1.0f);
+  const vi8 n = reinterpret_cast<const vi8&>(t) - reinterpret_cast<const vi8&>(magic);
+  const vi8 bits = (n + 127) << 23;
+  return p * reinterpret_cast<const v8&>(bits);
+}
+
+// Epilogues of a linear, applied while the results are in registers.
+enum Epilogue { kStore = 0, kRelu = 1, kResidual = 2 };
+
+// y[t, o] = b[o] + sum_k W[o, k] x[t, k] on tokens [t0, t0 + TB), outputs [o0, o0 + OB);
+// kRelu stores max(y, 0), kResidual adds the result to what y holds (y += W x + b).
+template <int TB, int OB, int EPI>
 CDDM_INLINE void lin_block(const v8* x, int din, const float* w, const float* b, v8* y,
                            int dout, int t0, int o0) {
   v8 acc[TB][OB];
   for (int j = 0; j < OB; j++) {
     v8 bj = splat(b[o0 + j]);
-    for (int i = 0; i < TB; i++) acc[i][j] = bj;
+    for (int i = 0; i < TB; i++)
+      acc[i][j] = EPI == kResidual ? y[(t0 + i) * dout + o0 + j] + bj : bj;
   }
   for (int k = 0; k < din; k++) {
     v8 xv[TB];
@@ -111,39 +137,39 @@ CDDM_INLINE void lin_block(const v8* x, int din, const float* w, const float* b,
     }
   }
   for (int i = 0; i < TB; i++)
-    for (int j = 0; j < OB; j++) y[(t0 + i) * dout + o0 + j] = acc[i][j];
+    for (int j = 0; j < OB; j++) {
+      v8 r = acc[i][j];
+      if (EPI == kRelu) r = r > splat(0.0f) ? r : splat(0.0f);
+      y[(t0 + i) * dout + o0 + j] = r;
+    }
 }
 
-template <int TB>
+template <int TB, int EPI>
 CDDM_INLINE void lin_rows(const v8* x, int din, const float* w, const float* b, v8* y, int dout,
                           int t0) {
   int o = 0;
-  for (; o + 4 <= dout; o += 4) lin_block<TB, 4>(x, din, w, b, y, dout, t0, o);
-  for (; o + 2 <= dout; o += 2) lin_block<TB, 2>(x, din, w, b, y, dout, t0, o);
-  for (; o < dout; o++) lin_block<TB, 1>(x, din, w, b, y, dout, t0, o);
+  for (; o + 4 <= dout; o += 4) lin_block<TB, 4, EPI>(x, din, w, b, y, dout, t0, o);
+  for (; o + 2 <= dout; o += 2) lin_block<TB, 2, EPI>(x, din, w, b, y, dout, t0, o);
+  for (; o < dout; o++) lin_block<TB, 1, EPI>(x, din, w, b, y, dout, t0, o);
 }
 
 // y [tokens, dout] = x [tokens, din] W^T + b, W row-major [dout, din] (torch's layout).
+template <int EPI = kStore>
 CDDM_INLINE void linear(const v8* x, int tokens, int din, const float* w, const float* b, v8* y,
                         int dout) {
   // 2 tokens x 4 outputs per block: 8 accumulators + 2 inputs + 1 weight in 16 registers
   int t = 0;
-  for (; t + 2 <= tokens; t += 2) lin_rows<2>(x, din, w, b, y, dout, t);
-  for (; t < tokens; t++) lin_rows<1>(x, din, w, b, y, dout, t);
+  for (; t + 2 <= tokens; t += 2) lin_rows<2, EPI>(x, din, w, b, y, dout, t);
+  for (; t < tokens; t++) lin_rows<1, EPI>(x, din, w, b, y, dout, t);
 }
 
-// x = LN(x + a) over the d features of every token (biased variance, as torch).
-CDDM_INLINE void add_norm(v8* x, const v8* a, int tokens, int d, const float* w, const float* b,
-                          float eps) {
+// x = LN(x) over the d features of every token (biased variance, as torch).
+CDDM_INLINE void layer_norm(v8* x, int tokens, int d, const float* w, const float* b, float eps) {
   const v8 inv_d = splat(1.0f / static_cast<float>(d));
   for (int t = 0; t < tokens; t++) {
     v8* xt = x + t * d;
-    const v8* at = a + t * d;
     v8 mean = splat(0.0f);
-    for (int o = 0; o < d; o++) {
-      xt[o] += at[o];
-      mean += xt[o];
-    }
+    for (int o = 0; o < d; o++) mean += xt[o];
     mean *= inv_d;
     v8 var = splat(0.0f);
     for (int o = 0; o < d; o++) {
@@ -158,12 +184,13 @@ CDDM_INLINE void add_norm(v8* x, const v8* a, int tokens, int d, const float* w,
 }
 
 // att [tokens, d] = softmax(q k^T / sqrt(dh)) v per head, from qkv [tokens, 3d].
+// The queries come pre-scaled by log2(e) / sqrt(dh) (folded into W_q and b_q when the
+// plan is built), so q.k is the score in base 2 and the weights are 2^(s - max).
 // DH > 0: the head width at compile time (query and output rows in registers);
 // DH == 0: any width. Scores of 4 keys at a time keep 4 FMA chains in flight.
 template <int DH>
 CDDM_INLINE void attention(const v8* qkv, int tokens, int d, int heads, v8* att) {
   const int dh = DH > 0 ? DH : d / heads, stride = 3 * d;
-  const float scale = 1.0f / std::sqrt(static_cast<float>(dh));
   constexpr int R = DH > 0 ? DH : 1;
   v8 score[kMaxTokens];
   for (int h = 0; h < heads; h++) {
@@ -181,20 +208,19 @@ CDDM_INLINE void attention(const v8* qkv, int tokens, int d, int heads, v8* att)
           s2 += qc * k0[2 * stride + c];
           s3 += qc * k0[3 * stride + c];
         }
-        score[k] = s0 * scale, score[k + 1] = s1 * scale;
-        score[k + 2] = s2 * scale, score[k + 3] = s3 * scale;
+        score[k] = s0, score[k + 1] = s1, score[k + 2] = s2, score[k + 3] = s3;
       }
       for (; k < tokens; k++) {
         const v8* kr = qkv + k * stride + ko;
         v8 s = {};
         for (int c = 0; c < dh; c++) s += qr[c] * kr[c];
-        score[k] = s * scale;
+        score[k] = s;
       }
       v8 mx = score[0];
       for (k = 1; k < tokens; k++) mx = score[k] > mx ? score[k] : mx;
       v8 sum = {};
       for (k = 0; k < tokens; k++) {
-        score[k] = vexp(score[k] - mx);
+        score[k] = vexp2(score[k] - mx);
         sum += score[k];
       }
       const v8 inv = splat(1.0f) / sum;
@@ -278,12 +304,11 @@ CDDM_CLONES bool sample_all(const Net* net, const float* table, int n_cond) {
           case 16: attention<16>(qkv, P, D, net->heads, hid); break;
           default: attention<0>(qkv, P, D, net->heads, hid);
         }
-        linear(hid, P, D, a.out_w, a.out_b, tmp, D);
-        add_norm(x, tmp, P, D, a.n1_w, a.n1_b, a.eps1);
-        linear(x, P, D, a.ff1_w, a.ff1_b, hid, F);
-        for (int e = 0; e < P * F; e++) hid[e] = hid[e] > splat(0.0f) ? hid[e] : splat(0.0f);
-        linear(hid, P, F, a.ff2_w, a.ff2_b, tmp, D);
-        add_norm(x, tmp, P, D, a.n2_w, a.n2_b, a.eps2);
+        linear<kResidual>(hid, P, D, a.out_w, a.out_b, x, D);  // x += attention output
+        layer_norm(x, P, D, a.n1_w, a.n1_b, a.eps1);
+        linear<kRelu>(x, P, D, a.ff1_w, a.ff1_b, hid, F);
+        linear<kResidual>(hid, P, F, a.ff2_w, a.ff2_b, x, D);  // x += feed-forward
+        layer_norm(x, P, D, a.n2_w, a.n2_b, a.eps2);
       }
       linear(x, P, D, net->wh[0], net->bh[0], y1, H1);
       gate_shift(y1, P, H1, g, D, n_gate, true);

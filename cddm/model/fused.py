@@ -16,6 +16,8 @@ when it is not.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -76,12 +78,16 @@ class FusedPlan(InferencePlan):
         (w0, b0), *head = self._lin
         weights = [_f32(w0), _f32(b0), _f32(self._positions)]
         eps: list[float] = []
+        d = 2 * cfg.hidden
+        # softmax in base 2 (_fused.cpp's attention): queries scaled by log2(e) / sqrt(dh)
+        q_scale = torch.ones(3 * d, dtype=torch.float64)
+        q_scale[:d] = math.log2(math.e) / math.sqrt(d // cfg.heads)
         for a in self._attn:
             weights += [
                 _f32(t)
                 for t in (
-                    a.qkv_w,
-                    a.qkv_b,
+                    a.qkv_w.to(torch.float64) * q_scale[:, None],
+                    a.qkv_b.to(torch.float64) * q_scale,
                     a.out_w,
                     a.out_b,
                     a.ff1_w,
