@@ -307,3 +307,35 @@ def test_sampler_benchmark_section_marks_each_goal(tmp_path: Path) -> None:
     assert lines[0].endswith("<= 0.6 ms: met |")
     assert lines[1].endswith("<= 25 ms and >= 3.5x the plan: NOT met |")
     assert lines[2].endswith("<= 1.1 ms: NOT met |")
+
+
+def test_served_benchmark_section_marks_each_goal(tmp_path: Path) -> None:
+    from tools.report.bench import write_benchmarks
+
+    def lat(p50: float) -> dict:
+        return {"p50": p50, "p90": p50 + 1, "p99": p50 + 2, "n": 100}
+
+    bench = {
+        "machine": {"cpu": "X", "cores": 2},
+        "wall_s": 10.0,
+        "block_s": 6.0,
+        "load_average": {"start": 0.1, "end": 0.2},
+        "low_rate": {"rest/fused": lat(2.0), "grpc/fused": lat(2.6), "rest/torch": lat(5.0)},
+        "scene": {"rest": lat(29.0), "grpc": lat(31.0)},
+        "sweep": [
+            {"offered_rps": 1000, "achieved_rps": 1000, "p50": 5, "p99": 20, "n": 5000},
+            {"offered_rps": 2000, "achieved_rps": 1700, "p50": 30, "p99": 80, "n": 8500},
+        ],
+        "raw_agents_per_s": 1200.0,
+    }
+    (tmp_path / "bench_served.json").write_text(json.dumps(bench))
+    out = write_benchmarks(tmp_path, tmp_path / "benchmarks.md")
+    assert out is not None
+    text = out.read_text()
+    assert "| rest | fused | 2.00 | 3.00 | 4.00 | 100 | <= 3 ms: met |" in text
+    assert "| grpc | fused | 2.60 | 3.60 | 4.60 | 100 | <= 2.5 ms: NOT met |" in text
+    assert "| rest | 29.00 | 30.00 | 31.00 | 100 | <= 30 ms: met |" in text
+    assert "| grpc | 31.00 | 32.00 | 33.00 | 100 | <= 30 ms: NOT met |" in text
+    # 1,000/s is the best step within p99 50 ms: under 1,500 but 0.83 of the raw rate
+    assert "1000 agent-predictions/s (goal >= 1500: NOT met)" in text
+    assert "served / raw 0.83 (goal >= 0.8: met)" in text

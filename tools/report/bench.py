@@ -201,11 +201,98 @@ def _sampler_section(s: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+# Issue 12's served goals at 10 req/s (p50 ms), the scene (p50 ms) and throughput.
+SERVED_GOALS = {"rest": 3.0, "grpc": 2.5}
+SCENE_GOAL_MS = 30.0
+THROUGHPUT_GOAL = (1500.0, 50.0, 0.8)  # agent-predictions/s at p99 <= 50 ms, served / raw
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
+def _served_section(s: dict[str, Any]) -> list[str]:
+    m, load = s["machine"], s["load_average"]
+    lines = [
+        "## Served latency and throughput with light clients (issue 12)",
+        "",
+        "Generated from `results/bench_served.json`, written by `python scripts/bench_served.py`"
+        f" ({s['wall_s']:.0f} s wall). Machine: {m['cpu']}, {m['cores']} cores; server "
+        "(`cddm serve`, one torch thread) and clients on the same machine over loopback. REST "
+        "load from `hey` (rate-capped connections, each waiting for its answer: latency per "
+        "request), gRPC from a client on the generated stubs in its own process (one channel, "
+        "open loop, latency from the intended send time). One target with five "
+        "neighbours, N = 20, K = 2. Low rate: 10 req/s; the fused and the PyTorch sampler run "
+        f"side by side and take turns in {s['block_s']:g} s blocks (medians over blocks). Load "
+        f"average {load['start']:.2f} at the start, {load['end']:.2f} at the end"
+        + (
+            f"; {s['paused_pids']} training processes stopped (SIGSTOP) for the run."
+            if s.get("paused_pids")
+            else "."
+        ),
+        "",
+        "| protocol | sampler | p50 ms | p90 ms | p99 ms | requests | goal p50 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, r in sorted(s["low_rate"].items()):
+        proto, sampler = key.split("/")
+        goal = SERVED_GOALS.get(proto)
+        verdict = (
+            f"<= {goal:g} ms: {_met(r['p50'] <= goal)}" if goal and sampler == "fused" else "–"
+        )
+        lines.append(
+            f"| {proto} | {sampler} | {_f(r['p50'])} | {_f(r['p90'])} | {_f(r['p99'])} | "
+            f"{r['n']} | {verdict} |"
+        )
+    lines += [
+        "",
+        "64-agent scene (all agents predicted, fused sampler, 5 req/s):",
+        "",
+        "| protocol | p50 ms | p90 ms | p99 ms | requests | goal p50 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for proto, r in s["scene"].items():
+        lines.append(
+            f"| {proto} | {_f(r['p50'])} | {_f(r['p90'])} | {_f(r['p99'])} | {r['n']} | "
+            f"<= {SCENE_GOAL_MS:g} ms: {_met(r['p50'] <= SCENE_GOAL_MS)} |"
+        )
+    rate_goal, p99_goal, ratio_goal = THROUGHPUT_GOAL
+    ok_steps = [r for r in s["sweep"] if r.get("n") and r["p99"] <= p99_goal]
+    best = max((r["achieved_rps"] for r in ok_steps), default=0.0)
+    raw = s.get("raw_agents_per_s")
+    lines += [
+        "",
+        "Throughput: single-target REST requests (fused) at rising offered rates (`hey`, one "
+        "connection per 25 req/s offered), 5 s per step, until p99 exceeds "
+        f"{p99_goal:g} ms or fewer than 90% are answered.",
+        "",
+        "| offered req/s | answered req/s | p50 ms | p99 ms |",
+        "|---|---|---|---|",
+        *(
+            f"| {r['offered_rps']:g} | {r['achieved_rps']:.0f} | {_f(r.get('p50'))} | "
+            f"{_f(r.get('p99'))} |"
+            for r in s["sweep"]
+        ),
+        "",
+        f"Sustained at p99 <= {p99_goal:g} ms: {best:.0f} agent-predictions/s (goal >= "
+        f"{rate_goal:g}: {_met(best >= rate_goal)})"
+        + (
+            f"; raw batched rate of the fused sampler {raw:.0f} agents/s (64 agents per call, "
+            f"`results/bench_sampler.json`), served / raw {best / raw:.2f} (goal >= "
+            f"{ratio_goal:g}: {_met(best / raw >= ratio_goal)})."
+            if raw
+            else "."
+        ),
+        "",
+    ]
+    return lines
+
+
 def write_benchmarks(results_root: Path, out: Path) -> Path | None:
     """Write the benchmark page; None when there is no benchmark yet."""
     path = results_root / "bench_service.json"
     sampler = results_root / "bench_sampler.json"
-    if not path.is_file() and not sampler.is_file():
+    if not any(p.is_file() for p in (path, sampler, results_root / "bench_served.json")):
         return None
     lines: list[str] = []
     if path.is_file():
@@ -219,5 +306,8 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
         lines = ["# Service benchmarks", ""]
     if sampler.is_file():
         lines += ["", *_sampler_section(json.loads(sampler.read_text()))]
+    served = results_root / "bench_served.json"
+    if served.is_file():
+        lines += ["", *_served_section(json.loads(served.read_text()))]
     out.write_text("\n".join(lines) + "\n")
     return out
