@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from cddm.data.features import Batch, batch_from_positions
+from cddm.model.fused import FusedPlan
 from service.batching import Batcher
 from service.errors import ServiceError
 from service.metrics import Metrics
@@ -27,9 +28,12 @@ from service.validation import validate
 log = logging.getLogger("cddm.service")
 
 
-def work_batch(works: list[Work], dt: float) -> Batch:
-    """The encoder inputs of ``works`` merged into one batch (neighbour slots
-    padded to the largest request's)."""
+def work_positions(works: list[Work]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The positions and masks of ``works`` merged (neighbour slots padded to the
+    largest request's): ego ``[A, T, 2]``, ego_mask, nbr ``[A, M, T, 2]``, nbr_mask."""
+    if len(works) == 1:
+        w = works[0]
+        return w.ego, w.ego_mask, w.nbr, w.nbr_mask
     m = max(w.nbr.shape[1] for w in works)
 
     def pad(a: np.ndarray) -> np.ndarray:
@@ -38,10 +42,17 @@ def work_batch(works: list[Work], dt: float) -> Batch:
             return a
         return np.concatenate([a, np.zeros((a.shape[0], extra, *a.shape[2:]), a.dtype)], axis=1)
 
-    ego = torch.from_numpy(np.concatenate([w.ego for w in works]))
-    ego_mask = torch.from_numpy(np.concatenate([w.ego_mask for w in works]))
-    nbr = torch.from_numpy(np.concatenate([pad(w.nbr) for w in works]))
-    nbr_mask = torch.from_numpy(np.concatenate([pad(w.nbr_mask) for w in works]))
+    return (
+        np.concatenate([w.ego for w in works]),
+        np.concatenate([w.ego_mask for w in works]),
+        np.concatenate([pad(w.nbr) for w in works]),
+        np.concatenate([pad(w.nbr_mask) for w in works]),
+    )
+
+
+def work_batch(works: list[Work], dt: float) -> Batch:
+    """The encoder inputs of ``works`` merged into one batch (the PyTorch plan's)."""
+    ego, ego_mask, nbr, nbr_mask = work_positions(works)
     return batch_from_positions(ego, ego_mask, nbr, nbr_mask, dt=dt)
 
 
@@ -228,8 +239,11 @@ class DataPlane:
                 for w in works
             ]
         )
-        batch = work_batch(works, plan.config.dt)
-        out = plan.sample(batch, steps=w0.steps, noise=noise)
+        if isinstance(plan, FusedPlan):  # features computed natively from the positions
+            ego, ego_mask, nbr, nbr_mask = work_positions(works)
+            out = plan.sample_positions(ego, ego_mask, nbr, nbr_mask, steps=w0.steps, noise=noise)
+        else:
+            out = plan.sample(work_batch(works, plan.config.dt), steps=w0.steps, noise=noise)
         arr = np.ascontiguousarray(out.numpy(), dtype=np.float32)
         bounds = np.cumsum([0] + [w.agents for w in works])
         return [arr[bounds[i] : bounds[i + 1]] for i in range(len(works))]

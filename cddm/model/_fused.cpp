@@ -90,7 +90,7 @@ CDDM_INLINE v8 vexp(v8 x) {
   p = p * r + splat(5.0000001201e-1f);
   p = p * r2 + r + splat(1.0f);
   const vi8 bits = (ti + 127) << 23;
-  return p * reinterpret_cast<const v8&>(bits);  // 2^n
+  return p * __builtin_bit_cast(v8, bits);  // 2^n
 }
 
 // 2^x for x <= 0 (softmax weights in base 2), lane-parallel: round to the nearest
@@ -109,9 +109,9 @@ CDDM_INLINE v8 vexp2(v8 x) {
   p = p * r + splat(2.4022650695910071e-1f);  // ln2^2 / 2
   p = p * r + splat(6.9314718055994531e-1f);  // ln2
   p = p * r + splat(1.0f);
-  const vi8 n = reinterpret_cast<const vi8&>(t) - reinterpret_cast<const vi8&>(magic);
+  const vi8 n = __builtin_bit_cast(vi8, t) - __builtin_bit_cast(vi8, magic);
   const vi8 bits = (n + 127) << 23;
-  return p * reinterpret_cast<const v8&>(bits);
+  return p * __builtin_bit_cast(v8, bits);
 }
 
 // Epilogues of a linear, applied while the results are in registers.
@@ -434,8 +434,60 @@ CDDM_INLINE void lstm(const float* x, long ldx, const uint8_t* mask, long ldm, i
   }
 }
 
+// ---------------------------------------------------------------------------
+// Per-step state features of raw positions (cddm.data.features.state_features):
+// [rel. position, velocity, acceleration, heading], standardised, 0 where masked,
+// velocities and accelerations backward differences over observed pairs (the first
+// observed step of a run borrows the next step's value). One sequence [T, 2].
+
+struct FeatureScales {
+  float dt, pos, vel, acc, heading_eps2;
+};
+
+// out[t] = both ? (x[t] - x[t-1]) / dt : 0, then borrowed at run starts; x, out [T, 2].
+void backward_diff(const float* x, const uint8_t* m, int steps, float dt, float* out) {
+  float raw[2 * kMaxTokens];
+  for (int t = 0; t < steps; t++) {
+    const bool both = t > 0 && m[t] && m[t - 1];
+    for (int c = 0; c < 2; c++) raw[2 * t + c] = both ? (x[2 * t + c] - x[2 * t - 2 + c]) / dt : 0.0f;
+  }
+  for (int t = 0; t < steps; t++) {
+    const bool start = m[t] && (t == 0 || !m[t - 1]);
+    const bool borrow = t + 1 < steps && start && m[t + 1] && m[t];
+    for (int c = 0; c < 2; c++) out[2 * t + c] = borrow ? raw[2 * t + 2 + c] : raw[2 * t + c];
+  }
+}
+
+void state_features(const float* pos, const uint8_t* m, int steps, const float* origin,
+                    const FeatureScales& k, float* out) {
+  float safe[2 * kMaxTokens], vel[2 * kMaxTokens], acc[2 * kMaxTokens];
+  for (int t = 0; t < steps; t++)
+    for (int c = 0; c < 2; c++) safe[2 * t + c] = m[t] ? pos[2 * t + c] : 0.0f;
+  backward_diff(safe, m, steps, k.dt, vel);
+  backward_diff(vel, m, steps, k.dt, acc);
+  for (int t = 0; t < steps; t++) {
+    float* o = out + 8 * t;
+    if (!m[t]) {
+      for (int c = 0; c < 8; c++) o[c] = 0.0f;
+      continue;
+    }
+    const float vx = vel[2 * t], vy = vel[2 * t + 1];
+    const float norm = std::sqrt(vx * vx + vy * vy + k.heading_eps2);
+    o[0] = (safe[2 * t] - origin[0]) / k.pos;
+    o[1] = (safe[2 * t + 1] - origin[1]) / k.pos;
+    o[2] = vx / k.vel;
+    o[3] = vy / k.vel;
+    o[4] = acc[2 * t] / k.acc;
+    o[5] = acc[2 * t + 1] / k.acc;
+    o[6] = vx / norm;
+    o[7] = vy / norm;
+  }
+}
+
 struct Enc {
   int rows, slots, steps, state, hh, he, n_cond;
+  bool raw;  // hist / nbr hold world positions [.., T, 2]: features are computed here
+  FeatureScales scales;
   const float *hist, *nbr;
   const uint8_t *hist_mask, *nbr_mask;
   const float *hist_wt, *hist_b, *edge_wt, *edge_b;  // transposed [W_ih | W_hh], b_ih + b_hh
@@ -444,7 +496,28 @@ struct Enc {
   float* cond_f;                  // out: [rows, C]
 };
 
-CDDM_CLONES bool encode_all(const Enc* e) {
+CDDM_CLONES bool encode_all(const Enc* in) {
+  Enc local = *in;
+  const Enc* e = &local;
+  std::vector<float> hist_f, nbr_f;
+  if (in->raw) {  // positions -> features, the ego's current position as the origin
+    const int B = in->rows, M = in->slots, T = in->steps;
+    hist_f.resize(static_cast<size_t>(B) * T * 8);
+    nbr_f.resize(static_cast<size_t>(B) * M * T * 8 + 1);
+    for (int r = 0; r < B; r++) {
+      const float* ego = in->hist + static_cast<long>(r) * T * 2;
+      const float* origin = ego + 2 * (T - 1);
+      state_features(ego, in->hist_mask + static_cast<long>(r) * T, T, origin, in->scales,
+                     hist_f.data() + static_cast<long>(r) * T * 8);
+      for (int m = 0; m < M; m++) {
+        const long row = static_cast<long>(r) * M + m;
+        state_features(in->nbr + row * T * 2, in->nbr_mask + row * T, T, origin, in->scales,
+                       nbr_f.data() + row * T * 8);
+      }
+    }
+    local.hist = hist_f.data();
+    local.nbr = nbr_f.data();
+  }
   const int B = e->rows, M = e->slots, T = e->steps, S = e->state, HH = e->hh, HE = e->he;
   // per request: the present (ego, neighbour) pairs
   std::vector<int> pair_row, pair_slot;
@@ -587,13 +660,18 @@ PyObject* py_sample(PyObject*, PyObject* args) {
   Py_RETURN_NONE;
 }
 
-// encode(ptrs, dims) -> None
+// encode(ptrs, dims[, scales]) -> None
 //   dims = (rows, slots, steps, state, hist_hidden, edge_hidden, n_cond)
+//   scales = (dt, pos, vel, acc, heading_eps^2): hist and nbr are world positions
+//   ([rows, steps, 2] and [rows, slots, steps, 2]) whose features are computed here;
+//   without it they are the features ([.., steps, state]).
 //   ptrs = (hist, hist_mask, nbr, nbr_mask, hist_wt, hist_b, edge_wt, edge_b,
 //           query_wt, query_b, key_wt, key_b, cond_wt, cond_b, cond_f_out)
 PyObject* py_encode(PyObject*, PyObject* args) {
-  PyObject *ptrs, *dims;
-  if (!PyArg_ParseTuple(args, "O!O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims)) return nullptr;
+  PyObject *ptrs, *dims, *scales = nullptr;
+  if (!PyArg_ParseTuple(args, "O!O!|O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims,
+                        &PyTuple_Type, &scales))
+    return nullptr;
   if (PyTuple_GET_SIZE(dims) != 7 || PyTuple_GET_SIZE(ptrs) != 15) {
     PyErr_SetString(PyExc_ValueError, "encode takes 15 pointers and 7 dims");
     return nullptr;
@@ -609,6 +687,16 @@ PyObject* py_encode(PyObject*, PyObject* args) {
   Enc e{};
   e.rows = dv[0], e.slots = dv[1], e.steps = dv[2], e.state = dv[3], e.hh = dv[4], e.he = dv[5];
   e.n_cond = dv[6];
+  if (scales != nullptr) {
+    if (PyTuple_GET_SIZE(scales) != 5 || e.state != 8 || e.steps > kMaxTokens) {
+      PyErr_SetString(PyExc_ValueError, "raw positions need 5 scales, 8 features, <= 64 steps");
+      return nullptr;
+    }
+    float* f[] = {&e.scales.dt, &e.scales.pos, &e.scales.vel, &e.scales.acc,
+                  &e.scales.heading_eps2};
+    for (int i = 0; i < 5; i++) *f[i] = static_cast<float>(PyFloat_AsDouble(PyTuple_GET_ITEM(scales, i)));
+    e.raw = true;
+  }
   if (e.hh % 8 || e.he % 8) {
     PyErr_SetString(PyExc_ValueError, "encoder widths must be multiples of 8");
     return nullptr;

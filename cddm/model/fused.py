@@ -18,10 +18,18 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from cddm.data.features import Batch
+from cddm.data.features import (
+    ACC_SCALE,
+    HEADING_EPS,
+    POS_SCALE,
+    VEL_SCALE,
+    Batch,
+    integrate_velocity,
+)
 from cddm.model.inference import InferencePlan
 from cddm.model.trajectory import TrajectoryModel
 
@@ -114,6 +122,13 @@ class FusedPlan(InferencePlan):
         )
         self._tables: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
         self._encoder_weights = self._fold_encoder(model)
+        self._feature_scales = (
+            float(np.float32(self.config.dt)),
+            POS_SCALE,
+            VEL_SCALE,
+            ACC_SCALE,
+            float(np.float32(HEADING_EPS**2)),
+        )
 
     def _fold_encoder(self, model: TrajectoryModel) -> list[Tensor]:
         """The encoder's weights as the native encoder reads them: each LSTM's
@@ -169,6 +184,53 @@ class FusedPlan(InferencePlan):
         )
         _fused.encode(ptrs, (rows, slots, steps, state, hh, he, n_cond))
         return cond_f
+
+    @torch.inference_mode()
+    def sample_positions(
+        self,
+        ego: np.ndarray,
+        ego_mask: np.ndarray,
+        nbr: np.ndarray,
+        nbr_mask: np.ndarray,
+        *,
+        steps: int,
+        noise: Tensor,
+    ) -> Tensor:
+        """:meth:`sample` from world positions, the features computed natively too.
+
+        ``ego`` float32 ``[B, T, 2]`` with ``T`` the model's history and the last step
+        observed, ``nbr`` ``[B, M, T, 2]`` (``M`` may be 0), bool masks ``[B, T]`` and
+        ``[B, M, T]`` (values at masked steps are ignored, even NaN). The same result
+        as ``sample(batch_from_positions(...))`` to float32 rounding (tested)."""
+        ego = np.ascontiguousarray(ego, np.float32)
+        nbr = np.ascontiguousarray(nbr, np.float32)
+        ego_m = np.ascontiguousarray(ego_mask, bool)
+        nbr_m = np.ascontiguousarray(nbr_mask, bool)
+        rows, hist = ego.shape[0], self.config.history
+        if ego.shape != (rows, hist, 2) or ego_m.shape != (rows, hist):
+            raise ValueError(f"ego {ego.shape} / mask {ego_m.shape}: expected [B, {hist}, 2]")
+        if nbr.ndim != 4 or nbr.shape[0] != rows or nbr.shape[2:] != (hist, 2):
+            raise ValueError(f"nbr {nbr.shape}: expected [{rows}, M, {hist}, 2]")
+        if nbr_m.shape != nbr.shape[:3]:
+            raise ValueError(f"nbr_mask {nbr_m.shape} vs nbr {nbr.shape}")
+        if rows and not ego_m[:, -1].all():
+            raise ValueError("the ego's current (last) step must be observed")
+        if noise.dim() != 4 or noise.shape[0] != rows or noise.shape[2:] != (self.horizon, 2):
+            want = f"[{rows}, N, {self.horizon}, 2]"
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
+        assert _fused is not None
+        state, hh, he, n_cond = self._enc_dims
+        cond_f = torch.empty(rows, n_cond, dtype=torch.float32)
+        if rows:
+            arrays = (ego, ego_m, nbr, nbr_m)
+            ptrs = tuple(a.ctypes.data for a in arrays) + tuple(
+                t.data_ptr() for t in (*self._encoder_weights, cond_f)
+            )
+            dims = (rows, nbr.shape[1], hist, state, hh, he, n_cond)
+            _fused.encode(ptrs, dims, self._feature_scales)
+        z = self._denoise(noise, cond_f, steps)
+        origin = torch.from_numpy(np.ascontiguousarray(ego[:, -1, :]))
+        return integrate_velocity(z, origin[:, None, :], self.config.dt)
 
     def _step_tables(self, steps: int) -> tuple[Tensor, Tensor, Tensor]:
         """cond_t [K, C], c_z [K], c_v [K] of a step count, built once."""

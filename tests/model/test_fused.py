@@ -13,7 +13,7 @@ from cddm.model import fused
 from cddm.model.inference import InferencePlan
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
 
-pytestmark = pytest.mark.skipif(not fused.available(), reason="cddm.model._fused not built")
+BUILT = pytest.mark.skipif(not fused.available(), reason="cddm.model._fused not built")
 
 
 def _randomise(model: TrajectoryModel, seed: int) -> TrajectoryModel:
@@ -36,6 +36,7 @@ def _scene(agents: int, neighbours: int, seed: int):
     )
 
 
+@BUILT
 @pytest.mark.parametrize("convention", ["standard", "paper"])
 @pytest.mark.parametrize("steps", [1, 2, 4, 7])
 def test_fused_matches_model_sample(tiny_model, synthetic_windows, convention, steps) -> None:
@@ -51,6 +52,7 @@ def test_fused_matches_model_sample(tiny_model, synthetic_windows, convention, s
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
+@BUILT
 @pytest.mark.parametrize(
     ("hidden", "agents", "samples", "steps"),
     [(16, 1, 20, 2), (16, 1, 1, 4), (16, 3, 7, 2), (16, 64, 20, 2), (8, 5, 13, 3), (32, 2, 9, 4)],
@@ -68,6 +70,7 @@ def test_fused_at_student_sizes(hidden, agents, samples, steps) -> None:
     torch.testing.assert_close(got, InferencePlan(model).sample(batch, steps=steps, noise=noise))
 
 
+@BUILT
 def test_fused_with_a_short_horizon_and_no_neighbours() -> None:
     """Another horizon (nuScenes predicts 6 steps) and agents alone in the scene."""
     torch.manual_seed(0)
@@ -81,6 +84,7 @@ def test_fused_with_a_short_horizon_and_no_neighbours() -> None:
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
+@BUILT
 def test_fused_is_a_snapshot_and_checks_the_noise_shape(tiny_model) -> None:
     batch = _scene(2, 1, seed=0)
     noise = torch.randn(2, 3, 12, 2, generator=torch.Generator().manual_seed(0))
@@ -93,6 +97,7 @@ def test_fused_is_a_snapshot_and_checks_the_noise_shape(tiny_model) -> None:
         plan.sample(batch, steps=2, noise=noise[:, :, :6])
 
 
+@BUILT
 def test_make_plan_selects_falls_back_and_names_the_reason(tiny_model, monkeypatch) -> None:
     plan, kind = fused.make_plan(tiny_model, "auto")
     assert kind == "fused" and isinstance(plan, fused.FusedPlan)
@@ -104,3 +109,48 @@ def test_make_plan_selects_falls_back_and_names_the_reason(tiny_model, monkeypat
     assert fused.make_plan(tiny_model, "auto")[1] == "torch"
     with pytest.raises(RuntimeError, match="not built"):
         fused.make_plan(tiny_model, "fused")
+
+
+@BUILT
+@pytest.mark.parametrize("neighbours", [0, 1, 5])
+def test_sample_positions_computes_the_features_natively(neighbours) -> None:
+    """From raw positions (short histories, masked neighbour steps with NaN behind
+    the mask, absent slots): what sample(batch_from_positions(...)) gives."""
+    torch.manual_seed(0)
+    model = _randomise(TrajectoryModel(ModelConfig().with_hidden(16)), 3)
+    rng = np.random.default_rng(neighbours)
+    agents = 4
+    ego = np.cumsum(rng.normal(0, 0.4, (agents, 8, 2)), axis=1).astype(np.float32) + 3.0
+    ego_mask = np.ones((agents, 8), bool)
+    ego_mask[1, :5] = False  # a 3-point history
+    ego_mask[2, :6] = False  # a 2-point history
+    nbr = (ego[:, None] + rng.normal(0, 2, (agents, neighbours, 8, 2))).astype(np.float32)
+    nbr_mask = rng.random((agents, neighbours, 8)) > 0.25
+    if neighbours:
+        nbr_mask[0, -1] = False  # an absent slot
+    nbr[~nbr_mask] = np.nan
+    noise = torch.randn(agents, 20, 12, 2, generator=torch.Generator().manual_seed(1))
+    batch = batch_from_positions(
+        torch.from_numpy(np.where(ego_mask[..., None], ego, 0.0).astype(np.float32)),
+        torch.from_numpy(ego_mask),
+        torch.from_numpy(nbr),
+        torch.from_numpy(nbr_mask),
+    )
+    plan = fused.FusedPlan(model)
+    want = model.sample(batch, num_samples=20, steps=2, noise=noise)
+    got = plan.sample_positions(ego, ego_mask, nbr, nbr_mask, steps=2, noise=noise)
+    torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="current"):
+        bad = ego_mask.copy()
+        bad[0, -1] = False
+        plan.sample_positions(ego, bad, nbr, nbr_mask, steps=2, noise=noise)
+
+
+def test_the_native_module_is_built_where_a_compiler_is() -> None:
+    """The extension is optional at install; where a C++ compiler exists, a build that
+    failed (and left every fused test skipped) must fail here instead."""
+    import shutil
+
+    if not (shutil.which("c++") or shutil.which("g++")):
+        pytest.skip("no C++ compiler on this machine")
+    assert fused.available()
