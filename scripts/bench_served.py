@@ -238,8 +238,12 @@ def main() -> None:
             "grpc": grpc(fused.grpc, bodies["scene"], seconds=2 * args.block_s, rate=5),
         }
         sweep = []
-        for rate in (250, 500, 1000, 1500, 2000, 3000):
-            step = hey(fused.url(), bodies["one"], seconds=5, rate=rate, workers=max(1, rate // 25))
+        for rate in (250, 500, 1000, 1250, 1500, 2000, 3000):
+            # 100 req/s per connection: hey's connections start in step, so many slow ones
+            # send in bursts (25 req/s each gave bursts of 40 requests at 1,000 req/s)
+            step = hey(
+                fused.url(), bodies["one"], seconds=5, rate=rate, workers=max(1, rate // 100)
+            )
             sweep.append(step)
             if step["ok"] == 0 or step["p99"] > 50 or step["achieved_rps"] < 0.9 * rate:
                 break

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import orjson
@@ -13,7 +13,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import BaseModel, Field, StrictInt
+from pydantic import BaseModel, Field, StrictInt, ValidationError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.dataplane import DataPlane
@@ -79,35 +79,109 @@ class BodyLimit:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        too_big = ServiceError("payload_too_large", f"request body exceeds {self.limit} bytes")
-        for k, v in scope.get("headers", []):
-            if k == b"content-length" and v.isdigit() and int(v) > self.limit:
-                await self._reject(too_big, scope, receive, send)
-                return
-        chunks: list[bytes] = []
-        size = 0
-        while True:
-            msg = await receive()
-            if msg["type"] != "http.request":  # client went away
-                return
-            chunk = msg.get("body", b"")
-            size += len(chunk)
-            if size > self.limit:
-                await self._reject(too_big, scope, receive, send)
-                return
-            chunks.append(chunk)
-            if not msg.get("more_body", False):
-                break
+        try:
+            body = await read_body(scope, receive, self.limit)
+        except ServiceError as too_big:
+            await self._reject(too_big, scope, receive, send)
+            return
+        if body is None:  # client went away
+            return
         replayed = False
 
         async def replay() -> Message:
             nonlocal replayed
             if not replayed:
                 replayed = True
-                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+                return {"type": "http.request", "body": body, "more_body": False}
             return await receive()
 
         await self.app(scope, replay, send)
+
+
+async def read_body(scope: Scope, receive: Receive, limit: int) -> bytes | None:
+    """The whole request body, or None if the client went away; ServiceError
+    "payload_too_large" past ``limit`` bytes (declared or streamed in chunks)."""
+    too_big = ServiceError("payload_too_large", f"request body exceeds {limit} bytes")
+    for k, v in scope.get("headers", []):
+        if k == b"content-length" and v.isdigit() and int(v) > limit:
+            raise too_big
+    chunks: list[bytes] = []
+    size = 0
+    while True:
+        msg = await receive()
+        if msg["type"] != "http.request":
+            return None
+        chunk = msg.get("body", b"")
+        size += len(chunk)
+        if size > limit:
+            raise too_big
+        chunks.append(chunk)
+        if not msg.get("more_body", False):
+            return b"".join(chunks) if len(chunks) != 1 else chunks[0]
+
+
+class FastPredict:
+    """ASGI middleware: ``POST /v1/predict`` with a JSON body answered here, past
+    FastAPI's routing, dependency solving and its stdlib-json parse of the body.
+
+    The body is parsed and validated in one pass by pydantic-core
+    (``PredictJSON.model_validate_json``: the same model and the same error mapping
+    as the FastAPI route, which stays for the OpenAPI document and serves other
+    content types); everything after that is the route's own code. Measured: the
+    FastAPI stack and stdlib json took about a third of the event loop's time per
+    request at 250 req/s (py-spy)."""
+
+    def __init__(self, app: ASGIApp, plane: DataPlane, limit: int) -> None:
+        self.app, self.plane, self.limit = app, plane, limit
+
+    @staticmethod
+    def _is_json_predict(scope: Scope) -> bool:
+        if scope["type"] != "http" or scope["path"] != "/v1/predict" or scope["method"] != "POST":
+            return False
+        for k, v in scope.get("headers", []):
+            if k == b"content-type":
+                return v.split(b";", 1)[0].strip().lower() == b"application/json"
+        return False
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if not self._is_json_predict(scope):
+            await self.app(scope, receive, send)
+            return
+        t0 = time.monotonic()
+        try:
+            body = await read_body(scope, receive, self.limit)
+        except ServiceError as exc:
+            self.plane.record_rejection("rest", exc.code)
+            await _error(exc)(scope, receive, send)
+            return
+        if body is None:
+            return
+        try:
+            response = await self._predict(scope, body, t0)
+        except ServiceError as exc:
+            response = _error(exc)
+        except Exception as exc:  # a bug: the error envelope, never a bare 500 page
+            log.exception("unhandled error in the REST predict path", exc_info=exc)
+            response = _error(ServiceError("internal", f"internal error ({type(exc).__name__})"))
+        await response(scope, receive, send)
+
+    async def _predict(self, scope: Scope, body: bytes, t0: float) -> Response:
+        try:
+            parsed = PredictJSON.model_validate_json(body)
+        except ValidationError as exc:
+            self.plane.record_rejection("rest", "invalid_argument")
+            raise _invalid(exc.errors()) from None
+        timeout = None
+        for k, v in scope.get("headers", []):
+            if k == TIMEOUT_HEADER.encode():
+                timeout = v.decode("latin-1")
+        try:
+            deadline = _deadline(timeout, t0)
+        except ServiceError as exc:
+            self.plane.record_rejection("rest", exc.code, _request(parsed))
+            raise
+        res = await self.plane.predict(_request(parsed, deadline), protocol="rest", received=t0)
+        return _answer(res)
 
 
 def _error(exc: ServiceError) -> JSONResponse:
@@ -124,6 +198,13 @@ def _field(loc: tuple[Any, ...]) -> str:
             continue
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
     return out or "body"
+
+
+def _invalid(errors: Sequence[Any]) -> ServiceError:
+    """The first pydantic error as "invalid_argument" naming its field."""
+    first = errors[0] if errors else {"loc": ("body",), "msg": "invalid body"}
+    field = _field(tuple(first.get("loc", ("body",))))
+    return ServiceError("invalid_argument", f"{field}: {first.get('msg')}", field)
 
 
 def _deadline(raw: str | None, t0: float) -> float | None:
@@ -181,10 +262,8 @@ def _add_error_handlers(app: FastAPI, plane: DataPlane) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        first = exc.errors()[0] if exc.errors() else {"loc": ("body",), "msg": "invalid body"}
-        field = _field(tuple(first.get("loc", ("body",))))
         plane.record_rejection("rest", "invalid_argument")
-        return _error(ServiceError("invalid_argument", f"{field}: {first.get('msg')}", field))
+        return _error(_invalid(exc.errors()))
 
     @app.exception_handler(Exception)
     async def _unexpected(_: Request, exc: Exception) -> JSONResponse:
@@ -270,4 +349,5 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
         limit=max_body_bytes,
         on_reject=lambda: plane.record_rejection("rest", "payload_too_large"),
     )
+    app.add_middleware(FastPredict, plane=plane, limit=max_body_bytes)  # outermost of ours
     return app

@@ -244,3 +244,16 @@ def test_a_bug_gives_the_error_envelope_not_a_bare_500(
     assert (
         r.json()["error"]["code"] == "internal" and "RuntimeError" in r.json()["error"]["message"]
     )
+
+
+def test_json_with_a_charset_and_other_content_types(client: httpx.Client) -> None:
+    """JSON bodies take the fast path (charset parameters too); other content types
+    still get FastAPI's answer (a 422 naming the body), never a 500."""
+    text = json.dumps({"agents": SCENE, "num_samples": 2, "seed": 1})
+    a = client.post("/v1/predict", content=text, headers={"content-type": "application/json"})
+    b = client.post(
+        "/v1/predict", content=text, headers={"content-type": "application/json; charset=utf-8"}
+    )
+    assert a.status_code == b.status_code == 200 and a.json() == b.json()
+    c = client.post("/v1/predict", content=text, headers={"content-type": "text/plain"})
+    assert c.status_code == 422 and c.json()["error"]["field"] == "body"

@@ -257,13 +257,19 @@ def _served_section(s: dict[str, Any]) -> list[str]:
             f"<= {SCENE_GOAL_MS:g} ms: {_met(r['p50'] <= SCENE_GOAL_MS)} |"
         )
     rate_goal, p99_goal, ratio_goal = THROUGHPUT_GOAL
-    ok_steps = [r for r in s["sweep"] if r.get("n") and r["p99"] <= p99_goal]
+    ok_steps = [
+        r
+        for r in s["sweep"]
+        if r.get("n") and r["p99"] <= p99_goal and r["achieved_rps"] >= 0.9 * r["offered_rps"]
+    ]
     best = max((r["achieved_rps"] for r in ok_steps), default=0.0)
     raw = s.get("raw_agents_per_s")
     lines += [
         "",
         "Throughput: single-target REST requests (fused) at rising offered rates (`hey`, one "
-        "connection per 25 req/s offered), 5 s per step, until p99 exceeds "
+        "connection per 100 req/s offered, each waiting for its answers: past saturation the "
+        "offered rate is not kept, so the step counts only if >= 90% is answered), 5 s per "
+        "step, until p99 exceeds "
         f"{p99_goal:g} ms or fewer than 90% are answered.",
         "",
         "| offered req/s | answered req/s | p50 ms | p99 ms |",
