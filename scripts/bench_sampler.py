@@ -150,7 +150,29 @@ def main() -> None:
                     }
                 )
                 print(json.dumps(rows[-1]), flush=True)
+        # Where agents/s peaks: the fused K=2 sampler over batch sizes (the batcher's
+        # max_batch_agents should sit at or past the knee).
+        net, _ = reg.load(args.model, servable[2])
+        plan = fused.FusedPlan(net.eval())
+        batch_sweep = []
+        for agents in (1, 2, 4, 8, 16, 32, 64, 128, 256):
+            batch = scene(agents, seed=agents)
+            reps = max(3, 200 // agents)
+            ms = []
+            with torch.inference_mode():
+                for i in range(reps + 2):
+                    noise = torch.randn((agents, SAMPLES, 12, 2))
+                    t0 = time.perf_counter()
+                    plan.sample(batch, steps=2, noise=noise)
+                    if i >= 2:
+                        ms.append((time.perf_counter() - t0) * 1e3)
+            med = statistics.median(ms)
+            batch_sweep.append(
+                {"agents": agents, "median_ms": med, "agents_per_s": agents / med * 1e3}
+            )
+            print(json.dumps(batch_sweep[-1]), flush=True)
         result = {
+            "batch_sweep": batch_sweep,
             "machine": describe(),
             "threads": 1,
             "samples": SAMPLES,

@@ -30,7 +30,10 @@ class Settings(BaseSettings):
         ge=0.0,
         description="batching window, waited only when requests arrive closer together; 0 disables",
     )
-    max_batch_agents: int = Field(default=256, ge=1, description="target agents per sampler call")
+    # The fused sampler reaches 96-99% of its peak agents/s from 8-32 agents per call
+    # (docs/benchmarks.md, batch size); more only makes the requests queued behind wait.
+    # One request's agents always go in one call, whatever this says.
+    max_batch_agents: int = Field(default=32, ge=1, description="target agents per sampler call")
     queue_bound: int = Field(default=512, ge=1, description="queued requests before shedding")
     torch_threads: int = Field(default=1, ge=1, description="intra-op threads of the model")
     event_loop: Literal["auto", "uvloop", "asyncio"] = Field(

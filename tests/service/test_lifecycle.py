@@ -97,6 +97,7 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
         # a 1.5 s batching window keeps a request in flight while SIGTERM lands (it
         # follows another within the window, so the batcher waits for companions)
         "CDDM_BATCH_WINDOW_MS": "1500",
+        "CDDM_MAX_BATCH_AGENTS": "256",  # room for the 64-agent request's companions
         "CDDM_TORCH_THREADS": "1",
     }
     proc = subprocess.Popen(

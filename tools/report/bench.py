@@ -198,6 +198,19 @@ def _sampler_section(s: dict[str, Any]) -> list[str]:
             f"{r['gflop']:.3f} | {_f(r['limit_ms'])} | {r['fused_gflops']:.1f} | "
             f"{r['max_abs_diff_m']:.1e} | {_sampler_goal(r)} |"
         )
+    sweep = s.get("batch_sweep")
+    if sweep:
+        peak = max(sweep, key=lambda r: r["agents_per_s"])
+        lines += [
+            "",
+            "Batch size: the fused sampler at K = 2 over the agents per call (N = 20 each), "
+            f"the same run. Peak {peak['agents_per_s']:.0f} agents/s at {peak['agents']} "
+            "agents per call.",
+            "",
+            "| agents per call | ms | agents/s |",
+            "|---|---|---|",
+            *(f"| {r['agents']} | {_f(r['median_ms'])} | {r['agents_per_s']:.0f} |" for r in sweep),
+        ]
     return [*lines, ""]
 
 
