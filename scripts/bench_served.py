@@ -14,6 +14,10 @@ Measures, for the shipped students behind ``cddm serve`` on this machine:
   highest rate sustained with p99 <= 50 ms (agent-predictions/s), against the raw
   batched rate of the fused sampler (``results/bench_sampler.json``).
 
+The gRPC client is ``tools/grpc_client/client.cc`` (built here on demand where
+libgrpc++ and protoc are installed; Debian: libgrpc++-dev protobuf-compiler-grpc),
+else the Python client below.
+
 A benchmark that reports, not a timed test. ``--pause PID ...`` stops those
 processes (SIGSTOP) for the run (the training runs that share this machine).
 
@@ -133,7 +137,69 @@ def hey(url: str, body: Path, *, seconds: float, rate: float, workers: int = 1) 
     return res
 
 
+def build_grpc_client(into: Path) -> Path | None:
+    """The compiled client (tools/grpc_client/client.cc on the generated C++ stubs), built
+    once into ``into``; None where protoc, grpc_cpp_plugin or libgrpc++ are missing."""
+    exe = into / "client"
+    if exe.is_file():
+        return exe
+    plugin = shutil.which("grpc_cpp_plugin")
+    if not (shutil.which("protoc") and plugin and shutil.which("pkg-config")):
+        return None
+    flags = subprocess.run(
+        ["pkg-config", "--cflags", "--libs", "grpc++", "protobuf"], capture_output=True, text=True
+    )
+    if flags.returncode != 0:
+        return None
+    into.mkdir(parents=True, exist_ok=True)
+    proto = "cddm/v1/predictor.proto"
+    subprocess.run(
+        ["protoc", "-I", str(ROOT / "protos"), f"--cpp_out={into}", f"--grpc_out={into}",
+         f"--plugin=protoc-gen-grpc={plugin}", proto],
+        check=True,
+    )  # fmt: skip
+    gen = [str(into / "cddm/v1/predictor.pb.cc"), str(into / "cddm/v1/predictor.grpc.pb.cc")]
+    subprocess.run(
+        ["g++", "-O2", "-std=c++17", f"-I{into}", str(ROOT / "tools/grpc_client/client.cc"),
+         *gen, "-o", str(exe), *flags.stdout.split()],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    return exe
+
+
+def serialized_request(body: Path, out: Path) -> Path:
+    """``body`` (the REST JSON) as a serialized cddm.v1.PredictRequest."""
+    from service.proto import load
+
+    pb2, _ = load()
+    req = json.loads(body.read_text())
+    msg = pb2.PredictRequest(
+        agents=[
+            pb2.Agent(id=a["id"], history=[v for p in a["history"] for v in p])
+            for a in req["agents"]
+        ],
+        steps=req["steps"],
+        num_samples=req["num_samples"],
+        targets=req.get("targets", []),
+    )
+    out.write_bytes(msg.SerializeToString())
+    return out
+
+
+CLIENT: Path | None = None  # the compiled gRPC client, when it could be built
+
+
 def grpc(port: int, body: Path, *, seconds: float, rate: float) -> dict[str, Any]:
+    if CLIENT is not None:
+        req = body.with_suffix(".pb")
+        if not req.is_file():
+            serialized_request(body, req)
+        out = subprocess.run(
+            [str(CLIENT), f"127.0.0.1:{port}", str(req), str(rate), str(seconds)],
+            capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        got = json.loads(out.stdout)
+        return {**_percentiles(got["ms"]), "failed": got["failed"], "offered_rps": rate}
     out = subprocess.run(
         [
             sys.executable, __file__, "grpc-client", "--port", str(port), "--request", str(body),
@@ -209,7 +275,9 @@ def main() -> None:
         sys.exit("hey is not installed (Debian: apt-get install hey)")
     from cddm.eval.machine import describe
 
+    global CLIENT
     tmp = Path(tempfile.mkdtemp(prefix="bench_served_"))
+    CLIENT = build_grpc_client(ROOT / "runs" / "grpc_client")
     bodies = {}
     for name, req in requests().items():
         bodies[name] = tmp / f"{name}.json"
@@ -257,6 +325,7 @@ def main() -> None:
             "load_average": {"start": load0, "end": os.getloadavg()[0]},
             "paused_pids": len(args.pause),
             "block_s": args.block_s,
+            "grpc_client": "c++ (generated stubs)" if CLIENT else "python (generated stubs)",
         }
     finally:
         for srv in servers.values():
