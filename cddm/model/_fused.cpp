@@ -157,8 +157,10 @@ CDDM_INLINE void lin_rows(const v8* x, int din, const float* w, const float* b, 
 template <int EPI = kStore>
 CDDM_INLINE void linear(const v8* x, int tokens, int din, const float* w, const float* b, v8* y,
                         int dout) {
-  // 2 tokens x 4 outputs per block: 8 accumulators + 2 inputs + 1 weight in 16 registers
+  // 3 tokens x 4 outputs per block: 12 accumulators + 3 inputs + 1 weight in 16
+  // registers, 12 independent FMA chains (a 5-cycle FMA at 2 per cycle needs 10)
   int t = 0;
+  for (; t + 3 <= tokens; t += 3) lin_rows<3, EPI>(x, din, w, b, y, dout, t);
   for (; t + 2 <= tokens; t += 2) lin_rows<2, EPI>(x, din, w, b, y, dout, t);
   for (; t < tokens; t++) lin_rows<1, EPI>(x, din, w, b, y, dout, t);
 }
