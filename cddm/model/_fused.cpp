@@ -61,6 +61,9 @@ struct Net {
   const float *w0, *b0, *pos;
   Layer layer[kMaxLayers];
   const float *wh[3], *bh[3];
+  // optional: write world positions, origin [rows, 2] + dt * cumsum(z) over the horizon
+  const float* origin;
+  float dt;
 };
 
 typedef float v8u __attribute__((vector_size(32), aligned(4), may_alias));  // unaligned access
@@ -321,9 +324,20 @@ CDDM_CLONES bool sample_all(const Net* net, const float* table, int n_cond) {
       const v8 cz = splat(net->c_z[step]), cv = splat(net->c_v[step]);
       for (int e = 0; e < P * 2; e++) z[e] = cz * z[e] + cv * v[e];
     }
+    if (net->origin != nullptr) {  // positions (cddm.data.features.integrate_velocity)
+      const v8 dt = splat(net->dt);
+      v8 sum[2] = {};
+      for (int t = 0; t < P; t++)
+        for (int c = 0; c < 2; c++) {
+          sum[c] += z[2 * t + c];
+          z[2 * t + c] = dt * sum[c];
+        }
+    }
     for (int e = 0; e < P * 2; e++)
       for (int l = 0; l < kLanes; l++)
-        if (seq[l] >= 0) net->out[seq[l] * P * 2 + e] = z[e][l];
+        if (seq[l] >= 0)
+          net->out[seq[l] * P * 2 + e] =
+              z[e][l] + (net->origin != nullptr ? net->origin[row[l] * 2 + (e & 1)] : 0.0f);
   }
   return true;
 }
@@ -587,7 +601,9 @@ const float* ptr_at(PyObject* seq, Py_ssize_t i) {
   return static_cast<const float*>(PyLong_AsVoidPtr(PyTuple_GET_ITEM(seq, i)));
 }
 
-// sample(ptrs: tuple[int, ...], dims: tuple[int, ...], eps: tuple[float, ...]) -> None
+// sample(ptrs: tuple[int, ...], dims: tuple[int, ...], eps: tuple[float, ...][,
+//        integrate: (origin pointer, dt)]) -> None: with integrate, out holds world
+//        positions origin + dt * cumsum(z), else the standardised velocities z
 //   dims = (rows, samples, tokens, steps, d, heads, n_layers, h1, h2, d_ff)
 //   ptrs = (noise, out, cond_f, cond_t, c_z, c_v, w0, b0, pos,
 //           12 per layer: qkv_w, qkv_b, out_w, out_b, ff1_w, ff1_b, ff2_w, ff2_b,
@@ -595,9 +611,9 @@ const float* ptr_at(PyObject* seq, Py_ssize_t i) {
 //           wh1, bh1, wh2, bh2, wh3, bh3)
 //   eps  = (eps1, eps2) per layer
 PyObject* py_sample(PyObject*, PyObject* args) {
-  PyObject *ptrs, *dims, *eps;
-  if (!PyArg_ParseTuple(args, "O!O!O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims,
-                        &PyTuple_Type, &eps))
+  PyObject *ptrs, *dims, *eps, *integrate = nullptr;
+  if (!PyArg_ParseTuple(args, "O!O!O!|O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims,
+                        &PyTuple_Type, &eps, &PyTuple_Type, &integrate))
     return nullptr;
   if (PyTuple_GET_SIZE(dims) != 10) {
     PyErr_SetString(PyExc_ValueError, "dims must have 10 entries");
@@ -645,6 +661,14 @@ PyObject* py_sample(PyObject*, PyObject* args) {
   for (int h = 0; h < 3; h++) {
     net.wh[h] = ptr_at(ptrs, i++);
     net.bh[h] = ptr_at(ptrs, i++);
+  }
+  if (integrate != nullptr) {
+    if (PyTuple_GET_SIZE(integrate) != 2) {
+      PyErr_SetString(PyExc_ValueError, "integrate is (origin pointer, dt)");
+      return nullptr;
+    }
+    net.origin = static_cast<const float*>(PyLong_AsVoidPtr(PyTuple_GET_ITEM(integrate, 0)));
+    net.dt = static_cast<float>(PyFloat_AsDouble(PyTuple_GET_ITEM(integrate, 1)));
   }
   if (PyErr_Occurred()) return nullptr;
   const int n_cond = 2 * (net.d + net.h1 + net.h2 + 2);

@@ -24,6 +24,7 @@ from torch import Tensor
 
 from cddm.data.features import (
     ACC_SCALE,
+    FUT_VEL_SCALE,
     HEADING_EPS,
     POS_SCALE,
     VEL_SCALE,
@@ -122,6 +123,9 @@ class FusedPlan(InferencePlan):
         )
         self._tables: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
         self._encoder_weights = self._fold_encoder(model)
+        # their addresses, once (the tensors are kept and never change)
+        self._weight_ptrs = tuple(t.data_ptr() for t in self._weights)
+        self._encoder_ptrs = tuple(t.data_ptr() for t in self._encoder_weights)
         self._feature_scales = (
             float(np.float32(self.config.dt)),
             POS_SCALE,
@@ -179,8 +183,10 @@ class FusedPlan(InferencePlan):
         cond_f = torch.empty(rows, n_cond, dtype=torch.float32)
         if rows == 0:
             return cond_f
-        ptrs = tuple(
-            t.data_ptr() for t in (hist, hist_mask, nbr, nbr_mask, *self._encoder_weights, cond_f)
+        ptrs = (
+            tuple(t.data_ptr() for t in (hist, hist_mask, nbr, nbr_mask))
+            + self._encoder_ptrs
+            + (cond_f.data_ptr(),)
         )
         _fused.encode(ptrs, (rows, slots, steps, state, hh, he, n_cond))
         return cond_f
@@ -223,14 +229,11 @@ class FusedPlan(InferencePlan):
         cond_f = torch.empty(rows, n_cond, dtype=torch.float32)
         if rows:
             arrays = (ego, ego_m, nbr, nbr_m)
-            ptrs = tuple(a.ctypes.data for a in arrays) + tuple(
-                t.data_ptr() for t in (*self._encoder_weights, cond_f)
-            )
+            ptrs = tuple(a.ctypes.data for a in arrays) + self._encoder_ptrs + (cond_f.data_ptr(),)
             dims = (rows, nbr.shape[1], hist, state, hh, he, n_cond)
             _fused.encode(ptrs, dims, self._feature_scales)
-        z = self._denoise(noise, cond_f, steps)
         origin = torch.from_numpy(np.ascontiguousarray(ego[:, -1, :]))
-        return integrate_velocity(z, origin[:, None, :], self.config.dt)
+        return self._denoise(noise, cond_f, steps, origin=origin)
 
     def _step_tables(self, steps: int) -> tuple[Tensor, Tensor, Tensor]:
         """cond_t [K, C], c_z [K], c_v [K] of a step count, built once."""
@@ -245,10 +248,27 @@ class FusedPlan(InferencePlan):
             self._tables[steps] = tab
         return tab
 
-    def _denoise(self, noise: Tensor, cond_f: Tensor, steps: int) -> Tensor:
+    @torch.inference_mode()
+    def sample(self, batch: Batch, *, steps: int, noise: Tensor) -> Tensor:
+        """:meth:`InferencePlan.sample`, integrated to world positions natively too."""
+        rows = batch.hist.shape[0]
+        if noise.dim() != 4 or noise.shape[0] != rows or noise.shape[2:] != (self.horizon, 2):
+            want = f"[{rows}, N, {self.horizon}, 2]"
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
+        origin = batch.origin.to(torch.float32).contiguous()
+        return self._denoise(noise, self._context(batch), steps, origin=origin)
+
+    def _denoise(
+        self, noise: Tensor, cond_f: Tensor, steps: int, origin: Tensor | None = None
+    ) -> Tensor:
+        """The K steps natively; with ``origin`` [B, 2], world positions (the plan's
+        ``integrate_velocity``), else the standardised velocities."""
         rows, samples = noise.shape[:2]
         if rows == 0 or samples == 0 or steps < 1:
-            return super()._denoise(noise, cond_f, steps)
+            z = super()._denoise(noise, cond_f, steps)
+            if origin is None:
+                return z
+            return integrate_velocity(z, origin[:, None, :], self.config.dt)
         assert _fused is not None  # checked at construction
         z0 = noise.to(torch.float32).contiguous()
         cf = cond_f.to(torch.float32).contiguous()
@@ -256,8 +276,12 @@ class FusedPlan(InferencePlan):
         out = torch.empty_like(z0)
         p, d, heads, layers, h1, h2, d_ff = self._dims_model
         dims = (rows, samples, p, steps, d, heads, layers, h1, h2, d_ff)
-        ptrs = tuple(t.data_ptr() for t in (z0, out, cf, cond_t, c_z, c_v, *self._weights))
-        _fused.sample(ptrs, dims, self._eps)
+        ptrs = tuple(t.data_ptr() for t in (z0, out, cf, cond_t, c_z, c_v)) + self._weight_ptrs
+        if origin is None:
+            _fused.sample(ptrs, dims, self._eps)
+        else:  # positions: origin + dt * FUT_VEL_SCALE * cumsum(z)
+            scale = float(self.config.dt) * FUT_VEL_SCALE
+            _fused.sample(ptrs, dims, self._eps, (origin.data_ptr(), scale))
         return out
 
 
