@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from cddm.eval.manifest import MANIFEST_NAME, ManifestEntry, append_entries
 from tools.report.index import ResultIndex
 from tools.report.results import write_results
@@ -265,6 +267,30 @@ def test_the_cpd_configuration_is_chosen_by_the_stated_val_rule(tmp_path: Path) 
         [Candidate("exact", 0.75, 0.2, 0.4), Candidate("exact", 0.25, 0.2, 0.4)]
     ) == Candidate("exact", 0.25, 0.2, 0.4)
     assert choose([]) is None
+    # the drivers' entry point: not before all eight configurations are complete
+    from tools.report.sweep import main as choose_main
+
+    assert choose_main([str(cpu)]) == 1
+
+
+def test_the_choice_is_printed_once_every_configuration_is_complete(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cddm.data.ethucy import SCENES
+    from tools.report.sweep import LAMBDAS, TARGETS, main, run_name
+
+    cpu = tmp_path / "cpu"
+    for target in TARGETS:
+        for lam in LAMBDAS:
+            for s in SCENES:
+                res = _eval([2], 0.2)
+                # paper / 0.75 is best by val minFDE at K=2
+                fde = 0.40 if (target, lam) == ("paper", 0.75) else 0.45
+                res["results"]["2"]["min_fde"]["mean"] = fde
+                name = run_name(target, lam)
+                _put(cpu, f"{s}/{name}.json", res, name, split="val")
+    assert main([str(cpu)]) == 0
+    assert capsys.readouterr().out == "paper\t0.75\n"
 
 
 def test_sampler_benchmark_section_marks_each_goal(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ entries (``scripts/run_val_sweep.sh``).
 from __future__ import annotations
 
 import statistics
+import sys
 from dataclasses import dataclass
 
 from cddm.data.ethucy import SCENES
@@ -58,3 +59,28 @@ def choose(cands: list[Candidate]) -> Candidate | None:
     best_fde = min(c.val_fde for c in cands)
     tied = [c for c in cands if c.val_fde <= best_fde + TIE_M]
     return min(tied, key=lambda c: (c.val_ade, c.lam))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tools.report.sweep RESULTS``: print the chosen ``TARGET<TAB>LAMBDA``
+    once every configuration has its five val results (exit 1 until then), for the
+    drivers that evaluate the choice on test and publish it."""
+    import argparse
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("results", type=Path, help="a results directory with a manifest.jsonl")
+    args = ap.parse_args(argv)
+    cands = candidates(ResultIndex.open(args.results))
+    want = len(TARGETS) * len(LAMBDAS)
+    if len(cands) < want:
+        print(f"{len(cands)} of {want} configurations have all five val results", file=sys.stderr)
+        return 1
+    best = choose(cands)
+    assert best is not None
+    print(f"{best.target}\t{best.lam:g}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
