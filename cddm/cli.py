@@ -265,10 +265,41 @@ def _distill_lambdas(
     return 0
 
 
+def _publish_checkpoints(reg: Any, model: str, checkpoints: list[Path]) -> int:
+    """``cddm registry publish``: each checkpoint as its card's version of ``model``."""
+    from cddm.store import checkpoint
+    from cddm.store.registry import RegistryError
+
+    for ck in checkpoints:
+        try:
+            net, card = checkpoint.load_checkpoint(ck)
+        except (OSError, ValueError, checkpoint.CheckpointError) as exc:
+            print(f"cddm: error: {ck}: {exc}", file=sys.stderr)
+            return 2
+        version = card.version_name()
+        if model in reg.models() and version in reg.versions(model):
+            if reg.card(model, version).weights_sha256 == card.weights_sha256:
+                print(f"{model}/{version}: already there")
+                continue
+            print(f"cddm: error: {model}/{version} exists with other weights", file=sys.stderr)
+            return 2
+        try:
+            print(reg.publish(model, version, net, card))
+        except RegistryError as exc:
+            print(f"cddm: error: {exc}", file=sys.stderr)
+            return 2
+    return 0
+
+
 def cmd_registry(args: argparse.Namespace) -> int:
     from cddm.store.registry import Registry, RegistryError
 
     reg = Registry(args.root)
+    if args.action == "publish":
+        if args.model is None or not args.checkpoint:
+            print("cddm: error: registry publish needs --model and --checkpoint", file=sys.stderr)
+            return 2
+        return _publish_checkpoints(reg, args.model, [Path(c) for c in args.checkpoint])
     if args.action in ("show", "export"):
         missing = [f"--{n}" for n in ("model", "version") if getattr(args, n) is None]
         if args.action == "export" and args.dest is None:
@@ -420,12 +451,19 @@ def _add_distill(sub: Any) -> None:
 
 def _add_registry(sub: Any) -> None:
     """cddm registry"""
-    p = sub.add_parser("registry", help="list | show | verify | export registry versions")
-    p.add_argument("action", choices=("list", "show", "verify", "export"))
+    p = sub.add_parser("registry", help="list | show | verify | export | publish registry versions")
+    p.add_argument("action", choices=("list", "show", "verify", "export", "publish"))
     p.add_argument("--root", default="registry", help="registry directory (default: ./registry)")
     p.add_argument("--model", default=None)
     p.add_argument("--version", default=None)
     p.add_argument("--dest", default=None, help="export: destination registry root")
+    p.add_argument(
+        "--checkpoint",
+        nargs="+",
+        default=None,
+        help="publish: checkpoint directories (weights + card) added to --model, each "
+        "as its card's version name; a version already there with the same weights is skipped",
+    )
     p.set_defaults(func=cmd_registry)
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from cddm.cli import main
+from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card
 from cddm.store.registry import Registry, RegistryError
@@ -92,3 +93,29 @@ def test_export_copies_byte_for_byte(tmp_path: Path, tiny_model, capsys) -> None
     assert (out / checkpoint.WEIGHTS).read_bytes() == (src / checkpoint.WEIGHTS).read_bytes()
     assert main(["registry", "list", "--root", str(tmp_path / "b")]) == 0
     assert "v1" in capsys.readouterr().out
+
+
+def test_publish_checkpoints_from_a_run(tmp_path: Path, tiny_model, capsys) -> None:
+    """``cddm registry publish``: a run's round checkpoints become versions named by
+    their cards; publishing again skips them; other weights under a taken name fail."""
+    cks = []
+    for n, k in ((1, 4), (2, 2)):
+        ck = tmp_path / "run" / f"round0{n}-k{k}" / "student"
+        checkpoint.save_checkpoint(
+            ck, tiny_model, Card(role="student", steps=k, method="cpd", round=n)
+        )
+        cks.append(str(ck))
+    root = str(tmp_path / "reg")
+    args = ["registry", "publish", "--root", root, "--model", "eth", "--checkpoint", *cks]
+    assert main(args) == 0
+    reg = Registry(root)
+    assert reg.versions("eth") == ["r01-student-k4", "r02-student-k2"]
+    assert reg.servable("eth") == {4: "r01-student-k4", 2: "r02-student-k2"}
+    assert main(args) == 0 and "already there" in capsys.readouterr().out
+    assert main(["registry", "verify", "--root", root]) == 0
+    other = tmp_path / "other" / "student"
+    changed = TrajectoryModel(tiny_model.config)  # fresh weights, the same card name
+    checkpoint.save_checkpoint(other, changed, Card(role="student", steps=2, method="cpd", round=2))
+    cmd = ["registry", "publish", "--root", root, "--model", "eth", "--checkpoint", str(other)]
+    assert main(cmd) == 2
+    assert main(["registry", "publish", "--root", root, "--model", "eth"]) == 2
