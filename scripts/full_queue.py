@@ -65,6 +65,10 @@ def jobs(scenes: tuple[str, ...] = SCENES) -> list[Job]:
     # `all` first after ETH: it is the shipped model, and two slots want two jobs
     order = {"pretrain-eth": 0, "pretrain-all": 1}
     out.sort(key=lambda j: order.get(j.name, 2))
+    # test once, with the configuration chosen on val over all five scenes
+    if tuple(scenes) == SCENES:
+        after = tuple(f"{k}-{s}" for s in scenes for k in ("sweep", "pd"))
+        out.append(Job("test", ["scripts/run_full_test.sh"], {}, after))
     return out
 
 

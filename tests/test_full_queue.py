@@ -68,6 +68,8 @@ def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
     for scene in queue.SCENES:
         assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
     assert all(set(j.after) <= set(names) for j in jobs)
+    test = next(j for j in jobs if j.name == "test")  # after every sweep and PD run
+    assert set(test.after) == {f"{k}-{s}" for s in queue.SCENES for k in ("sweep", "pd")}
     assert all((ROOT / j.command[0]).exists() for j in jobs)
 
 

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The paper-budget runs on the **test** split, once (issue 11), after the val sweep:
+# the CPD configuration chosen on val (`python -m tools.report.sweep RESULTS`, which
+# refuses until all eight configurations are complete; or CHOICE="<target> <lambda>"),
+# then per leave-one-out scene:
+#   baseline  the H=256 teacher at 128 steps (on TEACHER_WINDOWS test windows: 128
+#             steps of the large model over every window is days on this CPU)
+#   ddim      the pretrained H=16 student at K = 4 and 2
+#   pd        every round of PD (H=16), each at its own K
+#   cddm      every round of the chosen configuration's student, each at its own K
+# recorded in RESULTS/manifest.jsonl under those run names (split test). Then
+# REGISTRY/<scene> (registry-benchmark/ by default) receives the chosen
+# configuration's student of every round, and the registry is verified.
+# Resumable: finished evaluations are skipped, published versions kept.
+#   nohup scripts/run_full_test.sh > runs/full_test.log 2>&1 &
+set -euo pipefail
+cd "$(dirname "$0")/.."
+CDDM="${CDDM:-.venv/bin/cddm}"
+PY="${PY:-.venv/bin/python}"
+RUNS="${RUNS:-runs/full}"
+RESULTS="${RESULTS:-results/full}"
+SCENES="${SCENES:-eth hotel univ zara1 zara2}"
+TEACHER_WINDOWS="${TEACHER_WINDOWS:-256}"
+REGISTRY="${REGISTRY:-registry-benchmark}"
+: "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
+manifest="$RESULTS/manifest.jsonl"
+students=()  # every test window unless WINDOWS is set
+[ -n "${WINDOWS:-}" ] && students=(--max-windows "$WINDOWS")
+choice="${CHOICE:-$("$PY" -m tools.report.sweep "$RESULTS")}"
+read -r target lam <<< "$choice"
+echo "$(date -u +%H:%M:%S) chosen on val: target $target, lambda $lam"
+for scene in $SCENES; do
+  run="$RUNS/$scene"; res="$RESULTS/$scene/test"; mkdir -p "$res"
+  ev() {  # ev OUT CHECKPOINT STEPS RUN [evaluate args]
+    local out="$1" ck="$2" k="$3" name="$4"; shift 4
+    [ -f "$out" ] || "$CDDM" evaluate --scene "$scene" --checkpoint "$ck" --steps "$k" \
+      --split test "$@" --manifest "$manifest" --run "$name" --out "$out" > /dev/null
+  }
+  echo "$(date -u +%H:%M:%S) test $scene"
+  ev "$res/baseline-k128.json" "$run/teacher/best" 128 baseline --max-windows "$TEACHER_WINDOWS"
+  ev "$res/ddim.json" "$run/student/best" 4,2 ddim "${students[@]}"
+  for pair in "pd-exact pd" "sweep-$target/lam$lam cddm"; do
+    read -r dir name <<< "$pair"
+    rounds=$("$PY" -m tools.rounds "$run/$dir" --role student)
+    while IFS=$'\t' read -r k ck; do
+      [ -n "$k" ] || continue
+      ev "$res/$name-k$k.json" "$ck" "$k" "$name" "${students[@]}"
+    done <<< "$rounds"
+  done
+  mapfile -t cks < <("$PY" -m tools.rounds "$run/sweep-$target/lam$lam" --role student | cut -f2)
+  "$CDDM" registry publish --root "$REGISTRY" --model "$scene" --checkpoint "${cks[@]}" > /dev/null
+done
+"$CDDM" registry verify --root "$REGISTRY"
+echo "$(date -u +%H:%M:%S) done"

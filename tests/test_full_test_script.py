@@ -1,0 +1,73 @@
+"""The test-evaluation driver end to end on the smoke preset and the synthetic scene:
+the val sweep's chosen student, PD, DDIM and the Baseline evaluated on test, and
+registry-benchmark/ built from the chosen student of every round."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from cddm.cli import main
+from cddm.eval.manifest import read_manifest
+from cddm.store.registry import Registry
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_full_test_driver_evaluates_once_and_publishes(
+    tmp_path: Path, synthetic_root: Path
+) -> None:
+    runs, results, reg = tmp_path / "runs", tmp_path / "results", tmp_path / "bench-registry"
+    common = ["--preset", "smoke", "--data-root", str(synthetic_root), "--no-progress"]
+    assert main(["pretrain", "--scene", "eth", *common, "--out", str(runs / "eth")]) == 0
+    pd = ["--teacher", str(runs / "eth" / "student" / "best"), "--method", "pd", "--lam", "0"]
+    out = ["--out", str(runs / "eth" / "pd-exact")]
+    assert main(["distill", "--scene", "eth", *common, *pd, "--target", "exact", *out]) == 0
+    env = {
+        **os.environ,
+        "PRESET": "smoke",
+        "RUNS": str(runs),
+        "RESULTS": str(results),
+        "SCENES": "eth",
+        "LAMS": "0.5",  # one lambda per target is enough here
+        "WINDOWS": "8",
+        "TEACHER_WINDOWS": "4",
+        "REGISTRY": str(reg),
+        "CDDM_DATA_ROOT": str(synthetic_root),
+        "CDDM": str(Path(sys.executable).parent / "cddm"),
+        "PY": sys.executable,
+    }
+    sweep = subprocess.run(
+        ["bash", "scripts/run_val_sweep.sh"], cwd=ROOT, env=env, capture_output=True, text=True
+    )
+    assert sweep.returncode == 0, sweep.stdout + sweep.stderr
+    # one scene of five: the stated rule refuses to choose, so the driver stops
+    refused = subprocess.run(
+        ["bash", "scripts/run_full_test.sh"], cwd=ROOT, env=env, capture_output=True, text=True
+    )
+    assert refused.returncode != 0 and "configurations" in refused.stderr
+    env["CHOICE"] = "exact 0.5"
+    for _ in range(2):  # the second run finds everything done
+        res = subprocess.run(
+            ["bash", "scripts/run_full_test.sh"], cwd=ROOT, env=env, capture_output=True, text=True
+        )
+        assert res.returncode == 0, res.stdout + res.stderr
+    test = [e for e in read_manifest(results / "manifest.jsonl") if e.split == "test"]
+    got = sorted((e.run, e.steps) for e in test)
+    assert got == sorted(
+        [
+            ("baseline", 128),
+            ("ddim", 4),
+            ("ddim", 2),
+            ("pd", 4),
+            ("pd", 2),
+            ("cddm", 4),
+            ("cddm", 2),
+        ]
+    )
+    registry = Registry(reg)
+    assert registry.models() == ["eth"]
+    assert set(registry.servable("eth")) == {4, 2}
+    assert all(registry.card("eth", v).lam == 0.5 for v in registry.versions("eth"))
