@@ -169,11 +169,17 @@ def build_grpc_client(into: Path) -> Path | None:
 
 def serialized_request(body: Path, out: Path) -> Path:
     """``body`` (the REST JSON) as a serialized cddm.v1.PredictRequest."""
+    out.write_bytes(grpc_message(body).SerializeToString())
+    return out
+
+
+def grpc_message(body: Path) -> Any:
+    """The cddm.v1.PredictRequest of a REST JSON request file."""
     from service.proto import load
 
     pb2, _ = load()
     req = json.loads(body.read_text())
-    msg = pb2.PredictRequest(
+    return pb2.PredictRequest(
         agents=[
             pb2.Agent(id=a["id"], history=[v for p in a["history"] for v in p])
             for a in req["agents"]
@@ -182,8 +188,6 @@ def serialized_request(body: Path, out: Path) -> Path:
         num_samples=req["num_samples"],
         targets=req.get("targets", []),
     )
-    out.write_bytes(msg.SerializeToString())
-    return out
 
 
 CLIENT: Path | None = None  # the compiled gRPC client, when it could be built
@@ -216,17 +220,8 @@ def grpc_client(args: argparse.Namespace) -> None:
 
     from service.proto import load
 
-    pb2, pb2_grpc = load()
-    req_json = json.loads(Path(args.request).read_text())
-    msg = pb2.PredictRequest(
-        agents=[
-            pb2.Agent(id=a["id"], history=[v for p in a["history"] for v in p])
-            for a in req_json["agents"]
-        ],
-        steps=req_json["steps"],
-        num_samples=req_json["num_samples"],
-        targets=req_json.get("targets", []),
-    )
+    _, pb2_grpc = load()
+    msg = grpc_message(Path(args.request))
     with grpc_lib.insecure_channel(f"127.0.0.1:{args.port}") as ch:
         stub = pb2_grpc.TrajectoryPredictorStub(ch)
         for _ in range(5):

@@ -221,9 +221,7 @@ class FusedPlan(InferencePlan):
             raise ValueError(f"nbr_mask {nbr_m.shape} vs nbr {nbr.shape}")
         if rows and not ego_m[:, -1].all():
             raise ValueError("the ego's current (last) step must be observed")
-        if noise.dim() != 4 or noise.shape[0] != rows or noise.shape[2:] != (self.horizon, 2):
-            want = f"[{rows}, N, {self.horizon}, 2]"
-            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
+        self._check_noise(noise, rows)
         assert _fused is not None
         state, hh, he, n_cond = self._enc_dims
         cond_f = torch.empty(rows, n_cond, dtype=torch.float32)
@@ -252,9 +250,7 @@ class FusedPlan(InferencePlan):
     def sample(self, batch: Batch, *, steps: int, noise: Tensor) -> Tensor:
         """:meth:`InferencePlan.sample`, integrated to world positions natively too."""
         rows = batch.hist.shape[0]
-        if noise.dim() != 4 or noise.shape[0] != rows or noise.shape[2:] != (self.horizon, 2):
-            want = f"[{rows}, N, {self.horizon}, 2]"
-            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
+        self._check_noise(noise, rows)
         origin = batch.origin.to(torch.float32).contiguous()
         return self._denoise(noise, self._context(batch), steps, origin=origin)
 

@@ -182,13 +182,15 @@ class InferencePlan:
     @torch.inference_mode()
     def sample(self, batch: Batch, *, steps: int, noise: Tensor) -> Tensor:
         """World positions [B, N, P, 2] from K = ``steps`` DDIM steps on ``noise`` [B, N, P, 2]."""
-        rows = batch.hist.shape[0]
-        if noise.dim() != 4 or noise.shape[0] != rows or noise.shape[2:] != (self.horizon, 2):
-            want = f"[{rows}, N, {self.horizon}, 2]"
-            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
+        self._check_noise(noise, batch.hist.shape[0])
         cond_f = self._context(batch)
         z = self._denoise(noise, cond_f, steps)
         return integrate_velocity(z, batch.origin[:, None, :], self.config.dt)
+
+    def _check_noise(self, noise: Tensor, rows: int) -> None:
+        if noise.dim() != 4 or noise.shape[0] != rows or noise.shape[2:] != (self.horizon, 2):
+            want = f"[{rows}, N, {self.horizon}, 2]"
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {want}")
 
     def _context(self, batch: Batch) -> Tensor:
         """Every layer's gate and shift pre-activations from f: [B, C], once per request."""

@@ -12,16 +12,9 @@ from cddm.data.features import batch_from_positions, collate
 from cddm.model import fused
 from cddm.model.inference import InferencePlan
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
+from tests.model.test_inference import _randomise
 
 BUILT = pytest.mark.skipif(not fused.available(), reason="cddm.model._fused not built")
-
-
-def _randomise(model: TrajectoryModel, seed: int) -> TrajectoryModel:
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.add_(0.1 * torch.randn(p.shape, generator=gen))
-    return model.eval()
 
 
 def _scene(agents: int, neighbours: int, seed: int):
