@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -14,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from cddm.data.features import Batch, batch_from_positions
 from cddm.model.fused import FusedPlan
@@ -77,6 +79,8 @@ class DataPlane:
         )
         self.draining = False
         self.inflight = 0
+        # the noise of unseeded requests (used on the compute thread only)
+        self._stream = torch.Generator().manual_seed(int.from_bytes(os.urandom(8), "little"))
         # Metric children by label values (labels() takes a lock and checks per call).
         self._counted: dict[tuple[str, str, str, str], Any] = {}
         self._timed: dict[tuple[str, str, str], Any] = {}
@@ -223,22 +227,32 @@ class DataPlane:
         for w in works:
             queued.observe(max(0.0, now - seconds - w.enqueued))
 
-    def _compute(self, works: list[Work]) -> list[np.ndarray]:
-        """One sampler call for all target agents x samples of ``works`` (worker thread)."""
-        w0 = works[0]
-        _, plan = self.store.get(w0.model).by_steps[w0.steps]
-        # Noise per request from its own seed, drawn here so that every torch op of
-        # a request runs on the compute thread (none on the event loop's).
-        horizon = plan.config.horizon
-        noise = torch.cat(
+    def _noise(self, works: list[Work], horizon: int) -> Tensor:
+        """The noise ``[sum A, N, P, 2]`` of ``works``: a seeded request's from its seed
+        alone, the others' in one draw from the service's stream (a generator of this
+        thread's own: every torch op of a request runs here, none on the event loop)."""
+        n = works[0].num_samples
+        if not any(w.seeded for w in works):
+            shape = (sum(w.agents for w in works), n, horizon, 2)
+            return torch.randn(shape, generator=self._stream)
+        return torch.cat(
             [
                 torch.randn(
-                    (w.agents, w.num_samples, horizon, 2),
-                    generator=torch.Generator().manual_seed(w.seed),
+                    (w.agents, n, horizon, 2),
+                    generator=torch.Generator().manual_seed(w.seed)
+                    if w.seed is not None
+                    else self._stream,
                 )
                 for w in works
             ]
         )
+
+    def _compute(self, works: list[Work]) -> list[np.ndarray]:
+        """One sampler call for all target agents x samples of ``works`` (worker thread)."""
+        w0 = works[0]
+        _, plan = self.store.get(w0.model).by_steps[w0.steps]
+        horizon = plan.config.horizon
+        noise = self._noise(works, horizon)
         if isinstance(plan, FusedPlan):  # features computed natively from the positions
             ego, ego_mask, nbr, nbr_mask = work_positions(works)
             out = plan.sample_positions(ego, ego_mask, nbr, nbr_mask, steps=w0.steps, noise=noise)

@@ -34,8 +34,8 @@ class Work:
     ego: float32 [A, T, 2] target histories (left-padded to the model's
     history length T), ego_mask bool [A, T]; nbr float32 [A, M, T, 2] the
     other agents within the neighbour radius, nbr_mask bool [A, M, T];
-    seed: the request's noise seed (drawn at random when the client gave none);
-    the noise [A, N, P, 2] is drawn from it alone, in the compute thread.
+    seed: the client's noise seed: the noise [A, N, P, 2] is drawn from it alone,
+    in the compute thread; None: from the service's own random stream.
     """
 
     model: str
@@ -47,14 +47,17 @@ class Work:
     ego_mask: np.ndarray
     nbr: np.ndarray
     nbr_mask: np.ndarray
-    seed: int
-    seeded: bool
+    seed: int | None
     deadline: float | None = None
     enqueued: float = 0.0
 
     @property
     def agents(self) -> int:
         return len(self.target_ids)
+
+    @property
+    def seeded(self) -> bool:
+        return self.seed is not None
 
 
 @dataclass(frozen=True)

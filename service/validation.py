@@ -5,7 +5,6 @@ the same messages."""
 from __future__ import annotations
 
 import math
-import os
 from typing import Any
 
 import numpy as np
@@ -86,8 +85,9 @@ def _scalars(
 
 def _agents(
     req: PredictRequest, settings: Settings, max_len: int
-) -> tuple[list[str], list[np.ndarray]]:
-    """The agent ids and their [n, 2] float64 histories, in request order."""
+) -> tuple[list[str], np.ndarray | list[np.ndarray]]:
+    """The agent ids and their float64 histories in request order: one ``[A, n, 2]``
+    array when all have one length (the usual request), else a list of ``[n_i, 2]``."""
     agents = list(req.agents)
     if not agents:
         raise invalid("agents", "agents must not be empty")
@@ -105,7 +105,7 @@ def _agents(
                 raise invalid(f"agents[{i}].id", f"duplicate agent id {aid!r}")
             seen.add(aid)
             ids.append(aid)
-        return ids, list(fast)
+        return ids, fast
     for i, (aid, hist) in enumerate(agents):
         if not isinstance(aid, str) or not aid:
             raise invalid(f"agents[{i}].id", f"agents[{i}].id must be a non-empty string")
@@ -132,26 +132,28 @@ def _targets(req: PredictRequest, ids: list[str]) -> list[str]:
 
 
 def _scene(
-    hists: list[np.ndarray], targets: np.ndarray, length: int
+    hists: np.ndarray | list[np.ndarray], targets: np.ndarray, length: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Model inputs of one scene, by the rules training windows use (cddm.data.neighbours).
 
-    ``hists``: every agent present now, in request order (float64 ``[n_i, 2]``);
-    ``targets``: int ``[A]`` rows of the agents to predict. Returns ego float32
-    ``[A, length, 2]``, ego_mask ``[A, length]``, nbr float32 ``[A, M, length, 2]``
-    (``M >= 1``, nearest first) and nbr_mask ``[A, M, length]``.
+    ``hists``: every agent present now, in request order (float64 ``[A, n, 2]``, or a
+    list of ``[n_i, 2]``); ``targets``: int ``[A]`` rows of the agents to predict.
+    Returns ego float32 ``[A, length, 2]``, ego_mask ``[A, length]``, nbr float32
+    ``[A, M, length, 2]`` (``M >= 1``, nearest first) and nbr_mask ``[A, M, length]``.
     """
-    pos, mask = pad_histories(hists, length)
-    now = np.array([h[-1] for h in hists])  # float64, as given
-    offsets, rows = scene_neighbours(now, targets, NEIGHBOUR_RADIUS)
-    counts = offsets[1:] - offsets[:-1]
-    a = np.repeat(np.arange(len(targets)), counts)  # the target of each neighbour row
-    k = np.arange(rows.shape[0]) - offsets[a]  # its slot, nearest first
-    m = max(int(counts.max()), 1)
-    nbr = np.zeros((len(targets), m, length, 2), np.float32)
-    nbr_mask = np.zeros((len(targets), m, length), bool)
-    nbr[a, k] = pos[rows]
-    nbr_mask[a, k] = mask[rows]
+    if isinstance(hists, np.ndarray) and hists.shape[1] == length:  # all full: no padding
+        pos, mask = hists.astype(np.float32), np.ones(hists.shape[:2], bool)
+        now = hists[:, -1]
+    else:
+        pos, mask = pad_histories(list(hists), length)
+        now = np.array([h[-1] for h in hists])  # float64, as given
+    rows, valid = scene_neighbours(now, targets, NEIGHBOUR_RADIUS)
+    a, m = len(targets), rows.shape[1]
+    nbr = np.zeros((a, max(m, 1), length, 2), np.float32)
+    nbr_mask = np.zeros((a, max(m, 1), length), bool)
+    if m:
+        nbr[:, :m] = np.where(valid[:, :, None, None], pos[rows], np.float32(0))
+        nbr_mask[:, :m] = mask[rows] & valid[:, :, None]
     return pos[targets], mask[targets], nbr, nbr_mask
 
 
@@ -163,7 +165,6 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
     index = {aid: i for i, aid in enumerate(ids)}
     tidx = np.array([index[x] for x in targets], dtype=np.int64)
     ego, ego_mask, nbr, nbr_mask = _scene(hists, tidx, loaded.summary.history)
-    seed = req.seed if req.seed is not None else int.from_bytes(os.urandom(8), "little")
     if req.deadline is not None and math.isnan(req.deadline):
         raise ServiceError("bad_request", "invalid deadline", "X-Request-Timeout-Ms")
     return Work(
@@ -176,7 +177,6 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
         ego_mask=ego_mask,
         nbr=nbr,
         nbr_mask=nbr_mask,
-        seed=seed,
-        seeded=req.seed is not None,
+        seed=req.seed,
         deadline=req.deadline,
     )

@@ -85,11 +85,26 @@ def select_neighbours(
 def scene_neighbours(
     xy: np.ndarray, egos: np.ndarray, radius: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`select_neighbours` for one step at which every agent is present:
-    ``xy`` float ``[N, 2]`` in agent order, ``egos`` int ``[A]`` rows of ``xy``."""
+    """The rule for one step at which every agent is present (the service's request),
+    dense: ``xy`` float ``[N, 2]`` in agent order, ``egos`` int ``[A]`` rows of ``xy``.
+
+    Returns ``(rows, valid)``: int64 ``[A, m]`` rows of ``xy`` of each ego's
+    neighbours, nearest first and ties in agent order, and bool ``[A, m]`` (False
+    past an ego's count); ``m`` is the largest count (0 when nobody has one). The
+    same neighbours, in the same order, as :func:`select_neighbours` (tested): the
+    distances are the same expression, and a stable sort along agent order by
+    distance is what its lexsort does within one ego.
+    """
     egos = np.asarray(egos, dtype=np.int64).reshape(-1)
-    n, a = xy.shape[0], egos.shape[0]
-    return _nearest_within(xy, np.repeat(np.arange(a), n), np.tile(np.arange(n), a), egos, radius)
+    a = egos.shape[0]
+    d = xy[None, :, :] - xy[egos][:, None, :]
+    dist = np.sqrt(np.add.reduce(d * d, axis=-1))  # [A, N]
+    keep = dist <= radius
+    keep[np.arange(a), egos] = False
+    counts = keep.sum(axis=1)
+    m = int(counts.max(initial=0))
+    order = np.argsort(np.where(keep, dist, np.inf), axis=1, kind="stable")[:, :m]
+    return order.astype(np.int64, copy=False), np.arange(m) < counts[:, None]
 
 
 def left_pad(window: np.ndarray, n_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

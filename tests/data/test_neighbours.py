@@ -31,9 +31,31 @@ def test_neighbours_inclusive_nearest_first_ties_in_agent_order() -> None:
     assert rows[5:9].tolist() == [2, 0, 1, 5]  # a3: a2 (1 m), a0 (2 m), a1 and a5 (2.83, 3)
     assert offsets.dtype == rows.dtype == np.int64
     # one step with everyone present (the service's case): the same answer
-    one_offsets, one_rows = scene_neighbours(xy[:6], np.array([0, 3]), 3.0)
-    assert one_offsets.tolist() == [0, 4, 8]
-    assert one_rows.tolist() == rows[0:4].tolist() + rows[5:9].tolist()
+    dense, valid = scene_neighbours(xy[:6], np.array([0, 3]), 3.0)
+    assert dense.tolist() == [rows[0:4].tolist(), rows[5:9].tolist()] and valid.all()
+    assert dense.dtype == np.int64
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_dense_scene_rule_is_the_csr_rule(seed: int) -> None:
+    # random scenes on a coarse grid, so that ties and exact-radius distances occur
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 30))
+    xy = rng.integers(-4, 5, size=(n, 2)).astype(np.float64) * 0.75
+    egos = rng.choice(n, size=int(rng.integers(1, n + 1)), replace=False)
+    offsets, rows = select_neighbours(
+        xy, np.array([0, n]), np.zeros(egos.size, np.int64), egos, 3.0
+    )
+    dense, valid = scene_neighbours(xy, egos, 3.0)
+    assert dense.shape == valid.shape == (egos.size, int(np.diff(offsets).max(initial=0)))
+    for a in range(egos.size):
+        assert dense[a][valid[a]].tolist() == rows[offsets[a] : offsets[a + 1]].tolist()
+        assert valid[a].tolist() == sorted(valid[a].tolist(), reverse=True)  # a prefix
+
+
+def test_nobody_near_gives_no_dense_column() -> None:
+    dense, valid = scene_neighbours(np.array([[0.0, 0.0], [50.0, 0.0]]), np.array([0, 1]), 3.0)
+    assert dense.shape == valid.shape == (2, 0)
 
 
 def test_no_neighbours_gives_empty_segments() -> None:

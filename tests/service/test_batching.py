@@ -25,8 +25,7 @@ def _work(tag: float, agents: int = 1) -> Work:
         ego_mask=np.ones((agents, 8), bool),
         nbr=np.zeros((agents, 1, 8, 2), np.float32),
         nbr_mask=np.zeros((agents, 1, 8), bool),
-        seed=0,
-        seeded=False,
+        seed=None,
     )
 
 
@@ -86,3 +85,25 @@ def test_at_a_high_rate_the_window_gathers_later_arrivals() -> None:
     elapsed = asyncio.run(run())
     assert sizes == [1, 2]
     assert elapsed >= 0.2
+
+
+def test_noise_seeded_from_its_seed_alone_unseeded_from_the_stream() -> None:
+    from types import SimpleNamespace
+
+    import torch
+
+    from service.dataplane import DataPlane
+
+    plane = SimpleNamespace(_stream=torch.Generator().manual_seed(1))
+    a, b = _work(0.0, agents=2), _work(1.0, agents=3)
+    merged = DataPlane._noise(plane, [a, b], 12)  # type: ignore[arg-type]
+    assert merged.shape == (5, 3, 12, 2)
+    assert not torch.equal(merged[0], merged[1])  # every agent its own draw
+    again = DataPlane._noise(plane, [a, b], 12)  # type: ignore[arg-type]
+    assert not torch.equal(merged, again)  # the stream moves on
+    a.seed = 7
+    seeded = DataPlane._noise(plane, [a], 12)  # type: ignore[arg-type]
+    want = torch.randn((2, 3, 12, 2), generator=torch.Generator().manual_seed(7))
+    assert torch.equal(seeded, want)
+    mixed = DataPlane._noise(plane, [a, b], 12)  # type: ignore[arg-type]
+    assert torch.equal(mixed[:2], want) and mixed.shape == (5, 3, 12, 2)
