@@ -349,5 +349,12 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
         limit=max_body_bytes,
         on_reject=lambda: plane.record_rejection("rest", "payload_too_large"),
     )
-    app.add_middleware(FastPredict, plane=plane, limit=max_body_bytes)  # outermost of ours
     return app
+
+
+def asgi_app(plane: DataPlane, *, max_body_bytes: int) -> ASGIApp:
+    """What uvicorn serves: :class:`FastPredict` in front of the FastAPI app, outside
+    FastAPI's own middleware stack too (its error, telemetry and body-limit layers
+    cost about 3% of the event loop per request at saturation; FastPredict answers
+    every failure with the error envelope itself)."""
+    return FastPredict(create_app(plane, max_body_bytes=max_body_bytes), plane, max_body_bytes)

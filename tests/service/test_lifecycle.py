@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 
 from service.main import build_plane
-from service.rest import create_app
+from service.rest import asgi_app
 from tests.service.conftest import settings_for
 from tests.service.test_rest import SCENE, walker
 
@@ -35,7 +35,7 @@ def _slow_plane(registry: Path, delay: float, **kw: object):
 
 def test_queue_full_sheds_with_429_and_retry_after(tiny_registry: Path) -> None:
     plane = _slow_plane(tiny_registry, 0.3, queue_bound=1, batch_window_ms=0.0)
-    app = create_app(plane, max_body_bytes=1 << 20)
+    app = asgi_app(plane, max_body_bytes=1 << 20)
 
     async def go() -> list[httpx.Response]:
         async with httpx.AsyncClient(
@@ -62,7 +62,7 @@ def test_queue_full_sheds_with_429_and_retry_after(tiny_registry: Path) -> None:
 
 def test_deadline_passing_in_the_queue_gives_504(tiny_registry: Path) -> None:
     plane = _slow_plane(tiny_registry, 0.3, batch_window_ms=0.0)
-    app = create_app(plane, max_body_bytes=1 << 20)
+    app = asgi_app(plane, max_body_bytes=1 << 20)
 
     async def go() -> tuple[int, int]:
         async with httpx.AsyncClient(

@@ -15,7 +15,7 @@ from cddm.store.registry import Registry
 from service.errors import ServiceError
 from service.main import build_plane
 from service.models import ModelState, ModelStore
-from service.rest import create_app
+from service.rest import asgi_app
 from service.schemas import PredictRequest
 from tests.service.conftest import settings_for
 from tests.service.test_rest import SCENE
@@ -66,7 +66,7 @@ def test_a_failed_default_model_is_not_ready(two_models: Path) -> None:
     plane = build_plane(settings_for(two_models, default_model="broken"))
     plane.store.load_all(warmup=False)
     assert not plane.ready and plane.status == "failed"
-    app = create_app(plane, max_body_bytes=1 << 20)
+    app = asgi_app(plane, max_body_bytes=1 << 20)
 
     async def go() -> tuple[httpx.Response, httpx.Response, httpx.Response, httpx.Response]:
         async with httpx.AsyncClient(

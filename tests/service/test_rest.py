@@ -176,10 +176,10 @@ def _count(live: LiveService) -> float:
 
 def test_asgi_app_without_a_server(tiny_registry: Path) -> None:
     from service.main import build_plane
-    from service.rest import create_app
+    from service.rest import asgi_app
 
     plane = build_plane(settings_for(tiny_registry))
-    app = create_app(plane, max_body_bytes=1 << 20)
+    app = asgi_app(plane, max_body_bytes=1 << 20)
 
     async def go() -> tuple[int, int, int]:
         async with httpx.AsyncClient(
