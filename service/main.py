@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import importlib.util
 import logging
 import signal
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -29,7 +31,7 @@ from service.dataplane import DataPlane
 from service.grpc_server import build_server, set_serving
 from service.metrics import Metrics
 from service.models import ModelStore
-from service.rest import create_app
+from service.rest import asgi_app
 from service.settings import Settings
 
 log = logging.getLogger("cddm.service")
@@ -65,7 +67,7 @@ def build_plane(settings: Settings) -> DataPlane:
 
 async def serve(settings: Settings, started: asyncio.Future[Running] | None = None) -> None:
     plane = build_plane(settings)
-    app = create_app(plane, max_body_bytes=settings.max_body_bytes)
+    app = asgi_app(plane, max_body_bytes=settings.max_body_bytes)
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -111,6 +113,7 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
     if loading.done() and not stop.is_set():
         loading.result()  # re-raise a failure of the pass itself (one model's is recorded)
         plane.publish_model_info()
+        freeze_heap()
         if plane.store.ready:
             await set_serving(health, True)
             log.info("ready: %s", sorted(plane.store.models))
@@ -141,6 +144,15 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
     log.info("stopped")
 
 
+def freeze_heap() -> None:
+    """Move every object alive after start-up (torch, the models, the modules: about
+    200,000) out of the garbage collector's reach. Without this each full collection
+    walks them all: 10 collections of up to 88 ms in 8 s at saturation, the whole p99
+    (92 ms against 28 ms frozen, wrk with 32 connections; docs/benchmarks.md)."""
+    gc.collect()
+    gc.freeze()
+
+
 def http_parser(settings: Settings) -> str:
     """uvicorn's HTTP/1.1 implementation: httptools (C, llhttp) where installed, else h11."""
     if settings.http_parser != "auto":
@@ -161,6 +173,7 @@ def loop_factory(settings: Settings) -> Callable[[], asyncio.AbstractEventLoop] 
 def run(settings: Settings | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     settings = settings or Settings()
+    sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
     factory = loop_factory(settings)
     log.info(
         "event loop %s, HTTP parser %s",

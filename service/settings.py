@@ -47,4 +47,11 @@ class Settings(BaseSettings):
         description="auto: the native fused sampler where built, else PyTorch; fused: "
         "require it; torch: the PyTorch reference",
     )
+    # The compute thread gives the GIL up inside the native sampler and needs it back
+    # between calls; Python's default interval (5 ms) lets the busy event loop keep it
+    # that long each time. Measured at saturation (wrk, 48 connections, one target each):
+    # 5 ms 1,421 req/s, 1 ms 1,518, 0.2 ms 1,892-2,061, 0.1 ms 2,067, 0.05 ms 2,148.
+    switch_interval_ms: float = Field(
+        default=0.1, gt=0.0, le=100.0, description="GIL switch interval of the process"
+    )
     drain_seconds: float = Field(default=10.0, ge=0.0, description="grace period on SIGTERM")
