@@ -10,9 +10,11 @@ Measures, for the shipped students behind ``cddm serve`` on this machine:
   alternating blocks (the two servers run side by side, so both see the same
   machine);
 * the 64-agent scene (5 req/s, K = 2) on both protocols, fused;
-* throughput: single-target REST requests, open loop at rising rates, to the
-  highest rate sustained with p99 <= 50 ms (agent-predictions/s), against the raw
-  batched rate of the fused sampler (``results/bench_sampler.json``).
+* throughput: single-target REST requests from ``wrk`` (C, Debian; closed loop, a
+  few microseconds of client CPU per request where ``hey`` takes a good part of a
+  core at these rates) at rising connection counts, to the highest rate sustained
+  with p99 <= 50 ms (agent-predictions/s), against the raw batched rate of the
+  fused sampler (``results/bench_sampler.json``).
 
 The gRPC client is ``tools/grpc_client/client.cc`` (built here on demand where
 libgrpc++ and protoc are installed; Debian: libgrpc++-dev protobuf-compiler-grpc),
@@ -192,6 +194,43 @@ def grpc_message(body: Path) -> Any:
 
 CLIENT: Path | None = None  # the compiled gRPC client, when it could be built
 
+WRK_SCRIPT = """
+wrk.method = "POST"
+wrk.headers["Content-Type"] = "application/json"
+local f = assert(io.open(os.getenv("CDDM_BENCH_BODY"), "r"))
+wrk.body = f:read("*a")
+f:close()
+done = function(summary, latency, requests)
+  local e = summary.errors
+  io.write(string.format(
+    '{"requests": %d, "duration_us": %d, "errors": %d, "non2xx": %d, '
+    .. '"p50": %.3f, "p90": %.3f, "p99": %.3f, "max": %.3f}\\n',
+    summary.requests, summary.duration, e.connect + e.read + e.write + e.timeout, e.status,
+    latency:percentile(50) / 1e3, latency:percentile(90) / 1e3,
+    latency:percentile(99) / 1e3, latency.max / 1e3))
+end
+"""
+
+
+def wrk(url: str, body: Path, *, seconds: float, connections: int) -> dict[str, Any]:
+    """Closed-loop REST load: ``connections`` connections, each sending its next request
+    as soon as the last is answered (one wrk thread); latency percentiles in ms."""
+    script = body.with_suffix(".lua")
+    script.write_text(WRK_SCRIPT)
+    env = {**os.environ, "CDDM_BENCH_BODY": str(body)}
+    out = subprocess.run(
+        ["wrk", "-t1", f"-c{connections}", f"-d{seconds:g}s", "-s", str(script), url],
+        capture_output=True, text=True, check=True, env=env,
+    )  # fmt: skip
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    ok = got["requests"] - got["non2xx"]
+    return {
+        **{k: got[k] for k in ("p50", "p90", "p99", "max", "errors", "non2xx")},
+        "connections": connections,
+        "ok": ok,
+        "achieved_rps": ok / (got["duration_us"] / 1e6),
+    }
+
 
 def grpc(port: int, body: Path, *, seconds: float, rate: float) -> dict[str, Any]:
     if CLIENT is not None:
@@ -266,8 +305,9 @@ def main() -> None:
     if args.mode == "grpc-client":
         grpc_client(args)
         return
-    if shutil.which("hey") is None:
-        sys.exit("hey is not installed (Debian: apt-get install hey)")
+    for tool in ("hey", "wrk"):
+        if shutil.which(tool) is None:
+            sys.exit(f"{tool} is not installed (Debian: apt-get install {tool})")
     from cddm.eval.machine import describe
 
     global CLIENT
@@ -301,14 +341,10 @@ def main() -> None:
             "grpc": grpc(fused.grpc, bodies["scene"], seconds=2 * args.block_s, rate=5),
         }
         sweep = []
-        for rate in (250, 500, 1000, 1250, 1500, 2000, 3000):
-            # 100 req/s per connection: hey's connections start in step, so many slow ones
-            # send in bursts (25 req/s each gave bursts of 40 requests at 1,000 req/s)
-            step = hey(
-                fused.url(), bodies["one"], seconds=5, rate=rate, workers=max(1, rate // 100)
-            )
+        for connections in (4, 8, 16, 32, 48, 64, 96):
+            step = wrk(fused.url(), bodies["one"], seconds=5, connections=connections)
             sweep.append(step)
-            if step["ok"] == 0 or step["p99"] > 50 or step["achieved_rps"] < 0.9 * rate:
+            if step["ok"] == 0 or step["p99"] > 50 or step["errors"] or step["non2xx"]:
                 break
         result = {
             "machine": describe(),

@@ -349,8 +349,10 @@ def test_served_benchmark_section_marks_each_goal(tmp_path: Path) -> None:
         "low_rate": {"rest/fused": lat(2.0), "grpc/fused": lat(2.6), "rest/torch": lat(5.0)},
         "scene": {"rest": lat(29.0), "grpc": lat(31.0)},
         "sweep": [
-            {"offered_rps": 1000, "achieved_rps": 1000, "p50": 5, "p99": 20, "n": 5000},
-            {"offered_rps": 2000, "achieved_rps": 1700, "p50": 30, "p99": 80, "n": 8500},
+            {"connections": 8, "achieved_rps": 900, "p50": 5, "p99": 20, "ok": 4500},
+            {"connections": 16, "achieved_rps": 1000, "p50": 9, "p99": 40, "ok": 5000},
+            {"connections": 24, "achieved_rps": 1100, "p50": 9, "p99": 45, "ok": 5500, "non2xx": 3},
+            {"connections": 32, "achieved_rps": 1700, "p50": 30, "p99": 80, "ok": 8500},
         ],
         "raw_agents_per_s": 1200.0,
     }
@@ -362,6 +364,7 @@ def test_served_benchmark_section_marks_each_goal(tmp_path: Path) -> None:
     assert "| grpc | fused | 2.60 | 3.60 | 4.60 | 100 | <= 2.5 ms: NOT met |" in text
     assert "| rest | 29.00 | 30.00 | 31.00 | 100 | <= 30 ms: met |" in text
     assert "| grpc | 31.00 | 32.00 | 33.00 | 100 | <= 30 ms: NOT met |" in text
-    # 1,000/s is the best step within p99 50 ms: under 1,500 but 0.83 of the raw rate
+    # 1,000/s is the best step within p99 50 ms without failures: under 1,500 but 0.83 of
+    # the raw rate
     assert "1000 agent-predictions/s (goal >= 1500: NOT met)" in text
     assert "served / raw 0.83 (goal >= 0.8: met)" in text

@@ -232,8 +232,9 @@ def _served_section(s: dict[str, Any]) -> list[str]:
         "Generated from `results/bench_served.json`, written by `python scripts/bench_served.py`"
         f" ({s['wall_s']:.0f} s wall). Machine: {m['cpu']}, {m['cores']} cores; server "
         "(`cddm serve`, one torch thread) and clients on the same machine over loopback. REST "
-        "load from `hey` (rate-capped connections, each waiting for its answer: latency per "
-        f"request), gRPC from a {s.get('grpc_client', 'python (generated stubs)')} client in "
+        "load at low rates from `hey` (rate-capped connections, each waiting for its answer: "
+        "latency per request), at saturation from `wrk` (closed loop), gRPC from a "
+        f"{s.get('grpc_client', 'python (generated stubs)')} client in "
         "its own process (one channel, open loop, latency from the intended send time). One "
         "target with five "
         "neighbours, N = 20, K = 2. Low rate: 10 req/s; the fused and the PyTorch sampler run "
@@ -274,23 +275,22 @@ def _served_section(s: dict[str, Any]) -> list[str]:
     ok_steps = [
         r
         for r in s["sweep"]
-        if r.get("n") and r["p99"] <= p99_goal and r["achieved_rps"] >= 0.9 * r["offered_rps"]
+        if r.get("ok") and r["p99"] <= p99_goal and not r.get("errors") and not r.get("non2xx")
     ]
     best = max((r["achieved_rps"] for r in ok_steps), default=0.0)
     raw = s.get("raw_agents_per_s")
     lines += [
         "",
-        "Throughput: single-target REST requests (fused) at rising offered rates (`hey`, one "
-        "connection per 100 req/s offered, each waiting for its answers: past saturation the "
-        "offered rate is not kept, so the step counts only if >= 90% is answered), 5 s per "
-        "step, until p99 exceeds "
-        f"{p99_goal:g} ms or fewer than 90% are answered.",
+        "Throughput: single-target REST requests (fused) from `wrk` (one thread, closed loop: "
+        "each connection sends its next request when the last is answered, so the load "
+        "generator costs a few microseconds of CPU per request), 5 s per step at rising "
+        f"connection counts, until p99 exceeds {p99_goal:g} ms or a request fails.",
         "",
-        "| offered req/s | answered req/s | p50 ms | p99 ms |",
-        "|---|---|---|---|",
+        "| connections | answered req/s | p50 ms | p99 ms | failed |",
+        "|---|---|---|---|---|",
         *(
-            f"| {r['offered_rps']:g} | {r['achieved_rps']:.0f} | {_f(r.get('p50'))} | "
-            f"{_f(r.get('p99'))} |"
+            f"| {r['connections']} | {r['achieved_rps']:.0f} | {_f(r.get('p50'))} | "
+            f"{_f(r.get('p99'))} | {r.get('errors', 0) + r.get('non2xx', 0)} |"
             for r in s["sweep"]
         ),
         "",
