@@ -390,12 +390,17 @@ CDDM_INLINE void gemm_block(const float* x, int ldx, int din, const float* wt, c
       storeu(y + static_cast<long>(n0 + i) * ldy + o0 + 8 * j, acc[i][j]);
 }
 
-template <int NB>
+// NV output vectors per block: enough independent accumulators (NB x NV >= 8) to keep
+// both FMA pipes busy through their latency. A lone row (one target's ego LSTM, 69,632
+// weights per step) with 3 accumulators ran one FMA chain-latency per weight triple:
+// the encoder was 0.10 of the 0.61 ms of one target; with 8 it is load-bound instead.
+template <int NB, int NV>
 CDDM_INLINE void gemm_rows(const float* x, int ldx, int din, const float* wt, const float* b,
                            float* y, int ldy, int dout, int n0) {
   const int d8 = dout / 8 * 8;
   int o = 0;
-  for (; o + 24 <= d8; o += 24) gemm_block<NB, 3>(x, ldx, din, wt, b, y, ldy, dout, n0, o);
+  for (; o + 8 * NV <= d8; o += 8 * NV)
+    gemm_block<NB, NV>(x, ldx, din, wt, b, y, ldy, dout, n0, o);
   for (; o < d8; o += 8) gemm_block<NB, 1>(x, ldx, din, wt, b, y, ldy, dout, n0, o);
   for (o = d8; o < dout; o++)  // the last dout % 8 outputs, one by one
     for (int i = 0; i < NB; i++) {
@@ -409,8 +414,13 @@ CDDM_INLINE void gemm_rows(const float* x, int ldx, int din, const float* wt, co
 CDDM_INLINE void gemm(const float* x, int ldx, int rows, int din, const float* wt,
                       const float* b, float* y, int ldy, int dout) {
   int n = 0;
-  for (; n + 4 <= rows; n += 4) gemm_rows<4>(x, ldx, din, wt, b, y, ldy, dout, n);
-  for (; n < rows; n++) gemm_rows<1>(x, ldx, din, wt, b, y, ldy, dout, n);
+  for (; n + 4 <= rows; n += 4) gemm_rows<4, 3>(x, ldx, din, wt, b, y, ldy, dout, n);
+  switch (rows - n) {  // every output's sum runs over k in order, whatever the blocking
+    case 3: gemm_rows<3, 3>(x, ldx, din, wt, b, y, ldy, dout, n); break;
+    case 2: gemm_rows<2, 4>(x, ldx, din, wt, b, y, ldy, dout, n); break;
+    case 1: gemm_rows<1, 8>(x, ldx, din, wt, b, y, ldy, dout, n); break;
+    default: break;
+  }
 }
 
 CDDM_INLINE v8 vsigmoid(v8 x) { return splat(1.0f) / (splat(1.0f) + vexp(-x)); }
