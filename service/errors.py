@@ -10,7 +10,9 @@ _HTTP = {
     "invalid_argument": 422,
     "bad_request": 400,
     "not_found": 404,
+    "request_timeout": 408,
     "payload_too_large": 413,
+    "unsupported_media_type": 415,
     "resource_exhausted": 429,
     "unavailable": 503,
     "deadline_exceeded": 504,
@@ -20,7 +22,9 @@ _GRPC = {
     "invalid_argument": grpc.StatusCode.INVALID_ARGUMENT,
     "bad_request": grpc.StatusCode.INVALID_ARGUMENT,
     "not_found": grpc.StatusCode.NOT_FOUND,
+    "request_timeout": grpc.StatusCode.DEADLINE_EXCEEDED,
     "payload_too_large": grpc.StatusCode.RESOURCE_EXHAUSTED,
+    "unsupported_media_type": grpc.StatusCode.INVALID_ARGUMENT,
     "resource_exhausted": grpc.StatusCode.RESOURCE_EXHAUSTED,
     "unavailable": grpc.StatusCode.UNAVAILABLE,
     "deadline_exceeded": grpc.StatusCode.DEADLINE_EXCEEDED,
@@ -52,6 +56,17 @@ class ServiceError(Exception):
 
     def body(self) -> dict[str, dict[str, str | None]]:
         return {"error": {"code": self.code, "message": self.message, "field": self.field}}
+
+
+SHOWN_CHARS = 100
+
+
+def shown(value: object) -> str:
+    """``value`` as an error message quotes it: its repr (which escapes lone surrogates
+    and control characters), cut to about 100 characters, so a message never echoes
+    an unbounded input back (a 1 MB model name gave a 1 MB 404)."""
+    text = repr(value)
+    return text if len(text) <= SHOWN_CHARS else f"{text[: SHOWN_CHARS - 3]}..."
 
 
 def invalid(field: str, message: str) -> ServiceError:

@@ -67,7 +67,9 @@ def build_plane(settings: Settings) -> DataPlane:
 
 async def serve(settings: Settings, started: asyncio.Future[Running] | None = None) -> None:
     plane = build_plane(settings)
-    app = asgi_app(plane, max_body_bytes=settings.max_body_bytes)
+    app = asgi_app(
+        plane, max_body_bytes=settings.max_body_bytes, body_timeout_s=settings.body_timeout_s
+    )
     config = uvicorn.Config(
         app,
         host=settings.host,

@@ -19,7 +19,7 @@ from cddm.model.fused import make_plan
 from cddm.model.inference import InferencePlan
 from cddm.store.card import Card
 from cddm.store.registry import Registry
-from service.errors import ServiceError
+from service.errors import ServiceError, shown
 from service.schemas import ModelSummary
 
 log = logging.getLogger("cddm.service")
@@ -197,7 +197,9 @@ class ModelStore:
             return
         status = self.status.get(name)
         if status is not None and status.state is ModelState.FAILED:
-            raise ServiceError("unavailable", f"model {name!r} failed to load: {status.reason}")
+            raise ServiceError(
+                "unavailable", f"model {shown(name)} failed to load: {status.reason}"
+            )
         if status is not None or not self.loaded:
             raise ServiceError("unavailable", "models are still loading", retry_after_s=1.0)
 
@@ -207,7 +209,7 @@ class ModelStore:
         except KeyError:
             raise ServiceError(
                 "not_found",
-                f"unknown model {name!r}; served models: {sorted(self.models)}",
+                f"unknown model {shown(name)}; served models: {sorted(self.models)}",
                 "model",
             ) from None
 

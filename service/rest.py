@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import time
@@ -13,11 +14,11 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import BaseModel, Field, StrictInt, ValidationError
+from pydantic import BaseModel, Field, StrictFloat, StrictInt, ValidationError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.dataplane import DataPlane
-from service.errors import ServiceError
+from service.errors import ServiceError, shown
 from service.schemas import PredictRequest, PredictResult
 
 TIMEOUT_HEADER = "x-request-timeout-ms"
@@ -26,7 +27,8 @@ log = logging.getLogger("cddm.service")
 
 class AgentJSON(BaseModel):
     id: Any = Field(description="agent id (a non-empty string, unique in the request)")
-    history: Any = Field(
+    # JSON numbers only: a string ("1.5") or a boolean is refused, naming the point
+    history: list[list[StrictFloat]] = Field(
         description="[[x, y], ...] in metres, oldest first, spaced by the "
         "model's dt; the last point is now"
     )
@@ -34,8 +36,14 @@ class AgentJSON(BaseModel):
 
 class PredictJSON(BaseModel):
     model: str | None = Field(default=None, description="model name (default: server default)")
-    steps: int | None = Field(default=None, description="sampling steps (default: model's)")
-    num_samples: int | None = Field(default=None, description="N futures per target (20)")
+    # absent or null means the default; 0 and booleans are refused (gRPC's unset 0 is
+    # gRPC's convention, mapped by its adapter)
+    steps: StrictInt | None = Field(
+        default=None, ge=1, description="sampling steps (default: model's)"
+    )
+    num_samples: StrictInt | None = Field(
+        default=None, ge=1, description="N futures per target (20)"
+    )
     seed: StrictInt | None = Field(default=None, description="same seed, same samples, bit for bit")
     agents: list[AgentJSON]
     targets: list[Any] | None = Field(default=None, description="ids to predict (default all)")
@@ -64,25 +72,27 @@ class BodyLimit:
     and replayed to the app)."""
 
     def __init__(
-        self, app: ASGIApp, limit: int, on_reject: Callable[[], None] | None = None
+        self,
+        app: ASGIApp,
+        limit: int,
+        on_reject: Callable[[str], None] | None = None,
+        timeout_s: float | None = None,
     ) -> None:
-        self.app, self.limit, self.on_reject = app, limit, on_reject
+        self.app, self.limit, self.on_reject, self.timeout_s = app, limit, on_reject, timeout_s
 
-    async def _reject(
-        self, too_big: ServiceError, scope: Scope, receive: Receive, send: Send
-    ) -> None:
+    async def _reject(self, exc: ServiceError, scope: Scope, receive: Receive, send: Send) -> None:
         if self.on_reject is not None:
-            self.on_reject()
-        await JSONResponse(too_big.body(), 413)(scope, receive, send)
+            self.on_reject(exc.code)
+        await _error(exc)(scope, receive, send)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         try:
-            body = await read_body(scope, receive, self.limit)
-        except ServiceError as too_big:
-            await self._reject(too_big, scope, receive, send)
+            body = await read_body(scope, receive, self.limit, self.timeout_s)
+        except ServiceError as exc:
+            await self._reject(exc, scope, receive, send)
             return
         if body is None:  # client went away
             return
@@ -98,26 +108,43 @@ class BodyLimit:
         await self.app(scope, replay, send)
 
 
-async def read_body(scope: Scope, receive: Receive, limit: int) -> bytes | None:
+async def read_body(
+    scope: Scope, receive: Receive, limit: int, timeout_s: float | None = None
+) -> bytes | None:
     """The whole request body, or None if the client went away; ServiceError
-    "payload_too_large" past ``limit`` bytes (declared or streamed in chunks)."""
+    "payload_too_large" past ``limit`` bytes (declared or streamed in chunks),
+    "request_timeout" when it has not all arrived ``timeout_s`` after the headers
+    (a client that sends slowly, or stops, does not hold a connection for ever)."""
     too_big = ServiceError("payload_too_large", f"request body exceeds {limit} bytes")
     for k, v in scope.get("headers", []):
         if k == b"content-length" and v.isdigit() and int(v) > limit:
             raise too_big
+        if k == b"content-encoding" and v.strip().lower() not in (b"", b"identity"):
+            raise ServiceError(
+                "unsupported_media_type",
+                f"Content-Encoding {shown(v.decode('latin-1'))} is not supported: "
+                "send the body uncompressed",
+                "Content-Encoding",
+            )
     chunks: list[bytes] = []
     size = 0
-    while True:
-        msg = await receive()
-        if msg["type"] != "http.request":
-            return None
-        chunk = msg.get("body", b"")
-        size += len(chunk)
-        if size > limit:
-            raise too_big
-        chunks.append(chunk)
-        if not msg.get("more_body", False):
-            return b"".join(chunks) if len(chunks) != 1 else chunks[0]
+    try:
+        async with asyncio.timeout(timeout_s):  # None: no limit
+            while True:
+                msg = await receive()
+                if msg["type"] != "http.request":
+                    return None
+                chunk = msg.get("body", b"")
+                size += len(chunk)
+                if size > limit:
+                    raise too_big
+                chunks.append(chunk)
+                if not msg.get("more_body", False):
+                    return b"".join(chunks) if len(chunks) != 1 else chunks[0]
+    except TimeoutError:
+        raise ServiceError(
+            "request_timeout", f"the request body did not arrive within {timeout_s:g} s"
+        ) from None
 
 
 class FastPredict:
@@ -131,8 +158,10 @@ class FastPredict:
     FastAPI stack and stdlib json took about a third of the event loop's time per
     request at 250 req/s (py-spy)."""
 
-    def __init__(self, app: ASGIApp, plane: DataPlane, limit: int) -> None:
-        self.app, self.plane, self.limit = app, plane, limit
+    def __init__(
+        self, app: ASGIApp, plane: DataPlane, limit: int, timeout_s: float | None = None
+    ) -> None:
+        self.app, self.plane, self.limit, self.timeout_s = app, plane, limit, timeout_s
 
     @staticmethod
     def _is_json_predict(scope: Scope) -> bool:
@@ -149,7 +178,7 @@ class FastPredict:
             return
         t0 = time.monotonic()
         try:
-            body = await read_body(scope, receive, self.limit)
+            body = await read_body(scope, receive, self.limit, self.timeout_s)
         except ServiceError as exc:
             self.plane.record_rejection("rest", exc.code)
             await _error(exc)(scope, receive, send)
@@ -333,7 +362,9 @@ def _add_health(app: FastAPI, plane: DataPlane) -> None:
         return Response(generate_latest(plane.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
-def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
+def create_app(
+    plane: DataPlane, *, max_body_bytes: int, body_timeout_s: float | None = None
+) -> FastAPI:
     app = FastAPI(
         title="cddm",
         version="1",
@@ -347,14 +378,18 @@ def create_app(plane: DataPlane, *, max_body_bytes: int) -> FastAPI:
     app.add_middleware(
         BodyLimit,
         limit=max_body_bytes,
-        on_reject=lambda: plane.record_rejection("rest", "payload_too_large"),
+        on_reject=lambda code: plane.record_rejection("rest", code),
+        timeout_s=body_timeout_s,
     )
     return app
 
 
-def asgi_app(plane: DataPlane, *, max_body_bytes: int) -> ASGIApp:
+def asgi_app(
+    plane: DataPlane, *, max_body_bytes: int, body_timeout_s: float | None = None
+) -> ASGIApp:
     """What uvicorn serves: :class:`FastPredict` in front of the FastAPI app, outside
     FastAPI's own middleware stack too (its error, telemetry and body-limit layers
     cost about 3% of the event loop per request at saturation; FastPredict answers
     every failure with the error envelope itself)."""
-    return FastPredict(create_app(plane, max_body_bytes=max_body_bytes), plane, max_body_bytes)
+    app = create_app(plane, max_body_bytes=max_body_bytes, body_timeout_s=body_timeout_s)
+    return FastPredict(app, plane, max_body_bytes, body_timeout_s)

@@ -25,6 +25,9 @@ class Settings(BaseSettings):
     max_agents: int = Field(default=64, ge=1, description="agents per request")
     max_samples: int = Field(default=256, ge=1, description="num_samples per request")
     max_body_bytes: int = Field(default=1_048_576, ge=1024, description="REST body limit")
+    body_timeout_s: float = Field(
+        default=10.0, gt=0.0, description="seconds for a REST body to arrive after its headers"
+    )
     batch_window_ms: float = Field(
         default=1.0,
         ge=0.0,

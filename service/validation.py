@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from cddm.data.neighbours import NEIGHBOUR_RADIUS, pad_histories, scene_neighbours
-from service.errors import ServiceError, invalid
+from service.errors import ServiceError, invalid, shown
 from service.models import LoadedModel, ModelStore
 from service.schemas import PredictRequest, Work
 from service.settings import Settings
@@ -72,15 +72,29 @@ def _scalars(
     steps = default if req.steps in (None, 0) else int(req.steps)  # type: ignore[arg-type]
     if steps not in loaded.by_steps:
         served = ", ".join(str(k) for k in sorted(loaded.by_steps, reverse=True))
-        raise invalid("steps", f"model {name!r} does not serve {steps} steps; it serves {served}")
+        raise invalid(
+            "steps", f"model {shown(name)} does not serve {steps} steps; it serves {served}"
+        )
     n = DEFAULT_SAMPLES if req.num_samples in (None, 0) else int(req.num_samples)  # type: ignore[arg-type]
     if not 1 <= n <= settings.max_samples:
         raise invalid("num_samples", f"num_samples must be in 1..{settings.max_samples}, got {n}")
     if req.seed is not None and (
         isinstance(req.seed, bool) or not isinstance(req.seed, int) or not 0 <= req.seed <= MAX_SEED
     ):
-        raise invalid("seed", f"seed must be an integer in 0..2^64-1, got {req.seed!r}")
+        raise invalid("seed", f"seed must be an integer in 0..2^64-1, got {shown(req.seed)}")
     return name, loaded, steps, n
+
+
+def _check_id(aid: Any, field: str) -> None:
+    """An agent id: a non-empty string of valid text (a lone surrogate, which JSON's
+    escapes can carry, cannot be written back in an answer)."""
+    if not isinstance(aid, str) or not aid:
+        raise invalid(field, f"{field} must be a non-empty string")
+    if not aid.isascii():
+        try:
+            aid.encode("utf-8")
+        except UnicodeEncodeError:
+            raise invalid(field, f"{field} is not valid text (a lone surrogate?)") from None
 
 
 def _agents(
@@ -99,18 +113,16 @@ def _agents(
     fast = _uniform_histories(agents, max_len)
     if fast is not None:  # every check passed on the whole array: only the ids are left
         for i, (aid, _) in enumerate(agents):
-            if not isinstance(aid, str) or not aid:
-                raise invalid(f"agents[{i}].id", f"agents[{i}].id must be a non-empty string")
+            _check_id(aid, f"agents[{i}].id")
             if aid in seen:
-                raise invalid(f"agents[{i}].id", f"duplicate agent id {aid!r}")
+                raise invalid(f"agents[{i}].id", f"duplicate agent id {shown(aid)}")
             seen.add(aid)
             ids.append(aid)
         return ids, fast
     for i, (aid, hist) in enumerate(agents):
-        if not isinstance(aid, str) or not aid:
-            raise invalid(f"agents[{i}].id", f"agents[{i}].id must be a non-empty string")
+        _check_id(aid, f"agents[{i}].id")
         if aid in seen:
-            raise invalid(f"agents[{i}].id", f"duplicate agent id {aid!r}")
+            raise invalid(f"agents[{i}].id", f"duplicate agent id {shown(aid)}")
         seen.add(aid)
         ids.append(aid)
         hists.append(_history(hist, f"agents[{i}].history", max_len))
@@ -124,9 +136,9 @@ def _targets(req: PredictRequest, ids: list[str]) -> list[str]:
     targets: list[str] = []
     for j, tid in enumerate(req.targets):
         if not isinstance(tid, str) or tid not in known:
-            raise invalid(f"targets[{j}]", f"unknown target {tid!r}: not an agent id")
+            raise invalid(f"targets[{j}]", f"unknown target {shown(tid)}: not an agent id")
         if tid in targets:
-            raise invalid(f"targets[{j}]", f"duplicate target {tid!r}")
+            raise invalid(f"targets[{j}]", f"duplicate target {shown(tid)}")
         targets.append(tid)
     return targets
 
