@@ -168,24 +168,39 @@ CDDM_INLINE void linear(const v8* x, int tokens, int din, const float* w, const 
   for (; t < tokens; t++) lin_rows<1, EPI>(x, din, w, b, y, dout, t);
 }
 
-// x = LN(x) over the d features of every token (biased variance, as torch).
-CDDM_INLINE void layer_norm(v8* x, int tokens, int d, const float* w, const float* b, float eps) {
+// x = LN(x) over the d features of TB tokens from t0 (biased variance, as torch). The
+// TB tokens' sums run side by side: each is a chain of d dependent adds (3-5 cycles
+// each), and one token at a time left the FP units waiting on them; every token's sum
+// still runs over its features in order.
+template <int TB>
+CDDM_INLINE void layer_norm_block(v8* x, int t0, int d, const float* w, const float* b,
+                                  float eps) {
   const v8 inv_d = splat(1.0f / static_cast<float>(d));
-  for (int t = 0; t < tokens; t++) {
-    v8* xt = x + t * d;
-    v8 mean = splat(0.0f);
-    for (int o = 0; o < d; o++) mean += xt[o];
-    mean *= inv_d;
-    v8 var = splat(0.0f);
-    for (int o = 0; o < d; o++) {
-      v8 c = xt[o] - mean;
-      var += c * c;
+  v8* xt[TB];
+  v8 mean[TB], var[TB], rstd[TB];
+  for (int i = 0; i < TB; i++) xt[i] = x + (t0 + i) * d, mean[i] = splat(0.0f);
+  for (int o = 0; o < d; o++)
+    for (int i = 0; i < TB; i++) mean[i] += xt[i][o];
+  for (int i = 0; i < TB; i++) mean[i] *= inv_d, var[i] = splat(0.0f);
+  for (int o = 0; o < d; o++)
+    for (int i = 0; i < TB; i++) {
+      const v8 c = xt[i][o] - mean[i];
+      var[i] += c * c;
     }
-    var = var * inv_d + splat(eps);
-    v8 rstd;
-    for (int l = 0; l < kLanes; l++) rstd[l] = 1.0f / std::sqrt(var[l]);
-    for (int o = 0; o < d; o++) xt[o] = (xt[o] - mean) * rstd * splat(w[o]) + splat(b[o]);
+  for (int i = 0; i < TB; i++) {
+    const v8 v = var[i] * inv_d + splat(eps);
+    for (int l = 0; l < kLanes; l++) rstd[i][l] = 1.0f / std::sqrt(v[l]);
   }
+  for (int o = 0; o < d; o++) {
+    const v8 wo = splat(w[o]), bo = splat(b[o]);
+    for (int i = 0; i < TB; i++) xt[i][o] = (xt[i][o] - mean[i]) * rstd[i] * wo + bo;
+  }
+}
+
+CDDM_INLINE void layer_norm(v8* x, int tokens, int d, const float* w, const float* b, float eps) {
+  int t = 0;
+  for (; t + 4 <= tokens; t += 4) layer_norm_block<4>(x, t, d, w, b, eps);
+  for (; t < tokens; t++) layer_norm_block<1>(x, t, d, w, b, eps);
 }
 
 // att [tokens, d] = softmax(q k^T / sqrt(dh)) v per head, from qkv [tokens, 3d].
