@@ -72,30 +72,6 @@ CDDM_INLINE void storeu(float* p, v8 v) { *reinterpret_cast<v8u*>(p) = v; }
 
 CDDM_INLINE v8 splat(float a) { return v8{} + a; }  // a broadcast (vbroadcastss)
 
-// exp for x <= ~88 (Cephes' expf: Cody-Waite reduction, degree-6 polynomial,
-// relative error ~1e-7), lane-parallel.
-CDDM_INLINE v8 vexp(v8 x) {
-  x = x < splat(-87.0f) ? splat(-87.0f) : x;
-  x = x > splat(88.0f) ? splat(88.0f) : x;
-  v8 fx = x * splat(1.44269504088896341f) + splat(0.5f);
-  vi8 ti = __builtin_convertvector(fx, vi8);  // truncation
-  v8 tf = __builtin_convertvector(ti, v8);
-  vi8 over = (vi8)(tf > fx);  // -1 where truncation rounded up (negative fx)
-  ti += over;
-  tf = __builtin_convertvector(ti, v8);
-  v8 r = x - tf * splat(0.693359375f) - tf * splat(-2.12194440e-4f);
-  v8 r2 = r * r;
-  v8 p = splat(1.9875691500e-4f);
-  p = p * r + splat(1.3981999507e-3f);
-  p = p * r + splat(8.3334519073e-3f);
-  p = p * r + splat(4.1665795894e-2f);
-  p = p * r + splat(1.6666665459e-1f);
-  p = p * r + splat(5.0000001201e-1f);
-  p = p * r2 + r + splat(1.0f);
-  const vi8 bits = (ti + 127) << 23;
-  return p * __builtin_bit_cast(v8, bits);  // 2^n
-}
-
 // 2^x for x <= 0 (softmax weights in base 2), lane-parallel: round to the nearest
 // integer n with the 1.5 * 2^23 trick, 2^(x - n) by its degree-6 Taylor polynomial
 // (|x - n| <= 1/2: relative error < 2e-7), 2^n in the exponent bits. Below -126
@@ -438,7 +414,14 @@ CDDM_INLINE void gemm(const float* x, int ldx, int rows, int din, const float* w
   }
 }
 
-CDDM_INLINE v8 vsigmoid(v8 x) { return splat(1.0f) / (splat(1.0f) + vexp(-x)); }
+// sigmoid(x) from z = e^-|x| in base 2 (vexp2: no clamps, no float <-> int round trip):
+// 1 / (1 + z) for x >= 0, z / (1 + z) below. The LSTM gates were a third of the encoder.
+CDDM_INLINE v8 vsigmoid(v8 x) {
+  const v8 ax = x < splat(0.0f) ? -x : x;
+  const v8 z = vexp2(ax * splat(-1.44269504088896341f));
+  const v8 s = splat(1.0f) / (splat(1.0f) + z);
+  return x < splat(0.0f) ? z * s : s;
+}
 CDDM_INLINE v8 vtanh(v8 x) { return splat(2.0f) * vsigmoid(splat(2.0f) * x) - splat(1.0f); }
 
 // Masked LSTM over T steps for n sequences: x [n, T, din] (row stride ldx per sequence,
