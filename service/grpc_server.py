@@ -4,10 +4,13 @@ plus the standard health service and server reflection."""
 from __future__ import annotations
 
 import json
+import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 import grpc
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -15,17 +18,60 @@ from service.dataplane import DataPlane
 from service.errors import ServiceError
 from service.proto import load
 from service.schemas import PredictRequest
+from service.settings import Settings
 
 pb2, pb2_grpc = load()
 SERVICE_NAME = pb2.DESCRIPTOR.services_by_name["TrajectoryPredictor"].full_name
+log = logging.getLogger("cddm.service")
+
+
+class Undecodable:
+    """What the request deserializer hands over for bytes that are no PredictRequest
+    (grpc's own handling answers UNKNOWN and logs a traceback per message)."""
+
+    def __init__(self, error: Exception) -> None:
+        self.error = error
+
+
+def lenient(parse: Callable[[bytes], Any]) -> Callable[[bytes], Any]:
+    def deserialize(data: bytes) -> Any:
+        try:
+            return parse(data)
+        except DecodeError as exc:
+            return Undecodable(exc)
+
+    return deserialize
+
+
+class RateLimitedLog:
+    """One warning per ``interval_s`` for a repeated event, with the count since the last."""
+
+    def __init__(self, interval_s: float = 60.0) -> None:
+        self.interval_s, self.last, self.suppressed = interval_s, float("-inf"), 0
+
+    def warn(self, message: str) -> None:
+        now = time.monotonic()
+        if now - self.last < self.interval_s:
+            self.suppressed += 1
+            return
+        more = f" ({self.suppressed} more since the last report)" if self.suppressed else ""
+        log.warning("%s%s", message, more)
+        self.last, self.suppressed = now, 0
 
 
 class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name-defined]
     def __init__(self, plane: DataPlane) -> None:
         self.plane = plane
+        self.undecodable = RateLimitedLog()
 
     async def Predict(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         t0 = time.monotonic()
+        if isinstance(request, Undecodable):
+            self.plane.record_rejection("grpc", "invalid_argument")
+            self.undecodable.warn(f"gRPC Predict: undecodable request ({request.error})")
+            await context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT, "the request is not a cddm.v1.PredictRequest"
+            )
         remaining = context.time_remaining()
         req = PredictRequest(
             agents=[(a.id, list(a.history)) for a in request.agents],
@@ -76,10 +122,37 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
         )
 
 
-def build_server(plane: DataPlane, address: str) -> tuple[grpc.aio.Server, int, Any]:
-    """A started-later aio server bound to ``address``; returns (server, port, health)."""
-    server = grpc.aio.server()
-    pb2_grpc.add_TrajectoryPredictorServicer_to_server(Predictor(plane), server)
+def build_server(
+    plane: DataPlane, address: str, settings: Settings | None = None
+) -> tuple[grpc.aio.Server, int, Any]:
+    """A started-later aio server bound to ``address``; returns (server, port, health).
+
+    The port is taken exclusively (no SO_REUSEPORT: grpc's default let a second server
+    on the port take half the calls), and the message sizes and concurrent streams are
+    bounded by ``settings``."""
+    settings = settings or Settings()
+    server = grpc.aio.server(
+        options=[
+            ("grpc.so_reuseport", 0),
+            ("grpc.max_receive_message_length", settings.grpc_max_receive_bytes),
+            ("grpc.max_send_message_length", settings.grpc_max_send_bytes),
+            ("grpc.max_concurrent_streams", settings.grpc_max_concurrent_streams),
+        ]
+    )
+    predictor = Predictor(plane)
+    handlers = {
+        "Predict": grpc.unary_unary_rpc_method_handler(
+            predictor.Predict,
+            request_deserializer=lenient(pb2.PredictRequest.FromString),
+            response_serializer=pb2.PredictResponse.SerializeToString,
+        ),
+        "ListModels": grpc.unary_unary_rpc_method_handler(
+            predictor.ListModels,
+            request_deserializer=lenient(pb2.ListModelsRequest.FromString),
+            response_serializer=pb2.ListModelsResponse.SerializeToString,
+        ),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(
@@ -90,7 +163,10 @@ def build_server(plane: DataPlane, address: str) -> tuple[grpc.aio.Server, int, 
         ),
         server,
     )
-    port = server.add_insecure_port(address)
+    try:
+        port = server.add_insecure_port(address)
+    except RuntimeError as exc:  # grpc raises where the port is taken
+        raise RuntimeError(f"could not bind gRPC to {address}: {exc}") from None
     if port == 0:
         raise RuntimeError(f"could not bind gRPC to {address}")
     return server, port, health_servicer

@@ -82,7 +82,9 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         http=http_parser(settings),
     )
     http = _HTTPServer(config)
-    grpc_server, grpc_port, health = build_server(plane, f"{settings.host}:{settings.grpc_port}")
+    grpc_server, grpc_port, health = build_server(
+        plane, f"{settings.host}:{settings.grpc_port}", settings
+    )
     await set_serving(health, False)
     await grpc_server.start()
     http_task = asyncio.create_task(http.serve())

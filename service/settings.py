@@ -21,6 +21,15 @@ class Settings(BaseSettings):
     host: str = Field(default="0.0.0.0", description="address both front ends bind")
     http_port: int = Field(default=8000, ge=0, le=65535, description="REST port (0: ephemeral)")
     grpc_port: int = Field(default=50051, ge=0, le=65535, description="gRPC port (0: ephemeral)")
+    grpc_max_receive_bytes: int = Field(
+        default=4 * 1024 * 1024, ge=1024, description="largest gRPC request message"
+    )
+    grpc_max_send_bytes: int = Field(
+        default=16 * 1024 * 1024, ge=1024, description="largest gRPC response message"
+    )
+    grpc_max_concurrent_streams: int = Field(
+        default=256, ge=1, description="concurrent gRPC calls per connection"
+    )
     default_model: str = Field(default="pedestrian", description="model used when none is named")
     max_agents: int = Field(default=64, ge=1, description="agents per request")
     max_samples: int = Field(default=256, ge=1, description="num_samples per request")

@@ -193,3 +193,41 @@ def test_unavailable_before_ready_and_while_draining(tiny_registry, monkeypatch)
     finally:
         gate.set()
         svc.stop()
+
+
+def test_undecodable_messages_are_invalid_argument_and_counted(channel, live, caplog) -> None:
+    raw = channel.unary_unary("/cddm.v1.TrajectoryPredictor/Predict")  # bytes in, bytes out
+
+    def rejected() -> float:
+        c = live.running.plane.metrics.requests
+        return c.labels("grpc", "unknown", "invalid", "invalid_argument")._value.get()
+
+    before = rejected()
+    with caplog.at_level("WARNING", logger="cddm.service"):
+        for _ in range(3):
+            with pytest.raises(grpc.RpcError) as info:
+                raw(b"\xff\xff\xff\xff", timeout=10)
+            assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert "not a cddm.v1.PredictRequest" in info.value.details()
+    assert rejected() - before == 3
+    # logged once per interval, not once per message
+    assert sum("undecodable" in r.getMessage() for r in caplog.records) <= 1
+
+
+def test_the_port_is_not_shared_and_messages_are_bounded(channel, live) -> None:
+    import asyncio
+
+    from service.grpc_server import build_server
+
+    async def second() -> None:  # grpc.aio servers are made inside an event loop
+        build_server(live.running.plane, f"127.0.0.1:{live.running.grpc_port}")
+
+    with pytest.raises(RuntimeError, match="could not bind gRPC"):
+        asyncio.run(second())
+    stub = pb2_grpc.TrajectoryPredictorStub(channel)
+    huge = pb2.PredictRequest(agents=[pb2.Agent(id="a", history=[0.0] * 1_200_000)])
+    assert huge.ByteSize() > live.settings.grpc_max_receive_bytes
+    with pytest.raises(grpc.RpcError) as info:
+        stub.Predict(huge, timeout=30)
+    assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert stub.Predict(pb2.PredictRequest(agents=agents()), timeout=30).predictions
