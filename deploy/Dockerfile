@@ -31,8 +31,11 @@ COPY --chown=cddm:cddm registry ./registry
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     CDDM_REGISTRY=/app/registry \
+    CDDM_HOST=0.0.0.0 \
     CDDM_HTTP_PORT=8000 \
-    CDDM_GRPC_PORT=50051
+    CDDM_GRPC_PORT=50051 \
+    CDDM_DRAIN_SECONDS=7
+# The drain (7 s) + 1 s of sending stays inside `docker stop`'s default 10 s before SIGKILL.
 USER cddm
 EXPOSE 8000 50051
 HEALTHCHECK --interval=10s --timeout=2s --start-period=30s --retries=3 \

@@ -12,6 +12,7 @@ services:
       - "8000:8000"
       - "50051:50051"
     environment:
+      CDDM_HOST: "0.0.0.0"  # inside the container; the ports below decide who reaches it
       CDDM_HTTP_PORT: "8000"
       CDDM_GRPC_PORT: "50051"
       CDDM_TORCH_THREADS: "1"

@@ -18,7 +18,8 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CDDM_", extra="ignore")
 
     registry: str = Field(default=str(SHIPPED_REGISTRY), description="registry path or file:// URI")
-    host: str = Field(default="0.0.0.0", description="address both front ends bind")
+    # loopback unless asked: the image and the manifests set 0.0.0.0 themselves
+    host: str = Field(default="127.0.0.1", description="address both front ends bind")
     http_port: int = Field(default=8000, ge=0, le=65535, description="REST port (0: ephemeral)")
     grpc_port: int = Field(default=50051, ge=0, le=65535, description="gRPC port (0: ephemeral)")
     grpc_max_receive_bytes: int = Field(

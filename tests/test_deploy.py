@@ -40,6 +40,11 @@ def test_dockerfile() -> None:
     assert entry and json.loads(entry.group(1)) == ["cddm", "serve"]  # exec form
     for var in re.findall(r"\b(CDDM_[A-Z_]+)=", text):
         assert var in SETTINGS, var
+    # the drain + 1 s inside docker stop's default 10 s; reachable from outside the container
+    drain = re.search(r"CDDM_DRAIN_SECONDS=([0-9.]+)", text)
+    assert drain and float(drain.group(1)) + 1 < 10
+    assert "CDDM_HOST=0.0.0.0" in text
+    assert DEFAULTS.host == "127.0.0.1"  # a bare `cddm serve` stays on loopback
     ignore = (ROOT / ".dockerignore").read_text().split()
     assert ".venv" in ignore and "runs" in ignore and "data" in ignore
 
@@ -79,7 +84,11 @@ def test_kubernetes_manifests() -> None:
     routes = _routes()
     assert c["readinessProbe"]["httpGet"]["path"] == "/readyz" in routes
     assert c["livenessProbe"]["httpGet"]["path"] == "/healthz" in routes
-    assert pod["terminationGracePeriodSeconds"] > float(cm["data"]["CDDM_DRAIN_SECONDS"])
+    # SIGKILL only after the preStop pause, the drain and its last second of sending
+    pause = float(c["lifecycle"]["preStop"]["exec"]["command"][-1])
+    drain = float(cm["data"]["CDDM_DRAIN_SECONDS"])
+    assert pod["terminationGracePeriodSeconds"] > pause + drain + 1
+    assert cm["data"]["CDDM_HOST"] == "0.0.0.0"
     assert c["resources"]["requests"] and c["resources"]["limits"]
     services = {s["metadata"]["name"]: s for s in _k8s("service.yaml")}
     assert {p["targetPort"] for p in services["cddm"]["spec"]["ports"]} == {"http", "grpc"}

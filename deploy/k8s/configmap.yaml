@@ -4,6 +4,7 @@ metadata:
   name: cddm-settings
   labels: {app: cddm}
 data:
+  CDDM_HOST: "0.0.0.0"
   CDDM_HTTP_PORT: "8000"
   CDDM_GRPC_PORT: "50051"
   CDDM_DEFAULT_MODEL: pedestrian

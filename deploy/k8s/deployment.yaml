@@ -15,7 +15,8 @@ spec:
         prometheus.io/port: "8000"
         prometheus.io/path: /metrics
     spec:
-      # Longer than CDDM_DRAIN_SECONDS (20): the server drains, then exits by itself.
+      # Longer than the preStop pause (5) + CDDM_DRAIN_SECONDS (20) + 1 s of sending: the
+      # server drains, then exits by itself before the kubelet's SIGKILL.
       terminationGracePeriodSeconds: 30
       securityContext:
         runAsNonRoot: true
@@ -26,6 +27,11 @@ spec:
           imagePullPolicy: IfNotPresent
           envFrom:
             - configMapRef: {name: cddm-settings}
+          lifecycle:
+            # SIGTERM only once the endpoints controller and the proxies have taken the
+            # pod out of rotation: clients see no refused connections during rollouts
+            preStop:
+              exec: {command: ["sleep", "5"]}
           ports:
             - {name: http, containerPort: 8000}
             - {name: grpc, containerPort: 50051}
