@@ -9,6 +9,7 @@ import grpc
 _HTTP = {
     "invalid_argument": 422,
     "bad_request": 400,
+    "unauthenticated": 401,
     "not_found": 404,
     "request_timeout": 408,
     "payload_too_large": 413,
@@ -21,6 +22,7 @@ _HTTP = {
 _GRPC = {
     "invalid_argument": grpc.StatusCode.INVALID_ARGUMENT,
     "bad_request": grpc.StatusCode.INVALID_ARGUMENT,
+    "unauthenticated": grpc.StatusCode.UNAUTHENTICATED,
     "not_found": grpc.StatusCode.NOT_FOUND,
     "request_timeout": grpc.StatusCode.DEADLINE_EXCEEDED,
     "payload_too_large": grpc.StatusCode.RESOURCE_EXHAUSTED,

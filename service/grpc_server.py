@@ -14,6 +14,7 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from service.auth import ApiKeys, presented_key
 from service.dataplane import DataPlane
 from service.errors import ServiceError
 from service.proto import load
@@ -122,8 +123,34 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
         )
 
 
+class Authenticate(grpc.aio.ServerInterceptor):  # type: ignore[misc]
+    """The predictor's methods need an API key in the call's metadata (health and
+    reflection stay open for probes and tools); UNAUTHENTICATED otherwise."""
+
+    def __init__(self, keys: ApiKeys, plane: DataPlane) -> None:
+        self.keys, self.plane = keys, plane
+
+        async def deny(request: Any, context: grpc.aio.ServicerContext) -> Any:
+            self.plane.record_rejection("grpc", "unauthenticated")
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, "a valid API key is required")
+
+        self._deny = grpc.unary_unary_rpc_method_handler(deny)
+
+    async def intercept_service(
+        self, continuation: Callable[[Any], Any], details: grpc.HandlerCallDetails
+    ) -> Any:
+        if not details.method.startswith(f"/{SERVICE_NAME}/"):
+            return await continuation(details)
+        if self.keys.accepts(presented_key(details.invocation_metadata or ())):
+            return await continuation(details)
+        return self._deny
+
+
 def build_server(
-    plane: DataPlane, address: str, settings: Settings | None = None
+    plane: DataPlane,
+    address: str,
+    settings: Settings | None = None,
+    keys: ApiKeys | None = None,
 ) -> tuple[grpc.aio.Server, int, Any]:
     """A started-later aio server bound to ``address``; returns (server, port, health).
 
@@ -132,12 +159,13 @@ def build_server(
     bounded by ``settings``."""
     settings = settings or Settings()
     server = grpc.aio.server(
+        interceptors=[Authenticate(keys, plane)] if keys is not None else None,
         options=[
             ("grpc.so_reuseport", 0),
             ("grpc.max_receive_message_length", settings.grpc_max_receive_bytes),
             ("grpc.max_send_message_length", settings.grpc_max_send_bytes),
             ("grpc.max_concurrent_streams", settings.grpc_max_concurrent_streams),
-        ]
+        ],
     )
     predictor = Predictor(plane)
     handlers = {
@@ -155,14 +183,15 @@ def build_server(
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection(
-        (
-            SERVICE_NAME,
-            health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
-            reflection.SERVICE_NAME,
-        ),
-        server,
-    )
+    if settings.grpc_reflection:
+        reflection.enable_server_reflection(
+            (
+                SERVICE_NAME,
+                health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+                reflection.SERVICE_NAME,
+            ),
+            server,
+        )
     try:
         port = server.add_insecure_port(address)
     except RuntimeError as exc:  # grpc raises where the port is taken

@@ -27,6 +27,7 @@ import uvicorn
 from prometheus_client import CollectorRegistry
 
 from cddm.store.registry import Registry
+from service.auth import ApiKeys
 from service.dataplane import DataPlane
 from service.grpc_server import build_server, set_serving
 from service.metrics import Metrics
@@ -67,8 +68,14 @@ def build_plane(settings: Settings) -> DataPlane:
 
 async def serve(settings: Settings, started: asyncio.Future[Running] | None = None) -> None:
     plane = build_plane(settings)
+    keys = ApiKeys.from_settings(settings)  # before binding: a bad keys file stops here
     app = asgi_app(
-        plane, max_body_bytes=settings.max_body_bytes, body_timeout_s=settings.body_timeout_s
+        plane,
+        max_body_bytes=settings.max_body_bytes,
+        body_timeout_s=settings.body_timeout_s,
+        keys=keys,
+        protect_metrics=settings.auth_metrics,
+        docs=settings.docs,
     )
     config = uvicorn.Config(
         app,
@@ -83,7 +90,7 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
     )
     http = _HTTPServer(config)
     grpc_server, grpc_port, health = build_server(
-        plane, f"{settings.host}:{settings.grpc_port}", settings
+        plane, f"{settings.host}:{settings.grpc_port}", settings, keys
     )
     await set_serving(health, False)
     await grpc_server.start()

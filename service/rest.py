@@ -17,6 +17,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field, StrictFloat, StrictInt, ValidationError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.auth import ApiKeys, presented_key
 from service.dataplane import DataPlane
 from service.errors import ServiceError, shown
 from service.schemas import PredictRequest, PredictResult
@@ -213,6 +214,32 @@ class FastPredict:
         return _answer(res)
 
 
+class Authenticate:
+    """ASGI middleware, outermost: every path but the probes (and /metrics and the docs
+    unless asked) needs an API key (:mod:`service.auth`); 401 in the error envelope."""
+
+    OPEN = frozenset({"/healthz", "/readyz", "/docs", "/docs/oauth2-redirect", "/redoc"})
+
+    def __init__(
+        self, app: ASGIApp, keys: ApiKeys, plane: DataPlane, *, protect_metrics: bool
+    ) -> None:
+        self.app, self.keys, self.plane = app, keys, plane
+        self.open = self.OPEN | {"/openapi.json"} | (set() if protect_metrics else {"/metrics"})
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in self.open:
+            await self.app(scope, receive, send)
+            return
+        if self.keys.accepts(presented_key(scope.get("headers", []))):
+            await self.app(scope, receive, send)
+            return
+        self.plane.record_rejection("rest", "unauthenticated")
+        exc = ServiceError("unauthenticated", "a valid API key is required", "Authorization")
+        response = _error(exc)
+        response.headers["WWW-Authenticate"] = "Bearer"
+        await response(scope, receive, send)
+
+
 def _error(exc: ServiceError) -> JSONResponse:
     headers = {}
     if exc.retry_after_s is not None:
@@ -363,13 +390,16 @@ def _add_health(app: FastAPI, plane: DataPlane) -> None:
 
 
 def create_app(
-    plane: DataPlane, *, max_body_bytes: int, body_timeout_s: float | None = None
+    plane: DataPlane, *, max_body_bytes: int, body_timeout_s: float | None = None, docs: bool = True
 ) -> FastAPI:
     app = FastAPI(
         title="cddm",
         version="1",
         description="Trajectory prediction with "
         "Collaborative-Distilled Diffusion Models: N sampled futures per agent.",
+        docs_url="/docs" if docs else None,
+        redoc_url="/redoc" if docs else None,
+        openapi_url="/openapi.json" if docs else None,
     )
     _add_error_handlers(app, plane)
     _add_predict(app, plane)
@@ -385,11 +415,21 @@ def create_app(
 
 
 def asgi_app(
-    plane: DataPlane, *, max_body_bytes: int, body_timeout_s: float | None = None
+    plane: DataPlane,
+    *,
+    max_body_bytes: int,
+    body_timeout_s: float | None = None,
+    keys: ApiKeys | None = None,
+    protect_metrics: bool = False,
+    docs: bool = True,
 ) -> ASGIApp:
     """What uvicorn serves: :class:`FastPredict` in front of the FastAPI app, outside
     FastAPI's own middleware stack too (its error, telemetry and body-limit layers
     cost about 3% of the event loop per request at saturation; FastPredict answers
-    every failure with the error envelope itself)."""
-    app = create_app(plane, max_body_bytes=max_body_bytes, body_timeout_s=body_timeout_s)
-    return FastPredict(app, plane, max_body_bytes, body_timeout_s)
+    every failure with the error envelope itself); :class:`Authenticate` in front of
+    both when API keys are configured."""
+    app = create_app(plane, max_body_bytes=max_body_bytes, body_timeout_s=body_timeout_s, docs=docs)
+    fast: ASGIApp = FastPredict(app, plane, max_body_bytes, body_timeout_s)
+    if keys is None:
+        return fast
+    return Authenticate(fast, keys, plane, protect_metrics=protect_metrics)

@@ -68,3 +68,10 @@ class Settings(BaseSettings):
         default=0.1, gt=0.0, le=100.0, description="GIL switch interval of the process"
     )
     drain_seconds: float = Field(default=10.0, ge=0.0, description="grace period on SIGTERM")
+    api_keys: str = Field(
+        default="", description="comma-separated API keys; with any, predict and models need one"
+    )
+    api_keys_file: str = Field(default="", description="file of API keys, one per line")
+    auth_metrics: bool = Field(default=False, description="/metrics needs a key too")
+    docs: bool = Field(default=True, description="serve /docs and /openapi.json")
+    grpc_reflection: bool = Field(default=True, description="gRPC server reflection")
