@@ -7,6 +7,7 @@ import json
 import logging
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import grpc
@@ -193,7 +194,18 @@ def build_server(
             server,
         )
     try:
-        port = server.add_insecure_port(address)
+        if settings.tls_cert_file:
+            creds = grpc.ssl_server_credentials(
+                [
+                    (
+                        Path(settings.tls_key_file).read_bytes(),
+                        Path(settings.tls_cert_file).read_bytes(),
+                    )
+                ]
+            )
+            port = server.add_secure_port(address, creds)
+        else:
+            port = server.add_insecure_port(address)
     except RuntimeError as exc:  # grpc raises where the port is taken
         raise RuntimeError(f"could not bind gRPC to {address}: {exc}") from None
     if port == 0:

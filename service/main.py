@@ -87,6 +87,8 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
         # reset to what is left of the grace period when the drain ends (below)
         timeout_graceful_shutdown=max(1, int(settings.drain_seconds)),
         http=http_parser(settings),
+        ssl_certfile=settings.tls_cert_file or None,  # HTTPS with a certificate
+        ssl_keyfile=settings.tls_key_file or None,
     )
     http = _HTTPServer(config)
     grpc_server, grpc_port, health = build_server(

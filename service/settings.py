@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 # The registry shipped in the repository (students of the default pedestrian model).
@@ -74,4 +74,18 @@ class Settings(BaseSettings):
     api_keys_file: str = Field(default="", description="file of API keys, one per line")
     auth_metrics: bool = Field(default=False, description="/metrics needs a key too")
     docs: bool = Field(default=True, description="serve /docs and /openapi.json")
+    tls_cert_file: str = Field(
+        default="", description="PEM certificate (chain): HTTPS and gRPC TLS"
+    )
+    tls_key_file: str = Field(default="", description="PEM private key of tls_cert_file")
     grpc_reflection: bool = Field(default=True, description="gRPC server reflection")
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> Settings:
+        if bool(self.tls_cert_file) != bool(self.tls_key_file):
+            raise ValueError("CDDM_TLS_CERT_FILE and CDDM_TLS_KEY_FILE go together")
+        for name in ("tls_cert_file", "tls_key_file"):
+            path = getattr(self, name)
+            if path and not Path(path).is_file():
+                raise ValueError(f"CDDM_{name.upper()} {path} is not a file")
+        return self

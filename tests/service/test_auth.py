@@ -3,6 +3,7 @@ and gRPC reflection."""
 
 from __future__ import annotations
 
+import ssl
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -98,3 +99,45 @@ def test_keys_from_a_file_and_bad_configurations(tmp_path: Path) -> None:
     assert presented_key([(b"authorization", b"Bearer  abc ")]) == b"abc"
     assert presented_key([(b"authorization", b"Basic abc")]) is None
     assert presented_key([("x-api-key", "abc")]) == b"abc"
+
+
+def _self_signed(tmp: Path) -> tuple[Path, Path]:
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    cert, key = tmp / "cert.pem", tmp / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+         "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1",
+         "-keyout", str(key), "-out", str(cert)],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    return cert, key
+
+
+def test_https_and_grpc_tls_from_certificate_files(tiny_registry: Path, tmp_path: Path) -> None:
+    cert, key = _self_signed(tmp_path)
+    svc = LiveService(settings_for(tiny_registry, tls_cert_file=str(cert), tls_key_file=str(key)))
+    try:
+        svc.wait_ready()
+        url = f"https://127.0.0.1:{svc.running.http_port}"
+        trust = ssl.create_default_context(cafile=str(cert))
+        with httpx.Client(base_url=url, verify=trust, timeout=30) as c:
+            r = c.post("/v1/predict", json={"agents": SCENE, "num_samples": 2})
+            assert r.status_code == 200 and r.json()["predictions"]
+        with pytest.raises(httpx.HTTPError):  # plain HTTP is not answered
+            httpx.get(f"http://127.0.0.1:{svc.running.http_port}/healthz", timeout=5)
+        creds = grpc.ssl_channel_credentials(root_certificates=cert.read_bytes())
+        with grpc.secure_channel(f"127.0.0.1:{svc.running.grpc_port}", creds) as ch:
+            got = pb2_grpc.TrajectoryPredictorStub(ch).Predict(
+                pb2.PredictRequest(agents=agents(), num_samples=2), timeout=30
+            )
+            assert got.predictions
+    finally:
+        svc.stop()
+    with pytest.raises(ValueError, match="go together"):
+        Settings(registry="x", tls_cert_file=str(cert))
+    with pytest.raises(ValueError, match="is not a file"):
+        Settings(registry="x", tls_cert_file=str(cert), tls_key_file=str(tmp_path / "nope"))
