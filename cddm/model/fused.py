@@ -208,6 +208,15 @@ class FusedPlan(InferencePlan):
         observed, ``nbr`` ``[B, M, T, 2]`` (``M`` may be 0), bool masks ``[B, T]`` and
         ``[B, M, T]`` (values at masked steps are ignored, even NaN). The same result
         as ``sample(batch_from_positions(...))`` to float32 rounding (tested)."""
+        cond_f, origin = self.context_positions(ego, ego_mask, nbr, nbr_mask)
+        self._check_noise(noise, cond_f.shape[0])
+        return self._denoise(noise, cond_f, steps, origin=origin)
+
+    @torch.inference_mode()
+    def context_positions(
+        self, ego: np.ndarray, ego_mask: np.ndarray, nbr: np.ndarray, nbr_mask: np.ndarray
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`context` from world positions (the arrays of :meth:`sample_positions`)."""
         ego = np.ascontiguousarray(ego, np.float32)
         nbr = np.ascontiguousarray(nbr, np.float32)
         ego_m = np.ascontiguousarray(ego_mask, bool)
@@ -221,7 +230,6 @@ class FusedPlan(InferencePlan):
             raise ValueError(f"nbr_mask {nbr_m.shape} vs nbr {nbr.shape}")
         if rows and not ego_m[:, -1].all():
             raise ValueError("the ego's current (last) step must be observed")
-        self._check_noise(noise, rows)
         assert _fused is not None
         state, hh, he, n_cond = self._enc_dims
         cond_f = torch.empty(rows, n_cond, dtype=torch.float32)
@@ -230,8 +238,31 @@ class FusedPlan(InferencePlan):
             ptrs = tuple(a.ctypes.data for a in arrays) + self._encoder_ptrs + (cond_f.data_ptr(),)
             dims = (rows, nbr.shape[1], hist, state, hh, he, n_cond)
             _fused.encode(ptrs, dims, self._feature_scales)
-        origin = torch.from_numpy(np.ascontiguousarray(ego[:, -1, :]))
-        return self._denoise(noise, cond_f, steps, origin=origin)
+        return cond_f, torch.from_numpy(np.ascontiguousarray(ego[:, -1, :]))
+
+    @torch.inference_mode()
+    def context(self, batch: Batch) -> tuple[Tensor, Tensor]:
+        return self._context(batch), batch.origin.to(torch.float32).contiguous()
+
+    @torch.inference_mode()
+    def advance(
+        self,
+        z: Tensor,
+        cond_f: Tensor,
+        *,
+        steps: int,
+        start: int,
+        stop: int,
+        origin: Tensor | None = None,
+    ) -> Tensor:
+        """:meth:`InferencePlan.advance` natively: the pieces' answers equal one call's
+        bit for bit (every sequence is a lane of its own, the state kept in float32)."""
+        if not 0 <= start < stop <= steps:
+            raise ValueError(f"steps [{start}, {stop}) are not within [0, {steps})")
+        self._check_noise(z, cond_f.shape[0])
+        if origin is not None:
+            origin = origin.to(torch.float32).contiguous()
+        return self._denoise(z, cond_f, steps, origin=origin, start=start, stop=stop)
 
     def _step_tables(self, steps: int) -> tuple[Tensor, Tensor, Tensor]:
         """cond_t [K, C], c_z [K], c_v [K] of a step count, built once."""
@@ -255,13 +286,20 @@ class FusedPlan(InferencePlan):
         return self._denoise(noise, self._context(batch), steps, origin=origin)
 
     def _denoise(
-        self, noise: Tensor, cond_f: Tensor, steps: int, origin: Tensor | None = None
+        self,
+        noise: Tensor,
+        cond_f: Tensor,
+        steps: int,
+        origin: Tensor | None = None,
+        start: int = 0,
+        stop: int | None = None,
     ) -> Tensor:
-        """The K steps natively; with ``origin`` [B, 2], world positions (the plan's
-        ``integrate_velocity``), else the standardised velocities."""
+        """Steps [start, stop) of K natively; with ``origin`` [B, 2], world positions (the
+        plan's ``integrate_velocity``), else the standardised velocities."""
+        stop = steps if stop is None else stop
         rows, samples = noise.shape[:2]
         if rows == 0 or samples == 0 or steps < 1:
-            z = super()._denoise(noise, cond_f, steps)
+            z = super()._run(noise, cond_f, steps, start, stop)
             if origin is None:
                 return z
             return integrate_velocity(z, origin[:, None, :], self.config.dt)
@@ -269,9 +307,11 @@ class FusedPlan(InferencePlan):
         z0 = noise.to(torch.float32).contiguous()
         cf = cond_f.to(torch.float32).contiguous()
         cond_t, c_z, c_v = self._step_tables(steps)
+        if (start, stop) != (0, steps):
+            cond_t, c_z, c_v = (t[start:stop].contiguous() for t in (cond_t, c_z, c_v))
         out = torch.empty_like(z0)
         p, d, heads, layers, h1, h2, d_ff = self._dims_model
-        dims = (rows, samples, p, steps, d, heads, layers, h1, h2, d_ff)
+        dims = (rows, samples, p, stop - start, d, heads, layers, h1, h2, d_ff)
         ptrs = tuple(t.data_ptr() for t in (z0, out, cf, cond_t, c_z, c_v)) + self._weight_ptrs
         if origin is None:
             _fused.sample(ptrs, dims, self._eps)

@@ -198,8 +198,41 @@ class InferencePlan:
 
     def _denoise(self, noise: Tensor, cond_f: Tensor, steps: int) -> Tensor:
         """K DDIM steps from ``noise`` [B, N, P, 2]: standardised future velocities."""
-        z = noise
-        for step in self._schedule(steps):
+        return self._run(noise, cond_f, steps, 0, steps)
+
+    def _run(self, z: Tensor, cond_f: Tensor, steps: int, start: int, stop: int) -> Tensor:
+        for step in self._schedule(steps)[start:stop]:
             v = self._velocity(z, cond_f + step.cond_t)
             z = torch.add(z * step.c_z, v, alpha=step.c_v)
         return z
+
+    # -- a request in pieces (the service's large requests: a few ms of work per call,
+    # so that other requests, deadlines and cancellations get a turn in between) ------
+    @torch.inference_mode()
+    def context(self, batch: Batch) -> tuple[Tensor, Tensor]:
+        """(cond_f [B, C], origin [B, 2]): what every step of ``batch``'s rows needs,
+        computed once (:meth:`sample` = ``context`` + ``advance`` over all steps)."""
+        return self._context(batch), batch.origin
+
+    @torch.inference_mode()
+    def advance(
+        self,
+        z: Tensor,
+        cond_f: Tensor,
+        *,
+        steps: int,
+        start: int,
+        stop: int,
+        origin: Tensor | None = None,
+    ) -> Tensor:
+        """Steps ``[start, stop)`` of the K = ``steps`` schedule from ``z`` [B, N, P, 2]
+        (the noise at ``start == 0``); with ``origin`` (give it with ``stop == steps``)
+        world positions, else the state for the next piece. Pieces that cover
+        ``[0, steps)`` in order give :meth:`sample`'s answer."""
+        if not 0 <= start < stop <= steps:
+            raise ValueError(f"steps [{start}, {stop}) are not within [0, {steps})")
+        self._check_noise(z, cond_f.shape[0])
+        z = self._run(z, cond_f, steps, start, stop)
+        if origin is None:
+            return z
+        return integrate_velocity(z, origin[:, None, :], self.config.dt)

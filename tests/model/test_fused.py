@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -147,3 +148,35 @@ def test_the_native_module_is_built_where_a_compiler_is() -> None:
     if not (shutil.which("c++") or shutil.which("g++")):
         pytest.skip("no C++ compiler on this machine")
     assert fused.available()
+
+
+@pytest.mark.parametrize("path", ["fused", "torch"])
+@pytest.mark.parametrize("cuts", [(0, 7), (0, 1, 7), (0, 3, 4, 7), tuple(range(8))])
+def test_a_request_in_pieces_gives_the_whole_answer(path, cuts) -> None:
+    """context + advance over step ranges (and row groups) = sample: bit for bit natively."""
+    if path == "fused" and not fused.available():
+        pytest.skip("cddm.model._fused not built")
+    torch.manual_seed(5)
+    model = _randomise(TrajectoryModel(ModelConfig().with_hidden(16)), 3)
+    plan = fused.FusedPlan(model) if path == "fused" else InferencePlan(model)
+    batch = _scene(5, 3, seed=2)
+    noise = torch.randn(5, 9, 12, 2, generator=torch.Generator().manual_seed(1))
+    want = plan.sample(batch, steps=7, noise=noise)
+    cond_f, origin = plan.context(batch)
+    parts = []
+    for rows in (slice(0, 2), slice(2, 5)):  # row groups, each over the step pieces
+        z = noise[rows]
+        for start, stop in itertools.pairwise(cuts):
+            last = stop == 7
+            z = plan.advance(
+                z, cond_f[rows], steps=7, start=start, stop=stop,
+                origin=origin[rows] if last else None,
+            )  # fmt: skip
+        parts.append(z)
+    got = torch.cat(parts)
+    if path == "fused":
+        assert torch.equal(got, want)
+    else:
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="not within"):
+        plan.advance(noise, cond_f, steps=7, start=3, stop=3)
