@@ -1,19 +1,35 @@
-"""Dynamic batching: requests for the same (model, steps, num_samples) are
-merged into one sampler call until ``max_agents`` target agents or a short
-window, then split back. The window is only waited when it can pay: a lane
-whose requests arrive further apart than the window (a low rate) dispatches at
-once, and requests that arrive while a batch computes are merged into the
-next one anyway. Compute runs on one worker thread (torch releases
-the GIL), so the event loop keeps accepting while a batch computes.
+"""Dynamic batching, cost-based admission and large requests in pieces.
 
-Seeded requests are computed in sampler calls of their own: batched matmuls
-on the CPU are not bit-for-bit independent of the other rows, and a seed
-promises identical samples whatever else is in flight.
+Requests for the same (model, steps, num_samples) are merged into one sampler call
+until ``max_agents`` target agents or a short window, then split back. The window is
+only waited when it can pay: a lane whose requests arrive further apart than the
+window (a low rate) dispatches at once, and requests that arrive while a batch
+computes are merged into the next one anyway. Compute runs on one worker thread
+(the samplers release the GIL), so the event loop keeps accepting while a batch
+computes.
+
+A request's cost is agents x samples x steps. Its compute time is that times the
+model's measured seconds per unit (a moving average over its sampler calls).
+
+* Admission: a request is shed (429 / RESOURCE_EXHAUSTED with Retry-After) when the
+  wait before its first turn would pass ``max_wait_s`` or its own deadline, or the
+  queue holds ``queue_bound`` requests: admitted requests wait at most about a
+  second, however hard the service is pushed.
+* Pieces: a request estimated above ``chunk_above_s`` is computed a piece at a time
+  (row groups x ranges of the K steps, each about ``chunk_s``), and goes to the back
+  of its queue after each piece: requests behind it get their turn within one piece,
+  and its deadline, its cancellation and its client's disconnect are checked between
+  pieces. Smaller requests run whole (pieces cost a few percent in per-call overhead).
+
+Seeded requests are computed in sampler calls of their own: batched matmuls on the
+CPU are not bit-for-bit independent of the other rows, and a seed promises
+identical samples whatever else is in flight (pieces are cut the same way each time).
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -23,15 +39,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.errors import ServiceError
-from service.schemas import Work
+from service.schemas import Piece, Work
 
 Compute = Callable[[list[Work]], list[np.ndarray]]
+ComputePiece = Callable[[Work, Piece], "np.ndarray | None"]
+
+DEFAULT_SECONDS_PER_UNIT = 2e-5  # until a model's first sampler call is timed
+RATE_WEIGHT = 0.2  # of the newest call in the moving average
 
 
 @dataclass
 class _Item:
     work: Work
     future: asyncio.Future[np.ndarray]
+    pieces: deque[Piece] | None = None  # a large request, computed a piece at a time
+    out: np.ndarray | None = None  # its answer, filled piece by piece
+    turn_s: float = 0.0  # the estimated compute of its next turn (counted in the wait)
 
 
 @dataclass
@@ -40,6 +63,18 @@ class _Lane:
     task: asyncio.Task[None] | None = None
     last_arrival: float = float("-inf")
     gap: float = float("inf")  # seconds between the last two arrivals
+
+
+def plan_pieces(work: Work, budget_units: float) -> list[Piece]:
+    """Row groups x step ranges of about ``budget_units`` each (agents x samples x steps),
+    in the order they must run (a row group's steps in order, then the next group)."""
+    a, n, k = work.agents, work.num_samples, work.steps
+    per_row = n * k
+    if per_row <= budget_units:  # whole rows, all steps
+        rows = max(1, int(budget_units // per_row))
+        return [Piece(r, min(r + rows, a), 0, k) for r in range(0, a, rows)]
+    span = max(1, int(budget_units // n))  # one row, a few steps at a time
+    return [Piece(r, r + 1, s, min(s + span, k)) for r in range(a) for s in range(0, k, span)]
 
 
 class Batcher:
@@ -53,122 +88,240 @@ class Batcher:
         window_s: float,
         max_agents: int,
         queue_bound: int,
+        compute_piece: ComputePiece | None = None,
+        max_wait_s: float = math.inf,
+        chunk_s: float = 0.002,
+        chunk_above_s: float = math.inf,
         on_queue_change: Callable[[int], None] | None = None,
         on_batch: Callable[[list[Work], float], None] | None = None,
     ) -> None:
-        self.compute, self.executor = compute, executor
+        self.compute, self.compute_piece, self.executor = compute, compute_piece, executor
         self.window_s, self.max_agents, self.queue_bound = window_s, max_agents, queue_bound
+        self.max_wait_s, self.chunk_s, self.chunk_above_s = max_wait_s, chunk_s, chunk_above_s
         self.on_queue_change, self.on_batch = on_queue_change, on_batch
         self.lanes: dict[tuple[str, int, int], _Lane] = {}
         self.queued = 0
+        self.wait_s = 0.0  # the estimated compute of every queued request's next turn
+        self.rates: dict[str, float] = {}  # seconds per unit, by model
+        self.closed = False  # the drain period is over: nothing more is computed
 
     def _changed(self, delta: int) -> None:
         self.queued += delta
         if self.on_queue_change is not None:
             self.on_queue_change(self.queued)
 
+    def seconds_per_unit(self, model: str) -> float:
+        return self.rates.get(model, DEFAULT_SECONDS_PER_UNIT)
+
+    def _enqueue(self, lane: _Lane, item: _Item) -> None:
+        rate = self.seconds_per_unit(item.work.model)
+        if item.pieces:
+            p = item.pieces[0]
+            item.turn_s = rate * (p.stop_row - p.row) * item.work.num_samples * (p.stop - p.start)
+        else:
+            item.turn_s = rate * item.work.cost
+        self.wait_s += item.turn_s
+        lane.items.append(item)
+
+    def _dequeued(self, item: _Item) -> None:
+        self.wait_s = max(0.0, self.wait_s - item.turn_s)
+        item.turn_s = 0.0
+
+    def _shed(self, message: str, wait_s: float) -> ServiceError:
+        return ServiceError("resource_exhausted", message, retry_after_s=max(1.0, wait_s))
+
     async def submit(self, work: Work) -> np.ndarray:
         """Queue ``work``; returns its samples [A, N, P, 2] or raises ServiceError."""
         if self.queued >= self.queue_bound:
+            raise self._shed(f"queue full ({self.queue_bound} requests); retry shortly", 1.0)
+        now = time.monotonic()
+        wait = self.wait_s
+        if wait > self.max_wait_s:
+            raise self._shed(
+                f"the service is overloaded (about {wait:.1f} s of queued work); retry shortly",
+                wait,
+            )
+        own = self.seconds_per_unit(work.model) * work.cost
+        if work.deadline is not None and now + own > work.deadline:
             raise ServiceError(
-                "resource_exhausted",
-                f"queue full ({self.queue_bound} requests); retry shortly",
-                retry_after_s=1.0,
+                "deadline_exceeded",
+                f"the request needs about {own:.2f} s of compute, more than its deadline allows",
+            )
+        if work.deadline is not None and now + wait + own > work.deadline:
+            raise self._shed(
+                f"the request cannot be answered within its deadline (about {wait:.2f} s "
+                f"queued ahead, {own:.2f} s of its own)",
+                wait,
             )
         key = (work.model, work.steps, work.num_samples)
         lane = self.lanes.get(key)
         if lane is None:
             lane = self.lanes[key] = _Lane()
-        work.enqueued = time.monotonic()
+        work.enqueued = now
         lane.gap, lane.last_arrival = work.enqueued - lane.last_arrival, work.enqueued
         fut: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
-        lane.items.append(_Item(work, fut))
+        item = _Item(work, fut)
+        if self.compute_piece is not None and own > self.chunk_above_s:
+            budget = self.chunk_s / self.seconds_per_unit(work.model)
+            item.pieces = deque(plan_pieces(work, budget))
+        self._enqueue(lane, item)
         self._changed(+1)
         if lane.task is None or lane.task.done():
             lane.task = asyncio.create_task(self._drain(lane))
-        if work.deadline is None:
-            return await fut
-        try:  # answer at the deadline even if compute is stuck behind a long batch
+        try:
+            if work.deadline is None:
+                return await asyncio.shield(fut)
+            # answer at the deadline even if compute is stuck behind a long batch
             return await asyncio.wait_for(
                 asyncio.shield(fut), max(0.0, work.deadline - time.monotonic())
             )
         except TimeoutError:
-            fut.cancel()  # _take skips it if it is still queued
+            fut.cancel()  # _take skips it, or drops its remaining pieces
             raise ServiceError(
                 "deadline_exceeded", "the request's deadline passed before its result"
             ) from None
+        except asyncio.CancelledError:  # the caller went away (a cancelled gRPC call)
+            fut.cancel()
+            raise
 
     def fail_all(self, message: str) -> None:
-        """Fail every queued request (used when the drain period ends)."""
+        """Fail every queued request, and a large one between its pieces (used when the
+        drain period ends)."""
+        self.closed = True
         for lane in self.lanes.values():
             while lane.items:
                 item = lane.items.popleft()
+                self._dequeued(item)
                 self._changed(-1)
                 if not item.future.done():
                     item.future.set_exception(ServiceError("unavailable", message))
 
+    def _gone(self, item: _Item, now: float) -> bool:
+        """Whether ``item`` is no longer wanted: cancelled, past its deadline, or its
+        client disconnected (then its future is settled here)."""
+        if item.future.done():
+            return True
+        w = item.work
+        if w.deadline is not None and now > w.deadline:
+            item.future.set_exception(
+                ServiceError("deadline_exceeded", "the request's deadline passed before compute")
+            )
+            return True
+        if w.alive is not None and not w.alive():
+            item.future.set_exception(ServiceError("cancelled", "the client went away"))
+            return True
+        return False
+
     def _take(self, lane: _Lane) -> list[_Item]:
-        """The next batch: expired requests fail, a seeded one goes alone."""
+        """The next batch: gone requests dropped, a seeded or pieced one goes alone."""
         batch: list[_Item] = []
         agents = 0
         now = time.monotonic()
         while lane.items:
             item = lane.items[0]
-            if item.future.done():  # cancelled by its caller
+            if self._gone(item, now):
                 lane.items.popleft()
+                self._dequeued(item)
                 self._changed(-1)
-                continue
-            if item.work.deadline is not None and now > item.work.deadline:
-                lane.items.popleft()
-                self._changed(-1)
-                item.future.set_exception(
-                    ServiceError(
-                        "deadline_exceeded", "the request's deadline passed before compute"
-                    )
-                )
                 continue
             if batch and (
                 item.work.seeded
                 or batch[0].work.seeded
+                or item.pieces is not None
+                or batch[0].pieces is not None
                 or agents + item.work.agents > self.max_agents
             ):
                 break
             lane.items.popleft()
-            self._changed(-1)
+            self._dequeued(item)
             batch.append(item)
             agents += item.work.agents
+            if item.pieces is not None:  # counted as queued until its last piece
+                break
+            self._changed(-1)
         return batch
 
     async def _drain(self, lane: _Lane) -> None:
-        loop = asyncio.get_running_loop()
         while lane.items:
             pending = sum(i.work.agents for i in lane.items)
+            head = lane.items[0]
             if (
                 self.window_s > 0
                 and lane.gap <= self.window_s  # companions are likely within the window
                 and pending < self.max_agents
-                and not lane.items[0].work.seeded
+                and not head.work.seeded
+                and head.pieces is None
             ):
                 # The window counts from the oldest request's arrival: requests that
                 # queued while the previous batch computed have waited already.
-                wait = lane.items[0].work.enqueued + self.window_s - time.monotonic()
+                wait = head.work.enqueued + self.window_s - time.monotonic()
                 if wait > 0:
                     await asyncio.sleep(wait)
             batch = self._take(lane)
             if not batch:
                 continue
-            works = [i.work for i in batch]
-            t0 = time.monotonic()
-            try:
-                outs = await loop.run_in_executor(self.executor, self.compute, works)
-                if self.on_batch is not None:
-                    self.on_batch(works, time.monotonic() - t0)
-                for i, out in zip(batch, outs, strict=True):
-                    if not i.future.done():
-                        i.future.set_result(out)
-            except BaseException as exc:  # never leave a caller hanging
-                for i in batch:
-                    if not i.future.done():
-                        i.future.set_exception(ServiceError("internal", f"inference failed: {exc}"))
-                if not isinstance(exc, Exception):
-                    raise
+            if batch[0].pieces is not None:
+                await self._piece(lane, batch[0])
+            else:
+                await self._whole(batch)
+
+    def _timed(self, works: list[Work], units: int, seconds: float) -> None:
+        model = works[0].model
+        if units > 0:
+            rate = seconds / units
+            old = self.rates.get(model)
+            self.rates[model] = rate if old is None else old + RATE_WEIGHT * (rate - old)
+        if self.on_batch is not None:
+            self.on_batch(works, seconds)
+
+    async def _whole(self, batch: list[_Item]) -> None:
+        loop = asyncio.get_running_loop()
+        works = [i.work for i in batch]
+        t0 = time.monotonic()
+        try:
+            outs = await loop.run_in_executor(self.executor, self.compute, works)
+            self._timed(works, sum(w.cost for w in works), time.monotonic() - t0)
+            for i, out in zip(batch, outs, strict=True):
+                if not i.future.done():
+                    i.future.set_result(out)
+        except BaseException as exc:  # never leave a caller hanging
+            for i in batch:
+                if not i.future.done():
+                    i.future.set_exception(ServiceError("internal", f"inference failed: {exc}"))
+            if not isinstance(exc, Exception):
+                raise
+
+    async def _piece(self, lane: _Lane, item: _Item) -> None:
+        """One piece of a large request; back to the end of its queue if more remain."""
+        assert item.pieces is not None and self.compute_piece is not None
+        loop = asyncio.get_running_loop()
+        piece = item.pieces.popleft()
+        w = item.work
+        t0 = time.monotonic()
+        try:
+            out = await loop.run_in_executor(self.executor, self.compute_piece, w, piece)
+            units = (piece.stop_row - piece.row) * w.num_samples * (piece.stop - piece.start)
+            self._timed([w], units, time.monotonic() - t0)
+            if out is not None:
+                if item.out is None:
+                    item.out = np.empty((w.agents, *out.shape[1:]), out.dtype)
+                item.out[piece.row : piece.stop_row] = out
+        except BaseException as exc:
+            if not item.future.done():
+                item.future.set_exception(ServiceError("internal", f"inference failed: {exc}"))
+            self._changed(-1)
+            if not isinstance(exc, Exception):
+                raise
+            return
+        if item.pieces and self.closed and not item.future.done():
+            item.future.set_exception(ServiceError("unavailable", "server is shutting down"))
+        if item.pieces and not self._gone(item, time.monotonic()):
+            self._enqueue(lane, item)  # round robin: whoever queued meanwhile goes first
+            return
+        self._changed(-1)
+        w.pieces_state = None  # its noise and intermediate state
+        if not item.future.done():
+            if item.pieces:  # gone: a cancelled or late request's remaining pieces dropped
+                return
+            assert item.out is not None
+            item.future.set_result(item.out)

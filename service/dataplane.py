@@ -5,12 +5,14 @@ outcome), including those a front end rejects before they get here."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -19,11 +21,12 @@ from torch import Tensor
 
 from cddm.data.features import Batch, batch_from_positions
 from cddm.model.fused import FusedPlan
+from cddm.model.inference import InferencePlan
 from service.batching import Batcher
 from service.errors import ServiceError
 from service.metrics import Metrics
 from service.models import ModelStore
-from service.schemas import ModelSummary, PredictRequest, PredictResult, Work
+from service.schemas import ModelSummary, Piece, PredictRequest, PredictResult, Work
 from service.settings import Settings
 from service.validation import validate
 
@@ -58,6 +61,16 @@ def work_batch(works: list[Work], dt: float) -> Batch:
     return batch_from_positions(ego, ego_mask, nbr, nbr_mask, dt=dt)
 
 
+@dataclass
+class _PieceState:
+    """A large request between its pieces (touched by the compute thread only)."""
+
+    plan: InferencePlan
+    noise: Tensor
+    context: dict[int, tuple[Tensor, Tensor]] = field(default_factory=dict)  # by first row
+    state: dict[int, Tensor] = field(default_factory=dict)  # z after the last piece
+
+
 class DataPlane:
     def __init__(self, store: ModelStore, settings: Settings, metrics: Metrics) -> None:
         self.store, self.settings, self.metrics = store, settings, metrics
@@ -74,6 +87,10 @@ class DataPlane:
             window_s=settings.batch_window_ms / 1000.0,
             max_agents=settings.max_batch_agents,
             queue_bound=settings.queue_bound,
+            compute_piece=self._compute_piece,
+            max_wait_s=settings.max_queue_wait_s,
+            chunk_s=settings.chunk_ms / 1000.0,
+            chunk_above_s=settings.chunk_above_ms / 1000.0,
             on_queue_change=metrics.queue_depth.set,
             on_batch=self._observe_batch,
         )
@@ -161,7 +178,12 @@ class DataPlane:
 
     # -- predict ---------------------------------------------------------------
     async def predict(
-        self, req: PredictRequest, *, protocol: str, received: float | None = None
+        self,
+        req: PredictRequest,
+        *,
+        protocol: str,
+        received: float | None = None,
+        alive: Callable[[], bool] | None = None,
     ) -> PredictResult:
         """Validate, queue and answer ``req``; every failure is a ServiceError.
 
@@ -172,9 +194,12 @@ class DataPlane:
         t0 = time.monotonic() if received is None else received
         try:
             with self.tracking():
-                res = await self._predict(req)
+                res = await self._predict(req, alive)
         except ServiceError as exc:
             self._count_failure(protocol, req, exc.code)
+            raise
+        except asyncio.CancelledError:  # the caller's task (a cancelled gRPC call)
+            self._count_failure(protocol, req, "cancelled")
             raise
         except Exception as exc:  # a bug, never the client's input: log it, answer "internal"
             log.exception("predict failed")
@@ -183,11 +208,14 @@ class DataPlane:
         self._count_success(protocol, res, time.monotonic() - t0)
         return res
 
-    async def _predict(self, req: PredictRequest) -> PredictResult:
+    async def _predict(
+        self, req: PredictRequest, alive: Callable[[], bool] | None = None
+    ) -> PredictResult:
         self.store.check_available(req.model or self.settings.default_model)
         if self.draining:
             raise ServiceError("unavailable", "server is shutting down", retry_after_s=1.0)
         work = validate(req, self.store, self.settings)
+        work.alive = alive
         samples = await self.batcher.submit(work)
         s = self.store.get(work.model).summary
         return PredictResult(
@@ -246,6 +274,51 @@ class DataPlane:
                 for w in works
             ]
         )
+
+    def _compute_piece(self, work: Work, piece: Piece) -> np.ndarray | None:
+        """One piece of a large request (worker thread): its rows' positions once the
+        piece reaches the last step, else None (the state is kept on the work). The
+        request's plan, noise and encoder context are taken at its first piece, so it
+        finishes on the version it started with."""
+        st = work.pieces_state
+        if st is None:
+            _, plan = self.store.get(work.model).by_steps[work.steps]
+            st = work.pieces_state = _PieceState(plan, self._noise([work], plan.config.horizon))
+        plan = st.plan
+        rows = slice(piece.row, piece.stop_row)
+        if piece.start == 0:
+            if isinstance(plan, FusedPlan):
+                cond = plan.context_positions(
+                    work.ego[rows], work.ego_mask[rows], work.nbr[rows], work.nbr_mask[rows]
+                )
+            else:
+                sub = batch_from_positions(
+                    work.ego[rows],
+                    work.ego_mask[rows],
+                    work.nbr[rows],
+                    work.nbr_mask[rows],
+                    dt=plan.config.dt,
+                )
+                cond = plan.context(sub)
+            st.context[piece.row] = cond
+            z = st.noise[rows]
+        else:
+            z = st.state.pop(piece.row)
+        cond_f, origin = st.context[piece.row]
+        last = piece.stop == work.steps
+        out = plan.advance(
+            z,
+            cond_f,
+            steps=work.steps,
+            start=piece.start,
+            stop=piece.stop,
+            origin=origin if last else None,
+        )
+        if not last:
+            st.state[piece.row] = out
+            return None
+        del st.context[piece.row]
+        return np.ascontiguousarray(out.numpy(), dtype=np.float32)
 
     def _compute(self, works: list[Work]) -> list[np.ndarray]:
         """One sampler call for all target agents x samples of ``works`` (worker thread)."""

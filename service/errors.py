@@ -17,6 +17,7 @@ _HTTP = {
     "resource_exhausted": 429,
     "unavailable": 503,
     "deadline_exceeded": 504,
+    "cancelled": 499,  # the client went away (nginx's "client closed request")
     "internal": 500,
 }
 _GRPC = {
@@ -30,6 +31,7 @@ _GRPC = {
     "resource_exhausted": grpc.StatusCode.RESOURCE_EXHAUSTED,
     "unavailable": grpc.StatusCode.UNAVAILABLE,
     "deadline_exceeded": grpc.StatusCode.DEADLINE_EXCEEDED,
+    "cancelled": grpc.StatusCode.CANCELLED,
     "internal": grpc.StatusCode.INTERNAL,
 }
 

@@ -187,7 +187,7 @@ class FastPredict:
         if body is None:
             return
         try:
-            response = await self._predict(scope, body, t0)
+            response = await self._predict(scope, receive, body, t0)
         except ServiceError as exc:
             response = _error(exc)
         except Exception as exc:  # a bug: the error envelope, never a bare 500 page
@@ -195,7 +195,7 @@ class FastPredict:
             response = _error(ServiceError("internal", f"internal error ({type(exc).__name__})"))
         await response(scope, receive, send)
 
-    async def _predict(self, scope: Scope, body: bytes, t0: float) -> Response:
+    async def _predict(self, scope: Scope, receive: Receive, body: bytes, t0: float) -> Response:
         try:
             parsed = PredictJSON.model_validate_json(body)
         except ValidationError as exc:
@@ -210,8 +210,23 @@ class FastPredict:
         except ServiceError as exc:
             self.plane.record_rejection("rest", exc.code, _request(parsed))
             raise
-        res = await self.plane.predict(_request(parsed, deadline), protocol="rest", received=t0)
+        res = await self.plane.predict(
+            _request(parsed, deadline),
+            protocol="rest",
+            received=t0,
+            alive=_connection_alive(receive),
+        )
         return _answer(res)
+
+
+def _connection_alive(receive: Receive) -> Callable[[], bool] | None:
+    """Whether the client is still connected, read from uvicorn's request cycle (the
+    owner of ``receive``) without awaiting anything: large requests check it between
+    their pieces. None where the server does not say (then only deadlines stop them)."""
+    cycle = getattr(receive, "__self__", None)
+    if cycle is None or not hasattr(cycle, "disconnected"):
+        return None
+    return lambda: not cycle.disconnected
 
 
 class Authenticate:

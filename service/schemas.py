@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +25,16 @@ class PredictRequest:
     seed: int | None = None
     targets: Sequence[Any] | None = None
     deadline: float | None = None  # time.monotonic() by which compute must start
+
+
+@dataclass(frozen=True)
+class Piece:
+    """Rows ``[row, stop_row)`` of a request over steps ``[start, stop)`` of its K."""
+
+    row: int
+    stop_row: int
+    start: int
+    stop: int
 
 
 @dataclass
@@ -50,6 +60,13 @@ class Work:
     seed: int | None
     deadline: float | None = None
     enqueued: float = 0.0
+    alive: Callable[[], bool] | None = None  # False once the client has gone
+    pieces_state: Any = None  # a large request's noise and state between pieces
+
+    @property
+    def cost(self) -> int:
+        """agents x samples x steps: what admission and the pieces count."""
+        return self.agents * self.num_samples * self.steps
 
     @property
     def agents(self) -> int:

@@ -48,6 +48,21 @@ class Settings(BaseSettings):
     # One request's agents always go in one call, whatever this says.
     max_batch_agents: int = Field(default=32, ge=1, description="target agents per sampler call")
     queue_bound: int = Field(default=512, ge=1, description="queued requests before shedding")
+    max_request_cost: int = Field(
+        default=64 * 20 * 128,
+        ge=1,
+        description="agents x num_samples x steps of one request (a 64-agent scene at 20 "
+        "samples and 128 steps); more is a 422",
+    )
+    max_queue_wait_s: float = Field(
+        default=1.0, gt=0.0, description="shed (429) when the queued work ahead is longer"
+    )
+    chunk_ms: float = Field(
+        default=2.0, gt=0.0, description="compute per sampler call of a large request"
+    )
+    chunk_above_ms: float = Field(
+        default=50.0, ge=0.0, description="requests estimated above this run in pieces"
+    )
     torch_threads: int = Field(default=1, ge=1, description="intra-op threads of the model")
     event_loop: Literal["auto", "uvloop", "asyncio"] = Field(
         default="auto", description="auto: uvloop where installed, else asyncio's"

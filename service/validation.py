@@ -97,6 +97,16 @@ def _check_id(aid: Any, field: str) -> None:
             raise invalid(field, f"{field} is not valid text (a lone surrogate?)") from None
 
 
+def _too_costly(agents: int, n: int, steps: int, settings: Settings) -> ServiceError:
+    return ServiceError(
+        "invalid_argument",
+        f"the request costs {agents} target agents x {n} samples x {steps} steps = "
+        f"{agents * n * steps:,}, over this server's limit of {settings.max_request_cost:,} "
+        "(CDDM_MAX_REQUEST_COST): fewer samples, fewer steps or fewer targets",
+        "num_samples",
+    )
+
+
 def _agents(
     req: PredictRequest, settings: Settings, max_len: int
 ) -> tuple[list[str], np.ndarray | list[np.ndarray]]:
@@ -174,6 +184,8 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
     name, loaded, steps, n = _scalars(req, store, settings)
     ids, hists = _agents(req, settings, loaded.summary.history)
     targets = _targets(req, ids)
+    if len(targets) * n * steps > settings.max_request_cost:
+        raise _too_costly(len(targets), n, steps, settings)
     index = {aid: i for i, aid in enumerate(ids)}
     tidx = np.array([index[x] for x in targets], dtype=np.int64)
     ego, ego_mask, nbr, nbr_mask = _scene(hists, tidx, loaded.summary.history)

@@ -98,6 +98,7 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
         # follows another within the window, so the batcher waits for companions)
         "CDDM_BATCH_WINDOW_MS": "1500",
         "CDDM_MAX_BATCH_AGENTS": "256",  # room for the 64-agent request's companions
+        "CDDM_CHUNK_ABOVE_MS": "1e9",  # whole requests: the window (not pieces) holds it
         "CDDM_TORCH_THREADS": "1",
     }
     proc = subprocess.Popen(

@@ -311,8 +311,17 @@ def test_only_http_urls_are_accepted() -> None:
 
 @pytest.fixture(scope="module")
 def slow(tiny_registry: Path) -> Iterator[LiveService]:
-    """Every batch sleeps SERVER_DELAY_S and holds one request: capacity 10 req/s."""
-    svc = LiveService(settings_for(tiny_registry, batch_window_ms=0.0, max_batch_agents=1))
+    """Every batch sleeps SERVER_DELAY_S and holds one request: capacity 10 req/s (whole
+    requests, no shedding by estimated wait: the queue bound alone, as these tests set)."""
+    svc = LiveService(
+        settings_for(
+            tiny_registry,
+            batch_window_ms=0.0,
+            max_batch_agents=1,
+            chunk_above_ms=1e9,
+            max_queue_wait_s=1e9,
+        )
+    )
     svc.wait_ready()
     batcher = svc.running.plane.batcher
     real = batcher.compute
