@@ -320,6 +320,17 @@ def cmd_registry(args: argparse.Namespace) -> int:
                     )
         elif args.action == "show":
             print(reg.card(args.model, args.version).to_json(), end="")
+        elif args.action == "seal":  # every version it can; a refused one is named
+            refused = 0
+            for m in [args.model] if args.model else reg.models():
+                for v in reg.versions(m):
+                    try:
+                        if reg.seal(m, v):
+                            print(f"{m}/{v}: sealed")
+                    except RegistryError as exc:
+                        print(f"cddm: error: {exc}", file=sys.stderr)
+                        refused += 1
+            return 2 if refused else 0
         elif args.action == "verify":
             problems = reg.verify()
             for p in problems:
@@ -451,8 +462,10 @@ def _add_distill(sub: Any) -> None:
 
 def _add_registry(sub: Any) -> None:
     """cddm registry"""
-    p = sub.add_parser("registry", help="list | show | verify | export | publish registry versions")
-    p.add_argument("action", choices=("list", "show", "verify", "export", "publish"))
+    p = sub.add_parser(
+        "registry", help="list | show | verify | export | publish | seal registry versions"
+    )
+    p.add_argument("action", choices=("list", "show", "verify", "export", "publish", "seal"))
     p.add_argument("--root", default="registry", help="registry directory (default: ./registry)")
     p.add_argument("--model", default=None)
     p.add_argument("--version", default=None)

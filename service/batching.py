@@ -35,6 +35,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -73,8 +74,25 @@ def plan_pieces(work: Work, budget_units: float) -> list[Piece]:
     if per_row <= budget_units:  # whole rows, all steps
         rows = max(1, int(budget_units // per_row))
         return [Piece(r, min(r + rows, a), 0, k) for r in range(0, a, rows)]
-    span = max(1, int(budget_units // n))  # one row, a few steps at a time
-    return [Piece(r, r + 1, s, min(s + span, k)) for r in range(a) for s in range(0, k, span)]
+    # a few steps at a time, over enough rows to fill the sampler's 8-lane groups where
+    # the budget allows (20 samples: 2 rows = 40 sequences, none of them padding)
+    rows = 1
+    while rows < a and (rows * n) % 8 and (rows + 1) * n <= budget_units:
+        rows += 1
+    span = max(1, int(budget_units // (rows * n)))
+    return [
+        Piece(r, min(r + rows, a), s, min(s + span, k))
+        for r in range(0, a, rows)
+        for s in range(0, k, span)
+    ]
+
+
+def _timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
+    """``fn(*args)`` and its duration, measured on the compute thread itself (what the
+    loop sees also holds the hand-offs and the loop's own latency under load)."""
+    t0 = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t0
 
 
 class Batcher:
@@ -130,17 +148,24 @@ class Batcher:
     def _shed(self, message: str, wait_s: float) -> ServiceError:
         return ServiceError("resource_exhausted", message, retry_after_s=max(1.0, wait_s))
 
-    async def submit(self, work: Work) -> np.ndarray:
-        """Queue ``work``; returns its samples [A, N, P, 2] or raises ServiceError."""
+    def check_admission(self) -> None:
+        """Shed (ServiceError "resource_exhausted") when the queue is full or its work
+        is past the wait budget, whatever the request: the front ends call this before
+        they parse a body, so an overloaded server spends nothing on what it sheds."""
         if self.queued >= self.queue_bound:
             raise self._shed(f"queue full ({self.queue_bound} requests); retry shortly", 1.0)
-        now = time.monotonic()
         wait = self.wait_s
         if wait > self.max_wait_s:
             raise self._shed(
                 f"the service is overloaded (about {wait:.1f} s of queued work); retry shortly",
                 wait,
             )
+
+    async def submit(self, work: Work) -> np.ndarray:
+        """Queue ``work``; returns its samples [A, N, P, 2] or raises ServiceError."""
+        self.check_admission()
+        now = time.monotonic()
+        wait = self.wait_s
         own = self.seconds_per_unit(work.model) * work.cost
         if work.deadline is not None and now + own > work.deadline:
             raise ServiceError(
@@ -277,10 +302,9 @@ class Batcher:
     async def _whole(self, batch: list[_Item]) -> None:
         loop = asyncio.get_running_loop()
         works = [i.work for i in batch]
-        t0 = time.monotonic()
         try:
-            outs = await loop.run_in_executor(self.executor, self.compute, works)
-            self._timed(works, sum(w.cost for w in works), time.monotonic() - t0)
+            outs, seconds = await loop.run_in_executor(self.executor, _timed, self.compute, works)
+            self._timed(works, sum(w.cost for w in works), seconds)
             for i, out in zip(batch, outs, strict=True):
                 if not i.future.done():
                     i.future.set_result(out)
@@ -297,11 +321,12 @@ class Batcher:
         loop = asyncio.get_running_loop()
         piece = item.pieces.popleft()
         w = item.work
-        t0 = time.monotonic()
         try:
-            out = await loop.run_in_executor(self.executor, self.compute_piece, w, piece)
+            out, seconds = await loop.run_in_executor(
+                self.executor, _timed, self.compute_piece, w, piece
+            )
             units = (piece.stop_row - piece.row) * w.num_samples * (piece.stop - piece.start)
-            self._timed([w], units, time.monotonic() - t0)
+            self._timed([w], units, seconds)
             if out is not None:
                 if item.out is None:
                     item.out = np.empty((w.agents, *out.shape[1:]), out.dtype)

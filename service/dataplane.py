@@ -118,6 +118,9 @@ class DataPlane:
         for s in self.store.summaries():
             for steps, version in s.servable.items():
                 self.metrics.model_info.labels(s.name, version, str(steps)).set(1)
+        for model, versions in self.store.refused.items():
+            for version in versions:
+                self.metrics.refused_versions.labels(model, version).set(1)
 
     def steps_label(self, model: str, steps: object) -> str:
         """A bounded Prometheus label for a requested step count."""

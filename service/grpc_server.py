@@ -68,6 +68,11 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
 
     async def Predict(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         t0 = time.monotonic()
+        try:
+            self.plane.batcher.check_admission()  # overloaded: shed before any conversion
+        except ServiceError as exc:
+            self.plane.record_rejection("grpc", exc.code)
+            await context.abort(exc.grpc_code, exc.message)
         if isinstance(request, Undecodable):
             self.plane.record_rejection("grpc", "invalid_argument")
             self.undecodable.warn(f"gRPC Predict: undecodable request ({request.error})")

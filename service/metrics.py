@@ -77,6 +77,12 @@ class Metrics:
         self.queue_depth = Gauge(
             "cddm_queue_depth", "Requests waiting for a sampler call.", registry=registry
         )
+        self.refused_versions = Gauge(
+            "cddm_registry_refused_versions",
+            "Registry versions refused at load (value 1; the reason is logged and in /v1/models).",
+            ("model", "version"),
+            registry=registry,
+        )
         self.model_info = Gauge(
             "cddm_model_info",
             "Served model versions (value 1).",

@@ -18,7 +18,7 @@ from cddm.model.cost import example_batch
 from cddm.model.fused import make_plan
 from cddm.model.inference import InferencePlan
 from cddm.store.card import Card
-from cddm.store.registry import Registry
+from cddm.store.registry import Registry, RegistryError
 from service.errors import ServiceError, shown
 from service.schemas import ModelSummary
 
@@ -74,6 +74,7 @@ class ModelStore:
         self.sampler = sampler  # auto, fused or torch (cddm.model.fused.make_plan)
         self.models: dict[str, LoadedModel] = {}
         self.status: dict[str, ModelStatus] = {}
+        self.refused: dict[str, dict[str, str]] = {}  # model -> version -> why
         self.loaded = False  # a load pass (load_all) has finished
         self._lock = threading.Lock()
 
@@ -120,6 +121,11 @@ class ModelStore:
         """Load every model of the registry; a model that fails is logged and
         recorded as FAILED, and the others are loaded regardless."""
         names = self.registry.models()
+        if not names:
+            log.error(
+                "registry %s holds no model (a missing, empty or wrong path?): nothing is served",
+                self.registry.root,
+            )
         for name in names:  # registered, not ready
             if name not in self.status:
                 self._set(name, ModelState.LOADING)
@@ -134,16 +140,20 @@ class ModelStore:
         self.loaded = True
 
     def _load(self, name: str) -> LoadedModel | None:
-        servable = self.registry.servable(name)
-        if not servable:
-            log.warning("model %s has no student versions; not served", name)
-            return None
+        servable, refused = self.registry.servable_report(name, check=True)
+        for version, why in refused.items():
+            log.error("refused %s: %s", self.registry.root / name / version, why)
         by_steps: dict[int, tuple[str, InferencePlan]] = {}
         cards = {}
         parameters = 0
         kinds = set()
         for steps, version in servable.items():
-            model, card = self.registry.load(name, version)
+            try:  # a bad version is refused alone: the others serve
+                model, card = self.registry.load(name, version)
+            except RegistryError as exc:
+                refused[version] = str(exc)
+                log.error("refused %s (steps %d not served): %s", name, steps, exc)
+                continue
             model.eval()
             for p in model.parameters():
                 p.requires_grad_(False)
@@ -152,13 +162,20 @@ class ModelStore:
             by_steps[steps] = (version, plan)
             kinds.add(kind)
             cards[steps] = card
-        default = PREFERRED_DEFAULT_STEPS if PREFERRED_DEFAULT_STEPS in servable else min(servable)
+        self.refused = {**self.refused, name: refused}
+        if not by_steps:
+            if refused:
+                raise RegistryError(f"every version of {name} was refused: {refused}")
+            log.warning("model %s has no student versions; not served", name)
+            return None
+        served = sorted(by_steps)
+        default = PREFERRED_DEFAULT_STEPS if PREFERRED_DEFAULT_STEPS in by_steps else served[0]
         first = next(iter(by_steps.values()))[1]
         return LoadedModel(
             summary=ModelSummary(
                 name=name,
                 versions=self.registry.versions(name),
-                servable=servable,
+                servable={k: v for k, v in servable.items() if k in by_steps},
                 default_steps=default,
                 dt=float(first.config.dt),
                 history=int(first.config.history),

@@ -179,6 +179,7 @@ class FastPredict:
             return
         t0 = time.monotonic()
         try:
+            self.plane.batcher.check_admission()  # overloaded: shed before any parsing
             body = await read_body(scope, receive, self.limit, self.timeout_s)
         except ServiceError as exc:
             self.plane.record_rejection("rest", exc.code)
@@ -378,6 +379,10 @@ def _add_models(app: FastAPI, plane: DataPlane) -> None:
                     "metrics": s.metrics,
                     "sampler": s.sampler,
                     "state": _state(plane, s.name),
+                    "refused": [
+                        {"version": v, "reason": why}
+                        for v, why in sorted(plane.store.refused.get(s.name, {}).items())
+                    ],
                 }
                 for s in plane.models()
             ]

@@ -54,8 +54,9 @@ class Settings(BaseSettings):
         description="agents x num_samples x steps of one request (a 64-agent scene at 20 "
         "samples and 128 steps); more is a 422",
     )
+    # 0.8 s of queue + a request's own compute and transfer keeps admitted p99 under 1 s
     max_queue_wait_s: float = Field(
-        default=1.0, gt=0.0, description="shed (429) when the queued work ahead is longer"
+        default=0.8, gt=0.0, description="shed (429) when the queued work ahead is longer"
     )
     chunk_ms: float = Field(
         default=2.0, gt=0.0, description="compute per sampler call of a large request"

@@ -7,6 +7,7 @@ rebuilds its own model; the sha256 of the weights file is checked on load.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from cddm.store.card import Card, CardError
 
 WEIGHTS = "weights.safetensors"
 CARD = "card.json"
+MANIFEST = "manifest.json"  # sha256 of the card and the weights: nothing served is unhashed
 
 
 class CheckpointError(RuntimeError):
@@ -57,7 +59,29 @@ def save_checkpoint(directory: Path, model: TrajectoryModel, card: Card) -> Card
         weights_sha256=sha256_file(directory / WEIGHTS),
     )
     _fsync_write(directory / CARD, full.to_json())
+    write_manifest(directory)
     return full
+
+
+def write_manifest(directory: Path) -> dict[str, str]:
+    """Hash the card and the weights of ``directory`` into its manifest."""
+    files = {name: sha256_file(directory / name) for name in (CARD, WEIGHTS)}
+    _fsync_write(directory / MANIFEST, json.dumps({"sha256": files}, indent=2, sort_keys=True))
+    return files
+
+
+def read_manifest(directory: Path) -> dict[str, str]:
+    """The manifest's hashes by file name; CheckpointError where it is missing or unreadable."""
+    path = directory / MANIFEST
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no manifest (card and weights are not covered by a hash)")
+    try:
+        files = json.loads(path.read_text())["sha256"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{path}: unreadable manifest ({exc})") from exc
+    if not isinstance(files, dict) or set(files) != {CARD, WEIGHTS}:
+        raise CheckpointError(f"{path}: the manifest must hash {CARD} and {WEIGHTS}")
+    return {str(k): str(v) for k, v in files.items()}
 
 
 def read_card(directory: Path) -> Card:

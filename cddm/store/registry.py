@@ -149,32 +149,129 @@ class Registry:
             raise RegistryError(str(exc)) from exc
 
     def load(self, model_name: str, version: str) -> tuple[TrajectoryModel, Card]:
-        """Load a version; refuses one whose weights do not match the card's sha256."""
-        try:
-            return checkpoint.load_checkpoint(self._path(model_name, version), verify=True)
-        except checkpoint.CheckpointError as exc:
-            raise RegistryError(f"{model_name}/{version}: {exc}") from exc
+        """Load a version; refuses one that fails any check of :meth:`check`."""
+        path = self._path(model_name, version)
+        problems, loaded = self._check(model_name, version)
+        if problems or loaded is None:
+            raise RegistryError(f"{path}: {'; '.join(problems)}")
+        return loaded
 
-    def servable(self, model_name: str) -> dict[int, str]:
-        """Step count -> the student version that serves it (the newest, if several)."""
+    def check(self, model_name: str, version: str) -> list[str]:
+        """What is wrong with one version, for serving: [] when nothing is.
+
+        Its folder and files are regular files inside the root (no symlink out of it);
+        the manifest's hashes match the card and the weights (so an edited ``steps`` or
+        ``dt`` is caught); the card has its serving fields; the weights load into the
+        card's model configuration (shapes and names); the card's dt / history /
+        horizon are the configuration's."""
+        return self._check(model_name, version)[0]
+
+    def _check(
+        self, model_name: str, version: str
+    ) -> tuple[list[str], tuple[TrajectoryModel, Card] | None]:
+        path = self._path(model_name, version)
+        root = self.root.resolve()
+        files = [path, *(path / n for n in (checkpoint.CARD, checkpoint.WEIGHTS))]
+        for f in files:
+            if f.is_symlink():
+                return [f"unsafe: {f.name} is a symbolic link (versions hold regular files)"], None
+            if not f.resolve().is_relative_to(root):
+                return [f"unsafe: {f.name} lies outside the registry root"], None
+        for f in files[1:]:
+            if not f.is_file():
+                return [f"incomplete: {f.name} is missing"], None
+        try:
+            manifest = checkpoint.read_manifest(path)
+        except checkpoint.CheckpointError as exc:
+            return [f"unsealed: {str(exc).split(': ', 1)[-1]}"], None
+        for name, want in manifest.items():
+            got = checkpoint.sha256_file(path / name)
+            if got != want:
+                why = f"{name} changed since it was published: sha256 {got[:12]}... != manifest"
+                return [f"corrupt: {why} {want[:12]}..."], None
+        try:
+            card = checkpoint.read_card(path)
+        except checkpoint.CheckpointError as exc:
+            return [f"invalid: {str(exc).split(': ', 1)[-1]}"], None
+        problems = []
+        if not isinstance(card.steps, int) or isinstance(card.steps, bool) or card.steps < 1:
+            problems.append(f"invalid: card steps {card.steps!r} is not a step count >= 1")
+        if card.config is None:
+            return [*problems, "invalid: card has no model config"], None
+        try:
+            loaded = checkpoint.load_checkpoint(path, verify=True)
+        except (checkpoint.CheckpointError, RuntimeError, ValueError) as exc:
+            first = str(exc).strip().splitlines()[0][:300]
+            why = f"invalid: the weights do not fit the card's model config: {first}"
+            return [*problems, why], None
+        cfg = card.config
+        wanted: dict[str, object] = {"dt": cfg.dt, "history": cfg.history, "horizon": cfg.horizon}
+        for field_name, expected in wanted.items():
+            actual = getattr(card, field_name, None)
+            if actual is not None and actual != expected:
+                problems.append(
+                    f"invalid: card {field_name} {actual!r} is not the model config's {expected!r}"
+                )
+        return problems, None if problems else loaded
+
+    def seal(self, model_name: str, version: str) -> bool:
+        """Write the manifest of a version published before manifests existed; False
+        where it has one. Refuses a version whose weights do not match its card's
+        sha256 or do not load into its configuration: only what verified is sealed."""
+        path = self._path(model_name, version)
+        if (path / checkpoint.MANIFEST).exists():
+            return False
+        try:
+            checkpoint.load_checkpoint(path, verify=True)
+        except (checkpoint.CheckpointError, RuntimeError, ValueError) as exc:
+            raise RegistryError(f"{model_name}/{version}: not sealed: {exc}") from exc
+        checkpoint.write_manifest(path)
+        return True
+
+    def servable_report(
+        self, model_name: str, *, check: bool = False
+    ) -> tuple[dict[int, str], dict[str, str]]:
+        """:meth:`servable`, and the versions left out with the reason: a card that
+        cannot be read, a step count that is none, and with ``check`` every version
+        failing :meth:`check` (then the newest *healthy* version serves each step
+        count, and every broken one is named, served or not)."""
+        refused: dict[str, str] = {}
         best: dict[int, tuple[str, str]] = {}
         for v in self.versions(model_name):
+            problems = self.check(model_name, v) if check else []
+            if problems:
+                refused[v] = "; ".join(problems)
+                continue
             try:
                 card = self.card(model_name, v)
-            except RegistryError:
+            except RegistryError as exc:
+                refused[v] = str(exc)
                 continue
             if card.role != "student":
                 continue
             steps = card.steps
+            if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+                refused[v] = f"card steps {steps!r} is not a step count >= 1"
+                continue
             key = (card.created or "", v)
             if steps not in best or key > best[steps]:
                 best[steps] = key
-        return {k: best[k][1] for k in sorted(best, reverse=True)}
+        return {k: best[k][1] for k in sorted(best, reverse=True)}, refused
+
+    def servable(self, model_name: str) -> dict[int, str]:
+        """Step count -> the student version that serves it (the newest, if several)."""
+        return self.servable_report(model_name)[0]
 
     def verify(self) -> list[Problem]:
-        """Recompute every hash; list corrupt, incomplete and leftover temporary versions."""
+        """Everything serving depends on: every version's :meth:`check`, leftover
+        temporary directories, model folders that are links, and per model the
+        students' step counts unique and their dt / history / horizon one contract."""
         problems: list[Problem] = []
+        root = self.root.resolve()
         for m in self.models():
+            if (self.root / m).is_symlink() or not (self.root / m).resolve().is_relative_to(root):
+                problems.append(Problem(m, "-", "model folder is a link out of the root"))
+                continue
             for tmp in sorted((self.root / m).glob(f"{TMP_PREFIX}*")):
                 problems.append(
                     Problem(
@@ -183,27 +280,25 @@ class Registry:
                         "leftover temporary directory (an interrupted publish); safe to delete",
                     )
                 )
+            steps: dict[int, list[str]] = {}
+            contract: dict[tuple[object, ...], list[str]] = {}
             for v in self.versions(m):
-                path = self.root / m / v
-                try:
-                    card = checkpoint.read_card(path)
-                except checkpoint.CheckpointError as exc:
-                    problems.append(Problem(m, v, f"incomplete: {exc}"))
+                found = self.check(m, v)
+                problems += [Problem(m, v, why) for why in found]
+                if found:
                     continue
-                weights = path / checkpoint.WEIGHTS
-                if not weights.is_file():
-                    problems.append(Problem(m, v, "incomplete: weights.safetensors missing"))
-                    continue
-                digest = checkpoint.sha256_file(weights)
-                if digest != card.weights_sha256:
+                card = self.card(m, v)
+                if card.role == "student":
+                    steps.setdefault(card.steps, []).append(v)
+                    contract.setdefault((card.dt, card.history, card.horizon), []).append(v)
+            for k, vs in sorted(steps.items()):
+                if len(vs) > 1:
                     problems.append(
-                        Problem(
-                            m,
-                            v,
-                            f"corrupt: sha256 {digest[:12]}... != card "
-                            f"{str(card.weights_sha256)[:12]}...",
-                        )
+                        Problem(m, ",".join(vs), f"{len(vs)} student versions serve {k} steps")
                     )
+            if len(contract) > 1:
+                shown = "; ".join(f"dt/history/horizon {c} in {vs}" for c, vs in contract.items())
+                problems.append(Problem(m, "-", f"students disagree on the contract: {shown}"))
         return problems
 
     def export(self, model_name: str, version: str, dest: str | Path) -> Path:
