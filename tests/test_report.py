@@ -368,3 +368,33 @@ def test_served_benchmark_section_marks_each_goal(tmp_path: Path) -> None:
     # the raw rate
     assert "1000 agent-predictions/s (goal >= 1500: NOT met)" in text
     assert "served / raw 0.83 (goal >= 0.8: met)" in text
+
+
+def test_overload_section_marks_each_goal(tmp_path: Path) -> None:
+    from tools.report.bench import write_benchmarks
+
+    def lat(p50: float, p99: float) -> dict:
+        return {"p50": p50, "p90": p99, "p99": p99, "n": 50}
+
+    bench = {
+        "machine": {"cpu": "X", "cores": 2},
+        "wall_s": 70.0,
+        "unloaded": lat(2.0, 3.0),
+        "heavy": {"big": {"status": 200, "ms": 1800.0}, "small_during": lat(2.5, 7.0)},
+        "overload": {
+            "offered_per_s": 99.0,
+            "seconds": 60.0,
+            "scene_saturation_per_s": 33.0,
+            "server_alive": True,
+            "answers": {"200": 900, "429": 4000, "500": 1},
+            "admitted": lat(500.0, 990.0),
+            "shed": lat(1.0, 2.0),
+            "recovered_after_s": 0.5,
+        },
+    }
+    (tmp_path / "bench_overload.json").write_text(json.dumps(bench))
+    text = write_benchmarks(tmp_path, tmp_path / "benchmarks.md").read_text()
+    assert "p99 7.00 ms (goal <= 2x the unloaded p99 = 6.00 ms: NOT met)" in text
+    assert "no other status: NOT met" in text  # one 500
+    assert "p99 990 ms (goal <= 1000 ms: met)" in text
+    assert "0.50 s after the overload (goal <= 2 s: met)" in text

@@ -312,7 +312,8 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
     """Write the benchmark page; None when there is no benchmark yet."""
     path = results_root / "bench_service.json"
     sampler = results_root / "bench_sampler.json"
-    if not any(p.is_file() for p in (path, sampler, results_root / "bench_served.json")):
+    names = ("bench_served.json", "bench_overload.json")
+    if not any(p.is_file() for p in (path, sampler, *(results_root / n for n in names))):
         return None
     lines: list[str] = []
     if path.is_file():
@@ -329,5 +330,60 @@ def write_benchmarks(results_root: Path, out: Path) -> Path | None:
     served = results_root / "bench_served.json"
     if served.is_file():
         lines += ["", *_served_section(json.loads(served.read_text()))]
+    overload = results_root / "bench_overload.json"
+    if overload.is_file():
+        lines += ["", *_overload_section(json.loads(overload.read_text()))]
     out.write_text("\n".join(lines) + "\n")
     return out
+
+
+ADMITTED_P99_GOAL_MS = 1000.0
+RECOVERY_GOAL_S = 2.0
+
+
+def _overload_section(o: dict[str, Any]) -> list[str]:
+    """Issue 13's overload and fairness targets from ``results/bench_overload.json``."""
+    m, un, heavy, ov = o["machine"], o["unloaded"], o["heavy"], o["overload"]
+    small = heavy["small_during"]
+    goal = 2 * un["p99"]
+    fair = bool(small.get("n")) and small["p99"] <= goal
+    codes = ov["answers"]
+    bad = sum(n for c, n in codes.items() if c.startswith("5") or c not in ("200", "429"))
+    adm = ov["admitted"]
+    rec = ov.get("recovered_after_s")
+    return [
+        "## Overload and fairness (issue 13)",
+        "",
+        "Generated from `results/bench_overload.json`, written by "
+        f"`python scripts/bench_overload.py` ({o['wall_s']:.0f} s wall). Machine: {m['cpu']}, "
+        f"{m['cores']} cores; `cddm serve` (fused sampler, default settings) and the "
+        "clients (`hey`, urllib) on the same machine"
+        + (
+            f"; {o['paused_pids']} training processes stopped (SIGSTOP) for the run."
+            if o.get("paused_pids")
+            else "."
+        ),
+        "",
+        f"* Unloaded, one target with five neighbours, K = 2, 10 req/s: p50 {_f(un['p50'])} ms, "
+        f"p99 {_f(un['p99'])} ms.",
+        f"* Heavy request: a maximal one (64 agents x 20 samples x 128 steps, in pieces) took "
+        f"{heavy['big'].get('ms', 0) / 1e3:.2f} s (status {heavy['big'].get('status')}); "
+        f"{small.get('n', 0)} small requests sent one at a time meanwhile: p50 "
+        f"{_f(small.get('p50'))} ms, p99 {_f(small.get('p99'))} ms (goal <= 2x the unloaded "
+        f"p99 = {goal:.2f} ms: {_met(fair)}).",
+        f"* 3x saturation: 64-agent K = 2 scenes offered at {ov['offered_per_s']:.0f}/s for "
+        f"{ov['seconds']:g} s (the server sustains {ov['scene_saturation_per_s']:.1f}/s "
+        f"closed loop): server {'alive' if ov['server_alive'] else 'DEAD'} (goal: no crash: "
+        f"{_met(ov['server_alive'])}); answers {dict(sorted(codes.items()))} (goal: sheds with "
+        f"429, no other status: {_met(codes.get('429', 0) > 0 and bad == 0)}); admitted p50 "
+        f"{_f(adm.get('p50'), 0)} ms, p99 {_f(adm.get('p99'), 0)} ms (goal <= "
+        f"{ADMITTED_P99_GOAL_MS:g} ms: "
+        f"{_met(bool(adm.get('n')) and adm['p99'] <= ADMITTED_P99_GOAL_MS)}); the small "
+        "request back within 1.5x its unloaded p50 "
+        + (f"{rec:.2f} s after the overload" if rec is not None else "never within 4 s")
+        + f" (goal <= {RECOVERY_GOAL_S:g} s: {_met(rec is not None and rec <= RECOVERY_GOAL_S)}).",
+        "",
+        "The clients share the 2 cores: under overload `hey` reading 350 KB answers and the "
+        "loop's parsing take CPU from the compute thread, so the admitted rate here is below "
+        "the closed-loop rate.",
+    ]
