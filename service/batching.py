@@ -117,7 +117,7 @@ class Batcher:
         self.window_s, self.max_agents, self.queue_bound = window_s, max_agents, queue_bound
         self.max_wait_s, self.chunk_s, self.chunk_above_s = max_wait_s, chunk_s, chunk_above_s
         self.on_queue_change, self.on_batch = on_queue_change, on_batch
-        self.lanes: dict[tuple[str, int, int], _Lane] = {}
+        self.lanes: dict[tuple[str, str, int, int], _Lane] = {}
         self.queued = 0
         self.wait_s = 0.0  # the estimated compute of every queued request's next turn
         self.rates: dict[str, float] = {}  # seconds per unit, by model
@@ -178,7 +178,8 @@ class Batcher:
                 f"queued ahead, {own:.2f} s of its own)",
                 wait,
             )
-        key = (work.model, work.steps, work.num_samples)
+        # by version too: a batch never mixes a reload's old and new weights
+        key = (work.model, work.version, work.steps, work.num_samples)
         lane = self.lanes.get(key)
         if lane is None:
             lane = self.lanes[key] = _Lane()

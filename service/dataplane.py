@@ -94,6 +94,14 @@ class DataPlane:
             on_queue_change=metrics.queue_depth.set,
             on_batch=self._observe_batch,
         )
+        # reloads load and warm up beside the compute thread, never on it
+        self.reloader = ThreadPoolExecutor(
+            max_workers=1,
+            thread_name_prefix="cddm-reload",
+            initializer=torch.set_num_threads,
+            initargs=(settings.torch_threads,),
+        )
+        self._reload_lock = asyncio.Lock()
         self.draining = False
         self.inflight = 0
         # the noise of unseeded requests (used on the compute thread only)
@@ -113,6 +121,18 @@ class DataPlane:
         finally:
             self.inflight -= 1
             self.metrics.inflight.dec()
+
+    async def reload(self) -> dict[str, str]:
+        """:meth:`ModelStore.reload` on a thread of its own (compute goes on meanwhile),
+        one at a time; then the model gauges are published afresh."""
+        async with self._reload_lock:
+            loop = asyncio.get_running_loop()
+            changes = await loop.run_in_executor(self.reloader, self.store.reload)
+            self.metrics.model_info.clear()
+            self.metrics.refused_versions.clear()
+            self.publish_model_info()
+        log.info("reload: %s", changes or "nothing changed")
+        return changes
 
     def publish_model_info(self) -> None:
         for s in self.store.summaries():
@@ -285,7 +305,11 @@ class DataPlane:
         finishes on the version it started with."""
         st = work.pieces_state
         if st is None:
-            _, plan = self.store.get(work.model).by_steps[work.steps]
+            plan = (
+                work.plan
+                if work.plan is not None
+                else self.store.get(work.model).by_steps[work.steps][1]
+            )
             st = work.pieces_state = _PieceState(plan, self._noise([work], plan.config.horizon))
         plan = st.plan
         rows = slice(piece.row, piece.stop_row)
@@ -326,7 +350,8 @@ class DataPlane:
     def _compute(self, works: list[Work]) -> list[np.ndarray]:
         """One sampler call for all target agents x samples of ``works`` (worker thread)."""
         w0 = works[0]
-        _, plan = self.store.get(w0.model).by_steps[w0.steps]
+        # the version each request was validated against (one per batch: see the lanes)
+        plan = w0.plan if w0.plan is not None else self.store.get(w0.model).by_steps[w0.steps][1]
         horizon = plan.config.horizon
         noise = self._noise(works, horizon)
         if isinstance(plan, FusedPlan):  # features computed natively from the positions

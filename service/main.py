@@ -107,6 +107,15 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
     for sig in (signal.SIGTERM, signal.SIGINT):
         with contextlib.suppress(NotImplementedError, RuntimeError):  # not the main thread
             loop.add_signal_handler(sig, stop.set)
+    reloads: set[asyncio.Task[Any]] = set()
+
+    def on_hup() -> None:  # SIGHUP: pick up the registry's changes
+        task = asyncio.ensure_future(plane.reload())
+        reloads.add(task)
+        task.add_done_callback(reloads.discard)
+
+    with contextlib.suppress(NotImplementedError, RuntimeError):
+        loop.add_signal_handler(signal.SIGHUP, on_hup)
     if started is not None:
         started.set_result(Running(plane, http_port, grpc_port, stop))
     log.info(

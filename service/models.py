@@ -139,6 +139,42 @@ class ModelStore:
                 log.exception("model %s failed to load; %s", name, still)
         self.loaded = True
 
+    def reload(self) -> dict[str, str]:
+        """Pick up what changed in the registry since the last load (SIGHUP, the admin
+        call): a model whose servable versions changed is loaded and warmed up while its
+        old versions keep serving, then switched; a model gone from the registry stops
+        being served; unchanged models are left alone. Requests already validated finish
+        on the version they were validated against (they hold its sampler). Returns what
+        happened, by model."""
+        changes: dict[str, str] = {}
+        names = set(self.registry.models())
+        for name in sorted(names):
+            try:
+                want, _ = self.registry.servable_report(name)
+            except Exception as exc:  # a model folder that went away meanwhile
+                changes[name] = f"failed: {exc}"
+                continue
+            have = self.models.get(name)
+            if have is not None and have.summary.servable == want and not self.refused.get(name):
+                continue
+            try:
+                self.load_model(name)
+                changes[name] = "loaded" if name in self.models else "nothing servable"
+            except Exception as exc:
+                still = "previous versions still serve" if name in self.models else "not served"
+                log.exception("reload of %s failed; %s", name, still)
+                changes[name] = f"failed ({still}): {exc}"
+        with self._lock:
+            gone = set(self.models) - names
+            if gone:
+                self.models = {k: v for k, v in self.models.items() if k not in gone}
+                self.status = {k: v for k, v in self.status.items() if k not in gone}
+                self.refused = {k: v for k, v in self.refused.items() if k not in gone}
+        for name in sorted(gone):
+            log.info("model %s left the registry: no longer served", name)
+            changes[name] = "removed"
+        return changes
+
     def _load(self, name: str) -> LoadedModel | None:
         servable, refused = self.registry.servable_report(name, check=True)
         for version, why in refused.items():

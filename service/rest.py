@@ -389,6 +389,19 @@ def _add_models(app: FastAPI, plane: DataPlane) -> None:
         }
 
 
+def _add_admin(app: FastAPI, plane: DataPlane, enabled: bool) -> None:
+    @app.post("/v1/admin/reload")
+    async def reload() -> dict[str, Any]:
+        """Pick up the registry's changes (what SIGHUP does): new versions are loaded and
+        warmed up before they serve, removed ones stop; needs an API key."""
+        if not enabled:
+            raise ServiceError(
+                "permission_denied", "admin calls need API keys (CDDM_API_KEYS) to be set"
+            )
+        changes = await plane.reload()
+        return {"changes": changes, "models": sorted(plane.store.models)}
+
+
 def _state(plane: DataPlane, name: str) -> str:
     state = plane.store.state(name)
     return "ready" if state is None else state.value
@@ -410,7 +423,12 @@ def _add_health(app: FastAPI, plane: DataPlane) -> None:
 
 
 def create_app(
-    plane: DataPlane, *, max_body_bytes: int, body_timeout_s: float | None = None, docs: bool = True
+    plane: DataPlane,
+    *,
+    max_body_bytes: int,
+    body_timeout_s: float | None = None,
+    docs: bool = True,
+    admin: bool = False,
 ) -> FastAPI:
     app = FastAPI(
         title="cddm",
@@ -425,6 +443,7 @@ def create_app(
     _add_predict(app, plane)
     _add_models(app, plane)
     _add_health(app, plane)
+    _add_admin(app, plane, admin)
     app.add_middleware(
         BodyLimit,
         limit=max_body_bytes,
@@ -448,7 +467,13 @@ def asgi_app(
     cost about 3% of the event loop per request at saturation; FastPredict answers
     every failure with the error envelope itself); :class:`Authenticate` in front of
     both when API keys are configured."""
-    app = create_app(plane, max_body_bytes=max_body_bytes, body_timeout_s=body_timeout_s, docs=docs)
+    app = create_app(
+        plane,
+        max_body_bytes=max_body_bytes,
+        body_timeout_s=body_timeout_s,
+        docs=docs,
+        admin=keys is not None,  # the admin call only behind authentication
+    )
     fast: ASGIApp = FastPredict(app, plane, max_body_bytes, body_timeout_s)
     if keys is None:
         return fast

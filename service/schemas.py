@@ -61,6 +61,7 @@ class Work:
     deadline: float | None = None
     enqueued: float = 0.0
     alive: Callable[[], bool] | None = None  # False once the client has gone
+    plan: Any = None  # the version's sampler, taken at validation: a reload does not move it
     pieces_state: Any = None  # a large request's noise and state between pieces
 
     @property

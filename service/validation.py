@@ -191,9 +191,11 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
     ego, ego_mask, nbr, nbr_mask = _scene(hists, tidx, loaded.summary.history)
     if req.deadline is not None and math.isnan(req.deadline):
         raise ServiceError("bad_request", "invalid deadline", "X-Request-Timeout-Ms")
+    version, plan = loaded.by_steps[steps]
     return Work(
         model=name,
-        version=loaded.by_steps[steps][0],
+        version=version,
+        plan=plan,
         steps=steps,
         num_samples=n,
         target_ids=targets,
