@@ -146,3 +146,62 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
             proc.kill()
     out = proc.stdout.read().decode() if proc.stdout else ""
     assert "draining" in out and "stopped" in out
+
+
+def test_sigterm_during_a_long_request_exits_within_the_drain(tmp_path: Path) -> None:
+    """A 21 s request (the shipped 128-step student, 64 agents x 256 samples) computing
+    at SIGTERM: it is stopped between its pieces when the 1 s drain ends, its client
+    gets a 503 in the envelope (not a plain-text 500), and the process exits within
+    drain + 1 s."""
+    http, grpc_port = _free_port(), _free_port()
+    env = {
+        **os.environ,
+        "CDDM_HOST": "127.0.0.1",
+        "CDDM_HTTP_PORT": str(http),
+        "CDDM_GRPC_PORT": str(grpc_port),
+        "CDDM_DRAIN_SECONDS": "1",
+        "CDDM_MAX_REQUEST_COST": str(64 * 256 * 128),
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.main"],
+        env=env,
+        cwd=Path(__file__).resolve().parents[2],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    url = f"http://127.0.0.1:{http}"
+    try:
+        t0 = time.monotonic()
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() - t0 < 60, "service never became ready"
+            time.sleep(0.05)
+        big = {
+            "agents": [{"id": f"x{i}", "history": walker(i, 0, 1, 0)} for i in range(64)],
+            "num_samples": 256,
+            "steps": 128,
+        }
+        result: dict[str, object] = {}
+
+        def call() -> None:
+            r = httpx.post(f"{url}/v1/predict", json=big, timeout=60)
+            result["status"], result["body"] = r.status_code, r.json()
+
+        th = threading.Thread(target=call)
+        th.start()
+        time.sleep(1.0)  # computing its first pieces
+        t_term = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        exit_s = time.monotonic() - t_term
+        th.join(10)
+        assert result.get("status") == 503, result
+        assert result["body"]["error"]["code"] == "unavailable"  # type: ignore[index]
+        assert exit_s < 1.0 + 1.0 + 0.5, exit_s  # drain + 1 s (+ scheduling slack)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
