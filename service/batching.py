@@ -56,6 +56,7 @@ class _Item:
     pieces: deque[Piece] | None = None  # a large request, computed a piece at a time
     out: np.ndarray | None = None  # its answer, filled piece by piece
     turn_s: float = 0.0  # the estimated compute of its next turn (counted in the wait)
+    remaining_s: float = 0.0  # the estimated compute it has left
 
 
 @dataclass
@@ -161,12 +162,34 @@ class Batcher:
                 wait,
             )
 
+    def _ahead(self, key: tuple[str, str, int, int], own: float) -> float:
+        """The compute that would run before a new request of ``own`` seconds in lane
+        ``key`` is done: the whole requests ahead of it in its lane (first come, first
+        served), and of everything else as much as round robin lets pass meanwhile
+        (``min(remaining, own)`` each: pieces share the thread turn by turn)."""
+        total = 0.0
+        for k, lane in self.lanes.items():
+            for it in lane.items:
+                if k == key and it.pieces is None:
+                    total += it.remaining_s
+                else:
+                    total += min(it.remaining_s, own)
+        return total
+
     async def submit(self, work: Work) -> np.ndarray:
         """Queue ``work``; returns its samples [A, N, P, 2] or raises ServiceError."""
         self.check_admission()
         now = time.monotonic()
-        wait = self.wait_s
         own = self.seconds_per_unit(work.model) * work.cost
+        # by version too: a batch never mixes a reload's old and new weights
+        key = (work.model, work.version, work.steps, work.num_samples)
+        wait = self._ahead(key, own)
+        if wait > self.max_wait_s:
+            raise self._shed(
+                f"the service is overloaded (about {wait:.1f} s of queued work ahead); "
+                "retry shortly",
+                wait,
+            )
         if work.deadline is not None and now + own > work.deadline:
             raise ServiceError(
                 "deadline_exceeded",
@@ -178,15 +201,13 @@ class Batcher:
                 f"queued ahead, {own:.2f} s of its own)",
                 wait,
             )
-        # by version too: a batch never mixes a reload's old and new weights
-        key = (work.model, work.version, work.steps, work.num_samples)
         lane = self.lanes.get(key)
         if lane is None:
             lane = self.lanes[key] = _Lane()
         work.enqueued = now
         lane.gap, lane.last_arrival = work.enqueued - lane.last_arrival, work.enqueued
         fut: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
-        item = _Item(work, fut)
+        item = _Item(work, fut, remaining_s=own)
         if self.compute_piece is not None and own > self.chunk_above_s:
             budget = self.chunk_s / self.seconds_per_unit(work.model)
             item.pieces = deque(plan_pieces(work, budget))
@@ -328,6 +349,7 @@ class Batcher:
             )
             units = (piece.stop_row - piece.row) * w.num_samples * (piece.stop - piece.start)
             self._timed([w], units, seconds)
+            item.remaining_s = max(0.0, item.remaining_s - seconds)
             if out is not None:
                 if item.out is None:
                     item.out = np.empty((w.agents, *out.shape[1:]), out.dtype)

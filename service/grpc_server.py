@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import grpc
+import numpy as np
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
@@ -19,7 +20,7 @@ from service.auth import ApiKeys, presented_key
 from service.dataplane import DataPlane
 from service.errors import ServiceError
 from service.proto import load
-from service.schemas import PredictRequest
+from service.schemas import PredictRequest, PredictResult
 from service.settings import Settings
 
 pb2, pb2_grpc = load()
@@ -43,6 +44,42 @@ def lenient(parse: Callable[[bytes], Any]) -> Callable[[bytes], Any]:
             return Undecodable(exc)
 
     return deserialize
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def encode_response(res: PredictResult) -> bytes:
+    """The serialized cddm.v1.PredictResponse of ``res``: the scalar fields by protobuf,
+    each Prediction written directly (id: field 1; samples: field 2, packed little-endian
+    float32, the array's own bytes), appended as field 7. Protobuf reads concatenated
+    fields as one message (tested equal to the message built field by field). Building
+    the 30,720 floats of a 64-agent scene as Python floats took about 1 ms."""
+    head = pb2.PredictResponse(
+        model=res.model,
+        version=res.version,
+        steps=res.steps,
+        num_samples=res.num_samples,
+        dt=res.dt,
+        horizon=res.horizon,
+    ).SerializeToString()
+    parts = [head]
+    for agent_id, samples in zip(res.ids, res.samples, strict=True):
+        ident = agent_id.encode()
+        floats = np.ascontiguousarray(samples, dtype="<f4").tobytes()
+        body = b"\x0a" + _varint(len(ident)) + ident + b"\x12" + _varint(len(floats)) + floats
+        parts.append(b"\x3a" + _varint(len(body)) + body)
+    return b"".join(parts)
+
+
+def _serialize(message: Any) -> bytes:
+    return message if isinstance(message, bytes) else message.SerializeToString()
 
 
 class RateLimitedLog:
@@ -96,18 +133,7 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
                 context.set_trailing_metadata((("field", exc.field),))
             await context.abort(exc.grpc_code, exc.message)
             raise  # unreachable: abort raises
-        return pb2.PredictResponse(
-            model=res.model,
-            version=res.version,
-            steps=res.steps,
-            num_samples=res.num_samples,
-            dt=res.dt,
-            horizon=res.horizon,
-            predictions=[
-                pb2.Prediction(id=i, samples=s.ravel().tolist())
-                for i, s in zip(res.ids, res.samples, strict=True)
-            ],
-        )
+        return encode_response(res)
 
     async def ListModels(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         return pb2.ListModelsResponse(
@@ -178,7 +204,7 @@ def build_server(
         "Predict": grpc.unary_unary_rpc_method_handler(
             predictor.Predict,
             request_deserializer=lenient(pb2.PredictRequest.FromString),
-            response_serializer=pb2.PredictResponse.SerializeToString,
+            response_serializer=_serialize,  # encode_response's bytes
         ),
         "ListModels": grpc.unary_unary_rpc_method_handler(
             predictor.ListModels,

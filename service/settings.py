@@ -54,15 +54,19 @@ class Settings(BaseSettings):
         description="agents x num_samples x steps of one request (a 64-agent scene at 20 "
         "samples and 128 steps); more is a 422",
     )
-    # 0.8 s of queue + a request's own compute and transfer keeps admitted p99 under 1 s
+    # 0.6 s of queue + a request's own compute and transfer keeps admitted p99 under 1 s,
+    # with room for the estimate to lag a machine that slows down (measured: 0.8 s gave
+    # a p99 of 0.94-1.25 s at 3x saturation here, depending on the host's load)
     max_queue_wait_s: float = Field(
-        default=0.8, gt=0.0, description="shed (429) when the queued work ahead is longer"
+        default=0.6, gt=0.0, description="shed (429) when the queued work ahead is longer"
     )
     chunk_ms: float = Field(
         default=2.0, gt=0.0, description="compute per sampler call of a large request"
     )
+    # above a 64-agent scene's ~30 ms even on a loaded machine: scenes stay whole (first
+    # come, first served), the long ones (100+ steps, hundreds of samples) go in pieces
     chunk_above_ms: float = Field(
-        default=50.0, ge=0.0, description="requests estimated above this run in pieces"
+        default=200.0, ge=0.0, description="requests estimated above this run in pieces"
     )
     torch_threads: int = Field(default=1, ge=1, description="intra-op threads of the model")
     event_loop: Literal["auto", "uvloop", "asyncio"] = Field(

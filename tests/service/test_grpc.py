@@ -231,3 +231,23 @@ def test_the_port_is_not_shared_and_messages_are_bounded(channel, live) -> None:
         stub.Predict(huge, timeout=30)
     assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert stub.Predict(pb2.PredictRequest(agents=agents()), timeout=30).predictions
+
+
+def test_the_direct_encoding_is_the_protobuf_message() -> None:
+    from service.grpc_server import encode_response
+    from service.schemas import PredictResult
+
+    rng = np.random.default_rng(0)
+    for agents, n in ((1, 20), (3, 1), (64, 20), (2, 300)):  # lengths past one varint byte
+        samples = rng.normal(0, 50, (agents, n, 12, 2)).astype(np.float32)
+        ids = [f"agent-{i}" * (i % 3 + 1) for i in range(agents)]
+        res = PredictResult("ped", "r02-student-k2", 2, n, 0.4, 12, ids, samples)
+        want = pb2.PredictResponse(
+            model="ped", version="r02-student-k2", steps=2, num_samples=n, dt=0.4, horizon=12,
+            predictions=[
+                pb2.Prediction(id=i, samples=s.ravel().tolist())
+                for i, s in zip(ids, samples, strict=True)
+            ],
+        )  # fmt: skip
+        got = pb2.PredictResponse.FromString(encode_response(res))
+        assert got == want
