@@ -244,22 +244,11 @@ class FusedPlan(InferencePlan):
     def context(self, batch: Batch) -> tuple[Tensor, Tensor]:
         return self._context(batch), batch.origin.to(torch.float32).contiguous()
 
-    @torch.inference_mode()
-    def advance(
-        self,
-        z: Tensor,
-        cond_f: Tensor,
-        *,
-        steps: int,
-        start: int,
-        stop: int,
-        origin: Tensor | None = None,
+    def _advance(
+        self, z: Tensor, cond_f: Tensor, steps: int, start: int, stop: int, origin: Tensor | None
     ) -> Tensor:
-        """:meth:`InferencePlan.advance` natively: the pieces' answers equal one call's
-        bit for bit (every sequence is a lane of its own, the state kept in float32)."""
-        if not 0 <= start < stop <= steps:
-            raise ValueError(f"steps [{start}, {stop}) are not within [0, {steps})")
-        self._check_noise(z, cond_f.shape[0])
+        """Natively: the pieces' answers equal one call's bit for bit (every sequence is
+        a lane of its own, the state kept in float32)."""
         if origin is not None:
             origin = origin.to(torch.float32).contiguous()
         return self._denoise(z, cond_f, steps, origin=origin, start=start, stop=stop)

@@ -232,6 +232,11 @@ class InferencePlan:
         if not 0 <= start < stop <= steps:
             raise ValueError(f"steps [{start}, {stop}) are not within [0, {steps})")
         self._check_noise(z, cond_f.shape[0])
+        return self._advance(z, cond_f, steps, start, stop, origin)
+
+    def _advance(
+        self, z: Tensor, cond_f: Tensor, steps: int, start: int, stop: int, origin: Tensor | None
+    ) -> Tensor:
         z = self._run(z, cond_f, steps, start, stop)
         if origin is None:
             return z

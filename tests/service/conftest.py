@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import os
+import socket
+import subprocess
+import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -97,3 +102,45 @@ def live(tiny_registry: Path) -> Iterator[LiveService]:
     svc.wait_ready()
     yield svc
     svc.stop()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_process(env: dict[str, str], *, ready: bool = True) -> tuple[subprocess.Popen, str]:
+    """``python -m service.main`` in a process of its own on free ports, with ``env``
+    (CDDM_* settings) over this environment; waits for /readyz unless ``ready`` is
+    False. Returns the process (output piped) and its REST base URL."""
+    import httpx
+
+    http = free_port()
+    full = {
+        **os.environ,
+        "CDDM_HOST": "127.0.0.1",
+        "CDDM_HTTP_PORT": str(http),
+        "CDDM_GRPC_PORT": str(free_port()),
+        **env,
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.main"],
+        env=full,
+        cwd=Path(__file__).resolve().parents[2],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    url = f"http://127.0.0.1:{http}"
+    t0 = time.monotonic()
+    while ready:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        if time.monotonic() - t0 > 60 or proc.poll() is not None:
+            proc.kill()
+            raise AssertionError("service never became ready")
+        time.sleep(0.05)
+    return proc, url

@@ -3,11 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-import os
 import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -16,7 +12,7 @@ import httpx
 
 from service.main import build_plane
 from service.rest import asgi_app
-from tests.service.conftest import settings_for
+from tests.service.conftest import settings_for, start_process
 from tests.service.test_rest import SCENE, walker
 
 
@@ -78,20 +74,9 @@ def test_deadline_passing_in_the_queue_gives_504(tiny_registry: Path) -> None:
     assert asyncio.run(go()) == (200, 504)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
-    http, grpc_port = _free_port(), _free_port()
     env = {
-        **os.environ,
         "CDDM_REGISTRY": str(tiny_registry),
-        "CDDM_HOST": "127.0.0.1",
-        "CDDM_HTTP_PORT": str(http),
-        "CDDM_GRPC_PORT": str(grpc_port),
         "CDDM_DEFAULT_MODEL": "ped",
         "CDDM_DRAIN_SECONDS": "15",  # ample on a loaded CI machine; the test ends sooner
         # a 1.5 s batching window keeps a request in flight while SIGTERM lands (it
@@ -101,24 +86,8 @@ def test_sigterm_drains_and_exits(tiny_registry: Path) -> None:
         "CDDM_CHUNK_ABOVE_MS": "1e9",  # whole requests: the window (not pieces) holds it
         "CDDM_TORCH_THREADS": "1",
     }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.main"],
-        env=env,
-        cwd=Path(__file__).resolve().parents[2],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{http}"
+    proc, url = start_process(env)
     try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() - t0 < 60, "service never became ready"
-            time.sleep(0.05)
         big = {
             "agents": [{"id": f"x{i}", "history": walker(i, 0, 1, 0)} for i in range(64)],
             "num_samples": 256,
@@ -153,33 +122,9 @@ def test_sigterm_during_a_long_request_exits_within_the_drain(tmp_path: Path) ->
     at SIGTERM: it is stopped between its pieces when the 1 s drain ends, its client
     gets a 503 in the envelope (not a plain-text 500), and the process exits within
     drain + 1 s."""
-    http, grpc_port = _free_port(), _free_port()
-    env = {
-        **os.environ,
-        "CDDM_HOST": "127.0.0.1",
-        "CDDM_HTTP_PORT": str(http),
-        "CDDM_GRPC_PORT": str(grpc_port),
-        "CDDM_DRAIN_SECONDS": "1",
-        "CDDM_MAX_REQUEST_COST": str(64 * 256 * 128),
-    }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.main"],
-        env=env,
-        cwd=Path(__file__).resolve().parents[2],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{http}"
+    env = {"CDDM_DRAIN_SECONDS": "1", "CDDM_MAX_REQUEST_COST": str(64 * 256 * 128)}
+    proc, url = start_process(env)
     try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() - t0 < 60, "service never became ready"
-            time.sleep(0.05)
         big = {
             "agents": [{"id": f"x{i}", "history": walker(i, 0, 1, 0)} for i in range(64)],
             "num_samples": 256,
@@ -205,3 +150,50 @@ def test_sigterm_during_a_long_request_exits_within_the_drain(tmp_path: Path) ->
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_sigterm_under_load_loses_no_accepted_request(tiny_registry: Path) -> None:
+    """Four clients in a loop through SIGTERM: every request is answered 200, refused
+    503 in the envelope (draining) or refused a connection (after exit); none is
+    accepted and then dropped (a reset or an empty reply), and exit is within drain + 1 s."""
+    env = {"CDDM_REGISTRY": str(tiny_registry), "CDDM_DEFAULT_MODEL": "ped",
+           "CDDM_DRAIN_SECONDS": "2"}  # fmt: skip
+    proc, url = start_process(env)
+    outcomes: list[str] = []
+    stop = threading.Event()
+
+    def client() -> None:
+        body = {"agents": SCENE, "num_samples": 8}
+        while not stop.is_set():
+            try:
+                r = httpx.post(f"{url}/v1/predict", json=body, timeout=10)
+            except httpx.ConnectError:
+                outcomes.append("refused connection")
+                time.sleep(0.01)
+                continue
+            except httpx.TransportError as exc:  # sent, then no answer: lost
+                outcomes.append(f"lost: {type(exc).__name__}")
+                continue
+            if r.status_code == 503:
+                assert r.json()["error"]["code"] == "unavailable"
+            outcomes.append(str(r.status_code))
+
+    threads = [threading.Thread(target=client) for _ in range(4)]
+    try:
+        for t in threads:
+            t.start()
+        time.sleep(1.0)
+        t_term = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        exit_s = time.monotonic() - t_term
+        time.sleep(0.2)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(15)
+        if proc.poll() is None:
+            proc.kill()
+    assert outcomes.count("200") > 10
+    assert set(outcomes) <= {"200", "503", "refused connection"}, sorted(set(outcomes))
+    assert exit_s < 2.0 + 1.0 + 0.5, exit_s

@@ -5,7 +5,6 @@ the shipped config, rules and the service's /metrics. Skipped where Debian's
 from __future__ import annotations
 
 import shutil
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -14,7 +13,7 @@ import httpx
 import pytest
 import yaml
 
-from tests.service.conftest import LiveService
+from tests.service.conftest import LiveService, free_port
 from tests.service.test_rest import SCENE
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -43,12 +42,6 @@ def test_promtool_accepts_config_rules_and_metrics(live: LiveService) -> None:
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @needs
 def test_prometheus_scrapes_the_service(live: LiveService, tmp_path: Path) -> None:
     cfg = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())
@@ -58,7 +51,7 @@ def test_prometheus_scrapes_the_service(live: LiveService, tmp_path: Path) -> No
         f"127.0.0.1:{live.running.http_port}"
     ]
     (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(cfg))
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [
             "prometheus",

@@ -3,11 +3,8 @@ nothing lost under load, in-flight requests on the version they started with."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -22,7 +19,7 @@ from cddm.store.registry import Registry
 from cddm.training.config import model_config
 from service.main import build_plane
 from tests.conftest import TINY
-from tests.service.conftest import LiveService, settings_for
+from tests.service.conftest import LiveService, settings_for, start_process
 from tests.service.test_rest import SCENE
 
 KEY = "reload-key-0123456789"
@@ -100,25 +97,10 @@ def test_admin_reload_is_refused_without_api_keys(live: LiveService) -> None:
 
 @pytest.mark.skipif(not hasattr(signal, "SIGHUP"), reason="no SIGHUP here")
 def test_sighup_reloads(tiny_registry: Path, tmp_path: Path) -> None:
-    from tests.service.test_lifecycle import _free_port
-
     reg = _copy_registry(tiny_registry, tmp_path / "reg")
-    http = _free_port()
-    env = {
-        **os.environ,
-        "CDDM_REGISTRY": str(reg.root),
-        "CDDM_HTTP_PORT": str(http),
-        "CDDM_GRPC_PORT": str(_free_port()),
-        "CDDM_DEFAULT_MODEL": "ped",
-    }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.main"],
-        env=env,
-        cwd=Path(__file__).resolve().parents[2],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+    proc, url = start_process(
+        {"CDDM_REGISTRY": str(reg.root), "CDDM_DEFAULT_MODEL": "ped"}, ready=False
     )
-    url = f"http://127.0.0.1:{http}"
 
     def k2() -> str | None:
         try:
