@@ -52,8 +52,13 @@ def test_dockerfile() -> None:
 def test_compose_matches_settings() -> None:
     compose = yaml.safe_load((DEPLOY / "docker-compose.yml").read_text())
     svc = compose["services"]["cddm"]
-    assert f"{DEFAULTS.http_port}:{DEFAULTS.http_port}" in svc["ports"]
-    assert f"{DEFAULTS.grpc_port}:{DEFAULTS.grpc_port}" in svc["ports"]
+    assert f"127.0.0.1:{DEFAULTS.http_port}:{DEFAULTS.http_port}" in svc["ports"]
+    assert f"127.0.0.1:{DEFAULTS.grpc_port}:{DEFAULTS.grpc_port}" in svc["ports"]
+    for name in ("prometheus", "grafana"):  # nothing published beyond loopback
+        assert all(str(p).startswith("127.0.0.1:") for p in compose["services"][name]["ports"])
+    graf = compose["services"]["grafana"]["environment"]
+    assert graf.get("GF_AUTH_ANONYMOUS_ORG_ROLE", "Viewer") == "Viewer"
+    assert graf["GF_SECURITY_ADMIN_PASSWORD"] != "admin"
     assert set(svc["environment"]) <= SETTINGS
     # docker stop's SIGKILL must come after the server's own bounded drain
     grace = float(str(svc["stop_grace_period"]).rstrip("s"))
