@@ -3,8 +3,10 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# where torch's CPU wheel is found when its index is unreachable (pip's find-links here)
+FIND_LINKS ?= $(shell pip config get global.find-links 2>/dev/null)
 
-.PHONY: test serve lint typecheck install clean
+.PHONY: test serve lint typecheck install install-locked lock clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -16,6 +18,24 @@ $(STAMP): $(BIN)/python pyproject.toml
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# The exact versions and hashes of requirements-dev.lock (the Dockerfile installs the
+# runtime part, requirements.lock); `make lock` re-resolves both from pyproject.toml
+# (uv, with torch from pip's configured find-links where its index is not reachable).
+install-locked: $(BIN)/python
+	$(BIN)/pip install --quiet --require-hashes -r requirements-dev.lock
+	$(BIN)/pip install --quiet --no-deps --no-build-isolation -e .
+	$(BIN)/python -m service.proto
+	touch $(STAMP)
+
+lock: $(BIN)/python
+	$(BIN)/pip install --quiet uv
+	$(BIN)/uv pip compile pyproject.toml --generate-hashes --python-version 3.11 \
+	  $(if $(FIND_LINKS),--find-links $(FIND_LINKS) --no-emit-find-links) \
+	  --custom-compile-command "make lock" -o requirements.lock
+	$(BIN)/uv pip compile pyproject.toml --extra dev --generate-hashes --python-version 3.11 \
+	  $(if $(FIND_LINKS),--find-links $(FIND_LINKS) --no-emit-find-links) \
+	  --custom-compile-command "make lock" -o requirements-dev.lock
 
 test: $(STAMP)
 	$(BIN)/ruff check .

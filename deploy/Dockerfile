@@ -10,17 +10,21 @@ WORKDIR /src
 # g++ builds the fused native sampler (cddm/model/_fused.cpp); it stays in this stage.
 RUN apt-get update && apt-get install -y --no-install-recommends g++ \
  && rm -rf /var/lib/apt/lists/*
-# The CPU wheel index keeps CUDA libraries out of the image.
+# Exactly the locked runtime versions, every file checked against its hash
+# (requirements.lock, `make lock`; torch==2.13.0+cpu from the CPU wheel index, which
+# keeps CUDA libraries out of the image).
+COPY requirements.lock ./
 RUN python -m venv /opt/venv \
- && /opt/venv/bin/pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+ && /opt/venv/bin/pip install --require-hashes \
+      --extra-index-url https://download.pytorch.org/whl/cpu -r requirements.lock
 COPY pyproject.toml setup.py README.md ./
 COPY cddm ./cddm
 COPY service ./service
 COPY protos ./protos
-# gRPC code is generated from the .proto first, then packaged with the service.
-RUN /opt/venv/bin/pip install grpcio-tools \
- && /opt/venv/bin/python -m service.proto \
- && /opt/venv/bin/pip install . \
+# gRPC code is generated from the .proto first, then packaged with the service (its
+# dependencies are all in the lock already).
+RUN /opt/venv/bin/python -m service.proto \
+ && /opt/venv/bin/pip install --no-deps --no-build-isolation . \
  && /opt/venv/bin/python -c "from cddm.model import fused; assert fused.available(), 'fused sampler not built'"
 
 FROM python:3.11-slim AS runtime

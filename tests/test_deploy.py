@@ -125,3 +125,28 @@ def test_dashboard_and_alerts_use_exported_metrics() -> None:
 def test_readme_says_the_image_was_not_built_here() -> None:
     text = " ".join((ROOT / "README.md").read_text().split())
     assert "the image itself has not been built here" in text
+
+
+def test_the_locks_pin_every_dependency_with_hashes() -> None:
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+
+    def names(reqs: list[str]) -> set[str]:
+        return {re.split(r"[<>=\[; ]", r, maxsplit=1)[0].lower().replace("_", "-") for r in reqs}
+
+    for lock, wanted in (
+        ("requirements.lock", names(project["dependencies"])),
+        (
+            "requirements-dev.lock",
+            names(project["dependencies"] + project["optional-dependencies"]["dev"]),
+        ),
+    ):
+        text = (ROOT / lock).read_text()
+        pinned = {m.group(1).lower() for m in re.finditer(r"^([A-Za-z0-9_.-]+)==", text, re.M)}
+        assert wanted <= pinned, (lock, wanted - pinned)
+        blocks = re.split(r"\n(?=[A-Za-z0-9_.-]+==)", text.split("\n", 2)[-1])
+        assert all("--hash=sha256:" in b for b in blocks if "==" in b), lock
+        assert re.search(r"^torch==2\.13\.0", text, re.M), lock
+        assert "/opt/" not in text and "--find-links" not in text  # nothing of this machine
+    assert "requirements.lock" in (DEPLOY / "Dockerfile").read_text()
