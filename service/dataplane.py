@@ -104,6 +104,7 @@ class DataPlane:
         self._reload_lock = asyncio.Lock()
         self.draining = False
         self.inflight = 0
+        self.last_request = float("-inf")  # time.monotonic() of the latest predict call
         # the noise of unseeded requests (used on the compute thread only)
         self._stream = torch.Generator().manual_seed(int.from_bytes(os.urandom(8), "little"))
         # Metric children by label values (labels() takes a lock and checks per call).
@@ -194,6 +195,7 @@ class DataPlane:
         """Count a request a front end refused before it reached :meth:`predict`:
         without ``req`` (the body was too large or could not be parsed) as model
         "unknown", steps "invalid"; with it (e.g. a bad header) like a failed predict."""
+        self.last_request = time.monotonic()
         if req is None:
             self._count(protocol, "unknown", "invalid", code)
         else:
@@ -215,6 +217,7 @@ class DataPlane:
         (``time.monotonic()`` at arrival; default: now).
         """
         t0 = time.monotonic() if received is None else received
+        self.last_request = time.monotonic()
         try:
             with self.tracking():
                 res = await self._predict(req, alive)

@@ -36,6 +36,7 @@ from service.rest import asgi_app
 from service.settings import Settings
 
 log = logging.getLogger("cddm.service")
+QUIET_S = 0.25  # seconds without a request before a draining server stops listening
 
 
 @dataclass
@@ -152,7 +153,13 @@ async def serve(settings: Settings, started: asyncio.Future[Running] | None = No
     plane.draining = True
     await set_serving(health, False)
     deadline = time.monotonic() + settings.drain_seconds
-    while plane.inflight > 0 and time.monotonic() < deadline:
+    # Wait for the requests in flight, and for the clients to go quiet: a request whose
+    # bytes are on a connection the listener accepted but uvicorn has not read yet is
+    # reset when the servers stop, so they stop only once nothing has arrived for
+    # QUIET_S (clients that got their 503 have moved on), or when the grace period ends.
+    while time.monotonic() < deadline and (
+        plane.inflight > 0 or time.monotonic() - plane.last_request < QUIET_S
+    ):
         await asyncio.sleep(0.02)
     plane.batcher.fail_all("server is shutting down")  # whatever the grace period left
     await grpc_server.stop(max(0.0, deadline - time.monotonic()))

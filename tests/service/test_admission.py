@@ -93,9 +93,9 @@ def test_a_small_request_is_not_starved_by_a_large_one(tiny_registry: Path) -> N
 
     async def go() -> None:
         big = asyncio.create_task(
-            plane.predict(PredictRequest(agents=BIG, num_samples=64, steps=4), protocol="rest")
+            plane.predict(PredictRequest(agents=BIG, num_samples=256, steps=4), protocol="rest")
         )
-        await asyncio.sleep(0.01)  # the big one is computing its first pieces
+        await asyncio.sleep(0.003)  # the big one is computing its first pieces
         await plane.predict(PredictRequest(agents=SMALL, num_samples=2, steps=2), protocol="rest")
         order.append("small" if not big.done() else "big first")
         await big

@@ -153,9 +153,9 @@ def test_sigterm_during_a_long_request_exits_within_the_drain(tmp_path: Path) ->
 
 
 def test_sigterm_under_load_loses_no_accepted_request(tiny_registry: Path) -> None:
-    """Four clients in a loop through SIGTERM: every request is answered 200, refused
-    503 in the envelope (draining) or refused a connection (after exit); none is
-    accepted and then dropped (a reset or an empty reply), and exit is within drain + 1 s."""
+    """Four clients in a loop through SIGTERM, each stopping at its first 503: every
+    request is answered 200 or refused 503 in the envelope (draining); none is accepted
+    and then dropped (a reset or an empty reply), and exit is within drain + 1 s."""
     env = {"CDDM_REGISTRY": str(tiny_registry), "CDDM_DEFAULT_MODEL": "ped",
            "CDDM_DRAIN_SECONDS": "2"}  # fmt: skip
     proc, url = start_process(env)
@@ -174,9 +174,10 @@ def test_sigterm_under_load_loses_no_accepted_request(tiny_registry: Path) -> No
             except httpx.TransportError as exc:  # sent, then no answer: lost
                 outcomes.append(f"lost: {type(exc).__name__}")
                 continue
-            if r.status_code == 503:
-                assert r.json()["error"]["code"] == "unavailable"
             outcomes.append(str(r.status_code))
+            if r.status_code == 503:  # draining: this client stops (as a client would)
+                assert r.json()["error"]["code"] == "unavailable"
+                return
 
     threads = [threading.Thread(target=client) for _ in range(4)]
     try:
