@@ -176,20 +176,15 @@ class ModelStore:
         return changes
 
     def _load(self, name: str) -> LoadedModel | None:
-        servable, refused = self.registry.servable_report(name, check=True)
+        chosen, refused = self.registry.load_servable(name)  # each version checked once
+        servable = {k: version for k, (version, _, _) in chosen.items()}
         for version, why in refused.items():
             log.error("refused %s: %s", self.registry.root / name / version, why)
         by_steps: dict[int, tuple[str, InferencePlan]] = {}
         cards = {}
         parameters = 0
         kinds = set()
-        for steps, version in servable.items():
-            try:  # a bad version is refused alone: the others serve
-                model, card = self.registry.load(name, version)
-            except RegistryError as exc:
-                refused[version] = str(exc)
-                log.error("refused %s (steps %d not served): %s", name, steps, exc)
-                continue
+        for steps, (version, model, card) in chosen.items():  # bad versions refused alone
             model.eval()
             for p in model.parameters():
                 p.requires_grad_(False)

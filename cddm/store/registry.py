@@ -235,13 +235,29 @@ class Registry:
         cannot be read, a step count that is none, and with ``check`` every version
         failing :meth:`check` (then the newest *healthy* version serves each step
         count, and every broken one is named, served or not)."""
+        chosen, refused = self._select(model_name, check=check)
+        return {k: v for k, (v, _) in chosen.items()}, refused
+
+    def load_servable(
+        self, model_name: str
+    ) -> tuple[dict[int, tuple[str, TrajectoryModel, Card]], dict[str, str]]:
+        """``servable_report(check=True)`` with the chosen versions loaded by the check
+        itself (each version is read and hashed once): steps -> (version, model, card)."""
+        chosen, refused = self._select(model_name, check=True)
+        return {k: (v, *loaded) for k, (v, loaded) in chosen.items() if loaded}, refused
+
+    def _select(
+        self, model_name: str, *, check: bool
+    ) -> tuple[dict[int, tuple[str, tuple[TrajectoryModel, Card] | None]], dict[str, str]]:
         refused: dict[str, str] = {}
-        best: dict[int, tuple[str, str]] = {}
+        best: dict[int, tuple[tuple[str, str], tuple[TrajectoryModel, Card] | None]] = {}
         for v in self.versions(model_name):
-            problems = self.check(model_name, v) if check else []
-            if problems:
-                refused[v] = "; ".join(problems)
-                continue
+            loaded = None
+            if check:
+                problems, loaded = self._check(model_name, v)
+                if problems:
+                    refused[v] = "; ".join(problems)
+                    continue
             try:
                 card = self.card(model_name, v)
             except RegistryError as exc:
@@ -254,9 +270,9 @@ class Registry:
                 refused[v] = f"card steps {steps!r} is not a step count >= 1"
                 continue
             key = (card.created or "", v)
-            if steps not in best or key > best[steps]:
-                best[steps] = key
-        return {k: best[k][1] for k in sorted(best, reverse=True)}, refused
+            if steps not in best or key > best[steps][0]:
+                best[steps] = (key, loaded)  # the older one (and its weights) let go
+        return {k: (best[k][0][1], best[k][1]) for k in sorted(best, reverse=True)}, refused
 
     def servable(self, model_name: str) -> dict[int, str]:
         """Step count -> the student version that serves it (the newest, if several)."""

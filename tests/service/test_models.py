@@ -98,14 +98,14 @@ def test_reload_keeps_serving_the_old_versions_until_the_new_are_warm(tiny_regis
     store.load_all(warmup=False)
     old = store.get("ped")
     loading, release = threading.Event(), threading.Event()
-    real = store.registry.load
+    real = store.registry.load_servable
 
-    def slow_load(name: str, version: str) -> Any:
+    def slow_load(name: str) -> Any:
         loading.set()
         release.wait(30)
-        return real(name, version)
+        return real(name)
 
-    store.registry.load = slow_load  # type: ignore[method-assign]
+    store.registry.load_servable = slow_load  # type: ignore[method-assign]
     t = threading.Thread(target=store.load_model, args=("ped",), kwargs={"warmup": True})
     t.start()
     try:
@@ -118,11 +118,11 @@ def test_reload_keeps_serving_the_old_versions_until_the_new_are_warm(tiny_regis
         t.join(60)
     assert store.state("ped") is ModelState.READY and store.get("ped") is not old
 
-    def failing(name: str, version: str) -> Any:
+    def failing(name: str) -> Any:
         raise RuntimeError("disk on fire")
 
     new = store.get("ped")
-    store.registry.load = failing  # type: ignore[method-assign]
+    store.registry.load_servable = failing  # type: ignore[method-assign]
     with pytest.raises(RuntimeError):
         store.load_model("ped")
     assert store.get("ped") is new and store.ready  # a failed reload drops nothing
