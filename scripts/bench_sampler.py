@@ -132,6 +132,8 @@ def main() -> None:
                 repeats = args.repeats if agents == 1 else max(5, args.repeats // 4)
                 times = time_paths(net, plans, batch, steps, repeats)
                 total = agents * (flops["encoder"] + SAMPLES * steps * flops["denoiser_step"])
+                saved, added = fused.fold_flops(net)
+                executed = total - agents * steps * (SAMPLES * saved - added)
                 med = {p: statistics.median(v) for p, v in times.items()}
                 rows.append(
                     {
@@ -144,6 +146,7 @@ def main() -> None:
                         "gflop": total / 1e9,
                         "limit_ms": total / best_rate / 1e6,
                         "fused_gflops": total / med["fused"] / 1e6,
+                        "fused_executed_gflop": executed / 1e9,
                         "plan_over_fused": med["plan"] / med["fused"],
                         "module_over_fused": med["module"] / med["fused"],
                         "max_abs_diff_m": max_diff,

@@ -16,6 +16,14 @@
 // with g = sigmoid(cond_f[row] + cond_t[step]) (gates) and s = cond_f + cond_t
 // (shifts) for every ConcatSquash layer, computed once per (row, step).
 //
+// The embedding is affine in z with a per-(row, step) diagonal gate, and the first
+// layer reads it before any nonlinearity, so its QKV product folds through it:
+//   Wqkv x[t] + bqkv = M z[t] + c + Wqkv pos[t],
+//   M = Wqkv diag(g0) W0 [3D, 2], c = bqkv + Wqkv (b0 * g0 + s0) [3D] per (row, step),
+// which replaces the first layer's 3D x D product per token (a fifth of the
+// denoiser's arithmetic) by 2 FMAs per output; M and c cost one small product per
+// (row, step), shared by the row's N samples.
+//
 // Built at install (setup.py, optional: without a compiler the service falls
 // back to the PyTorch path). target_clones compiles the hot function for
 // x86-64-v4 (AVX-512), x86-64-v3 (AVX2 + FMA) and a baseline, picked at load.
@@ -59,6 +67,7 @@ struct Net {
   const float *noise, *cond_f, *cond_t, *c_z, *c_v;
   float *out;
   const float *w0, *b0, *pos;
+  const float *pos_qkv, *qkv0_t;  // the fold: Wqkv pos [P, 3D], Wqkv^T [D, 3D] (layer 0)
   Layer layer[kMaxLayers];
   const float *wh[3], *bh[3];
   // optional: write world positions, origin [rows, 2] + dt * cumsum(z) over the horizon
@@ -253,12 +262,12 @@ CDDM_INLINE void gate_shift(v8* x, int tokens, int width, const v8* g, int off, 
     }
 }
 
-CDDM_CLONES bool sample_all(const Net* net, const float* table, int n_cond) {
+CDDM_CLONES bool sample_all(const Net* net, const float* table, int n_cond, int n_tab) {
   const int P = net->tokens, D = net->d, F = net->d_ff, H1 = net->h1, H2 = net->h2;
   const int n_gate = D + H1 + H2 + 2;
   const long total = static_cast<long>(net->rows) * net->samples;
   const long groups = (total + kLanes - 1) / kLanes;
-  const size_t n_buf = static_cast<size_t>(P) * (2 + D + 3 * D + D + F + H1 + H2 + 2) + n_cond;
+  const size_t n_buf = static_cast<size_t>(P) * (2 + D + 3 * D + D + F + H1 + H2 + 2) + n_tab;
   // 64-byte aligned scratch (operator new does not promise 32 for vector types everywhere)
   std::unique_ptr<void, decltype(&std::free)> mem(std::aligned_alloc(64, (n_buf * sizeof(v8) + 63) / 64 * 64),
                                                   &std::free);
@@ -283,17 +292,26 @@ CDDM_CLONES bool sample_all(const Net* net, const float* table, int n_cond) {
       for (int l = 0; l < kLanes; l++)
         z[e][l] = seq[l] >= 0 ? net->noise[seq[l] * P * 2 + e] : 0.0f;
     for (int step = 0; step < net->steps; step++) {
-      const float* tab = table + static_cast<long>(step) * net->rows * n_cond;
-      for (int c = 0; c < n_cond; c++)
-        for (int l = 0; l < kLanes; l++) g[c][l] = tab[row[l] * n_cond + c];
+      const float* tab = table + static_cast<long>(step) * net->rows * n_tab;
+      for (int c = 0; c < n_tab; c++)
+        for (int l = 0; l < kLanes; l++) g[c][l] = tab[row[l] * n_tab + c];
       // embed: ConcatSquash 2 -> D, + positions
       linear(z, P, 2, net->w0, net->b0, x, D);
       for (int t = 0; t < P; t++)
         for (int o = 0; o < D; o++)
           x[t * D + o] = x[t * D + o] * g[o] + g[n_gate + o] + splat(net->pos[t * D + o]);
+      {  // the first layer's QKV through the fold: M z[t] + c + Wqkv pos[t]
+        const v8 *m0 = g + n_cond, *m1 = m0 + 3 * D, *cc = m1 + 3 * D;
+        for (int t = 0; t < P; t++) {
+          const v8 z0 = z[2 * t], z1 = z[2 * t + 1];
+          const float* pq = net->pos_qkv + static_cast<size_t>(t) * 3 * D;
+          for (int o = 0; o < 3 * D; o++)
+            qkv[t * 3 * D + o] = m0[o] * z0 + m1[o] * z1 + (cc[o] + splat(pq[o]));
+        }
+      }
       for (int i = 0; i < net->n_layers; i++) {
         const Layer& a = net->layer[i];
-        linear(x, P, D, a.qkv_w, a.qkv_b, qkv, 3 * D);
+        if (i > 0) linear(x, P, D, a.qkv_w, a.qkv_b, qkv, 3 * D);
         switch (D / net->heads) {  // hid as scratch [P, D] (F >= D checked)
           case 4: attention<4>(qkv, P, D, net->heads, hid); break;
           case 8: attention<8>(qkv, P, D, net->heads, hid); break;  // the H = 16 students
@@ -333,18 +351,40 @@ CDDM_CLONES bool sample_all(const Net* net, const float* table, int n_cond) {
   return true;
 }
 
-// The gates (sigmoid) and shifts of every ConcatSquash layer for every (step, row).
-void cond_table(const Net* net, int n_cond, std::vector<float>& table) {
-  const int n_gate = n_cond / 2;
-  table.resize(static_cast<size_t>(net->steps) * net->rows * n_cond);
+// The gates (sigmoid) and shifts of every ConcatSquash layer for every (step, row),
+// then the first layer's folded QKV (M as two columns, then c: 9D entries), n_tab per
+// (step, row).
+CDDM_CLONES void cond_table(const Net* net, int n_cond, int n_tab, std::vector<float>& table) {
+  const int n_gate = n_cond / 2, D = net->d, O = 3 * D;
+  const Layer& l0 = net->layer[0];
+  std::vector<float> gw(3 * static_cast<size_t>(D));
+  table.resize(static_cast<size_t>(net->steps) * net->rows * n_tab);
   for (int s = 0; s < net->steps; s++)
     for (int r = 0; r < net->rows; r++) {
-      float* t = table.data() + (static_cast<long>(s) * net->rows + r) * n_cond;
+      float* t = table.data() + (static_cast<long>(s) * net->rows + r) * n_tab;
       const float* f = net->cond_f + static_cast<long>(r) * n_cond;
       const float* c = net->cond_t + static_cast<long>(s) * n_cond;
       for (int j = 0; j < n_cond; j++) {
         const float pre = f[j] + c[j];
         t[j] = j < n_gate ? 1.0f / (1.0f + std::exp(-pre)) : pre;
+      }
+      for (int k = 0; k < D; k++) {
+        gw[k] = t[k] * net->w0[2 * k];
+        gw[D + k] = t[k] * net->w0[2 * k + 1];
+        gw[2 * D + k] = net->b0[k] * t[k] + t[n_gate + k];
+      }
+      float* m0 = t + n_cond;
+      float* m1 = m0 + O;
+      float* cc = m1 + O;
+      for (int o = 0; o < O; o++) m0[o] = m1[o] = 0.0f, cc[o] = l0.qkv_b[o];
+      for (int k = 0; k < D; k++) {
+        const float* w = net->qkv0_t + static_cast<size_t>(k) * O;
+        const float a = gw[k], b = gw[D + k], e = gw[2 * D + k];
+        for (int o = 0; o < O; o++) {
+          m0[o] += w[o] * a;
+          m1[o] += w[o] * b;
+          cc[o] += w[o] * e;
+        }
       }
     }
 }
@@ -613,7 +653,7 @@ const float* ptr_at(PyObject* seq, Py_ssize_t i) {
 //        integrate: (origin pointer, dt)]) -> None: with integrate, out holds world
 //        positions origin + dt * cumsum(z), else the standardised velocities z
 //   dims = (rows, samples, tokens, steps, d, heads, n_layers, h1, h2, d_ff)
-//   ptrs = (noise, out, cond_f, cond_t, c_z, c_v, w0, b0, pos,
+//   ptrs = (noise, out, cond_f, cond_t, c_z, c_v, w0, b0, pos, pos_qkv, qkv0_t,
 //           12 per layer: qkv_w, qkv_b, out_w, out_b, ff1_w, ff1_b, ff2_w, ff2_b,
 //                         n1_w, n1_b, n2_w, n2_b,
 //           wh1, bh1, wh2, bh2, wh3, bh3)
@@ -643,7 +683,7 @@ PyObject* py_sample(PyObject*, PyObject* args) {
     PyErr_SetString(PyExc_ValueError, "unsupported shape for the fused sampler");
     return nullptr;
   }
-  const Py_ssize_t want = 9 + 12 * net.n_layers + 6;
+  const Py_ssize_t want = 11 + 12 * net.n_layers + 6;
   if (PyTuple_GET_SIZE(ptrs) != want || PyTuple_GET_SIZE(eps) != 2 * net.n_layers) {
     PyErr_SetString(PyExc_ValueError, "wrong number of pointers or eps values");
     return nullptr;
@@ -658,6 +698,8 @@ PyObject* py_sample(PyObject*, PyObject* args) {
   net.w0 = ptr_at(ptrs, i++);
   net.b0 = ptr_at(ptrs, i++);
   net.pos = ptr_at(ptrs, i++);
+  net.pos_qkv = ptr_at(ptrs, i++);
+  net.qkv0_t = ptr_at(ptrs, i++);
   for (int l = 0; l < net.n_layers; l++) {
     Layer& a = net.layer[l];
     const float** fields[] = {&a.qkv_w, &a.qkv_b, &a.out_w, &a.out_b, &a.ff1_w, &a.ff1_b,
@@ -683,9 +725,10 @@ PyObject* py_sample(PyObject*, PyObject* args) {
   bool ok = false;
   Py_BEGIN_ALLOW_THREADS;
   try {
+    const int n_tab = n_cond + 9 * net.d;
     std::vector<float> table;
-    cond_table(&net, n_cond, table);
-    ok = sample_all(&net, table.data(), n_cond);
+    cond_table(&net, n_cond, n_tab, table);
+    ok = sample_all(&net, table.data(), n_cond, n_tab);
   } catch (const std::bad_alloc&) {
     ok = false;
   }

@@ -69,6 +69,20 @@ def unsupported(model: TrajectoryModel) -> str | None:
     return None
 
 
+def fold_flops(model: TrajectoryModel) -> tuple[int, int]:
+    """What folding the embedding into the first layer's QKV (``_fused.cpp``) changes in
+    the arithmetic: (FLOPs saved per sample and step, FLOPs added per agent and step).
+
+    Per token the 3D x D product (2 FLOPs per multiply-add) becomes 2 multiply-adds
+    and an add per output; per (agent, step) M and c cost three 3D x D products.
+    """
+    cfg = model.denoiser.config
+    d, p = 2 * cfg.hidden, cfg.horizon
+    saved = p * 3 * d * (2 * d - 5)
+    added = 3 * (2 * 3 * d * d)
+    return saved, added
+
+
 def _f32(t: Tensor) -> Tensor:
     return t.detach().to(torch.float32).contiguous().clone()
 
@@ -108,6 +122,13 @@ class FusedPlan(InferencePlan):
                 )
             ]
             eps += [float(a.eps1), float(a.eps2)]
+        # the first layer's QKV folded through the embedding (_fused.cpp): Wqkv pos[t]
+        # [P, 3D] and Wqkv^T [D, 3D], from the scaled weights above
+        qkv0 = self._attn[0].qkv_w.to(torch.float64) * q_scale[:, None]
+        weights[3:3] = [
+            _f32(self._positions.to(torch.float64) @ qkv0.T),
+            _f32(qkv0.T.contiguous()),
+        ]
         for w, b in head:
             weights += [_f32(w), _f32(b)]
         self._weights = weights  # kept alive: the native call reads them by address

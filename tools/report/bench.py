@@ -184,7 +184,16 @@ def _sampler_section(s: dict[str, Any]) -> list[str]:
         "encoder with its LSTMs, attention as the CPU kernel computes it over 16 padded keys, "
         "so slightly above what the fused path does) over the best matrix-product rate "
         f"measured in the same run at the model's shapes ({s['gemm_best_gflops']:.0f} GFLOP/s, "
-        "torch, one thread).",
+        "torch, one thread)."
+        + (
+            " The fused path does less arithmetic than that count: it folds the embedding "
+            "into the first layer's QKV product (`cddm/model/_fused.cpp`), executing "
+            f"{s['rows'][0]['fused_executed_gflop'] / s['rows'][0]['gflop']:.0%} of the "
+            "counted FLOPs, so its GFLOP/s column (counted FLOPs over its time) can exceed "
+            "the matrix-product rate."
+            if "fused_executed_gflop" in s["rows"][0]
+            else ""
+        ),
         "",
         "| K | agents | fused ms (p90) | `InferencePlan` ms | `TrajectoryModel.sample` ms "
         "| plan / fused | GFLOP | limit ms | fused GFLOP/s | max diff m | goal |",
