@@ -113,6 +113,8 @@ class Batcher:
         chunk_above_s: float = math.inf,
         on_queue_change: Callable[[int], None] | None = None,
         on_batch: Callable[[list[Work], float], None] | None = None,
+        inline_s: float = 0.0,
+        can_inline: Callable[[list[Work]], bool] | None = None,
     ) -> None:
         self.compute, self.compute_piece, self.executor = compute, compute_piece, executor
         self.window_s, self.max_agents, self.queue_bound = window_s, max_agents, queue_bound
@@ -123,6 +125,9 @@ class Batcher:
         self.wait_s = 0.0  # the estimated compute of every queued request's next turn
         self.rates: dict[str, float] = {}  # seconds per unit, by model
         self.closed = False  # the drain period is over: nothing more is computed
+        self.inline_s, self.can_inline = inline_s, can_inline
+        self.busy = 0  # sampler calls handed to the executor and not yet back
+        self.inlined = 0  # batches computed on the event loop (see _whole)
 
     def _changed(self, delta: int) -> None:
         self.queued += delta
@@ -321,11 +326,31 @@ class Batcher:
         if self.on_batch is not None:
             self.on_batch(works, seconds)
 
+    def _inline(self, works: list[Work]) -> bool:
+        """Whether to compute ``works`` on the event loop: the compute thread is idle,
+        nothing else waits, and the batch is estimated short. Then the loop is blocked for
+        at most ``inline_s`` (nothing could run meanwhile but other requests' parsing),
+        and the request saves the two thread wake-ups of the hand-off."""
+        if self.inline_s <= 0 or self.busy or self.queued:
+            return False
+        own = self.seconds_per_unit(works[0].model) * sum(w.cost for w in works)
+        return own <= self.inline_s and (self.can_inline is None or self.can_inline(works))
+
     async def _whole(self, batch: list[_Item]) -> None:
         loop = asyncio.get_running_loop()
         works = [i.work for i in batch]
         try:
-            outs, seconds = await loop.run_in_executor(self.executor, _timed, self.compute, works)
+            if self._inline(works):
+                self.inlined += 1
+                outs, seconds = _timed(self.compute, works)
+            else:
+                self.busy += 1
+                try:
+                    outs, seconds = await loop.run_in_executor(
+                        self.executor, _timed, self.compute, works
+                    )
+                finally:
+                    self.busy -= 1
             self._timed(works, sum(w.cost for w in works), seconds)
             for i, out in zip(batch, outs, strict=True):
                 if not i.future.done():
@@ -343,10 +368,14 @@ class Batcher:
         loop = asyncio.get_running_loop()
         piece = item.pieces.popleft()
         w = item.work
+        self.busy += 1
         try:
-            out, seconds = await loop.run_in_executor(
-                self.executor, _timed, self.compute_piece, w, piece
-            )
+            try:
+                out, seconds = await loop.run_in_executor(
+                    self.executor, _timed, self.compute_piece, w, piece
+                )
+            finally:
+                self.busy -= 1
             units = (piece.stop_row - piece.row) * w.num_samples * (piece.stop - piece.start)
             self._timed([w], units, seconds)
             item.remaining_s = max(0.0, item.remaining_s - seconds)

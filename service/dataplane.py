@@ -93,6 +93,8 @@ class DataPlane:
             chunk_above_s=settings.chunk_above_ms / 1000.0,
             on_queue_change=metrics.queue_depth.set,
             on_batch=self._observe_batch,
+            inline_s=settings.inline_max_ms / 1000.0,
+            can_inline=self._native,
         )
         # reloads load and warm up beside the compute thread, never on it
         self.reloader = ThreadPoolExecutor(
@@ -349,6 +351,13 @@ class DataPlane:
             return None
         del st.context[piece.row]
         return np.ascontiguousarray(out.numpy(), dtype=np.float32)
+
+    def _native(self, works: list[Work]) -> bool:
+        """Whether the batch runs on the native sampler, which needs no per-thread torch
+        setting and so may run on the event loop (Batcher._inline)."""
+        w0 = works[0]
+        plan = w0.plan if w0.plan is not None else self.store.get(w0.model).by_steps[w0.steps][1]
+        return isinstance(plan, FusedPlan)
 
     def _compute(self, works: list[Work]) -> list[np.ndarray]:
         """One sampler call for all target agents x samples of ``works`` (worker thread)."""

@@ -68,6 +68,15 @@ class Settings(BaseSettings):
     chunk_above_ms: float = Field(
         default=200.0, ge=0.0, description="requests estimated above this run in pieces"
     )
+    # a lone small request on an idle server is computed on the event loop: the hand-off to
+    # the compute thread and back is two thread wake-ups, a few tenths of a ms on an idle VM
+    inline_max_ms: float = Field(
+        default=1.5,
+        ge=0.0,
+        le=5.0,
+        description="a lone batch estimated at most this, with the compute thread idle, runs "
+        "on the event loop (native sampler only; 0: never)",
+    )
     torch_threads: int = Field(default=1, ge=1, description="intra-op threads of the model")
     event_loop: Literal["auto", "uvloop", "asyncio"] = Field(
         default="auto", description="auto: uvloop where installed, else asyncio's"

@@ -107,3 +107,60 @@ def test_noise_seeded_from_its_seed_alone_unseeded_from_the_stream() -> None:
     assert torch.equal(seeded, want)
     mixed = DataPlane._noise(plane, [a, b], 12)  # type: ignore[arg-type]
     assert torch.equal(mixed[:2], want) and mixed.shape == (5, 3, 12, 2)
+
+
+def _threads_batcher(inline_s: float, compute_s: float = 0.0):
+    """A batcher whose compute records the thread it ran on."""
+    threads: list[str] = []
+
+    def compute(works: list[Work]) -> list[np.ndarray]:
+        import threading
+
+        threads.append(threading.current_thread().name)
+        time.sleep(compute_s)
+        return [np.full((w.agents, 3, 12, 2), w.ego[0, 0, 0]) for w in works]
+
+    batcher = Batcher(
+        compute,
+        ThreadPoolExecutor(1, thread_name_prefix="compute"),
+        window_s=0.0,
+        max_agents=64,
+        queue_bound=100,
+        inline_s=inline_s,
+    )
+    return batcher, threads
+
+
+def test_a_lone_small_request_on_an_idle_server_is_computed_on_the_loop() -> None:
+    import threading
+
+    batcher, threads = _threads_batcher(inline_s=1.0)
+    batcher.rates["m"] = 1e-6  # 6 units: 6 us estimated, far below the 1 s bound
+    out = asyncio.run(batcher.submit(_work(4.0)))
+    assert np.all(out == 4.0)
+    assert threads == [threading.main_thread().name] and batcher.inlined == 1
+
+
+def test_inline_not_while_the_compute_thread_is_busy_or_for_large_or_refused_batches() -> None:
+    batcher, threads = _threads_batcher(inline_s=1e-3, compute_s=0.05)
+    batcher.rates["m"] = 1e-6
+
+    async def run() -> None:
+        # a long request first (its estimate 2 ms > 1 ms: to the executor), then a small
+        # one of another lane while it computes: the compute thread is busy, so the small
+        # one waits for it rather than run beside it on the loop
+        big = asyncio.create_task(batcher.submit(_work(1.0, agents=400)))
+        await asyncio.sleep(0.01)
+        work = _work(2.0)
+        work.steps = 4
+        small = await batcher.submit(work)
+        assert np.all(small == 2.0)
+        await big
+
+    asyncio.run(run())
+    assert threads == ["compute_0", "compute_0"] and batcher.inlined == 0
+    refused, threads = _threads_batcher(inline_s=1.0)
+    refused.rates["m"] = 1e-6
+    refused.can_inline = lambda works: False  # e.g. the PyTorch sampler
+    asyncio.run(refused.submit(_work(3.0)))
+    assert threads == ["compute_0"] and refused.inlined == 0
