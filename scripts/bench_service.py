@@ -7,6 +7,7 @@ model's batched throughput in-process, so the serving overhead shows as a
 ratio. Reports, asserts nothing; run it on an otherwise idle machine.
 
 Usage: python scripts/bench_service.py [--registry registry] [--out results/bench_service.json]
+       [--pause PID ...]  (processes stopped for the run: the training that shares the machine)
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import argparse
 import asyncio
 import json
 import os
+import signal
 import socket
 import statistics
 import subprocess
@@ -132,7 +134,18 @@ def main() -> None:
     ap.add_argument("--low-seconds", type=float, default=8.0)
     ap.add_argument("--sweep", default="50,100,200,400,800")
     ap.add_argument("--sweep-seconds", type=float, default=4.0)
+    ap.add_argument("--pause", type=int, nargs="*", default=[], help="PIDs to stop for the run")
     args = ap.parse_args()
+    for pid in args.pause:  # the training runs that share the machine (SIGSTOP, then SIGCONT)
+        os.kill(pid, signal.SIGSTOP)
+    try:
+        run(args)
+    finally:
+        for pid in args.pause:
+            os.kill(pid, signal.SIGCONT)
+
+
+def run(args: argparse.Namespace) -> None:
     http, grpc = _free_port(), _free_port()
     env = {
         **os.environ,
@@ -189,6 +202,7 @@ def main() -> None:
         "served": served,
         "raw_model": raw,
         "wall_seconds": time.perf_counter() - t_start,
+        "paused_pids": len(args.pause),
     }
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out}")

@@ -32,9 +32,18 @@ def _header(b: dict[str, Any]) -> list[str]:
         "",
         f"Machine: {b['machine']}, torch {b['torch']}; service and load generator on the same",
         f"machine over loopback; model `{b['model']}` from `{b['registry']}`; one torch thread",
-        f"in the service; wall time of the run {b['wall_seconds']:.0f} s.",
+        f"in the service; wall time of the run {b['wall_seconds']:.0f} s"
+        + (
+            f"; {b['paused_pids']} training processes that share this machine were stopped "
+            "(SIGSTOP) for the run."
+            if b.get("paused_pids")
+            else "."
+        ),
         "Requests: one target with five neighbours, N = 20 samples, open loop (latency from",
-        "each request's intended send time).",
+        "each request's intended send time). The load generator here is Python (httpx and",
+        "grpc.aio in one process beside the server), so these latencies include its own cost;",
+        "issue 12's figures with light clients (`hey`, `wrk`, a compiled gRPC client) are",
+        "further down. The goal column is issue 5's.",
     ]
 
 
@@ -86,7 +95,7 @@ def _saturation_table(b: dict[str, Any]) -> list[str]:
         f"{b['sweep_seconds']:g} s per step, stopping at the knee)",
         "",
         "| K | protocol | max sustained req/s | agent-predictions/s there | knee | "
-        "server mean batch agents | raw model, 64 targets batched, agents/s (faster path) | "
+        "server mean batch agents | raw model, 64 targets batched, agents/s (the faster PyTorch path; the fused one is in issue 12's section) | "
         "served / raw |",
         "|---|---|---|---|---|---|---|---|",
     ]
