@@ -95,7 +95,8 @@ def _saturation_table(b: dict[str, Any]) -> list[str]:
         f"{b['sweep_seconds']:g} s per step, stopping at the knee)",
         "",
         "| K | protocol | max sustained req/s | agent-predictions/s there | knee | "
-        "server mean batch agents | raw model, 64 targets batched, agents/s (the faster PyTorch path; the fused one is in issue 12's section) | "
+        "server mean batch agents | raw model, 64 targets batched, agents/s (the faster "
+        "PyTorch path; the fused one is in issue 12's section) | "
         "served / raw |",
         "|---|---|---|---|---|---|---|---|",
     ]
