@@ -17,6 +17,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field, StrictFloat, StrictInt, ValidationError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service import ui, v2
 from service.auth import ApiKeys, presented_key
 from service.dataplane import DataPlane
 from service.errors import ServiceError, shown
@@ -234,7 +235,17 @@ class Authenticate:
     """ASGI middleware, outermost: every path but the probes (and /metrics and the docs
     unless asked) needs an API key (:mod:`service.auth`); 401 in the error envelope."""
 
-    OPEN = frozenset({"/healthz", "/readyz", "/docs", "/docs/oauth2-redirect", "/redoc"})
+    OPEN = frozenset(
+        {
+            "/healthz",
+            "/readyz",
+            "/v2/health/live",  # the Open Inference Protocol's probes
+            "/v2/health/ready",
+            "/docs",
+            "/docs/oauth2-redirect",
+            "/redoc",
+        }
+    )
 
     def __init__(
         self, app: ASGIApp, keys: ApiKeys, plane: DataPlane, *, protect_metrics: bool
@@ -444,6 +455,8 @@ def create_app(
     _add_models(app, plane)
     _add_health(app, plane)
     _add_admin(app, plane, admin)
+    v2.register(app, plane)
+    ui.register(app, plane)
     app.add_middleware(
         BodyLimit,
         limit=max_body_bytes,
