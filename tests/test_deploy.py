@@ -139,7 +139,9 @@ def test_the_locks_pin_every_dependency_with_hashes() -> None:
         ("requirements.lock", names(project["dependencies"])),
         (
             "requirements-dev.lock",
-            names(project["dependencies"] + project["optional-dependencies"]["dev"]),
+            # every extra but the project itself (dev includes cddm[client])
+            names(project["dependencies"] + sum(project["optional-dependencies"].values(), []))
+            - {"cddm"},
         ),
     ):
         text = (ROOT / lock).read_text()
