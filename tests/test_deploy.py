@@ -140,7 +140,8 @@ def test_the_locks_pin_every_dependency_with_hashes() -> None:
         (
             "requirements-dev.lock",
             # every extra but the project itself (dev includes cddm[client])
-            names(project["dependencies"] + sum(project["optional-dependencies"].values(), []))
+            names(project["dependencies"])
+            | {n for extra in project["optional-dependencies"].values() for n in names(extra)}
             - {"cddm"},
         ),
     ):
