@@ -82,6 +82,10 @@ class Recording:
     frames: np.ndarray
     ped_ids: np.ndarray
     xy: np.ndarray
+    egos: np.ndarray | None = None
+    """bool ``[R]``: the rows whose agent may be a window's ego at that step (every
+    agent still counts as a neighbour); None: all of them. nuScenes sets it to the
+    official prediction samples."""
 
     def __post_init__(self) -> None:
         n = self.frames.shape[0]
@@ -90,6 +94,8 @@ class Recording:
                 f"Recording {self.name!r}: inconsistent shapes frames={self.frames.shape} "
                 f"ped_ids={self.ped_ids.shape} xy={self.xy.shape}"
             )
+        if self.egos is not None and self.egos.shape != (n,):
+            raise ValueError(f"Recording {self.name!r}: egos {self.egos.shape}, rows {n}")
 
     def __len__(self) -> int:
         return int(self.frames.shape[0])

@@ -1,7 +1,9 @@
 """Prediction windows (ego history, ego future, neighbour histories) over a split.
 
-A window is one ego pedestrian at one current step ``t0``: observed steps
-``t0-OBS_LEN+1 .. t0`` and future steps ``t0+1 .. t0+PRED_LEN``. Everything for
+A window is one ego agent at one current step ``t0``: observed steps
+``t0-obs_len+1 .. t0`` and future steps ``t0+1 .. t0+pred_len`` (ETH-UCY's
+:data:`OBS_LEN` and :data:`PRED_LEN` by default; a dataset with another setting,
+such as nuScenes' 8 + 6, passes its own). Everything for
 a whole split is stored as flat numpy arrays (neighbours in CSR form) so that a
 training epoch only indexes arrays.
 
@@ -47,24 +49,26 @@ __all__ = [
 class WindowSet:
     """All windows of a split as flat arrays.
 
-    Shapes: ``W`` windows, ``E`` neighbour histories in total.
+    Shapes: ``W`` windows, ``E`` neighbour histories in total; ``T`` observed and
+    ``P`` future steps (:attr:`obs_len`, :attr:`pred_len`: ETH-UCY's ``OBS_LEN`` and
+    ``PRED_LEN`` unless the set was built with others).
 
     Attributes:
-        hist: float32 ``[W, OBS_LEN, 2]`` ego world positions (m), oldest first;
-            index ``OBS_LEN-1`` is the current step t0. Padded entries repeat the
+        hist: float32 ``[W, T, 2]`` ego world positions (m), oldest first;
+            index ``T-1`` is the current step t0. Padded entries repeat the
             earliest observed position.
-        hist_mask: bool ``[W, OBS_LEN]`` True where observed (a suffix of each row).
-        fut: float32 ``[W, PRED_LEN, 2]`` ego world positions (m) at t0+1..t0+PRED_LEN.
+        hist_mask: bool ``[W, T]`` True where observed (a suffix of each row).
+        fut: float32 ``[W, P, 2]`` ego world positions (m) at t0+1..t0+P.
         nbr_offsets: int64 ``[W+1]`` CSR offsets: window ``w`` owns neighbour rows
             ``nbr_offsets[w]:nbr_offsets[w+1]``, sorted by distance to the ego at t0
             (nearest first).
-        nbr_hist: float32 ``[E, OBS_LEN, 2]`` neighbour world positions (m) over
+        nbr_hist: float32 ``[E, T, 2]`` neighbour world positions (m) over
             the ego's observed steps, padded like ``hist``.
-        nbr_mask: bool ``[E, OBS_LEN]``; the last column is always True.
+        nbr_mask: bool ``[E, T]``; the last column is always True.
         recording_names: names of the source recordings (file stems).
         recording: int64 ``[W]`` index into ``recording_names``.
-        ped_id: int64 ``[W]`` ego pedestrian id.
-        t0: int64 ``[W]`` current step index (raw frame id = t0 * FRAME_STEP).
+        ped_id: int64 ``[W]`` ego agent (pedestrian or track) id.
+        t0: int64 ``[W]`` current step index (ETH-UCY: raw frame id = t0 * FRAME_STEP).
     """
 
     hist: np.ndarray
@@ -79,14 +83,16 @@ class WindowSet:
     t0: np.ndarray
 
     def __post_init__(self) -> None:
-        w = self.hist.shape[0]
+        if self.hist.ndim != 3 or self.fut.ndim != 3:
+            raise ValueError(f"WindowSet: hist {self.hist.shape} and fut {self.fut.shape}")
+        w, t = self.hist.shape[:2]
         e = self.nbr_hist.shape[0]
         checks = {
-            "hist": (self.hist.shape, (w, OBS_LEN, 2)),
-            "hist_mask": (self.hist_mask.shape, (w, OBS_LEN)),
-            "fut": (self.fut.shape, (w, PRED_LEN, 2)),
+            "hist": (self.hist.shape, (w, t, 2)),
+            "hist_mask": (self.hist_mask.shape, (w, t)),
+            "fut": (self.fut.shape, (w, self.fut.shape[1], 2)),
             "nbr_offsets": (self.nbr_offsets.shape, (w + 1,)),
-            "nbr_mask": (self.nbr_mask.shape, (e, OBS_LEN)),
+            "nbr_mask": (self.nbr_mask.shape, (e, t)),
             "recording": (self.recording.shape, (w,)),
             "ped_id": (self.ped_id.shape, (w,)),
             "t0": (self.t0.shape, (w,)),
@@ -94,13 +100,23 @@ class WindowSet:
         for name, (got, want) in checks.items():
             if got != want:
                 raise ValueError(f"WindowSet.{name}: shape {got}, expected {want}")
-        if self.nbr_hist.shape != (e, OBS_LEN, 2):
+        if self.nbr_hist.shape != (e, t, 2):
             raise ValueError(f"WindowSet.nbr_hist: shape {self.nbr_hist.shape}")
         if int(self.nbr_offsets[0]) != 0 or int(self.nbr_offsets[-1]) != e:
             raise ValueError("WindowSet.nbr_offsets must start at 0 and end at E")
 
     def __len__(self) -> int:
         return int(self.hist.shape[0])
+
+    @property
+    def obs_len(self) -> int:
+        """Observed steps per window, the current one included."""
+        return int(self.hist.shape[1])
+
+    @property
+    def pred_len(self) -> int:
+        """Future steps per window."""
+        return int(self.fut.shape[1])
 
     @property
     def nbr_counts(self) -> np.ndarray:
@@ -159,7 +175,7 @@ def _run_lengths(present: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _gather_hist(
-    pos: np.ndarray, bwd: np.ndarray, t: np.ndarray, p: np.ndarray
+    pos: np.ndarray, bwd: np.ndarray, t: np.ndarray, p: np.ndarray, obs_len: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Histories of agents ``p`` ending at steps ``t`` (both int ``[N]``).
 
@@ -168,11 +184,11 @@ def _gather_hist(
         bwd: int64 ``[S, P]`` backward run lengths from :func:`_run_lengths`.
 
     Returns:
-        float32 ``[N, OBS_LEN, 2]`` positions left-padded with the earliest
-        observed one, and bool ``[N, OBS_LEN]`` mask.
+        float32 ``[N, obs_len, 2]`` positions left-padded with the earliest
+        observed one, and bool ``[N, obs_len]`` mask.
     """
-    steps = t[:, None] + np.arange(-OBS_LEN + 1, 1)
-    return left_pad(pos[np.maximum(steps, 0), p[:, None]], np.minimum(bwd[t, p], OBS_LEN))
+    steps = t[:, None] + np.arange(-obs_len + 1, 1)
+    return left_pad(pos[np.maximum(steps, 0), p[:, None]], np.minimum(bwd[t, p], obs_len))
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,8 +205,11 @@ class _Part:
     t0: np.ndarray
 
 
-def _recording_windows(rec: Recording, need_obs: int, radius: float) -> _Part:
-    """All windows of one recording with at least ``need_obs`` observed steps."""
+def _recording_windows(
+    rec: Recording, need_obs: int, radius: float, obs_len: int, pred_len: int
+) -> _Part:
+    """All windows of one recording with at least ``need_obs`` observed steps, for the
+    egos the recording allows (:attr:`Recording.egos`)."""
     step0 = int(rec.frames.min())
     n_steps = int(rec.frames.max()) - step0 + 1
     peds, col = np.unique(rec.ped_ids, return_inverse=True)
@@ -200,11 +219,15 @@ def _recording_windows(rec: Recording, need_obs: int, radius: float) -> _Part:
     present[rec.frames - step0, col] = True
     bwd, fwd = _run_lengths(present)
 
-    # fwd >= PRED_LEN + 1: present at t0 and at all PRED_LEN following steps.
-    valid = (fwd >= PRED_LEN + 1) & (bwd >= need_obs)
+    # fwd >= pred_len + 1: present at t0 and at all pred_len following steps.
+    valid = (fwd >= pred_len + 1) & (bwd >= need_obs)
+    if rec.egos is not None:  # e.g. nuScenes' official prediction samples only
+        may = np.zeros(present.shape, dtype=bool)
+        may[rec.frames - step0, col] = rec.egos
+        valid &= may
     t, p = np.nonzero(valid)  # sorted by (t0, ped id)
-    hist, hist_mask = _gather_hist(pos, bwd, t, p)
-    fut = pos[t[:, None] + np.arange(1, PRED_LEN + 1), p[:, None]].astype(np.float32)
+    hist, hist_mask = _gather_hist(pos, bwd, t, p, obs_len)
+    fut = pos[t[:, None] + np.arange(1, pred_len + 1), p[:, None]].astype(np.float32)
 
     # Every agent present at a step, in agent order (CSR over steps): the candidates.
     pt, pp = np.nonzero(present)
@@ -213,7 +236,7 @@ def _recording_windows(rec: Recording, need_obs: int, radius: float) -> _Part:
     nbr_offsets, nbr_rows = select_neighbours(
         pos[pt, pp], np.searchsorted(pt, np.arange(n_steps + 1)), t, row[t, p], radius
     )
-    nbr_hist, nbr_mask = _gather_hist(pos, bwd, pt[nbr_rows], pp[nbr_rows])
+    nbr_hist, nbr_mask = _gather_hist(pos, bwd, pt[nbr_rows], pp[nbr_rows], obs_len)
     return _Part(
         hist=hist,
         hist_mask=hist_mask,
@@ -232,21 +255,30 @@ def build_windows(
     full_only: bool,
     min_obs: int = MIN_OBS,
     radius: float = NEIGHBOUR_RADIUS,
+    obs_len: int = OBS_LEN,
+    pred_len: int = PRED_LEN,
 ) -> WindowSet:
     """Build every window of ``recordings``.
 
     Args:
-        recordings: output of :func:`cddm.data.ethucy.load_split`.
-        full_only: require all OBS_LEN observed steps (evaluation protocol);
+        recordings: output of :func:`cddm.data.ethucy.load_split` (or
+            :func:`cddm.data.nuscenes.load_split`'s recordings).
+        full_only: require all ``obs_len`` observed steps (evaluation protocol);
             otherwise at least ``min_obs`` (training).
-        min_obs: minimum contiguous observed steps ending at t0 (1..OBS_LEN),
+        min_obs: minimum contiguous observed steps ending at t0 (1..obs_len),
             used only when ``full_only`` is False.
         radius: neighbour radius in metres (inclusive).
+        obs_len: observed steps per window, the current one included.
+        pred_len: future steps per window (the ego is present at all of them).
     """
-    if not 1 <= min_obs <= OBS_LEN:
-        raise ValueError(f"min_obs must be in 1..{OBS_LEN}, got {min_obs}")
-    need_obs = OBS_LEN if full_only else min_obs
-    parts = [_recording_windows(r, need_obs, radius) for r in recordings if len(r)]
+    if obs_len < 1 or pred_len < 1:
+        raise ValueError(f"obs_len and pred_len must be >= 1, got {obs_len}, {pred_len}")
+    if not 1 <= min_obs <= obs_len:
+        raise ValueError(f"min_obs must be in 1..{obs_len}, got {min_obs}")
+    need_obs = obs_len if full_only else min_obs
+    parts = [
+        _recording_windows(r, need_obs, radius, obs_len, pred_len) for r in recordings if len(r)
+    ]
     names = tuple(r.name for r in recordings if len(r))
 
     def cat(arrays: list[np.ndarray], empty: np.ndarray) -> np.ndarray:
@@ -256,12 +288,12 @@ def build_windows(
     offsets = np.zeros(counts.shape[0] + 1, dtype=np.int64)
     np.cumsum(counts, out=offsets[1:])
     return WindowSet(
-        hist=cat([q.hist for q in parts], np.zeros((0, OBS_LEN, 2), np.float32)),
-        hist_mask=cat([q.hist_mask for q in parts], np.zeros((0, OBS_LEN), bool)),
-        fut=cat([q.fut for q in parts], np.zeros((0, PRED_LEN, 2), np.float32)),
+        hist=cat([q.hist for q in parts], np.zeros((0, obs_len, 2), np.float32)),
+        hist_mask=cat([q.hist_mask for q in parts], np.zeros((0, obs_len), bool)),
+        fut=cat([q.fut for q in parts], np.zeros((0, pred_len, 2), np.float32)),
         nbr_offsets=offsets,
-        nbr_hist=cat([q.nbr_hist for q in parts], np.zeros((0, OBS_LEN, 2), np.float32)),
-        nbr_mask=cat([q.nbr_mask for q in parts], np.zeros((0, OBS_LEN), bool)),
+        nbr_hist=cat([q.nbr_hist for q in parts], np.zeros((0, obs_len, 2), np.float32)),
+        nbr_mask=cat([q.nbr_mask for q in parts], np.zeros((0, obs_len), bool)),
         recording_names=names,
         recording=cat(
             [np.full(q.t0.shape[0], i, dtype=np.int64) for i, q in enumerate(parts)],
