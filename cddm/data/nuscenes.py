@@ -61,10 +61,12 @@ PRED_LEN: Final = 6
 TYPES: Final = ("Car", "Truck", "Bus", "Construction", "Emergency")
 """Vehicle types in the labels; :attr:`SceneLog.kind` indexes this tuple."""
 
-NEIGHBOUR_RADIUS: Final = 30.0
+NEIGHBOUR_RADIUS: Final = 40.0
 """Metres: the other vehicles present at the current step within this distance are an
-ego's neighbours (Trajectron++'s vehicle-vehicle attention radius; checked on val by
-``scripts/nuscenes_radius.py``, see docs/results.md)."""
+ego's neighbours. Chosen on val by ``scripts/nuscenes_radius.py`` (docs/results.md): the
+smallest candidate that holds 95% of the vehicles present at t0 that come within 10 m
+of the ego in its 3 s future (96%; 30 m, Trajectron++'s vehicle radius, holds 91%:
+oncoming traffic closes 40+ m in 3 s), at 2.3 neighbours per sample on average."""
 
 DATA_ROOT_ENV: Final = "CDDM_NUSCENES_ROOT"
 """Environment variable consulted when no ``--data-root`` is given."""

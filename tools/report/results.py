@@ -21,6 +21,7 @@ from tools.report.distill import distill_section
 from tools.report.full_runs import full_runs_section
 from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
+from tools.report.nuscenes import nuscenes_section
 from tools.report.paper_numbers import paper_value
 from tools.report.training_speed import training_speed_section
 
@@ -505,5 +506,6 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += _latency_section(results_root)
     lines += training_speed_section(results_root)
     lines += full_runs_section(results_root)
+    lines += nuscenes_section(results_root)
     out.write_text("\n".join(lines) + "\n")
     return out
