@@ -22,6 +22,7 @@ from torch import Tensor
 from cddm.data.features import Batch, batch_from_positions
 from cddm.model.fused import FusedPlan
 from cddm.model.inference import InferencePlan
+from cddm.model.trajectory import ModelConfig
 from service.batching import Batcher
 from service.errors import ServiceError
 from service.metrics import Metrics
@@ -55,10 +56,29 @@ def work_positions(works: list[Work]) -> tuple[np.ndarray, np.ndarray, np.ndarra
     )
 
 
-def work_batch(works: list[Work], dt: float) -> Batch:
-    """The encoder inputs of ``works`` merged into one batch (the PyTorch plan's)."""
-    ego, ego_mask, nbr, nbr_mask = work_positions(works)
-    return batch_from_positions(ego, ego_mask, nbr, nbr_mask, dt=dt)
+def work_batch(works: list[Work], config: ModelConfig) -> Batch:
+    """The encoder inputs of ``works`` merged into one batch (the PyTorch plan's), by
+    the model's dt, history, horizon and standardisation."""
+    return positions_batch(*work_positions(works), config)
+
+
+def positions_batch(
+    ego: np.ndarray,
+    ego_mask: np.ndarray,
+    nbr: np.ndarray,
+    nbr_mask: np.ndarray,
+    config: ModelConfig,
+) -> Batch:
+    return batch_from_positions(
+        ego,
+        ego_mask,
+        nbr,
+        nbr_mask,
+        dt=config.dt,
+        history=config.history,
+        horizon=config.horizon,
+        std=config.standardisation,
+    )
 
 
 @dataclass
@@ -324,12 +344,12 @@ class DataPlane:
                     work.ego[rows], work.ego_mask[rows], work.nbr[rows], work.nbr_mask[rows]
                 )
             else:
-                sub = batch_from_positions(
+                sub = positions_batch(
                     work.ego[rows],
                     work.ego_mask[rows],
                     work.nbr[rows],
                     work.nbr_mask[rows],
-                    dt=plan.config.dt,
+                    plan.config,
                 )
                 cond = plan.context(sub)
             st.context[piece.row] = cond
@@ -370,7 +390,7 @@ class DataPlane:
             ego, ego_mask, nbr, nbr_mask = work_positions(works)
             out = plan.sample_positions(ego, ego_mask, nbr, nbr_mask, steps=w0.steps, noise=noise)
         else:
-            out = plan.sample(work_batch(works, plan.config.dt), steps=w0.steps, noise=noise)
+            out = plan.sample(work_batch(works, plan.config), steps=w0.steps, noise=noise)
         arr = np.ascontiguousarray(out.numpy(), dtype=np.float32)
         bounds = np.cumsum([0] + [w.agents for w in works])
         return [arr[bounds[i] : bounds[i + 1]] for i in range(len(works))]

@@ -154,7 +154,10 @@ def _targets(req: PredictRequest, ids: list[str]) -> list[str]:
 
 
 def _scene(
-    hists: np.ndarray | list[np.ndarray], targets: np.ndarray, length: int
+    hists: np.ndarray | list[np.ndarray],
+    targets: np.ndarray,
+    length: int,
+    radius: float = NEIGHBOUR_RADIUS,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Model inputs of one scene, by the rules training windows use (cddm.data.neighbours).
 
@@ -169,7 +172,7 @@ def _scene(
     else:
         pos, mask = pad_histories(list(hists), length)
         now = np.array([h[-1] for h in hists])  # float64, as given
-    rows, valid = scene_neighbours(now, targets, NEIGHBOUR_RADIUS)
+    rows, valid = scene_neighbours(now, targets, radius)
     a, m = len(targets), rows.shape[1]
     nbr = np.zeros((a, max(m, 1), length, 2), np.float32)
     nbr_mask = np.zeros((a, max(m, 1), length), bool)
@@ -188,10 +191,12 @@ def validate(req: PredictRequest, store: ModelStore, settings: Settings) -> Work
         raise _too_costly(len(targets), n, steps, settings)
     index = {aid: i for i, aid in enumerate(ids)}
     tidx = np.array([index[x] for x in targets], dtype=np.int64)
-    ego, ego_mask, nbr, nbr_mask = _scene(hists, tidx, loaded.summary.history)
+    version, plan = loaded.by_steps[steps]
+    # the model's own neighbour radius (its card: 3 m for pedestrians, 40 m for vehicles)
+    radius = plan.config.neighbour_radius
+    ego, ego_mask, nbr, nbr_mask = _scene(hists, tidx, loaded.summary.history, radius)
     if req.deadline is not None and math.isnan(req.deadline):
         raise ServiceError("bad_request", "invalid deadline", "X-Request-Timeout-Ms")
-    version, plan = loaded.by_steps[steps]
     return Work(
         model=name,
         version=version,

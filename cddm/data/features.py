@@ -40,6 +40,42 @@ STATE_DIM: Final = 8
 """Per-step features: rel. position (2), velocity (2), acceleration (2), heading (2)."""
 
 
+@dataclass(frozen=True)
+class Standardisation:
+    """The scales that make a dataset's features and diffusion target O(1), part of a
+    model's serving contract (its card): pedestrians use the constants above; a
+    vehicle model's are computed on its train split (:func:`cddm.data.nuscenes.
+    standardisation_from`)."""
+
+    pos_scale_m: float = POS_SCALE
+    vel_scale_m_s: float = VEL_SCALE
+    acc_scale_m_s2: float = ACC_SCALE
+    heading_eps_m_s: float = HEADING_EPS
+    future_vel_scale_m_s: float = FUT_VEL_SCALE
+
+    def __post_init__(self) -> None:
+        for name, value in self.to_dict().items():
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"standardisation {name} must be a positive number, got {value}")
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "pos_scale_m": self.pos_scale_m,
+            "vel_scale_m_s": self.vel_scale_m_s,
+            "acc_scale_m_s2": self.acc_scale_m_s2,
+            "heading_eps_m_s": self.heading_eps_m_s,
+            "future_vel_scale_m_s": self.future_vel_scale_m_s,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, float]) -> Standardisation:
+        return cls(**{k: float(d[k]) for k in cls().to_dict()})
+
+
+PEDESTRIAN: Final = Standardisation()
+"""ETH-UCY's (Trajectron++'s pedestrian standardisation)."""
+
+
 def _backward_diff(x: Tensor, mask: Tensor, dt: float) -> Tensor:
     """Backward difference along dim -2 where both ends are observed, else 0.
 
@@ -70,7 +106,9 @@ def _backward_diff(x: Tensor, mask: Tensor, dt: float) -> Tensor:
     return out
 
 
-def state_features(pos: Tensor, mask: Tensor, origin: Tensor, dt: float = DT) -> Tensor:
+def state_features(
+    pos: Tensor, mask: Tensor, origin: Tensor, dt: float = DT, std: Standardisation = PEDESTRIAN
+) -> Tensor:
     """Standardised per-step state ``[rel_pos, vel, acc, heading]``.
 
     Args:
@@ -81,11 +119,12 @@ def state_features(pos: Tensor, mask: Tensor, origin: Tensor, dt: float = DT) ->
             subtracted from ``pos``, e.g. ego ``[B, 2]`` for ego ``[B, T, 2]`` or
             ``[B, 1, 2]`` for neighbours ``[B, M, T, 2]``.
         dt: seconds per step.
+        std: the scales (pedestrians' by default).
 
     Returns:
-        ``[..., T, STATE_DIM]``: ``(pos-origin)/POS_SCALE`` (m), ``vel/VEL_SCALE``
-        (m/s), ``acc/ACC_SCALE`` (m/s^2), and the heading
-        ``vel / sqrt(|vel|^2 + HEADING_EPS^2)``. The heading is a smooth unit
+        ``[..., T, STATE_DIM]``: ``(pos-origin)/pos_scale`` (m), ``vel/vel_scale``
+        (m/s), ``acc/acc_scale`` (m/s^2), and the heading
+        ``vel / sqrt(|vel|^2 + heading_eps^2)``. The heading is a smooth unit
         vector for walking agents that fades to 0 for a standing one, where
         ``atan2`` of a near-zero velocity would be pure annotation noise.
         Velocity and acceleration are backward differences over observed pairs
@@ -95,9 +134,9 @@ def state_features(pos: Tensor, mask: Tensor, origin: Tensor, dt: float = DT) ->
     safe = torch.where(mask[..., None], pos, torch.zeros_like(pos))
     vel = _backward_diff(safe, mask, dt)
     acc = _backward_diff(vel, mask, dt)
-    heading = vel / torch.sqrt((vel * vel).sum(-1, keepdim=True) + HEADING_EPS**2)
-    rel = (safe - origin[..., None, :]) / POS_SCALE
-    feats = torch.cat([rel, vel / VEL_SCALE, acc / ACC_SCALE, heading], dim=-1)
+    heading = vel / torch.sqrt((vel * vel).sum(-1, keepdim=True) + std.heading_eps_m_s**2)
+    rel = (safe - origin[..., None, :]) / std.pos_scale_m
+    feats = torch.cat([rel, vel / std.vel_scale_m_s, acc / std.acc_scale_m_s2, heading], dim=-1)
     return torch.where(mask[..., None], feats, torch.zeros_like(feats))
 
 
@@ -119,7 +158,13 @@ def _backward_diff_np(x: np.ndarray, mask: np.ndarray, dt: float) -> np.ndarray:
     return out
 
 
-def state_features_np(pos: np.ndarray, mask: np.ndarray, origin: np.ndarray, dt: float = DT):
+def state_features_np(
+    pos: np.ndarray,
+    mask: np.ndarray,
+    origin: np.ndarray,
+    dt: float = DT,
+    std: Standardisation = PEDESTRIAN,
+) -> np.ndarray:
     """:func:`state_features` in NumPy for serving: bit for bit the same float32 values
     (tested), in ~20 array operations instead of ~60 tiny torch ops (~10x faster on
     one request's shapes)."""
@@ -129,48 +174,59 @@ def state_features_np(pos: np.ndarray, mask: np.ndarray, origin: np.ndarray, dt:
     safe = np.where(mask[..., None], pos, np.float32(0.0))
     vel = _backward_diff_np(safe, mask, dt)
     acc = _backward_diff_np(vel, mask, dt)
-    norm = (vel * vel).sum(-1, keepdims=True) + np.float32(HEADING_EPS**2)
+    norm = (vel * vel).sum(-1, keepdims=True) + np.float32(std.heading_eps_m_s**2)
     # torch's vectorised sqrt is within 1 ulp of IEEE's, not always equal: take torch's
     heading = vel / torch.from_numpy(norm).sqrt_().numpy()
-    rel = (safe - origin[..., None, :]) / np.float32(POS_SCALE)
+    rel = (safe - origin[..., None, :]) / np.float32(std.pos_scale_m)
     feats = np.concatenate(
-        [rel, vel / np.float32(VEL_SCALE), acc / np.float32(ACC_SCALE), heading], axis=-1
+        [
+            rel,
+            vel / np.float32(std.vel_scale_m_s),
+            acc / np.float32(std.acc_scale_m_s2),
+            heading,
+        ],
+        axis=-1,
     )
     return np.where(mask[..., None], feats, np.float32(0.0)).astype(np.float32, copy=False)
 
 
-def future_velocity(fut: Tensor, origin: Tensor, dt: float = DT) -> Tensor:
+def future_velocity(
+    fut: Tensor, origin: Tensor, dt: float = DT, std: Standardisation = PEDESTRIAN
+) -> Tensor:
     """Standardised future velocities ``[..., P, 2]`` from positions ``fut [..., P, 2]``.
 
-    ``v_t = (p_t - p_{t-1}) / dt / FUT_VEL_SCALE`` with ``p_0 = origin [..., 2]``
+    ``v_t = (p_t - p_{t-1}) / dt / future_vel_scale`` with ``p_0 = origin [..., 2]``
     (the current position). Inverse of :func:`integrate_velocity`.
     """
     prev = torch.cat([origin[..., None, :], fut[..., :-1, :]], dim=-2)
-    return (fut - prev) / (dt * FUT_VEL_SCALE)
+    return (fut - prev) / (dt * std.future_vel_scale_m_s)
 
 
-def integrate_velocity(vel_std: Tensor, origin: Tensor, dt: float = DT) -> Tensor:
+def integrate_velocity(
+    vel_std: Tensor, origin: Tensor, dt: float = DT, std: Standardisation = PEDESTRIAN
+) -> Tensor:
     """Positions ``[..., P, 2]`` (m) from standardised velocities ``[..., P, 2]``.
 
-    Single integrator: ``p_t = origin + dt * cumsum(v * FUT_VEL_SCALE)``, the
+    Single integrator: ``p_t = origin + dt * cumsum(v * future_vel_scale)``, the
     exact inverse of :func:`future_velocity`; ``origin`` is ``[..., 2]``.
     """
-    return origin[..., None, :] + dt * torch.cumsum(vel_std * FUT_VEL_SCALE, dim=-2)
+    return origin[..., None, :] + dt * torch.cumsum(vel_std * std.future_vel_scale_m_s, dim=-2)
 
 
 @dataclass(frozen=True, eq=False)
 class Batch:
-    """One model batch; ``B`` windows, ``M >= 1`` neighbour slots.
+    """One model batch; ``B`` windows, ``M >= 1`` neighbour slots, ``T`` observed and
+    ``P`` future steps (ETH-UCY: ``OBS_LEN`` and ``PRED_LEN``; nuScenes: 8 and 6).
 
     Attributes:
-        hist: float32 ``[B, OBS_LEN, STATE_DIM]`` ego features (origin = ego current position).
-        hist_mask: bool ``[B, OBS_LEN]``.
-        nbr: float32 ``[B, M, OBS_LEN, STATE_DIM]`` neighbour features relative to
+        hist: float32 ``[B, T, STATE_DIM]`` ego features (origin = ego current position).
+        hist_mask: bool ``[B, T]``.
+        nbr: float32 ``[B, M, T, STATE_DIM]`` neighbour features relative to
             the ego's current position.
-        nbr_mask: bool ``[B, M, OBS_LEN]``; an all-False row is an empty slot.
-        fut_vel: float32 ``[B, PRED_LEN, 2]`` standardised target velocities
+        nbr_mask: bool ``[B, M, T]``; an all-False row is an empty slot.
+        fut_vel: float32 ``[B, P, 2]`` standardised target velocities
             (zeros at inference).
-        fut_pos: float32 ``[B, PRED_LEN, 2]`` absolute future positions (m) in the
+        fut_pos: float32 ``[B, P, 2]`` absolute future positions (m) in the
             (possibly rotated) world frame (zeros at inference).
         origin: float32 ``[B, 2]`` ego current position (world m); rotation is
             about this point, so it is unchanged by augmentation.
@@ -186,23 +242,28 @@ class Batch:
 
     def __post_init__(self) -> None:
         b = self.hist.shape[0]
+        t = self.hist.shape[1] if self.hist.dim() == 3 else -1
+        p = self.fut_pos.shape[1] if self.fut_pos.dim() == 3 else -1
         m = self.nbr.shape[1] if self.nbr.dim() == 4 else -1
         want = {
-            "hist": (self.hist, (b, OBS_LEN, STATE_DIM), torch.float32),
-            "hist_mask": (self.hist_mask, (b, OBS_LEN), torch.bool),
-            "nbr": (self.nbr, (b, m, OBS_LEN, STATE_DIM), torch.float32),
-            "nbr_mask": (self.nbr_mask, (b, m, OBS_LEN), torch.bool),
-            "fut_vel": (self.fut_vel, (b, PRED_LEN, 2), torch.float32),
-            "fut_pos": (self.fut_pos, (b, PRED_LEN, 2), torch.float32),
+            "hist": (self.hist, (b, t, STATE_DIM), torch.float32),
+            "hist_mask": (self.hist_mask, (b, t), torch.bool),
+            "nbr": (self.nbr, (b, m, t, STATE_DIM), torch.float32),
+            "nbr_mask": (self.nbr_mask, (b, m, t), torch.bool),
+            "fut_vel": (self.fut_vel, (b, p, 2), torch.float32),
+            "fut_pos": (self.fut_pos, (b, p, 2), torch.float32),
             "origin": (self.origin, (b, 2), torch.float32),
         }
-        for name, (t, shape, dtype) in want.items():
-            if tuple(t.shape) != shape or t.dtype != dtype:
+        for name, (tensor, shape, dtype) in want.items():
+            if tuple(tensor.shape) != shape or tensor.dtype != dtype:
                 raise ValueError(
-                    f"Batch.{name}: got {tuple(t.shape)} {t.dtype}, expected {shape} {dtype}"
+                    f"Batch.{name}: got {tuple(tensor.shape)} {tensor.dtype}, "
+                    f"expected {shape} {dtype}"
                 )
         if m < 1:
             raise ValueError("Batch.nbr needs at least one (possibly empty) neighbour slot")
+        if t < 1 or p < 1:
+            raise ValueError(f"Batch: {t} observed and {p} future steps")
 
     def __len__(self) -> int:
         return int(self.hist.shape[0])
@@ -221,23 +282,25 @@ class Batch:
 
 
 def _make_batch(
-    ego: Tensor, ego_mask: Tensor, nbr: Tensor, nbr_mask: Tensor, fut: Tensor | None, dt: float
+    ego: Tensor,
+    ego_mask: Tensor,
+    nbr: Tensor,
+    nbr_mask: Tensor,
+    fut: Tensor,
+    dt: float,
+    std: Standardisation,
 ) -> Batch:
     """Features from world positions: ego ``[B, T, 2]``, nbr ``[B, M, T, 2]``, fut ``[B, P, 2]``.
 
-    The single place where model inputs are computed (training and serving);
-    ``fut=None`` gives zero targets (inference).
+    The training batches' inputs (serving computes the same in NumPy,
+    :func:`batch_from_positions`).
     """
     origin = ego[:, -1, :]
-    if fut is None:
-        fut_pos = ego.new_zeros(ego.shape[0], PRED_LEN, 2)
-        fut_vel = torch.zeros_like(fut_pos)
-    else:
-        fut_pos, fut_vel = fut, future_velocity(fut, origin, dt)
+    fut_pos, fut_vel = fut, future_velocity(fut, origin, dt, std)
     return Batch(
-        hist=state_features(ego, ego_mask, origin, dt),
+        hist=state_features(ego, ego_mask, origin, dt, std),
         hist_mask=ego_mask,
-        nbr=state_features(nbr, nbr_mask, origin[:, None, :], dt),
+        nbr=state_features(nbr, nbr_mask, origin[:, None, :], dt, std),
         nbr_mask=nbr_mask,
         fut_vel=fut_vel,
         fut_pos=fut_pos,
@@ -260,6 +323,7 @@ def collate(
     generator: torch.Generator | None,
     dt: float = DT,
     max_neighbours: int | None = None,
+    std: Standardisation = PEDESTRIAN,
 ) -> Batch:
     """Gather windows ``idx`` (int ``[B]``) of ``ws`` into a :class:`Batch`.
 
@@ -283,8 +347,8 @@ def collate(
         nbr_np = np.where(filled[:, :, None, None], ws.nbr_hist[rows], np.float32(0.0))
         nbr_mask_np = ws.nbr_mask[rows] & filled[:, :, None]
     else:
-        nbr_np = np.zeros((b, m, OBS_LEN, 2), np.float32)
-        nbr_mask_np = np.zeros((b, m, OBS_LEN), bool)
+        nbr_np = np.zeros((b, m, ws.obs_len, 2), np.float32)
+        nbr_mask_np = np.zeros((b, m, ws.obs_len), bool)
 
     ego = torch.from_numpy(ws.hist[idx])
     ego_mask = torch.from_numpy(ws.hist_mask[idx])
@@ -299,7 +363,7 @@ def collate(
         nbr = origin[:, None, None] + torch.einsum(
             "bij,bmtj->bmti", rot, nbr - origin[:, None, None]
         )
-    return _make_batch(ego, ego_mask, nbr, nbr_mask, fut, dt)
+    return _make_batch(ego, ego_mask, nbr, nbr_mask, fut, dt, std)
 
 
 def batch_from_positions(
@@ -308,6 +372,10 @@ def batch_from_positions(
     nbr_hist: Tensor | np.ndarray,
     nbr_mask: Tensor | np.ndarray,
     dt: float = DT,
+    *,
+    history: int = OBS_LEN,
+    horizon: int = PRED_LEN,
+    std: Standardisation = PEDESTRIAN,
 ) -> Batch:
     """Inference batch from raw world positions (m); ``fut_vel``/``fut_pos`` are zeros.
 
@@ -317,9 +385,10 @@ def batch_from_positions(
         nbr_hist: ``[B, M, T, 2]`` (``M`` may be 0); masked values may be NaN.
         nbr_mask: bool ``[B, M, T]``.
         dt: seconds per step.
+        history, horizon, std: the model's (its card's) steps and scales.
 
-    ``T < OBS_LEN`` is left-padded with masked steps; ``T > OBS_LEN`` keeps the
-    last OBS_LEN steps. ``M = 0`` becomes one empty slot. Computed in NumPy
+    ``T < history`` is left-padded with masked steps; ``T > history`` keeps the
+    last ``history`` steps. ``M = 0`` becomes one empty slot. Computed in NumPy
     (:func:`state_features_np`, the same float32 values as the torch features that
     training batches get), since a serving request is a few tiny arrays.
     """
@@ -337,10 +406,10 @@ def batch_from_positions(
         raise ValueError(f"nbr_mask {tuple(nbr_m.shape)} vs nbr_hist {tuple(nbr.shape)}")
     if t == 0 or not bool(ego_m[:, -1].all()):
         raise ValueError("the ego's current (last) step must be observed")
-    if t > OBS_LEN:
-        ego, ego_m = ego[:, -OBS_LEN:], ego_m[:, -OBS_LEN:]
-        nbr, nbr_m = nbr[:, :, -OBS_LEN:], nbr_m[:, :, -OBS_LEN:]
-    pad = OBS_LEN - ego.shape[1]
+    if t > history:
+        ego, ego_m = ego[:, -history:], ego_m[:, -history:]
+        nbr, nbr_m = nbr[:, :, -history:], nbr_m[:, :, -history:]
+    pad = history - ego.shape[1]
     if pad > 0:
         # Pad positions with the earliest given one (ignored anyway: masked).
         ego = np.concatenate([np.repeat(ego[:, :1], pad, axis=1), ego], axis=1)
@@ -348,16 +417,17 @@ def batch_from_positions(
         nbr = np.concatenate([np.repeat(nbr[:, :, :1], pad, axis=2), nbr], axis=2)
         nbr_m = np.concatenate([np.zeros((b, nbr.shape[1], pad), bool), nbr_m], axis=2)
     if nbr.shape[1] == 0:
-        nbr = np.zeros((b, 1, OBS_LEN, 2), np.float32)
-        nbr_m = np.zeros((b, 1, OBS_LEN), bool)
+        nbr = np.zeros((b, 1, history, 2), np.float32)
+        nbr_m = np.zeros((b, 1, history), bool)
     origin = np.ascontiguousarray(ego[:, -1, :])
-    fut_pos = torch.zeros(b, PRED_LEN, 2)
+    fut_pos = torch.zeros(b, horizon, 2)
     # ego and neighbours in one pass: the ego as slot 0 (features are per slot)
     feats = state_features_np(
         np.concatenate([ego[:, None], nbr], axis=1),
         np.concatenate([ego_m[:, None], nbr_m], axis=1),
         origin[:, None, :],
         dt,
+        std,
     )
     return Batch(
         hist=torch.from_numpy(np.ascontiguousarray(feats[:, 0])),

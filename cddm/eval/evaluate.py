@@ -20,7 +20,7 @@ import torch
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet, load_windows
 from cddm.eval.metrics import best_of_n
-from cddm.model.trajectory import TrajectoryModel
+from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
 
 METRICS = ("min_ade", "min_fde", "joint_fde")
@@ -88,7 +88,13 @@ def evaluate_windows(
     gen = torch.Generator().manual_seed(seed)
     ade, fde, joint = [], [], []
     for start in range(0, len(idx), batch_size):
-        batch = collate(ws, idx[start : start + batch_size], rotate=False, generator=None)
+        batch = collate(
+            ws,
+            idx[start : start + batch_size],
+            rotate=False,
+            generator=None,
+            **feature_args(model.config),
+        )
         batch = batch.to(device)
         with autocast(precision, device):
             pred = model.sample(batch, num_samples=num_samples, steps=steps, generator=gen)

@@ -22,15 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cddm.data.features import (
-    ACC_SCALE,
-    FUT_VEL_SCALE,
-    HEADING_EPS,
-    POS_SCALE,
-    VEL_SCALE,
-    Batch,
-    integrate_velocity,
-)
+from cddm.data.features import Batch, integrate_velocity
 from cddm.model.inference import InferencePlan
 from cddm.model.trajectory import TrajectoryModel
 
@@ -147,12 +139,13 @@ class FusedPlan(InferencePlan):
         # their addresses, once (the tensors are kept and never change)
         self._weight_ptrs = tuple(t.data_ptr() for t in self._weights)
         self._encoder_ptrs = tuple(t.data_ptr() for t in self._encoder_weights)
+        std = self.config.standardisation
         self._feature_scales = (
             float(np.float32(self.config.dt)),
-            POS_SCALE,
-            VEL_SCALE,
-            ACC_SCALE,
-            float(np.float32(HEADING_EPS**2)),
+            std.pos_scale_m,
+            std.vel_scale_m_s,
+            std.acc_scale_m_s2,
+            float(np.float32(std.heading_eps_m_s**2)),
         )
 
     def _fold_encoder(self, model: TrajectoryModel) -> list[Tensor]:
@@ -312,7 +305,9 @@ class FusedPlan(InferencePlan):
             z = super()._run(noise, cond_f, steps, start, stop)
             if origin is None:
                 return z
-            return integrate_velocity(z, origin[:, None, :], self.config.dt)
+            return integrate_velocity(
+                z, origin[:, None, :], self.config.dt, self.config.standardisation
+            )
         assert _fused is not None  # checked at construction
         z0 = noise.to(torch.float32).contiguous()
         cf = cond_f.to(torch.float32).contiguous()
@@ -325,8 +320,8 @@ class FusedPlan(InferencePlan):
         ptrs = tuple(t.data_ptr() for t in (z0, out, cf, cond_t, c_z, c_v)) + self._weight_ptrs
         if origin is None:
             _fused.sample(ptrs, dims, self._eps)
-        else:  # positions: origin + dt * FUT_VEL_SCALE * cumsum(z)
-            scale = float(self.config.dt) * FUT_VEL_SCALE
+        else:  # positions: origin + dt * future_vel_scale * cumsum(z)
+            scale = float(self.config.dt) * self.config.standardisation.future_vel_scale_m_s
             _fused.sample(ptrs, dims, self._eps, (origin.data_ptr(), scale))
         return out
 

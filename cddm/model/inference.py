@@ -185,7 +185,9 @@ class InferencePlan:
         self._check_noise(noise, batch.hist.shape[0])
         cond_f = self._context(batch)
         z = self._denoise(noise, cond_f, steps)
-        return integrate_velocity(z, batch.origin[:, None, :], self.config.dt)
+        return integrate_velocity(
+            z, batch.origin[:, None, :], self.config.dt, self.config.standardisation
+        )
 
     def _check_noise(self, noise: Tensor, rows: int) -> None:
         if noise.dim() != 4 or noise.shape[0] != rows or noise.shape[2:] != (self.horizon, 2):
@@ -240,4 +242,6 @@ class InferencePlan:
         z = self._run(z, cond_f, steps, start, stop)
         if origin is None:
             return z
-        return integrate_velocity(z, origin[:, None, :], self.config.dt)
+        return integrate_velocity(
+            z, origin[:, None, :], self.config.dt, self.config.standardisation
+        )

@@ -10,7 +10,8 @@ import torch
 from torch import Tensor, nn
 
 from cddm.data.ethucy import DT
-from cddm.data.features import Batch, integrate_velocity
+from cddm.data.features import PEDESTRIAN, Batch, Standardisation, integrate_velocity
+from cddm.data.neighbours import NEIGHBOUR_RADIUS
 from cddm.data.windows import OBS_LEN, PRED_LEN
 from cddm.diffusion import sampler
 from cddm.model.denoiser import Denoiser, DenoiserConfig
@@ -27,6 +28,9 @@ class ModelConfig:
     history: int = OBS_LEN
     horizon: int = PRED_LEN
     sampler: str = "standard"  # DDIM convention the weights were trained for
+    # the serving contract's data side (pedestrians' unless the dataset says otherwise)
+    standardisation: Standardisation = PEDESTRIAN
+    neighbour_radius: float = NEIGHBOUR_RADIUS  # metres, at the current step
 
     def __post_init__(self) -> None:
         if self.sampler not in sampler.CONVENTIONS:
@@ -40,6 +44,10 @@ class ModelConfig:
             raise ValueError(f"denoiser.horizon={self.denoiser.horizon} != horizon={self.horizon}")
         if self.dt <= 0:
             raise ValueError(f"dt must be > 0, got {self.dt}")
+        if self.history < 1:
+            raise ValueError(f"history must be >= 1, got {self.history}")
+        if not self.neighbour_radius >= 0:
+            raise ValueError(f"neighbour_radius must be >= 0, got {self.neighbour_radius}")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -49,6 +57,8 @@ class ModelConfig:
             "history": self.history,
             "horizon": self.horizon,
             "sampler": self.sampler,
+            "standardisation": self.standardisation.to_dict(),
+            "neighbour_radius": self.neighbour_radius,
         }
 
     @classmethod
@@ -60,11 +70,22 @@ class ModelConfig:
             history=int(d["history"]),
             horizon=int(d["horizon"]),
             sampler=str(d.get("sampler", "standard")),
+            # cards written before vehicles existed are pedestrians'
+            standardisation=Standardisation.from_dict(d["standardisation"])
+            if "standardisation" in d
+            else PEDESTRIAN,
+            neighbour_radius=float(d.get("neighbour_radius", NEIGHBOUR_RADIUS)),
         )
 
     def with_hidden(self, hidden: int) -> ModelConfig:
         """Same model with another denoiser width H (the student of this model)."""
         return replace(self, denoiser=replace(self.denoiser, hidden=hidden))
+
+
+def feature_args(config: ModelConfig) -> dict[str, Any]:
+    """The data side of ``config`` as :func:`cddm.data.features.collate` takes it: the
+    features and targets of a model are built by its own dt and standardisation."""
+    return {"dt": config.dt, "std": config.standardisation}
 
 
 class TrajectoryModel(nn.Module):
@@ -113,7 +134,9 @@ class TrajectoryModel(nn.Module):
         vel = sampler.ddim_sample(
             lambda z, t: self.velocity(z, t, f), noise, steps, convention=self.config.sampler
         )
-        return integrate_velocity(vel, batch.origin[:, None, :], self.config.dt)
+        return integrate_velocity(
+            vel, batch.origin[:, None, :], self.config.dt, self.config.standardisation
+        )
 
 
 def count_parameters(module: nn.Module) -> int:

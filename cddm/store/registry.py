@@ -23,7 +23,6 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from cddm.data import features
 from cddm.model.cost import count_flops
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
@@ -35,17 +34,6 @@ TMP_PREFIX = ".tmp-"
 
 class RegistryError(RuntimeError):
     """Unknown model or version, bad name, or a version that fails verification."""
-
-
-def standardisation() -> dict[str, float]:
-    """The input/output scaling constants a model expects (recorded in every card)."""
-    return {
-        "pos_scale_m": features.POS_SCALE,
-        "vel_scale_m_s": features.VEL_SCALE,
-        "acc_scale_m_s2": features.ACC_SCALE,
-        "heading_eps_m_s": features.HEADING_EPS,
-        "future_vel_scale_m_s": features.FUT_VEL_SCALE,
-    }
 
 
 def _check_name(kind: str, name: str) -> None:
@@ -110,7 +98,7 @@ class Registry:
             dt=model.config.dt,
             history=model.config.history,
             horizon=model.config.horizon,
-            standardisation=standardisation(),
+            standardisation=model.config.standardisation.to_dict(),
             flops=count_flops(model),
             created=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         )

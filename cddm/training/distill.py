@@ -57,7 +57,7 @@ from cddm.eval.evaluate import (
     resolve_precision,
     val_subset,
 )
-from cddm.model.trajectory import TrajectoryModel
+from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
 from cddm.store.registry import Registry
@@ -193,7 +193,9 @@ def round_inputs(
        difference of large terms.
     """
     idx = torch.randint(0, len(train_set), (cfg.batch_size,), generator=gen).numpy()
-    batch = collate(train_set, idx, rotate=True, generator=gen).to(device)
+    batch = collate(train_set, idx, rotate=True, generator=gen, **feature_args(teacher.config)).to(
+        device
+    )
     t = losses.discrete_times(len(idx), student_steps, gen).to(device)
     eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
     f = teacher.encode(batch)

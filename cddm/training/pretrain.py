@@ -28,7 +28,7 @@ from cddm.data.features import collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
 from cddm.eval.evaluate import autocast, evaluate_windows, resolve_precision, val_subset
-from cddm.model.trajectory import ModelConfig, TrajectoryModel
+from cddm.model.trajectory import ModelConfig, TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, Role
 from cddm.training import state as run_state
@@ -170,7 +170,9 @@ def _train_epoch(
         step, lr = learner.step_count, learner.lr
         idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
         # Random draws on the CPU generator, then moved: one stream on every device.
-        batch = collate(train_set, idx, rotate=True, generator=gen).to(run.device)
+        batch = collate(
+            train_set, idx, rotate=True, generator=gen, **feature_args(model.config)
+        ).to(run.device)
         t = losses.discrete_times(len(idx), cfg.steps, gen).to(run.device)
         eps = torch.randn(batch.fut_vel.shape, generator=gen).to(run.device)
         with autocast(cfg.precision, run.device):

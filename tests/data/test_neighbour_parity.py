@@ -103,7 +103,7 @@ def _served(store: ModelStore, rec: Recording, t0: int, targets: list[int]) -> B
     )
     work = validate(req, store, Settings(registry="unused", default_model="ped"))
     plan = store.get("ped").by_steps[work.steps][1]
-    return work_batch([work], plan.config.dt)
+    return work_batch([work], plan.config)
 
 
 def _trained(ws: WindowSet, t0: int) -> tuple[Batch, list[int]]:
