@@ -232,8 +232,9 @@ def _connection_alive(receive: Receive) -> Callable[[], bool] | None:
 
 
 class Authenticate:
-    """ASGI middleware, outermost: every path but the probes (and /metrics and the docs
-    unless asked) needs an API key (:mod:`service.auth`); 401 in the error envelope."""
+    """ASGI middleware, outermost: every path but the probes, the web page /ui and its files
+    (and /metrics and the docs unless asked) needs an API key (:mod:`service.auth`); 401 in
+    the error envelope. The page sends the key typed into it on its own API calls."""
 
     OPEN = frozenset(
         {
@@ -244,8 +245,10 @@ class Authenticate:
             "/docs",
             "/docs/oauth2-redirect",
             "/redoc",
+            "/ui",  # the web page (service/ui.py), with everything under /ui/
         }
     )
+    OPEN_UNDER = "/ui/"
 
     def __init__(
         self, app: ASGIApp, keys: ApiKeys, plane: DataPlane, *, protect_metrics: bool
@@ -254,7 +257,8 @@ class Authenticate:
         self.open = self.OPEN | {"/openapi.json"} | (set() if protect_metrics else {"/metrics"})
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] in self.open:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or path in self.open or path.startswith(self.OPEN_UNDER):
             await self.app(scope, receive, send)
             return
         if self.keys.accepts(presented_key(scope.get("headers", []))):

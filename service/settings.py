@@ -103,6 +103,12 @@ class Settings(BaseSettings):
     api_keys_file: str = Field(default="", description="file of API keys, one per line")
     auth_metrics: bool = Field(default=False, description="/metrics needs a key too")
     docs: bool = Field(default=True, description="serve /docs and /openapi.json")
+    ui: bool = Field(
+        default=True,
+        description="serve the web page /ui (no API key; its calls send the key typed in it) "
+        "and its scenes /ui/samples.json (ETH-UCY test frames from CDDM_DATA_ROOT, else "
+        "synthetic)",
+    )
     tls_cert_file: str = Field(
         default="", description="PEM certificate (chain): HTTPS and gRPC TLS"
     )
