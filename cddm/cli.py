@@ -26,24 +26,62 @@ COMMAND_PLUGINS = "cddm.commands"
 that this library never imports the service built on it."""
 
 
-def _common_data(p: argparse.ArgumentParser) -> None:
+NUSCENES_SCENES = ("train", "trainval")  # cddm.training.data's (kept light here)
+
+
+def _common_data(p: argparse.ArgumentParser, *, dataset: bool = True) -> None:
+    if dataset:
+        p.add_argument(
+            "--dataset",
+            default="eth_ucy",
+            choices=("eth_ucy", "nuscenes"),
+            help="eth_ucy (pedestrians, default) or nuscenes (vehicles)",
+        )
     p.add_argument(
         "--data-root",
         default=None,
-        help="ETH-UCY root (default: $CDDM_DATA_ROOT, else ./data/eth_ucy)",
+        help="the dataset's root (ETH-UCY: $CDDM_DATA_ROOT, else ./data/eth_ucy; "
+        "nuScenes: $CDDM_NUSCENES_ROOT)",
     )
     p.add_argument(
         "--scene",
-        required=True,
-        choices=(*SCENES, ALL_SCENES),
-        help="a leave-one-out scene, or 'all' (train/val of every scene; serving)",
+        default=None,
+        choices=(*SCENES, ALL_SCENES, *NUSCENES_SCENES),
+        help="ETH-UCY: a leave-one-out scene, or 'all' (train/val of every scene; serving); "
+        "nuScenes: train (the benchmark, default) or trainval (serving)",
     )
+
+
+def _data_root(dataset: str, cli_value: str | None) -> Path:
+    if dataset == "nuscenes":
+        from cddm.data import nuscenes
+
+        return nuscenes.resolve_data_root(cli_value)
+    return resolve_data_root(cli_value)
+
+
+def _scene(dataset: str, scene: str | None, *, needed: bool = True) -> str:
+    """``--scene`` checked against the dataset (nuScenes' defaults to train)."""
+    if dataset == "nuscenes":
+        scene = scene or "train"
+        if scene not in NUSCENES_SCENES:
+            raise ValueError(f"--scene for nuscenes is one of {NUSCENES_SCENES}, got {scene!r}")
+        return scene
+    if scene is None or scene not in (*SCENES, ALL_SCENES):
+        if not needed and scene is None:
+            return ""
+        raise ValueError(
+            f"--scene for eth_ucy is one of {(*SCENES, ALL_SCENES)}"
+            + (f", got {scene!r}" if scene else " (required)")
+        )
+    return scene
 
 
 def _load_data(args: argparse.Namespace) -> TrainingData:
     from cddm.training.data import load_training_data
 
-    return load_training_data(resolve_data_root(args.data_root), args.scene)
+    args.scene = _scene(args.dataset, args.scene)
+    return load_training_data(_data_root(args.dataset, args.data_root), args.scene, args.dataset)
 
 
 def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Path | None) -> Any:
@@ -59,6 +97,7 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         val_set=data.val,
         out=out,
         data=data.info,
+        model_data=data.model_data,
         preset=args.preset,
         encoder_from=encoder_from,
         progress=not args.no_progress,
@@ -135,10 +174,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     # checked before the evaluation, which can take hours
     file = None if manifest is None else manifest_relative(manifest, Path(args.out))
     torch.set_num_threads(args.threads) if args.threads else None
+    dataset = str((card.data or {}).get("dataset", "eth_ucy"))  # what the model was made for
+    # nuScenes has one benchmark: the official samples of --split
+    scene = "nuscenes" if dataset == "nuscenes" else _scene(dataset, args.scene)
     res = evaluate_checkpoint(
         ckpt,
-        data_root=resolve_data_root(args.data_root),
-        scene=args.scene,
+        data_root=_data_root(dataset, args.data_root),
+        scene=scene,
         split=args.split,
         steps=steps,
         seeds=args.seeds,
@@ -192,6 +234,11 @@ def cmd_distill(args: argparse.Namespace) -> int:
         raise ValueError(
             "--method pd distils the --teacher model into itself; --student is "
             "not used (pass the small model as --teacher)"
+        )
+    made_for = str((t_card.data or {}).get("dataset", "eth_ucy"))
+    if made_for != args.dataset:
+        raise ValueError(
+            f"the teacher was trained on {made_for}, not {args.dataset}: pass --dataset {made_for}"
         )
     data = _load_data(args)
     provenance = Provenance(
@@ -376,7 +423,7 @@ def _add_training(sub: Any) -> None:
 def _add_evaluate(sub: Any) -> None:
     """cddm evaluate | cost"""
     p = sub.add_parser("evaluate", help="best-of-N minADE/minFDE of a checkpoint")
-    _common_data(p)
+    _common_data(p, dataset=False)  # the checkpoint's card says which
     p.add_argument("--checkpoint", required=True, help="checkpoint dir (card.json + weights)")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument(

@@ -45,6 +45,7 @@ from typing import Final
 import numpy as np
 
 from cddm.data.ethucy import DataError, Recording
+from cddm.data.features import HEADING_EPS, Standardisation
 from cddm.data.windows import WindowSet, build_windows
 
 SPLITS: Final = ("train", "val", "test")
@@ -259,4 +260,45 @@ def load_windows(
         full_only=full_only,
         min_obs=min_obs,
         radius=radius,
+    )
+
+
+def _two_digits(x: float) -> float:
+    """``x`` to two significant digits (constants that read as constants in a card)."""
+    return float(f"{x:.2g}")
+
+
+def standardisation_from(train: WindowSet, dt: float = DT) -> Standardisation:
+    """Vehicle scales measured on the train windows (never val or test).
+
+    Training rotates every window at random, so each scale is the per-component RMS
+    over observed values (the std of one component after rotation): relative
+    positions of the ego's and the neighbours' observed points to the ego's current
+    position, velocities and accelerations as backward differences of observed
+    consecutive points, and the future velocities the diffusion models (from the
+    current position on), so that the target is O(1). The heading's epsilon stays
+    the pedestrians' 0.1 m/s: below it a vehicle is standing and its heading is noise.
+    """
+
+    def rms(v: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(v.astype(np.float64) ** 2) if v.size else 1.0))
+
+    origin = train.hist[:, -1:, :]
+    rel = [train.hist[train.hist_mask] - np.broadcast_to(origin, train.hist.shape)[train.hist_mask]]
+    if train.nbr_hist.shape[0]:
+        owner = np.repeat(np.arange(len(train)), train.nbr_counts)
+        nbr_rel = train.nbr_hist - origin[owner]
+        rel.append(nbr_rel[train.nbr_mask])
+    both = train.hist_mask[:, 1:] & train.hist_mask[:, :-1]
+    vel = np.diff(train.hist, axis=1) / dt  # [W, T-1, 2]
+    acc_ok = both[:, 1:] & both[:, :-1]
+    acc = np.diff(vel, axis=1) / dt
+    fut = np.concatenate([origin, train.fut], axis=1)
+    fut_vel = np.diff(fut, axis=1) / dt
+    return Standardisation(
+        pos_scale_m=_two_digits(rms(np.concatenate(rel))),
+        vel_scale_m_s=_two_digits(rms(vel[both])),
+        acc_scale_m_s2=_two_digits(rms(acc[acc_ok])),
+        heading_eps_m_s=HEADING_EPS,
+        future_vel_scale_m_s=_two_digits(rms(fut_vel)),
     )

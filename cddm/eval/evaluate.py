@@ -17,6 +17,7 @@ from typing import Any, Final
 import numpy as np
 import torch
 
+from cddm.data import nuscenes
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet, load_windows
 from cddm.eval.metrics import best_of_n
@@ -129,6 +130,17 @@ def summarise(values: list[float]) -> dict[str, Any]:
     }
 
 
+def load_eval_windows(root: Path, dataset: str, scene: str, split: str) -> WindowSet:
+    """The windows a model is evaluated on: ETH-UCY's full windows of ``scene``, or
+    the official nuScenes prediction samples of ``split`` (the benchmark's ``test``)
+    with all 8 observed and 6 future steps (``scene`` is then ignored)."""
+    if dataset == "nuscenes":
+        return nuscenes.load_windows(root, split, samples_only=True)
+    if dataset != "eth_ucy":
+        raise ValueError(f"unknown dataset {dataset!r} (eth_ucy or nuscenes)")
+    return load_windows(root, scene, split, full_only=True)
+
+
 def evaluate_checkpoint(
     ckpt: Path,
     *,
@@ -146,7 +158,8 @@ def evaluate_checkpoint(
     """Evaluate one checkpoint; returns a JSON-ready dict."""
     model, card = checkpoint.load_checkpoint(ckpt)
     model.to(device)
-    ws = load_windows(data_root, scene, split, full_only=True)
+    dataset = str((card.data or {}).get("dataset", "eth_ucy"))
+    ws = load_eval_windows(data_root, dataset, scene, split)
     idx = window_subset(ws, max_windows)
     results: dict[str, Any] = {}
     t0 = time.perf_counter()
@@ -179,6 +192,7 @@ def evaluate_checkpoint(
             "weights_sha256": card.weights_sha256,
             "data": card.data,
         },
+        "dataset": dataset,
         "scene": scene,
         "split": split,
         "num_samples": num_samples,

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
+from cddm.data.windows import PRED_LEN
 from cddm.eval.evaluate import PRECISIONS
 from cddm.model.denoiser import DenoiserConfig
 from cddm.model.encoder import EncoderConfig
@@ -177,12 +178,17 @@ def get_preset(name: str) -> Preset:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
 
 
-def model_config(cfg: TrainConfig) -> ModelConfig:
+def model_config(cfg: TrainConfig, model_data: dict[str, Any] | None = None) -> ModelConfig:
+    """The model ``cfg`` trains; ``model_data`` the fields the dataset fixes (dt,
+    history, horizon, standardisation, neighbour radius: ETH-UCY's when empty)."""
+    data = dict(model_data or {})
+    horizon = int(data.get("horizon", PRED_LEN))
     return ModelConfig(
         encoder=EncoderConfig(
             history_hidden=cfg.encoder_history_hidden,
             edge_hidden=cfg.encoder_edge_hidden,
             dropout=cfg.encoder_dropout,
         ),
-        denoiser=DenoiserConfig(hidden=cfg.hidden, dropout=cfg.decoder_dropout),
+        denoiser=DenoiserConfig(hidden=cfg.hidden, dropout=cfg.decoder_dropout, horizon=horizon),
+        **data,
     )

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -70,19 +70,34 @@ class _Run:
 
 
 def _build_model(
-    cfg: TrainConfig, card: Card, encoder_from: Path | None
+    cfg: TrainConfig, card: Card, encoder_from: Path | None, model_data: dict[str, Any]
 ) -> tuple[TrajectoryModel, Card]:
     """The model to train: a student gets the teacher's encoder, copied and frozen."""
     torch.manual_seed(cfg.seed)
-    model = TrajectoryModel(model_config(cfg))
+    model = TrajectoryModel(model_config(cfg, model_data))
     if encoder_from is None:
         return model, card
     teacher, teacher_card = checkpoint.load_checkpoint(encoder_from)
+    if _data_side(teacher.config) != _data_side(model.config):
+        raise ValueError(
+            f"the teacher {encoder_from} was trained for other data "
+            f"({_data_side(teacher.config)}) than this run ({_data_side(model.config)})"
+        )
     if teacher.config.encoder != model.config.encoder:
-        model = TrajectoryModel(ModelConfig(teacher.config.encoder, model.config.denoiser))
+        model = TrajectoryModel(replace(model.config, encoder=teacher.config.encoder))
     model.encoder.load_state_dict(teacher.encoder.state_dict())
     freeze(model.encoder)
     return model, card.with_(encoder_from=teacher_card.weights_sha256)
+
+
+def _data_side(config: ModelConfig) -> tuple[Any, ...]:
+    return (
+        config.dt,
+        config.history,
+        config.horizon,
+        config.standardisation,
+        config.neighbour_radius,
+    )
 
 
 def _start(
@@ -93,8 +108,9 @@ def _start(
     out: Path,
     encoder_from: Path | None,
     device: torch.device,
+    model_data: dict[str, Any],
 ) -> _Run:
-    model, card = _build_model(cfg, card, encoder_from)
+    model, card = _build_model(cfg, card, encoder_from, model_data)
     model.to(device)
     per_epoch = (
         len(train_set)
@@ -253,6 +269,7 @@ def pretrain(
     progress: bool = True,
     stop_after: int | None = None,
     device: str = "cpu",
+    model_data: dict[str, Any] | None = None,
 ) -> RunInfo:
     """Train one model; resumes from ``out/state`` if present. Returns the best run info.
 
@@ -260,6 +277,8 @@ def pretrain(
     window counts). ``stop_after`` ends the call after that many epochs in
     total (the schedule still spans ``cfg.epochs``), like an interruption;
     calling again resumes. ``device``: where the model trains ("cpu", "cuda").
+    ``model_data``: the model fields the dataset fixes (:class:`cddm.training.data.
+    TrainingData`; ETH-UCY's defaults when None).
     """
     if role == "student" and encoder_from is None:
         raise ValueError(
@@ -267,7 +286,9 @@ def pretrain(
         )
     out.mkdir(parents=True, exist_ok=True)
     card = _card(cfg, role, data, preset, device)
-    run = _start(cfg, card, train_set, val_set, out, encoder_from, torch.device(device))
+    run = _start(
+        cfg, card, train_set, val_set, out, encoder_from, torch.device(device), model_data or {}
+    )
     t_run = time.perf_counter() - float(run.meta["seconds"])
     last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
     if run.meta.get("stopped_early"):  # resumed after an early stop: nothing left to do

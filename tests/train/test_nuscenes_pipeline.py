@@ -1,0 +1,107 @@
+"""Vehicles end to end on a synthetic nuScenes split: train a teacher and a student
+with the CLI, distil one round, evaluate the official samples, and the model's data
+side (dt 0.5 s, 8 + 6 steps, the vehicle standardisation and radius) in its card."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from cddm.cli import main
+from cddm.data import nuscenes
+from cddm.store import checkpoint
+from cddm.training.data import load_training_data
+from tests.nuscenes_synthetic import write_root
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_root(tmp_path_factory.mktemp("nuscenes"))
+
+
+def test_training_data_fixes_the_models_data_side(root: Path) -> None:
+    data = load_training_data(root, "train", "nuscenes")
+    assert data.train.obs_len == 8 and data.train.pred_len == 6
+    assert data.val.hist_mask.all()  # the selection samples: all 8 observed
+    md = data.model_data
+    assert md["dt"] == 0.5 and md["history"] == 8 and md["horizon"] == 6
+    assert md["neighbour_radius"] == nuscenes.NEIGHBOUR_RADIUS
+    std = md["standardisation"]
+    # vehicles at 5-12 m/s: velocity and future-velocity scales of that order (not the
+    # pedestrians' 2 and 1), measured on train
+    assert 3.0 < std.vel_scale_m_s < 12.0 and 3.0 < std.future_vel_scale_m_s < 12.0
+    assert data.info["standardisation"] == std.to_dict()
+    both = load_training_data(root, "trainval", "nuscenes")
+    assert len(both.train) > len(data.train) and both.info["train_split"] == "train+val"
+
+
+def test_cli_trains_distils_and_evaluates_vehicles(root: Path, tmp_path: Path) -> None:
+    common = ["--dataset", "nuscenes", "--data-root", str(root), "--no-progress"]
+    run = tmp_path / "run"
+    assert main(["pretrain", "--preset", "smoke", "--out", str(run), *common]) == 0
+    student, card = checkpoint.load_checkpoint(run / "student" / "best")
+    cfg = student.config
+    assert (cfg.dt, cfg.history, cfg.horizon, cfg.neighbour_radius) == (0.5, 8, 6, 40.0)
+    assert cfg.standardisation.vel_scale_m_s > 3.0
+    assert card.data["dataset"] == "nuscenes" and card.data["scene"] == "train"
+    assert main(
+        [
+            "distill",
+            "--teacher", str(run / "teacher" / "best"),
+            "--student", str(run / "student" / "best"),
+            "--preset", "smoke",
+            "--final-steps", "4",
+            "--out", str(tmp_path / "cpd"),
+            *common,
+        ]
+    ) == 0  # fmt: skip
+    res_path = tmp_path / "res.json"
+    assert main(
+        [
+            "evaluate",
+            "--checkpoint", str(run / "student" / "best"),
+            "--data-root", str(root),
+            "--split", "test",
+            "--steps", "2",
+            "--seeds", "0",
+            "--num-samples", "5",
+            "--out", str(res_path),
+        ]
+    ) == 0  # fmt: skip
+    res = json.loads(res_path.read_text())
+    test = nuscenes.load_windows(root, "test", samples_only=True)
+    assert res["dataset"] == "nuscenes" and res["windows_total"] == len(test) > 0
+    assert 0 < res["results"]["2"]["min_ade"]["mean"] < res["results"]["2"]["min_fde"]["mean"]
+    # the model samples the vehicle horizon in metres
+    batch_model = student.eval()
+    with torch.no_grad():
+        from cddm.data.features import collate
+        from cddm.model.trajectory import feature_args
+
+        batch = collate(test, [0, 1], rotate=False, generator=None, **feature_args(cfg))
+        out = batch_model.sample(batch, num_samples=4, steps=2)
+    assert out.shape == (2, 4, 6, 2)
+
+
+def test_a_student_must_share_its_teachers_data(root: Path, tmp_path: Path, synthetic_root) -> None:
+    run = tmp_path / "ped"
+    args = ["--preset", "smoke", "--no-progress", "--epochs", "1"]
+    assert main(["train", "--role", "teacher", "--scene", "eth", "--data-root",
+                 str(synthetic_root), "--out", str(run), *args]) == 0  # fmt: skip
+    rc = main(
+        [
+            "train", "--role", "student", "--dataset", "nuscenes", "--data-root", str(root),
+            "--encoder-from", str(run / "best"), "--out", str(tmp_path / "s"), *args,
+        ]
+    )  # fmt: skip
+    assert rc == 2  # the pedestrian teacher's data side is not the vehicles'
+    rc = main(
+        [
+            "distill", "--teacher", str(run / "best"), "--dataset", "nuscenes",
+            "--data-root", str(root), "--preset", "smoke", "--out", str(tmp_path / "d"),
+        ]
+    )  # fmt: skip
+    assert rc == 2  # nor distilled on them
