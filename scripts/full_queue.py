@@ -42,8 +42,9 @@ class Job:
     after: tuple[str, ...] = ()
 
 
-def jobs(scenes: tuple[str, ...] = SCENES) -> list[Job]:
-    """The pipeline in priority order: ETH's whole chain first, then scene by scene."""
+def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list[Job]:
+    """The pipeline in priority order: ETH's whole chain first, then scene by scene;
+    ``nuscenes``: the vehicles' chain too (None: where CDDM_NUSCENES_ROOT is set)."""
     out: list[Job] = []
     for scene in (*scenes, "all"):
         out.append(Job(f"pretrain-{scene}", ["scripts/run_full_cpu.sh"], {"SCENE": scene}))
@@ -62,9 +63,20 @@ def jobs(scenes: tuple[str, ...] = SCENES) -> list[Job]:
                     (f"pretrain-{scene}",),
                 )
             )
+    # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its chain after
+    # ETH's, before the other leave-one-out scenes (a second benchmark sooner)
+    if nuscenes or (nuscenes is None and os.environ.get("CDDM_NUSCENES_ROOT")):
+        ns = ["scripts/run_nuscenes_full.sh"]
+        out.append(Job("pretrain-nuscenes", ns, {"STAGE": "pretrain"}))
+        out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
+        # CPD with the configuration ETH-UCY's val chose, once chosen
+        after = ("pretrain-nuscenes", *(f"sweep-{s}" for s in scenes))
+        out.append(Job("cpd-nuscenes", ns, {"STAGE": "cpd"}, after))
+        out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "cpd-nuscenes")))
     # `all` first after ETH: it is the shipped model, and two slots want two jobs
-    order = {"pretrain-eth": 0, "pretrain-all": 1}
-    out.sort(key=lambda j: order.get(j.name, 2))
+    order = {"pretrain-eth": 0, "pretrain-all": 1, "pd-eth": 2, "sweep-eth": 2}
+    order.update({"pretrain-nuscenes": 3, "pd-nuscenes": 3})
+    out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes
     if tuple(scenes) == SCENES:
         after = tuple(f"{k}-{s}" for s in scenes for k in ("sweep", "pd"))

@@ -90,3 +90,19 @@ def test_a_job_started_by_an_earlier_queue_is_adopted_not_started_again(
         other.kill()
         other.wait()
     assert queue.state(job) == "done" and not order.exists()  # never run a second time
+
+
+def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
+    names = [j.name for j in queue.jobs(nuscenes=False)]
+    assert not any("nuscenes" in n for n in names)
+    jobs = queue.jobs(nuscenes=True)
+    names = [j.name for j in jobs]
+    ns = ["pretrain-nuscenes", "pd-nuscenes", "cpd-nuscenes", "test-nuscenes"]
+    assert set(ns) <= set(names) and all(set(j.after) <= set(names) for j in jobs)
+    # after ETH's chain, before the other leave-one-out scenes
+    assert (
+        names.index("sweep-eth") < names.index("pretrain-nuscenes") < names.index("pretrain-hotel")
+    )
+    cpd = next(j for j in jobs if j.name == "cpd-nuscenes")  # the configuration ETH-UCY's val chose
+    assert {f"sweep-{s}" for s in queue.SCENES} <= set(cpd.after)
+    assert all(j.env.get("STAGE") for j in jobs if j.name in ns)
