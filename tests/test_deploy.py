@@ -1,10 +1,13 @@
-"""Deployment files checked against the service itself (Docker cannot run here:
-the image is not built in CI; these checks are what can be tested for real)."""
+"""Deployment files checked against the service itself. The image itself is built and
+tried for real by deploy/test_image.sh (podman or Docker; .ci/run calls it after the
+tests); these static checks keep the Dockerfile honest where no engine runs."""
 
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
 from pathlib import Path
 
 import yaml
@@ -29,24 +32,77 @@ def _routes() -> set[str]:
     return {getattr(r, "path", "") for r in app.routes}
 
 
+def _stages(text: str) -> list[str]:
+    """The Dockerfile's stages, each from its FROM line (global ARGs before the first)."""
+    return re.split(r"^(?=FROM )", text, flags=re.M)[1:]
+
+
 def test_dockerfile() -> None:
     text = (DEPLOY / "Dockerfile").read_text()
-    assert text.count("FROM ") >= 2  # multi-stage
-    assert "download.pytorch.org/whl/cpu" in text and "torch==2.13.0" in text
-    assert re.search(r"^USER (?!root)\w+", text, re.M)
-    assert f"EXPOSE {DEFAULTS.http_port} {DEFAULTS.grpc_port}" in text
-    assert "HEALTHCHECK" in text and "/healthz" in text
-    entry = re.search(r"^ENTRYPOINT (\[.*\])$", text, re.M)
+    stages = _stages(text)
+    assert len(stages) >= 3  # the wheels context, the builder, the runtime
+    build = next(s for s in stages if re.match(r"FROM \S+ AS build\b", s))
+    final = stages[-1]
+    # the builder installs exactly the runtime lock, every file against its hash, torch's
+    # CPU build (its index, or the wheels folder deploy/test_image.sh passes in)
+    assert re.search(r"pip install --require-hashes .*-r requirements\.lock", build)
+    assert "download.pytorch.org/whl/cpu" in build and "torch==2.13.0" in text
+    assert "from=wheels" in build and re.search(r"^FROM scratch AS wheels$", text, re.M)
+    assert "python -m service.proto" in build and "fused.available()" in build
+    # slimmed: no headers, tests or pip; libtorch stripped
+    for gone in ("torch/include", "torch/test", "-name tests", "uninstall -y -q pip"):
+        assert gone in build, gone
+    assert "strip --strip-unneeded" in build
+    # the final stage: the built venv and the registry, nothing installed or compiled there
+    assert "COPY --from=build /opt/venv /opt/venv" in final
+    for tool in ("apt-get", "pip install", "g++", "gcc", "requirements"):
+        assert tool not in final, tool
+    assert re.search(r"^USER (?!root)\w+", final, re.M)
+    assert f"EXPOSE {DEFAULTS.http_port} {DEFAULTS.grpc_port}" in final
+    assert "HEALTHCHECK" in final and "/healthz" in final
+    entry = re.search(r"^ENTRYPOINT (\[.*\])$", final, re.M)
     assert entry and json.loads(entry.group(1)) == ["cddm", "serve"]  # exec form
     for var in re.findall(r"\b(CDDM_[A-Z_]+)=", text):
         assert var in SETTINGS, var
     # the drain + 1 s inside docker stop's default 10 s; reachable from outside the container
-    drain = re.search(r"CDDM_DRAIN_SECONDS=([0-9.]+)", text)
+    drain = re.search(r"CDDM_DRAIN_SECONDS=([0-9.]+)", final)
     assert drain and float(drain.group(1)) + 1 < 10
-    assert "CDDM_HOST=0.0.0.0" in text
+    assert "CDDM_HOST=0.0.0.0" in final
     assert DEFAULTS.host == "127.0.0.1"  # a bare `cddm serve` stays on loopback
     ignore = (ROOT / ".dockerignore").read_text().split()
-    assert ".venv" in ignore and "runs" in ignore and "data" in ignore
+    for path in (".venv", "runs", "data", "snapshots", "**/*.so", "tests"):
+        assert path in ignore, path
+    # what the Dockerfile copies is not ignored
+    for src in re.findall(r"^COPY (?!.*--from=)(?:--\S+ )*(\S+) ", text, re.M):
+        assert src not in ignore and (ROOT / src).exists(), src
+
+
+def test_the_image_test_script() -> None:
+    script = DEPLOY / "test_image.sh"
+    assert os.access(script, os.X_OK) and os.access(DEPLOY / "base_image.sh", os.X_OK)
+    for sh in (script, DEPLOY / "base_image.sh"):
+        subprocess.run(["bash", "-n", str(sh)], check=True)
+    text = script.read_text()
+    # .ci/run calls it with --ci: it installs podman or skips, never fails for want of one
+    assert "deploy/test_image.sh --ci" in (ROOT / ".ci" / "run").read_text()
+    assert "--ci) CI=1" in text and 'echo "SKIP: ' in text
+    # every check the issue asks for has its PASS line, and the answers come from the README
+    for check in (
+        "ready (/readyz 200)",
+        "REST: the README's seeded request",
+        "gRPC (",
+        "the server runs as uid",
+        "HEALTHCHECK on /healthz",
+        "container healthy",
+        "read-only root",
+        "SIGTERM: exit code 0",
+        "image size",
+    ):
+        assert f'pass "{check}' in text, check
+    assert 'open("README.md")' in text and "--require-hashes" in text
+    # nothing of this machine: pip's find-links folder is discovered at run time
+    for sh in (script, DEPLOY / "base_image.sh", DEPLOY / "Dockerfile"):
+        assert not re.search(r"/opt/(?!venv)|/root/|/work/", sh.read_text()), sh
 
 
 def test_compose_matches_settings() -> None:
@@ -122,9 +178,21 @@ def test_dashboard_and_alerts_use_exported_metrics() -> None:
     assert used and used <= names, used - names
 
 
-def test_readme_says_the_image_was_not_built_here() -> None:
-    text = " ".join((ROOT / "README.md").read_text().split())
-    assert "the image itself has not been built here" in text
+def test_readme_and_operations_report_the_image_built_here() -> None:
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert "has not been built here" not in readme
+    assert "deploy/test_image.sh" in readme
+    ops = (ROOT / "docs" / "operations.md").read_text()
+    section = ops[ops.index("## The image, built and tried") :]
+    for line in (
+        "PASS: image size",
+        "PASS: ready (/readyz 200)",
+        "PASS: gRPC",
+        "PASS: the server runs as uid 10001",
+        "PASS: SIGTERM: exit code 0",
+        "wall time of this script",
+    ):
+        assert line in section, line
 
 
 def test_the_locks_pin_every_dependency_with_hashes() -> None:
