@@ -125,6 +125,7 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
             seed=request.seed if request.HasField("seed") else None,
             targets=list(request.targets) or None,
             deadline=None if remaining is None else t0 + remaining,
+            dt=request.dt if request.HasField("dt") else None,
         )
         try:
             res = await self.plane.predict(req, protocol="grpc", received=t0)

@@ -49,6 +49,12 @@ class PredictJSON(BaseModel):
     seed: StrictInt | None = Field(default=None, description="same seed, same samples, bit for bit")
     agents: list[AgentJSON]
     targets: list[Any] | None = Field(default=None, description="ids to predict (default all)")
+    dt: StrictFloat | None = Field(
+        default=None,
+        gt=0,
+        description="seconds between history points; when given it must be the model's dt "
+        "(refused otherwise: histories are not resampled)",
+    )
 
 
 class PredictionJSON(BaseModel):
@@ -322,6 +328,7 @@ def _request(body: PredictJSON, deadline: float | None = None) -> PredictRequest
         seed=body.seed,
         targets=body.targets,
         deadline=deadline,
+        dt=None if body.dt is None else float(body.dt),
     )
 
 

@@ -25,6 +25,7 @@ class PredictRequest:
     seed: int | None = None
     targets: Sequence[Any] | None = None
     deadline: float | None = None  # time.monotonic() by which compute must start
+    dt: float | None = None  # the client's history spacing (s), checked against the model's
 
 
 @dataclass(frozen=True)

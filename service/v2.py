@@ -532,7 +532,19 @@ def build_request(
         seed=_scalar(call, "seed"),
         targets=targets,
         deadline=deadline,
+        dt=_dt(call),
     )
+
+
+def _dt(call: _Call) -> float | None:
+    """The request parameter ``dt`` (seconds between history points), checked against
+    the model's by the data plane."""
+    value = call.parameters.get("dt")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _bad(f"parameter dt must be a number of seconds, got {shown(value)}", "dt")
+    return float(value)
 
 
 # -- the response ----------------------------------------------------------------

@@ -82,7 +82,32 @@ def _scalars(
         isinstance(req.seed, bool) or not isinstance(req.seed, int) or not 0 <= req.seed <= MAX_SEED
     ):
         raise invalid("seed", f"seed must be an integer in 0..2^64-1, got {shown(req.seed)}")
+    _check_dt(req.dt, name, loaded, store)
     return name, loaded, steps, n
+
+
+def _check_dt(dt: Any, name: str, loaded: LoadedModel, store: ModelStore) -> None:
+    """A client that says how far apart its history points are must match the model's
+    rate: 8 points of pedestrians at 0.4 s are not 8 points of vehicles at 0.5 s, and
+    nothing in the positions tells them apart."""
+    if dt is None:
+        return
+    want = float(loaded.summary.dt)
+    if isinstance(dt, bool) or not isinstance(dt, int | float) or not math.isfinite(dt) or dt <= 0:
+        raise invalid("dt", f"dt must be a positive number of seconds, got {shown(dt)}")
+    if math.isclose(float(dt), want, rel_tol=1e-5):
+        return
+    others = [
+        m
+        for m, lm in sorted(store.models.items())
+        if math.isclose(float(dt), lm.summary.dt, rel_tol=1e-5)
+    ]
+    hint = f"; model(s) for that rate: {', '.join(others)}" if others else ""
+    raise invalid(
+        "dt",
+        f"model {shown(name)} takes histories spaced {want:g} s ({1 / want:g} Hz); the request "
+        f"says {float(dt):g} s: resample the histories, or choose a model for that rate{hint}",
+    )
 
 
 def _check_id(aid: Any, field: str) -> None:

@@ -211,6 +211,7 @@ class Client(_Base):
         seed: int | None = None,
         targets: Iterable[Any] | None = None,
         model: str | None = None,
+        dt: float | None = None,
         timeout: float | None = None,
     ) -> Prediction:
         """:meth:`predict`'s samples with the answer's model, version, steps,
@@ -222,6 +223,7 @@ class Client(_Base):
             seed=seed,
             targets=targets,
             model=model,
+            dt=dt,
         )
         try:
             return self._call(lambda remaining: self._transport.predict(req, remaining), timeout)
@@ -238,6 +240,7 @@ class Client(_Base):
         seed: int | None = None,
         targets: Iterable[Any] | None = None,
         model: str | None = None,
+        dt: float | None = None,
         timeout: float | None = None,
     ) -> dict[Any, np.ndarray]:
         """Sampled futures of each target agent.
@@ -247,7 +250,10 @@ class Client(_Base):
         (0.4 s), the last point now; 2 to the model's ``history`` points. Every agent is a
         neighbour of the others within 3 m. ``targets``: the ids to predict (default:
         all). ``steps``: sampling steps (default: the model's); ``num_samples``: N (20);
-        ``seed``: the same seed gives the same samples on either protocol.
+        ``seed``: the same seed gives the same samples on either protocol; ``dt``: the
+        histories' spacing in seconds, checked by the server against the model's (a
+        vehicle model at 0.5 s refuses pedestrian histories at 0.4 s rather than misread
+        them); None: not checked.
 
         Returns id -> float32 ``[N, horizon, 2]`` future positions, in the histories'
         frame. Raises a :class:`~cddm.client.errors.CddmError` subclass.
@@ -259,6 +265,7 @@ class Client(_Base):
             seed=seed,
             targets=targets,
             model=model,
+            dt=dt,
             timeout=timeout,
         ).samples
 
@@ -368,6 +375,7 @@ class AsyncClient(_Base):
         seed: int | None = None,
         targets: Iterable[Any] | None = None,
         model: str | None = None,
+        dt: float | None = None,
         timeout: float | None = None,
     ) -> Prediction:
         """:meth:`Client.predict_full`."""
@@ -378,6 +386,7 @@ class AsyncClient(_Base):
             seed=seed,
             targets=targets,
             model=model,
+            dt=dt,
         )
         try:
             return await self._call(
@@ -396,6 +405,7 @@ class AsyncClient(_Base):
         seed: int | None = None,
         targets: Iterable[Any] | None = None,
         model: str | None = None,
+        dt: float | None = None,
         timeout: float | None = None,
     ) -> dict[Any, np.ndarray]:
         """:meth:`Client.predict`."""
@@ -406,6 +416,7 @@ class AsyncClient(_Base):
             seed=seed,
             targets=targets,
             model=model,
+            dt=dt,
             timeout=timeout,
         )
         return res.samples

@@ -139,6 +139,7 @@ class PreparedRequest:
     seed: int | None
     targets: list[str] | None
     model: str | None
+    dt: float | None = None
 
     def key_of(self, wire_id: str) -> Any:
         return self._by_wire[wire_id]
@@ -167,7 +168,7 @@ class PreparedRequest:
                 for i, h in zip(self.wire_ids, self.histories, strict=True)
             ]
         }
-        for name in ("model", "steps", "num_samples", "seed", "targets"):
+        for name in ("model", "steps", "num_samples", "seed", "targets", "dt"):
             value = getattr(self, name)
             if value is not None:
                 body[name] = value
@@ -188,6 +189,8 @@ class PreparedRequest:
         )
         if self.seed is not None:
             req.seed = self.seed
+        if self.dt is not None:
+            req.dt = self.dt
         return req
 
 
@@ -208,6 +211,7 @@ def prepare(
     seed: int | None,
     targets: Iterable[Any] | None,
     model: str | None,
+    dt: float | None = None,
 ) -> PreparedRequest:
     """Check a predict call's arguments before anything is sent: each history an
     ``[T, 2]`` array of finite numbers with T >= 2 (the error names the agent), ids
@@ -276,6 +280,10 @@ def prepare(
         raise InvalidArgument(f"seed must be an integer in 0..2^64-1, got {seed!r}", field="seed")
     if model is not None and not isinstance(model, str):
         raise InvalidArgument(f"model must be a string, got {model!r}", field="model")
+    if dt is not None and (
+        isinstance(dt, bool) or not isinstance(dt, int | float) or not math.isfinite(dt) or dt <= 0
+    ):
+        raise InvalidArgument(f"dt must be a positive number of seconds, got {dt!r}", field="dt")
     return PreparedRequest(
         keys=keys,
         wire_ids=wire_ids,
@@ -285,6 +293,7 @@ def prepare(
         seed=None if seed is None else int(seed),
         targets=wire_targets,
         model=model or None,
+        dt=None if dt is None else float(dt),
     )
 
 

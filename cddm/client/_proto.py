@@ -38,6 +38,7 @@ MESSAGES: dict[str, list[tuple[str, int, int, str, bool]]] = {
         ("seed", 4, _ONE, "uint64", True),
         ("agents", 5, _MANY, "Agent", False),
         ("targets", 6, _MANY, "string", False),
+        ("dt", 7, _ONE, "float", True),
     ],
     "Prediction": [("id", 1, _ONE, "string", False), ("samples", 2, _MANY, "float", False)],
     "PredictResponse": [

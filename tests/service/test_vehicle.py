@@ -1,0 +1,122 @@
+"""A pedestrian and a vehicle model served side by side: each answers by its own card
+(dt, history, horizon, neighbour radius), and a history declared at another rate than
+the model's is refused naming ``dt`` (REST, gRPC and the client)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from cddm.client import Client, InvalidArgument
+from cddm.data.features import Standardisation
+from cddm.model.trajectory import TrajectoryModel
+from cddm.store.card import Card
+from cddm.store.registry import Registry
+from cddm.training.config import model_config
+from service.proto import load
+from tests.conftest import TINY
+from tests.service.conftest import LiveService, settings_for
+
+pb2, pb2_grpc = load()
+VEHICLE = {
+    "dt": 0.5,
+    "history": 8,
+    "horizon": 6,
+    "standardisation": Standardisation(17.0, 4.9, 1.4, 0.1, 5.0),
+    "neighbour_radius": 40.0,
+}
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveService]:
+    root = tmp_path_factory.mktemp("two_models")
+    reg = Registry(root)
+    for name, data in (("ped", {}), ("veh", VEHICLE)):
+        torch.manual_seed(1)
+        model = TrajectoryModel(model_config(TINY, data)).eval()
+        reg.publish(name, "r01-student-k2", model, Card(role="student", steps=2, method="cpd"))
+    svc = LiveService(settings_for(root))
+    svc.wait_ready()
+    yield svc
+    svc.stop()
+
+
+@pytest.fixture(scope="module")
+def rest(live: LiveService) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=f"http://127.0.0.1:{live.running.http_port}", timeout=30) as c:
+        yield c
+
+
+def lane(x0: float, y0: float, v: float, dt: float, n: int = 8) -> list[list[float]]:
+    return [[x0 + v * dt * k, y0] for k in range(n)]
+
+
+def test_both_models_listed_with_their_own_contract(rest: httpx.Client) -> None:
+    models = {m["name"]: m for m in rest.get("/v1/models").json()["models"]}
+    assert (models["ped"]["dt"], models["ped"]["horizon"]) == (pytest.approx(0.4), 12)
+    assert (models["veh"]["dt"], models["veh"]["horizon"]) == (pytest.approx(0.5), 6)
+
+
+def test_each_model_answers_by_its_card(rest: httpx.Client) -> None:
+    car = {"id": "car", "history": lane(0, 0, 10.0, 0.5)}
+    body = {"model": "veh", "agents": [car], "num_samples": 4, "seed": 3, "dt": 0.5}
+    r = rest.post("/v1/predict", json=body)
+    assert r.status_code == 200, r.text
+    got = r.json()
+    assert got["horizon"] == 6 and got["dt"] == pytest.approx(0.5)
+    samples = np.array(got["predictions"][0]["samples"])
+    assert samples.shape == (4, 6, 2)
+    ped = rest.post("/v1/predict", json={"model": "ped", "agents": [car], "num_samples": 4})
+    assert np.array(ped.json()["predictions"][0]["samples"]).shape == (4, 12, 2)
+
+
+def test_the_neighbour_radius_is_the_models(rest: httpx.Client) -> None:
+    """Another agent 20 m away is a neighbour for vehicles (40 m), not for pedestrians
+    (3 m): it changes the seeded answer of the one and not of the other."""
+    ego = {"id": "ego", "history": lane(0, 0, 8.0, 0.5)}
+    far = {"id": "far", "history": lane(0, 20, 8.0, 0.5)}
+    for model, changes in (("veh", True), ("ped", False)):
+        req = {"model": model, "num_samples": 3, "seed": 5, "targets": ["ego"]}
+        alone = rest.post("/v1/predict", json={**req, "agents": [ego]}).json()
+        beside = rest.post("/v1/predict", json={**req, "agents": [ego, far]}).json()
+        same = alone["predictions"] == beside["predictions"]
+        assert same is not changes, model
+
+
+def test_a_history_of_another_rate_is_refused_naming_dt(
+    live: LiveService, rest: httpx.Client
+) -> None:
+    walker = {"id": "p", "history": lane(0, 0, 1.2, 0.4)}
+    r = rest.post("/v1/predict", json={"model": "veh", "agents": [walker], "dt": 0.4})
+    assert r.status_code == 422
+    err = r.json()["error"]
+    assert err["field"] == "dt"
+    assert "spaced 0.5 s" in err["message"] and "says 0.4 s" in err["message"]
+    assert "ped" in err["message"]  # the model that takes that rate
+    assert rest.post("/v1/predict", json={"agents": [walker], "dt": 0.4}).status_code == 200
+    bad = rest.post("/v1/predict", json={"agents": [walker], "dt": "0.4"})
+    assert bad.status_code == 422 and bad.json()["error"]["field"] == "dt"
+    with grpc.insecure_channel(f"127.0.0.1:{live.running.grpc_port}") as ch:
+        stub = pb2_grpc.TrajectoryPredictorStub(ch)
+        hist = [v for p in walker["history"] for v in p]
+        req = pb2.PredictRequest(model="veh", dt=0.4, agents=[pb2.Agent(id="p", history=hist)])
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Predict(req, timeout=10)
+        assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert "spaced 0.5 s" in info.value.details()
+        assert dict(info.value.trailing_metadata())["field"] == "dt"
+        ok = stub.Predict(pb2.PredictRequest(model="veh", dt=0.5, agents=req.agents), timeout=10)
+        assert ok.horizon == 6
+    url = f"http://127.0.0.1:{live.running.http_port}"
+    for target in ({"url": url}, {"grpc": f"127.0.0.1:{live.running.grpc_port}"}):
+        with Client(**target) as client:
+            with pytest.raises(InvalidArgument) as exc:
+                client.predict({"p": walker["history"]}, model="veh", dt=0.4)
+            assert exc.value.field == "dt"
+            out = client.predict({"p": walker["history"]}, model="veh", dt=0.5, num_samples=2)
+            assert out["p"].shape == (2, 6, 2)
