@@ -1,11 +1,71 @@
-"""The nuScenes part of ``docs/results.md`` (issue 14): the benchmark's windows and
-the vehicle neighbour radius chosen on val (``scripts/nuscenes_radius.py``)."""
+"""The nuScenes part of ``docs/results.md`` (issue 14): the benchmark's windows, the
+vehicle neighbour radius chosen on val (``scripts/nuscenes_radius.py``), and the test
+results of ``scripts/run_nuscenes_full.sh`` beside the paper's nuScenes rows."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 from typing import Any
+
+from tools.report.paper_numbers import paper_value
+
+# the issue's targets (test, best of 20): method, K -> (ADE, FDE) at most
+TARGETS = {("cddm", 2): (0.69, 0.96), ("cddm", 4): (0.59, 0.95), ("baseline", 128): (0.52, 0.84)}
+ROWS = (  # our run name, K, the paper's method
+    ("baseline", 128, "Baseline"),
+    ("ddim", 4, "DDIM"),
+    ("ddim", 2, "DDIM"),
+    ("pd", 4, "PD"),
+    ("pd", 2, "PD"),
+    ("cddm", 4, "CDDM"),
+    ("cddm", 2, "CDDM"),
+)
+
+
+def _ours(test: Path, run: str, k: int) -> dict[str, Any] | None:
+    """Our result of ``run`` at K from results/full/nuscenes/test/ (None: not run yet)."""
+    for name in (f"{run}-k{k}.json", f"{run}.json"):
+        path = test / name
+        if path.is_file():
+            res = json.loads(path.read_text())
+            if str(k) in res["results"]:
+                return res
+    return None
+
+
+def _results_table(results_root: Path) -> list[str]:
+    test = results_root / "full" / "nuscenes" / "test"
+    lines = [
+        "",
+        "### nuScenes test, best of 20 (paper's Table III beside ours)",
+        "",
+        "`scripts/run_nuscenes_full.sh` (the `full` preset on this CPU; queued by "
+        "`scripts/full_queue.py`). minADE20 / minFDE20 in metres on the official test "
+        "samples.",
+        "",
+        "| method | K | paper | ours | windows | goal |",
+        "|---|---|---|---|---|---|",
+    ]
+    for run, k, method in ROWS:
+        paper = paper_value("nuscenes", method, k)
+        res = _ours(test, run, k)
+        cell, windows, goal = "not run yet", "–", "–"
+        target = TARGETS.get((run, k))
+        if res is not None:
+            r = res["results"][str(k)]
+            ade, fde = r["min_ade"]["mean"], r["min_fde"]["mean"]
+            cell = f"{ade:.3f} / {fde:.3f}"
+            windows = f"{res['windows_evaluated']:,} of {res['windows_total']:,}"
+            if target:
+                ok = ade <= target[0] and fde <= target[1]
+                goal = f"<= {target[0]:.2f} / {target[1]:.2f}: {'met' if ok else 'NOT met'}"
+        elif target:
+            goal = f"<= {target[0]:.2f} / {target[1]:.2f}: not measured yet"
+        p = f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "–"
+        size = 256 if run == "baseline" else 16
+        lines.append(f"| {method} (H={size}) | {k} | {p} | {cell} | {windows} | {goal} |")
+    return lines
 
 
 def nuscenes_section(results_root: Path) -> list[str]:
@@ -40,4 +100,4 @@ def nuscenes_section(results_root: Path) -> list[str]:
             f"| {row['radius_m']:g} | {row['neighbours_mean']:.2f} | "
             f"{row['neighbours_p95']:g} | {row['neighbours_max']} | {row['recall']:.1%} |"
         )
-    return lines
+    return lines + _results_table(results_root)
