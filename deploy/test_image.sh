@@ -137,6 +137,12 @@ if [ "$BUILD" = 1 ]; then
       [ "$E" = podman ] && BUILD_ARGS+=(--network none)  # nothing to download: prove it
     fi
   fi
+  if [ "$OFFLINE" = 0 ]; then  # online build: the base comes from a registry
+    online_base=${BASE:-python:3.11-slim}
+    $E image inspect "$online_base" >/dev/null 2>&1 \
+      || timeout 300 $E pull "$online_base" >/dev/null 2>&1 \
+      || skip_or_fail "no torch wheel in pip's find-links and $online_base cannot be pulled"
+  fi
   if [ "$E" = podman ]; then
     base=$(printf '%s\n' "${BUILD_ARGS[@]}" | sed -n 's/^BASE=//p')
     if $E image exists "$base"; then  # an engine that cannot run anything is the machine's fault
