@@ -60,7 +60,7 @@ def _data_root(dataset: str, cli_value: str | None) -> Path:
     return resolve_data_root(cli_value)
 
 
-def _scene(dataset: str, scene: str | None, *, needed: bool = True) -> str:
+def _scene(dataset: str, scene: str | None) -> str:
     """``--scene`` checked against the dataset (nuScenes' defaults to train)."""
     if dataset == "nuscenes":
         scene = scene or "train"
@@ -68,8 +68,6 @@ def _scene(dataset: str, scene: str | None, *, needed: bool = True) -> str:
             raise ValueError(f"--scene for nuscenes is one of {NUSCENES_SCENES}, got {scene!r}")
         return scene
     if scene is None or scene not in (*SCENES, ALL_SCENES):
-        if not needed and scene is None:
-            return ""
         raise ValueError(
             f"--scene for eth_ucy is one of {(*SCENES, ALL_SCENES)}"
             + (f", got {scene!r}" if scene else " (required)")

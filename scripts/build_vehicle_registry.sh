@@ -24,7 +24,8 @@ echo "$(stamp) distill vehicle"
   --no-progress --out runs/distill/vehicle/cpd-exact --registry runs/registry-vehicle \
   --model-name vehicle
 "$CDDM" registry verify --root runs/registry-vehicle
-for v in $(ls runs/registry-vehicle/vehicle); do
+for dir in runs/registry-vehicle/vehicle/*/; do
+  v=$(basename "$dir")
   role=$(.venv/bin/python -c "import json,sys;print(json.load(open(sys.argv[1]))['role'])" \
     "runs/registry-vehicle/vehicle/$v/card.json")
   if [ "$role" = student ] && [ ! -d "registry/vehicle/$v" ]; then

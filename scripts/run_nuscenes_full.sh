@@ -74,7 +74,8 @@ if want test; then
       ev "$res/test/$name-k$k.json" "$ck" "$k" "$name"
     done <<< "$rounds"
   done
-  mapfile -t cks < <("$PY" -m tools.rounds "$run/cpd" --role student | cut -f2)
+  rounds=$("$PY" -m tools.rounds "$run/cpd" --role student)  # fails the script if it fails
+  mapfile -t cks < <(cut -f2 <<< "$rounds")
   "$CDDM" registry publish --root "$REGISTRY" --model nuscenes --checkpoint "${cks[@]}" > /dev/null
   "$CDDM" registry verify --root "$REGISTRY"
 fi

@@ -127,7 +127,9 @@ class DataPlane:
         self.draining = False
         self.inflight = 0
         self.last_request = float("-inf")  # time.monotonic() of the latest predict call
-        # the noise of unseeded requests (used on the compute thread only)
+        # the noise of unseeded requests: drawn by whoever runs the sampler call, the compute
+        # thread or (Batcher._inline) the event loop while the compute thread is idle,
+        # never both at once (Batcher.busy)
         self._stream = torch.Generator().manual_seed(int.from_bytes(os.urandom(8), "little"))
         # Metric children by label values (labels() takes a lock and checks per call).
         self._counted: dict[tuple[str, str, str, str], Any] = {}
@@ -305,8 +307,9 @@ class DataPlane:
 
     def _noise(self, works: list[Work], horizon: int) -> Tensor:
         """The noise ``[sum A, N, P, 2]`` of ``works``: a seeded request's from its seed
-        alone, the others' in one draw from the service's stream (a generator of this
-        thread's own: every torch op of a request runs here, none on the event loop)."""
+        alone, the others' in one draw from the service's stream (used by the compute thread,
+        or by the event loop for a lone small batch while that thread is idle:
+        Batcher._inline)."""
         n = works[0].num_samples
         if not any(w.seeded for w in works):
             shape = (sum(w.agents for w in works), n, horizon, 2)

@@ -5,8 +5,9 @@ external resource) that calls ``/v1/models`` and ``/v1/predict`` on its own orig
 draws the histories, the N sampled futures of every target and, for scenes from the data,
 the true futures on a metric grid.
 
-Its scenes come from ``/ui/samples.json``, built once when the app is created, on a thread
-of its own (the service binds and loads its models meanwhile): a few frames of each
+Its scenes come from ``/ui/samples.json``, built once when the page first asks for them,
+on a thread of its own (a server whose page is never opened never reads the data): a few
+frames of each
 ETH-UCY scene's **test** split read from the data root of the training code
 (``$CDDM_DATA_ROOT``, else ``./data/eth_ucy``; nothing of the data is in the repository),
 each with the history of every agent present at the frame (its contiguous run of at most
@@ -326,10 +327,12 @@ class _Samples:
     async def body(self) -> bytes:
         if self.future is None:  # the event loop's thread only: no race to start it
             self.future = Future()
+            self.future.set_running_or_notify_cancel()  # running: a waiter's cancel cannot void it
             threading.Thread(
                 target=self._work, args=(self.future,), name="cddm-ui-samples", daemon=True
             ).start()
-        return await asyncio.wrap_future(self.future)
+        # shielded: a request cancelled while the samples build leaves them for the next one
+        return await asyncio.shield(asyncio.wrap_future(self.future))
 
 
 def register(app: FastAPI, plane: DataPlane) -> None:

@@ -16,6 +16,8 @@ Inputs (one model, one scene per request):
 * ``ids`` BYTES ``[agents]`` (optional, default ``"0"``, ``"1"``, ...);
   ``targets`` BYTES ``[k]`` (optional, default every agent);
 * ``steps``, ``num_samples``, ``seed``: request parameters, or integer scalar tensors.
+* ``dt``: a request parameter, the histories' spacing in seconds; refused (400) when it is
+  not the model's (as on /v1).
 
 Outputs: ``samples`` FP32 ``[targets, N, horizon, 2]`` and ``ids`` BYTES ``[targets]``.
 Errors: ``{"error": message}`` with 400 for bad input (naming the tensor), 404 for an
@@ -51,6 +53,8 @@ HEADER_LENGTH = "Inference-Header-Content-Length"
 TIMEOUT_HEADER = "x-request-timeout-ms"
 PLATFORM = "cddm_diffusion"
 MAX_DIMS = 8
+MAX_DIM = 1 << 16  # per dimension: far above any request's agents, points or ids
+MAX_TIMEOUT_US = 10**12  # about 11.6 days
 
 # datatype -> little-endian numpy dtype of its binary form (BYTES is length-prefixed)
 _FIXED: dict[str, np.dtype[Any]] = {
@@ -178,14 +182,17 @@ def _is_int(value: Any) -> bool:
 
 
 def _shape(raw: Any, name: str) -> tuple[int, ...]:
+    """A tensor's shape: at most MAX_DIMS dimensions of at most MAX_DIM each, so that a
+    zero-size tensor cannot declare a billion agents (the element count is checked
+    against the data, which a zero dimension makes empty)."""
     if (
         not isinstance(raw, list)
         or len(raw) > MAX_DIMS
-        or not all(_is_int(d) and d >= 0 for d in raw)
+        or not all(_is_int(d) and 0 <= d <= MAX_DIM for d in raw)
     ):
         raise _bad(
-            f"input {name!r}: shape must be a list of at most {MAX_DIMS} non-negative "
-            f"integers, got {shown(raw)}",
+            f"input {name!r}: shape must be a list of at most {MAX_DIMS} integers in "
+            f"0..{MAX_DIM}, got {shown(raw)}",
             name,
         )
     return tuple(raw)
@@ -422,6 +429,8 @@ def _agents(call: _Call) -> tuple[list[tuple[str, np.ndarray]], list[str] | None
             "history",
         )
     a, t = arr.shape[:2]
+    if t < 1:
+        raise _bad(f"input 'history': shape {list(hist.shape)} has no points", "history")
     ids: list[str] = [str(i) for i in range(a)]
     if "ids" in call.inputs:
         given = call.inputs["ids"]
@@ -482,8 +491,11 @@ def _deadline(call: _Call, header: str | None, t0: float) -> float | None:
         deadlines.append(t0 + ms / 1000.0)
     timeout = call.parameters.get("timeout")
     if timeout is not None:
-        if not _is_int(timeout) or timeout <= 0:
-            raise _bad("parameter timeout must be a positive integer (microseconds)", "timeout")
+        if not _is_int(timeout) or not 0 < timeout <= MAX_TIMEOUT_US:
+            raise _bad(
+                f"parameter timeout must be an integer in 1..{MAX_TIMEOUT_US} (microseconds)",
+                "timeout",
+            )
         deadlines.append(t0 + timeout / 1e6)
     return min(deadlines) if deadlines else None
 
@@ -542,9 +554,13 @@ def _dt(call: _Call) -> float | None:
     value = call.parameters.get("dt")
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | float):
+    try:
+        dt = float(value) if not isinstance(value, bool) else math.nan
+    except (TypeError, ValueError, OverflowError):  # a string, or an integer past float
+        dt = math.nan
+    if not isinstance(value, int | float) or not math.isfinite(dt):
         raise _bad(f"parameter dt must be a number of seconds, got {shown(value)}", "dt")
-    return float(value)
+    return dt
 
 
 # -- the response ----------------------------------------------------------------

@@ -248,7 +248,8 @@ class Client(_Base):
         ``histories``: agent id (a string or an integer) -> its observed positions, a
         ``[T, 2]`` array or nested list in metres, oldest first, one point per model ``dt``
         (0.4 s), the last point now; 2 to the model's ``history`` points. Every agent is a
-        neighbour of the others within 3 m. ``targets``: the ids to predict (default:
+        neighbour of the others within the model's neighbour radius (3 m for
+        pedestrians, 40 m for vehicles). ``targets``: the ids to predict (default:
         all). ``steps``: sampling steps (default: the model's); ``num_samples``: N (20);
         ``seed``: the same seed gives the same samples on either protocol; ``dt``: the
         histories' spacing in seconds, checked by the server against the model's (a

@@ -280,10 +280,16 @@ def prepare(
         raise InvalidArgument(f"seed must be an integer in 0..2^64-1, got {seed!r}", field="seed")
     if model is not None and not isinstance(model, str):
         raise InvalidArgument(f"model must be a string, got {model!r}", field="model")
-    if dt is not None and (
-        isinstance(dt, bool) or not isinstance(dt, int | float) or not math.isfinite(dt) or dt <= 0
-    ):
-        raise InvalidArgument(f"dt must be a positive number of seconds, got {dt!r}", field="dt")
+    if dt is not None:
+        try:  # numpy scalars too; a string or an integer past float is refused below
+            seconds = math.nan if isinstance(dt, bool | str | bytes) else float(dt)
+        except (TypeError, ValueError, OverflowError):
+            seconds = math.nan
+        if not math.isfinite(seconds) or seconds <= 0:
+            raise InvalidArgument(
+                f"dt must be a positive number of seconds, got {dt!r}", field="dt"
+            )
+        dt = seconds
     return PreparedRequest(
         keys=keys,
         wire_ids=wire_ids,

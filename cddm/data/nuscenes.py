@@ -269,7 +269,8 @@ def _two_digits(x: float) -> float:
 
 
 def standardisation_from(train: WindowSet, dt: float = DT) -> Standardisation:
-    """Vehicle scales measured on the train windows (never val or test).
+    """Vehicle scales measured on the training windows (train; train + val for the served
+    ``trainval`` model; never test).
 
     Training rotates every window at random, so each scale is the per-component RMS
     over observed values (the std of one component after rotation): relative

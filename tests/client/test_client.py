@@ -298,12 +298,16 @@ def test_shapes_ids_and_metadata(client: Any) -> None:
 
 
 def test_models(client: Any) -> None:
-    (model,) = client.models()
-    assert model.name == "pedestrian" and model.default_steps == 4
+    models = {m.name: m for m in client.models()}
+    assert set(models) == {"pedestrian", "vehicle"}  # the shipped registry
+    model = models["pedestrian"]
+    assert model.default_steps == 4
     assert model.servable[2] == "r06-student-k2" and model.servable[128] == "r00-student-k128"
     assert (model.dt, model.history, model.horizon) == (0.4, 8, 12)
     assert model.parameters > 0 and model.sampler in ("fused", "torch")
     assert set(model.versions) == set(model.servable.values())
+    car = models["vehicle"]
+    assert (car.dt, car.history, car.horizon) == (0.5, 8, 6) and car.servable[2]
 
 
 def test_server_validation_errors_are_typed_with_code_and_field(client: Any) -> None:
