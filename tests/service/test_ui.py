@@ -398,3 +398,32 @@ def test_the_page_draws_a_prediction_and_shows_errors(
     finally:
         proc.kill()
         proc.wait(10)
+
+
+def test_samples_survive_a_request_cancelled_while_they_build() -> None:
+    import asyncio
+    import threading
+
+    from service.ui import _Samples
+
+    release = threading.Event()
+
+    def build() -> dict:
+        release.wait(5)
+        return {"source": "test", "samples": []}
+
+    samples = _Samples(build, {"default_model": "ped"})
+
+    async def run() -> bytes:
+        first = asyncio.create_task(samples.body())
+        await asyncio.sleep(0.05)
+        first.cancel()  # the first caller goes away while the samples build
+        with contextlib.suppress(asyncio.CancelledError):
+            await first
+        release.set()
+        return await asyncio.wait_for(samples.body(), 5)
+
+    import contextlib
+
+    body = asyncio.run(run())
+    assert b'"source":"test"' in body and b'"default_model":"ped"' in body

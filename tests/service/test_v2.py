@@ -224,6 +224,14 @@ BAD = [
     ([HIST], {"outputs": [{"name": "futures"}]}, "futures"),
     ([HIST, HIST], {}, "history"),
     ([_tensor("mask", "BOOL", [1, 2], [True, True])], {}, "history"),
+    # zero-size tensors that declare huge dimensions (no data to check them against)
+    ([_tensor("history", "FP32", [10**9, 0, 2], [])], {}, "history"),
+    ([_tensor("history", "FP32", [0, 2**62, 2], [])], {}, "history"),
+    ([_tensor("history", "FP32", [3, 0, 2], [])], {}, "history"),
+    ([HIST], {"parameters": {"dt": 10**400}}, "dt"),
+    ([HIST], {"parameters": {"dt": "0.4"}}, "dt"),
+    ([HIST], {"parameters": {"dt": 0.5}}, "dt"),  # the pedestrian model's is 0.4 s
+    ([HIST], {"parameters": {"timeout": 10**400}}, "timeout"),
 ]
 
 
