@@ -398,3 +398,45 @@ def test_overload_section_marks_each_goal(tmp_path: Path) -> None:
     assert "no other status: NOT met" in text  # one 500
     assert "p99 990 ms (goal <= 1000 ms: met)" in text
     assert "0.50 s after the overload (goal <= 2 s: met)" in text
+
+
+def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    results.mkdir()
+    radius = {
+        "split": "val",
+        "samples": 4936,
+        "benchmark_windows": {"train": 19299, "val": 4936, "test": 5466},
+        "close_m": 10.0,
+        "recall_goal": 0.95,
+        "rows": [
+            {"radius_m": 30.0, "neighbours_mean": 1.8, "neighbours_p95": 6.0,
+             "neighbours_max": 11, "close_vehicles": 2812, "recall": 0.909},
+            {"radius_m": 40.0, "neighbours_mean": 2.3, "neighbours_p95": 8.0,
+             "neighbours_max": 13, "close_vehicles": 2812, "recall": 0.964},
+        ],
+        "chosen_radius_m": 40.0,
+        "configured_radius_m": 40.0,
+        "wall_s": 9.0,
+    }  # fmt: skip
+    (results / "nuscenes_radius.json").write_text(json.dumps(radius))
+    out = tmp_path / "docs" / "results.md"
+    text = write_results(results, out).read_text()
+    assert "train 19,299 / val 4,936 / test 5,466" in text and "**40 m**" in text
+    assert "| CDDM (H=16) | 2 | 0.69 / 0.96 | not run yet |" in text
+    assert not (out.parent / "nuscenes_steps.png").exists()  # nothing of ours to draw
+    test = results / "full" / "nuscenes" / "test"
+    test.mkdir(parents=True)
+    # CDDM at K=2 inside the paper's row, at K=4 outside it; the teacher at 128 inside
+    (test / "cddm-k2.json").write_text(json.dumps(_eval([2], 0.3)))  # 0.302 / 0.6
+    (test / "cddm-k4.json").write_text(json.dumps(_eval([4], 0.58)))  # 0.584 / 1.16
+    (test / "baseline-k128.json").write_text(json.dumps(_eval([128], 0.2)))  # 0.328 / 0.4
+    text = write_results(results, out).read_text()
+    assert (
+        "| CDDM (H=16) | 2 | 0.69 / 0.96 | 0.302 / 0.600 | 10 of 364 | <= 0.69 / 0.96: met |"
+        in text
+    )
+    assert "| CDDM (H=16) | 4 | 0.59 / 0.95 | 0.584 / 1.160 |" in text and "NOT met" in text
+    assert "| Baseline (H=256) | 128 | 0.47 / 0.76 | 0.328 / 0.400 |" in text
+    assert "| PD (H=16) | 4 | 0.62 / 1.09 | not run yet |" in text
+    assert (out.parent / "nuscenes_steps.png").stat().st_size > 0

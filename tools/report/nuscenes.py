@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tools.report.paper_numbers import paper_value
+from tools.report.paper_numbers import PAPER_STEPS, paper_value
 
 # the issue's targets (test, best of 20): method, K -> (ADE, FDE) at most
 TARGETS = {("cddm", 2): (0.69, 0.96), ("cddm", 4): (0.59, 0.95), ("baseline", 128): (0.52, 0.84)}
@@ -34,7 +34,45 @@ def _ours(test: Path, run: str, k: int) -> dict[str, Any] | None:
     return None
 
 
-def _results_table(results_root: Path) -> list[str]:
+METHODS = (("baseline", "Baseline"), ("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
+
+
+def _plot(test: Path, png: Path) -> bool:
+    """minADE20 / minFDE20 against K, ours (solid) beside the paper's rows (dotted), where
+    there is at least one result of ours."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    drawn = False
+    for i, (ax, metric) in enumerate(zip(axes, ("min_ade", "min_fde"), strict=True)):
+        for (run, method), color in zip(METHODS, ("k", "C0", "C1", "C2"), strict=True):
+            ours = [(k, r["results"][str(k)][metric]["mean"]) for k in PAPER_STEPS
+                    if (r := _ours(test, run, k)) is not None]  # fmt: skip
+            paper = [(k, v[i]) for k in PAPER_STEPS if (v := paper_value("nuscenes", method, k))]
+            if ours:
+                ax.plot(*zip(*ours, strict=True), "o-", color=color, ms=4, label=f"{method} (ours)")
+                drawn = True
+            ax.plot(*zip(*paper, strict=True), ":", color=color, lw=1, label=f"{method} (paper)")
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(list(PAPER_STEPS), [str(k) for k in PAPER_STEPS])
+        ax.invert_xaxis()
+        ax.set_xlabel("sampling steps K")
+        ax.set_ylabel(f"{'minADE20' if i == 0 else 'minFDE20'} (m)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    fig.suptitle("nuScenes test: accuracy against sampling steps")
+    fig.tight_layout()
+    if drawn:
+        png.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return drawn
+
+
+def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
     test = results_root / "full" / "nuscenes" / "test"
     lines = [
         "",
@@ -65,10 +103,13 @@ def _results_table(results_root: Path) -> list[str]:
         p = f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "–"
         size = 256 if run == "baseline" else 16
         lines.append(f"| {method} (H={size}) | {k} | {p} | {cell} | {windows} | {goal} |")
+    if docs is not None and _plot(test, docs / "nuscenes_steps.png"):
+        lines += ["", "![nuScenes accuracy against steps](nuscenes_steps.png)"]
     return lines
 
 
-def nuscenes_section(results_root: Path) -> list[str]:
+def nuscenes_section(results_root: Path, docs: Path | None = None) -> list[str]:
+    """The section; with ``docs``, the figure is drawn there once ours exist."""
     path = results_root / "nuscenes_radius.json"
     if not path.is_file():
         return []
@@ -100,4 +141,4 @@ def nuscenes_section(results_root: Path) -> list[str]:
             f"| {row['radius_m']:g} | {row['neighbours_mean']:.2f} | "
             f"{row['neighbours_p95']:g} | {row['neighbours_max']} | {row['recall']:.1%} |"
         )
-    return lines + _results_table(results_root)
+    return lines + _results_table(results_root, docs)

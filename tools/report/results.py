@@ -506,6 +506,6 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += _latency_section(results_root)
     lines += training_speed_section(results_root)
     lines += full_runs_section(results_root)
-    lines += nuscenes_section(results_root)
+    lines += nuscenes_section(results_root, out.parent)
     out.write_text("\n".join(lines) + "\n")
     return out
