@@ -1,11 +1,13 @@
 """The web page /ui (service/ui.py): its files and samples over plain HTTP, that it needs no
 API key while /v1/predict still does, and the page itself driven in Debian's headless
-chromium (selenium + chromium-driver), which also writes the screenshot docs/ui.png."""
+chromium (selenium + chromium-driver), which also writes the screenshot docs/ui.png with
+CDDM_UI_SCREENSHOT=1."""
 
 from __future__ import annotations
 
 import asyncio
 import importlib.util
+import os
 import re
 import shutil
 from collections.abc import Iterator
@@ -361,7 +363,9 @@ def test_the_page_draws_a_prediction_and_shows_errors(
         driver.execute_script("window.scrollTo(0, 0); document.activeElement.blur();")
         shot = tmp_path / "ui.png"
         assert driver.save_screenshot(str(shot)) and shot.stat().st_size > 10_000
-        if source == "eth_ucy" or real is None:  # the real-data picture when there is one
+        # the README's picture, when asked (CDDM_UI_SCREENSHOT=1): the real-data one where
+        # the data is at hand; a plain test run leaves the tree as it was
+        if os.environ.get("CDDM_UI_SCREENSHOT") and (source == "eth_ucy" or real is None):
             shutil.copyfile(shot, REPO / "docs" / "ui.png")
 
         # a bad pasted request: the server's message and its field

@@ -153,6 +153,9 @@
     if ($("steps").value !== "") body.steps = Number($("steps").value);
     if ($("num-samples").value !== "") body.num_samples = Number($("num-samples").value);
     if ($("seed").value !== "") body.seed = Number($("seed").value);
+    // the samples' spacing: a model of another rate refuses them, naming dt, rather than
+    // misreading them (ETH-UCY frames are 0.4 s apart; the vehicle model takes 0.5 s)
+    if (state.doc.dt) body.dt = state.doc.dt;
     body.agents = s.agents.map((a) => ({ id: a.id, history: a.history.slice(-keep) }));
     return body;
   }
