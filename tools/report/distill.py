@@ -16,7 +16,7 @@ from cddm.model.cost import cost_report
 from cddm.training.distill import PRESETS
 from tools.report.index import ResultIndex, Summary
 from tools.report.markdown import table_head
-from tools.report.paper_numbers import PAPER_STEPS, paper_value
+from tools.report.paper_numbers import PAPER_STEPS, paper_value, steps_axis
 
 METHODS = ("Baseline", "DDIM", "PD", "CDDM")
 RUN_OF = {"PD": "pd-exact", "CDDM": "cpd-exact"}  # Table III's distilled methods: their runs
@@ -317,13 +317,7 @@ def _plot_fig4(idx: ResultIndex, scene: str, png: Path) -> bool:
             label = "Baseline H=256 (PD)" if method == "Baseline" else f"{method} H=16"
             ax.plot(ks, vals, style, label=label, ms=4)
             drawn = True
-        ax.set_xscale("log", base=2)
-        ax.set_xticks(list(PAPER_STEPS), [str(k) for k in PAPER_STEPS])
-        ax.invert_xaxis()
-        ax.set_xlabel("sampling steps K")
-        ax.set_ylabel(f"{name} (m)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        steps_axis(ax, f"{name} (m)")
     where = "five-scene average" if scene == "avg" else scene
     fig.suptitle(f"{where}: accuracy against sampling steps (cf. the paper's Figure 4)")
     fig.tight_layout()

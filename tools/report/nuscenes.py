@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tools.report.paper_numbers import PAPER_STEPS, paper_value
+from tools.report.paper_numbers import PAPER_STEPS, paper_value, steps_axis
 
 # the targets (test, best of 20): method, K -> (ADE, FDE) at most
 TARGETS = {("cddm", 2): (0.69, 0.96), ("cddm", 4): (0.59, 0.95), ("baseline", 128): (0.52, 0.84)}
@@ -56,13 +56,7 @@ def _plot(test: Path, png: Path) -> bool:
                 ax.plot(*zip(*ours, strict=True), "o-", color=color, ms=4, label=f"{method} (ours)")
                 drawn = True
             ax.plot(*zip(*paper, strict=True), ":", color=color, lw=1, label=f"{method} (paper)")
-        ax.set_xscale("log", base=2)
-        ax.set_xticks(list(PAPER_STEPS), [str(k) for k in PAPER_STEPS])
-        ax.invert_xaxis()
-        ax.set_xlabel("sampling steps K")
-        ax.set_ylabel(f"{'minADE20' if i == 0 else 'minFDE20'} (m)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
+        steps_axis(ax, f"{'minADE20' if i == 0 else 'minFDE20'} (m)", legend_size=6)
     fig.suptitle("nuScenes test: accuracy against sampling steps")
     fig.tight_layout()
     if drawn:

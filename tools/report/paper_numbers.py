@@ -7,7 +7,7 @@ CDDM are the H=16 models. Never used for training or selection.
 
 from __future__ import annotations
 
-from typing import Final
+from typing import Any, Final
 
 PAPER_STEPS: Final = (128, 64, 32, 16, 8, 4, 2)
 
@@ -288,3 +288,15 @@ def paper_value(scene: str, method: str, steps: int) -> tuple[float, float] | No
     if steps not in PAPER_STEPS:
         return None
     return TABLE_III[scene][method][PAPER_STEPS.index(steps)]
+
+
+def steps_axis(ax: Any, ylabel: str, legend_size: int = 7) -> None:
+    """A matplotlib axis of accuracy against K as the paper draws it: K on a base-2 log
+    scale at the paper's steps, falling to the right; the shared look of the figures."""
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(list(PAPER_STEPS), [str(k) for k in PAPER_STEPS])
+    ax.invert_xaxis()
+    ax.set_xlabel("sampling steps K")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_size)
