@@ -63,19 +63,21 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
                     (f"pretrain-{scene}",),
                 )
             )
-    # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its chain after
-    # ETH's, before the other leave-one-out scenes (a second benchmark sooner)
+    # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its own val sweep,
+    # so its chain needs nothing of the pedestrians' and can finish a benchmark sooner
     if nuscenes or (nuscenes is None and os.environ.get("CDDM_NUSCENES_ROOT")):
         ns = ["scripts/run_nuscenes_full.sh"]
         out.append(Job("pretrain-nuscenes", ns, {"STAGE": "pretrain"}))
         out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
-        # CPD with the configuration ETH-UCY's val chose, once chosen
-        after = ("pretrain-nuscenes", *(f"sweep-{s}" for s in scenes))
-        out.append(Job("cpd-nuscenes", ns, {"STAGE": "cpd"}, after))
-        out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "cpd-nuscenes")))
-    # `all` first after ETH: it is the shipped model, and two slots want two jobs
-    order = {"pretrain-eth": 0, "pretrain-all": 1, "pd-eth": 2, "sweep-eth": 2}
-    order.update({"pretrain-nuscenes": 3, "pd-nuscenes": 3})
+        out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",)))
+        out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
+    # The running teachers first (`all` is the shipped model), then the vehicles' chain
+    # (a whole benchmark, about a tenth of the pedestrians' work), then ETH's chain and
+    # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
+    # sweep, so the order among them does not move the pedestrians' end.
+    order = {"pretrain-eth": 0, "pretrain-all": 1}
+    order.update({f"{k}-nuscenes": 2 for k in ("pretrain", "pd", "sweep", "test")})
+    order.update({"pd-eth": 3, "sweep-eth": 3})
     out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes
     if tuple(scenes) == SCENES:

@@ -6,6 +6,8 @@
 # on that chain's teachers (`cddm distill --lams`), and every student's K = 4
 # and 2 rounds evaluated on the **val** split, recorded in the manifest as run
 # `sweep-<target>-lam<lambda>`. Resumable: finished runs are skipped.
+# The scene `nuscenes` is the vehicles' own sweep (issue 14): trained on its train/,
+# evaluated on its val/ official samples (CDDM_NUSCENES_ROOT).
 #   SCENES="eth hotel" nohup scripts/run_val_sweep.sh > runs/val_sweep.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,12 +19,18 @@ RESULTS="${RESULTS:-results/full}"   # the manifest and result files
 SCENES="${SCENES:-eth hotel univ zara1 zara2}"
 LAMS="${LAMS:-0,0.25,0.5,0.75}"
 WINDOWS="${WINDOWS:-512}"            # val windows per evaluation
-: "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
 manifest="$RESULTS/manifest.jsonl"
 stamp() { date -u +%H:%M:%S; }
 for scene in $SCENES; do
   run="$RUNS/$scene"; res="$RESULTS/$scene/sweep"; mkdir -p "$res"
-  common=(--scene "$scene" --preset "$PRESET" --no-progress
+  if [ "$scene" = nuscenes ]; then  # evaluate reads the dataset from the card
+    : "${CDDM_NUSCENES_ROOT:?set CDDM_NUSCENES_ROOT to the nuScenes prediction labels}"
+    data=(--dataset nuscenes --scene train); ev_data=()
+  else
+    : "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
+    data=(--scene "$scene"); ev_data=(--scene "$scene")
+  fi
+  common=("${data[@]}" --preset "$PRESET" --no-progress
           --teacher "$run/teacher/best" --student "$run/student/best")
   echo "$(stamp) chain $scene"
   "$CDDM" distill "${common[@]}" --method cpd --target exact --lam 0.5 --out "$run/cpd-exact" > /dev/null
@@ -36,7 +44,7 @@ for scene in $SCENES; do
         out="$res/$name-k$k.json"
         [ -f "$out" ] && continue
         ck=$("$PY" -m tools.rounds "$run/sweep-$target/lam${name##*-lam}" --role student --steps "$k")
-        "$CDDM" evaluate --scene "$scene" --checkpoint "$ck" --steps card --split val \
+        "$CDDM" evaluate "${ev_data[@]}" --checkpoint "$ck" --steps card --split val \
           --max-windows "$WINDOWS" --manifest "$manifest" --run "$name" --out "$out" > /dev/null
       done
     done

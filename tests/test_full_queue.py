@@ -97,12 +97,17 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert not any("nuscenes" in n for n in names)
     jobs = queue.jobs(nuscenes=True)
     names = [j.name for j in jobs]
-    ns = ["pretrain-nuscenes", "pd-nuscenes", "cpd-nuscenes", "test-nuscenes"]
+    ns = ["pretrain-nuscenes", "pd-nuscenes", "sweep-nuscenes", "test-nuscenes"]
     assert set(ns) <= set(names) and all(set(j.after) <= set(names) for j in jobs)
-    # after ETH's chain, before the other leave-one-out scenes
+    # after the running teachers, before ETH's chain and the other leave-one-out scenes
     assert (
-        names.index("sweep-eth") < names.index("pretrain-nuscenes") < names.index("pretrain-hotel")
+        names.index("pretrain-all")
+        < names.index("pretrain-nuscenes")
+        < names.index("sweep-eth")
+        < names.index("pretrain-hotel")
     )
-    cpd = next(j for j in jobs if j.name == "cpd-nuscenes")  # the configuration ETH-UCY's val chose
-    assert {f"sweep-{s}" for s in queue.SCENES} <= set(cpd.after)
+    by_name = {j.name: j for j in jobs}
+    # its own val sweep: nothing of the pedestrians' is waited for
+    assert not any("nuscenes" not in a for n in ns for a in by_name[n].after)
+    assert set(by_name["test-nuscenes"].after) == {"pd-nuscenes", "sweep-nuscenes"}
     assert all(j.env.get("STAGE") for j in jobs if j.name in ns)

@@ -293,6 +293,51 @@ def test_the_choice_is_printed_once_every_configuration_is_complete(
     assert capsys.readouterr().out == "paper\t0.75\n"
 
 
+def test_the_sweep_section_shows_every_configuration_and_the_choice(tmp_path: Path) -> None:
+    from cddm.data.ethucy import SCENES
+    from tools.report.sweep import LAMBDAS, TARGETS, run_name, sweep_section
+
+    full = tmp_path / "full"
+    assert sweep_section(tmp_path) == []  # nothing swept yet
+    for target in TARGETS:
+        for lam in LAMBDAS:
+            for s in SCENES:
+                if (target, lam, s) == ("paper", 0.75, "zara2"):
+                    continue  # one cell missing: no average, no choice yet
+                res = _eval([4, 2], 0.2)
+                res["results"]["2"]["min_fde"]["mean"] = 0.40 if lam == 0.25 else 0.45
+                name = run_name(target, lam)
+                _put(full, f"{s}/{name}.json", res, name, split="val")
+    text = "\n".join(sweep_section(tmp_path))
+    assert "| exact | 0.25 | 2 | 0.202 / 0.400 |" in text
+    assert "| paper | 0.75 | 2 | " in text and text.count(" – |") == 4  # zara2, average: K=4, 2
+    assert "not yet (7 of 8" in text and "Vehicles" not in text
+    res = _eval([4, 2], 0.2)
+    name = run_name("paper", 0.75)
+    _put(full, f"zara2/{name}.json", res, name, split="val")
+    text = "\n".join(sweep_section(tmp_path))
+    assert "**target exact, lambda 0.25**" in text and "0.202 / 0.400)" in text
+
+
+def test_nuscenes_chooses_on_its_own_val_split(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.report.sweep import LAMBDAS, TARGETS, main, run_name
+
+    cpu = tmp_path / "cpu"
+    for target in TARGETS:
+        for lam in LAMBDAS:
+            res = _eval([2], 0.5)
+            fde = 0.9 if (target, lam) == ("exact", 0.25) else 1.0
+            res["results"]["2"]["min_fde"]["mean"] = fde
+            name = run_name(target, lam)
+            _put(cpu, f"nuscenes/{name}.json", res, name, split="val")
+    assert main([str(cpu)]) == 1  # the pedestrians' rule still waits for its five scenes
+    capsys.readouterr()
+    assert main([str(cpu), "--scenes", "nuscenes"]) == 0
+    assert capsys.readouterr().out == "exact\t0.25\n"
+
+
 def test_sampler_benchmark_section_marks_each_goal(tmp_path: Path) -> None:
     from tools.report.bench import write_benchmarks
 

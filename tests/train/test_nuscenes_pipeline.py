@@ -105,3 +105,62 @@ def test_a_student_must_share_its_teachers_data(root: Path, tmp_path: Path, synt
         ]
     )  # fmt: skip
     assert rc == 2  # nor distilled on them
+
+
+def test_the_vehicle_driver_runs_every_stage_and_chooses_on_its_own_val(
+    root: Path, tmp_path: Path
+) -> None:
+    """scripts/run_nuscenes_full.sh on the smoke preset: pretrain, PD, its own val sweep,
+    then test with the configuration its val chose, and registry-benchmark/nuscenes."""
+    import os
+    import subprocess
+    import sys
+
+    from cddm.eval.manifest import read_manifest
+    from cddm.store.registry import Registry
+
+    runs, results, reg = tmp_path / "runs", tmp_path / "results", tmp_path / "bench"
+    env = {
+        **os.environ,
+        "PRESET": "smoke",
+        "RUNS": str(runs),
+        "RESULTS": str(results),
+        "WINDOWS": "8",
+        "TEACHER_WINDOWS": "4",
+        "REGISTRY": str(reg),
+        "CDDM_NUSCENES_ROOT": str(root),
+        "CDDM": str(Path(sys.executable).parent / "cddm"),
+        "PY": sys.executable,
+    }
+    env.pop("CDDM_DATA_ROOT", None)  # the vehicles need no pedestrian data
+    repo = Path(__file__).resolve().parents[2]
+    for stage in ("all", "test"):  # the second run finds its evaluations done
+        res = subprocess.run(
+            ["bash", "scripts/run_nuscenes_full.sh"],
+            cwd=repo,
+            env={**env, "STAGE": stage},
+            capture_output=True,
+            text=True,
+        )
+        assert res.returncode == 0, res.stdout + res.stderr
+    entries = read_manifest(results / "manifest.jsonl")
+    assert {e.scene for e in entries} == {"nuscenes"}
+    lams = ("0", "0.25", "0.5", "0.75")
+    val = sorted((e.run, e.steps) for e in entries if e.split == "val")
+    assert val == sorted(
+        (f"sweep-{t}-lam{lam}", k) for t in ("exact", "paper") for lam in lams for k in (4, 2)
+    )
+    target, lam = (results / "nuscenes" / "choice.txt").read_text().split()
+    assert target in ("exact", "paper") and lam in lams
+    test = sorted((e.run, e.steps) for e in entries if e.split == "test")
+    assert test == sorted(
+        [
+            *(("baseline", 128), ("ddim", 4), ("ddim", 2)),
+            *(("pd", 4), ("pd", 2), ("cddm", 4), ("cddm", 2)),
+        ]
+    )
+    registry = Registry(reg)
+    assert registry.models() == ["nuscenes"] and set(registry.servable("nuscenes")) == {4, 2}
+    assert all(
+        registry.card("nuscenes", v).lam == float(lam) for v in registry.versions("nuscenes")
+    )

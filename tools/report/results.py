@@ -23,6 +23,7 @@ from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
 from tools.report.nuscenes import nuscenes_section
 from tools.report.paper_numbers import paper_value
+from tools.report.sweep import sweep_section
 from tools.report.training_speed import training_speed_section
 
 STEPS = (128, 32, 8, 4, 2)
@@ -506,6 +507,7 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += _latency_section(results_root)
     lines += training_speed_section(results_root)
     lines += full_runs_section(results_root)
+    lines += sweep_section(results_root)
     lines += nuscenes_section(results_root, out.parent)
     out.write_text("\n".join(lines) + "\n")
     return out

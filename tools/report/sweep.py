@@ -7,6 +7,10 @@ leave-one-out scenes (each scene's val split holds its training scenes); a tie
 configurations (all five scenes evaluated) take part. The test split plays no
 part; the chosen configuration is then evaluated on test once.
 
+nuScenes (issue 14) runs its own sweep by the same rule over its one val split
+(``--scenes nuscenes``), so the vehicles' benchmark does not wait for the five
+pedestrian scenes; the rule was fixed before any of its sweep results existed.
+
 Sweep results are ``cddm evaluate --split val --manifest ... --run sweep-<target>-lam<lambda>``
 entries (``scripts/run_val_sweep.sh``).
 """
@@ -16,6 +20,7 @@ from __future__ import annotations
 import statistics
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 from cddm.data.ethucy import SCENES
 from tools.report.index import ResultIndex
@@ -38,12 +43,15 @@ class Candidate:
     val_fde: float
 
 
-def candidates(idx: ResultIndex, steps: int = CHOICE_STEPS) -> list[Candidate]:
-    """Every configuration whose val result exists for all five scenes at ``steps``."""
+def candidates(
+    idx: ResultIndex, steps: int = CHOICE_STEPS, scenes: tuple[str, ...] = SCENES
+) -> list[Candidate]:
+    """Every configuration whose val result exists for all ``scenes`` at ``steps``
+    (its ``val_*`` the average over them)."""
     out = []
     for target in TARGETS:
         for lam in LAMBDAS:
-            cells = [idx.metric(run_name(target, lam), s, steps, split="val") for s in SCENES]
+            cells = [idx.metric(run_name(target, lam), s, steps, split="val") for s in scenes]
             if any(c is None for c in cells):
                 continue
             ade = statistics.fmean(c[0]["mean"] for c in cells if c is not None)
@@ -61,20 +69,105 @@ def choose(cands: list[Candidate]) -> Candidate | None:
     return min(tied, key=lambda c: (c.val_ade, c.lam))
 
 
+def _cell(idx: ResultIndex, target: str, lam: float, scene: str, steps: int) -> str:
+    m = idx.metric(run_name(target, lam), scene, steps, split="val")
+    return "–" if m is None else f"{m[0]['mean']:.3f} / {m[1]['mean']:.3f}"
+
+
+def _table(idx: ResultIndex, scenes: tuple[str, ...], title: str) -> list[str]:
+    """One benchmark's sweep: every configuration at K = 4 and 2 per scene, the average
+    over the scenes (only where all have it) and the configuration the rule chose."""
+    have = any(
+        idx.metric(run_name(t, lam), s, k, split="val") is not None
+        for t in TARGETS
+        for lam in LAMBDAS
+        for s in scenes
+        for k in (4, CHOICE_STEPS)
+    )
+    if not have:
+        return []
+    avg_head = " average |" if len(scenes) > 1 else ""
+    lines = [
+        "",
+        title,
+        "",
+        "| target | lambda | K | " + " | ".join(scenes) + " |" + avg_head,
+        "|---|---|---|" + "---|" * (len(scenes) + (len(scenes) > 1)),
+    ]
+    steps = (4, CHOICE_STEPS)
+    avgs = {k: {(c.target, c.lam): c for c in candidates(idx, k, scenes)} for k in steps}
+    for target in TARGETS:
+        for lam in LAMBDAS:
+            for k in steps:
+                row = f"| {target} | {lam:g} | {k} | "
+                row += " | ".join(_cell(idx, target, lam, s, k) for s in scenes) + " |"
+                if len(scenes) > 1:
+                    avg = avgs[k].get((target, lam))
+                    row += " – |" if avg is None else f" {avg.val_ade:.3f} / {avg.val_fde:.3f} |"
+                lines.append(row)
+    cands = candidates(idx, CHOICE_STEPS, scenes)
+    want = len(TARGETS) * len(LAMBDAS)
+    best = choose(cands) if len(cands) == want else None
+    lines.append("")
+    if best is None:
+        lines.append(
+            f"Chosen: not yet ({len(cands)} of {want} configurations have a val result "
+            f"at K = {CHOICE_STEPS} on all of {', '.join(scenes)})."
+        )
+    else:
+        lines.append(
+            f"Chosen by the rule: **target {best.target}, lambda {best.lam:g}** (val minADE20 / "
+            f"minFDE20 at K = {CHOICE_STEPS}: {best.val_ade:.3f} / {best.val_fde:.3f})."
+        )
+    return lines
+
+
+def sweep_section(results_root: Path) -> list[str]:
+    """The val sweep of CPD's target and lambda (issue 11; nuScenes' own, issue 14)."""
+    idx = ResultIndex.open(results_root / "full")
+    ped = _table(idx, SCENES, "### Pedestrians: val, five leave-one-out scenes")
+    veh = _table(idx, ("nuscenes",), "### Vehicles: nuScenes val (its own sweep)")
+    if not ped and not veh:
+        return []
+    return [
+        "",
+        "## CPD's target and lambda chosen on val (`full` preset)",
+        "",
+        "`scripts/run_val_sweep.sh` (nuScenes: `STAGE=sweep scripts/run_nuscenes_full.sh`): the",
+        "co-distilled CPD chain (exact target, lambda 0.5), then one student per target x lambda",
+        "on that chain's teachers, each round at K = 4 and 2 evaluated on val (minADE20 /",
+        "minFDE20, m, 512 val windows). The rule, fixed before any result: the lowest val",
+        f"minFDE20 at K = {CHOICE_STEPS} averaged over the scenes; a tie within 1 mm goes to the",
+        "lower minADE20, then the smaller lambda. The test split plays no part.",
+        *ped,
+        *veh,
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m tools.report.sweep RESULTS``: print the chosen ``TARGET<TAB>LAMBDA``
-    once every configuration has its five val results (exit 1 until then), for the
-    drivers that evaluate the choice on test and publish it."""
+    """``python -m tools.report.sweep RESULTS [--scenes ...]``: print the chosen
+    ``TARGET<TAB>LAMBDA`` once every configuration has its val result on every scene
+    (exit 1 until then), for the drivers that evaluate the choice on test and publish it."""
     import argparse
-    from pathlib import Path
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("results", type=Path, help="a results directory with a manifest.jsonl")
+    ap.add_argument(
+        "--scenes",
+        nargs="+",
+        default=list(SCENES),
+        help="the scenes whose val average decides (default: the five leave-one-out "
+        "scenes; nuScenes: nuscenes)",
+    )
     args = ap.parse_args(argv)
-    cands = candidates(ResultIndex.open(args.results))
+    scenes = tuple(args.scenes)
+    cands = candidates(ResultIndex.open(args.results), scenes=scenes)
     want = len(TARGETS) * len(LAMBDAS)
     if len(cands) < want:
-        print(f"{len(cands)} of {want} configurations have all five val results", file=sys.stderr)
+        print(
+            f"{len(cands)} of {want} configurations have val results on all of {', '.join(scenes)}",
+            file=sys.stderr,
+        )
         return 1
     best = choose(cands)
     assert best is not None
