@@ -83,6 +83,10 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     if tuple(scenes) == SCENES:
         after = tuple(f"{k}-{s}" for s in scenes for k in ("sweep", "pd"))
         out.append(Job("test", ["scripts/run_full_test.sh"], {}, after))
+        # and the shipped pedestrian model rebuilt from `all` with that configuration
+        sweeps = tuple(f"sweep-{s}" for s in scenes)
+        ship = ["scripts/ship_full_registry.sh"]
+        out.append(Job("ship-all", ship, {}, ("pretrain-all", *sweeps)))
     return out
 
 

@@ -111,3 +111,11 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert not any("nuscenes" not in a for n in ns for a in by_name[n].after)
     assert set(by_name["test-nuscenes"].after) == {"pd-nuscenes", "sweep-nuscenes"}
     assert all(j.env.get("STAGE") for j in jobs if j.name in ns)
+
+
+def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:
+    jobs = {j.name: j for j in queue.jobs(nuscenes=False)}
+    ship = jobs["ship-all"]
+    assert set(ship.after) == {"pretrain-all", *(f"sweep-{s}" for s in queue.SCENES)}
+    assert ship.command == ["scripts/ship_full_registry.sh"]
+    assert "ship-all" not in {j.name for j in queue.jobs(("eth",), nuscenes=False)}

@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Rebuilds the shipped pedestrian model (registry/pedestrian, students only) from the
+# paper-budget `all` models (issue 11): the H=256 teacher and H=16 student that
+# scripts/run_full_cpu.sh trained on the train splits of all five scenes (selected on
+# their val splits), CPD-distilled 128 -> 2 with the configuration chosen on val over
+# the five leave-one-out scenes (`python -m tools.report.sweep RESULTS`, which refuses
+# until the sweep is complete; or CHOICE="<target> <lambda>"). A serving model: it has
+# seen parts of every scene, so it never enters the benchmark tables.
+# The new model is built and verified in a staging registry first; only then does it
+# replace DEST/pedestrian (the old versions stay in git's history). Resumable.
+#   CDDM_DATA_ROOT=... nohup scripts/ship_full_registry.sh > runs/ship.log 2>&1 &
+set -euo pipefail
+cd "$(dirname "$0")/.."
+CDDM="${CDDM:-.venv/bin/cddm}"
+PY="${PY:-.venv/bin/python}"
+PRESET="${PRESET:-full}"
+RUNS="${RUNS:-runs/full}"
+RESULTS="${RESULTS:-results/full}"
+DEST="${DEST:-registry}"
+MODEL="${MODEL:-pedestrian}"
+THREADS="${THREADS:-1}"
+: "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
+export OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
+stamp() { date -u +%H:%M:%S; }
+choice="${CHOICE:-$("$PY" -m tools.report.sweep "$RESULTS")}"
+read -r target lam <<< "$choice"
+run="$RUNS/all"; staging="$RUNS/registry-all-$target-lam$lam"  # one per choice
+echo "$(stamp) cpd all: target $target, lambda $lam"
+"$CDDM" distill --scene all --teacher "$run/teacher/best" --student "$run/student/best" \
+  --method cpd --target "$target" --lam "$lam" --preset "$PRESET" --no-progress \
+  --out "$run/cpd-$target-lam$lam" --registry "$staging" --model-name "$MODEL" > /dev/null
+"$CDDM" registry verify --root "$staging"
+# the students of every round, exported into a fresh registry beside DEST, sealed,
+# verified, then swapped in for DEST/MODEL
+fresh="$RUNS/registry-ship"; rm -rf "$fresh"
+for dir in "$staging/$MODEL"/*/; do
+  v=$(basename "$dir")
+  role=$("$PY" -c "import json,sys;print(json.load(open(sys.argv[1]))['role'])" "$dir/card.json")
+  if [ "$role" = student ]; then
+    "$CDDM" registry export --root "$staging" --model "$MODEL" --version "$v" --dest "$fresh"
+  fi
+done
+"$CDDM" registry seal --root "$fresh" --model "$MODEL"
+"$CDDM" registry verify --root "$fresh"
+mkdir -p "$DEST"
+rm -rf "${DEST:?}/$MODEL.old"
+[ -d "$DEST/$MODEL" ] && mv "$DEST/$MODEL" "$DEST/$MODEL.old"
+mv "$fresh/$MODEL" "$DEST/$MODEL"
+rm -rf "${DEST:?}/$MODEL.old" "$fresh"
+"$CDDM" registry verify --root "$DEST"
+"$CDDM" registry list --root "$DEST"
+mkdir -p "$RESULTS/all"
+cp "$run/cpd-$target-lam$lam/summary.json" "$RESULTS/all/cpd-train.json"
+echo "$target $lam" > "$RESULTS/all/choice.txt"
+echo "$(stamp) done"
