@@ -74,7 +74,7 @@ from cddm.model.layers import EncoderLayer
 from cddm.model.trajectory import TrajectoryModel
 from cddm.training.config import PRESETS, TrainConfig, model_config
 from cddm.training.distill import PRESETS as DISTILL_PRESETS
-from cddm.training.distill import DistillConfig, _learner, _trainable
+from cddm.training.distill import DistillConfig, make_learner, trainable_copy
 from cddm.training.learner import Learner, OptimConfig, freeze, frozen_copy
 
 REPO = Path(__file__).resolve().parents[1]
@@ -342,10 +342,10 @@ def build_cpd(v: Variant, student_steps: int) -> StepFn:
     big, small = _teacher_init(v), _student_init(v)
     conv = "paper" if cfg.target == "paper" else "standard"
     teacher = frozen_copy(big)
-    student = _trainable(small, conv)
-    accel = _trainable(big, conv)
+    student = trainable_copy(small, conv)
+    accel = trainable_copy(big, conv)
     learn_cfg = replace(cfg, iterations=TOTAL_STEPS)
-    s_learn, a_learn = _learner(student, learn_cfg), _learner(accel, learn_cfg)
+    s_learn, a_learn = make_learner(student, learn_cfg), make_learner(accel, learn_cfg)
     _adapt(v, [s_learn, a_learn], [teacher, student, accel])
 
     def step(inp: Inputs, fwd: FwdCtx) -> list[float]:
