@@ -1,7 +1,9 @@
-"""Build of the native fused sampler (cddm/model/_fused.cpp); everything else is in
-pyproject.toml. The extension is optional: where no C++ compiler is found the
-install goes on without it and the service serves with the PyTorch sampler
-(cddm.model.fused.available() is False)."""
+"""Build of the native parts: the fused sampler (cddm/model/_fused.cpp) and the
+training dropout masks (cddm/model/_dropout.cpp); everything else is in
+pyproject.toml. Both are optional: where no C++ compiler is found the install goes
+on without them, the service serves with the PyTorch sampler
+(cddm.model.fused.available() is False) and training uses torch's dropout
+(cddm.model.dropout.available() is False)."""
 
 from setuptools import Extension, setup
 
@@ -14,6 +16,13 @@ setup(
             # -fno-math-errno lets sqrt vectorise; no -ffast-math (results must stay IEEE fp32).
             extra_compile_args=["-O3", "-std=c++17", "-fno-math-errno", "-Wno-psabi"],
             optional=True,
-        )
+        ),
+        Extension(
+            "cddm.model._dropout",
+            sources=["cddm/model/_dropout.cpp"],
+            language="c++",
+            extra_compile_args=["-O3", "-std=c++17", "-Wno-psabi"],
+            optional=True,
+        ),
     ]
 )

@@ -69,6 +69,7 @@ from cddm.data.windows import WindowSet, load_windows
 from cddm.diffusion import losses
 from cddm.diffusion.target import distillation_target
 from cddm.eval.machine import describe
+from cddm.model import dropout
 from cddm.model.cost import flop_counter
 from cddm.model.layers import EncoderLayer
 from cddm.model.trajectory import TrajectoryModel
@@ -100,11 +101,17 @@ class Variant:
     cache_context: bool = False  # ... and the frozen encoder's context f too
     optimizer: str = "default"  # AdamW implementation: default (for-loop), foreach, fused
     flush_denormal: bool = False
+    mask: str = "torch"  # dropout masks: torch's bernoulli_ or cddm.model.dropout's native
     kinds: tuple[str, ...] = KINDS
 
 
 VARIANTS: tuple[Variant, ...] = (
-    Variant("eager-fp32", "today's training step"),
+    Variant("eager-fp32", "the training step before native dropout masks (torch's dropout)"),
+    Variant(
+        "native-dropout",
+        "dropout masks from cddm.model.dropout (Philox, native): the adopted step",
+        mask="native",
+    ),
     Variant("bf16-autocast", "torch.autocast cpu bf16 around forward + loss", bf16=True),
     Variant("compile-bf16", "torch.compile(denoiser) + bf16 autocast", bf16=True, compile=True),
     Variant("compile-fp32", "torch.compile(denoiser), fp32", compile=True),
@@ -484,7 +491,7 @@ class Bench:
         k = run.next_k
         inp = self.inputs(run, k)
         torch.manual_seed(DROPOUT_SEED + k)
-        with _flush_denormal(v.flush_denormal):
+        with _flush_denormal(v.flush_denormal), dropout.use(v.mask):  # type: ignore[arg-type]
             t0 = time.perf_counter()
             out = run.step(inp, _fwd_ctx(v))
             seconds = time.perf_counter() - t0

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor, nn
 
 from cddm.data.features import STATE_DIM, Batch
+from cddm.model.dropout import Dropout
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,7 @@ class ContextEncoder(nn.Module):
         self.edge = nn.LSTMCell(2 * c.state_dim, c.edge_hidden)
         self.query = nn.Linear(c.history_hidden, c.edge_hidden)
         self.key = nn.Linear(c.edge_hidden, c.edge_hidden)
-        self.dropout = nn.Dropout(c.dropout)
+        self.dropout = Dropout(c.dropout)
         self.out = nn.Linear(c.history_hidden + c.edge_hidden, c.context_dim)
 
     def forward(self, batch: Batch) -> Tensor:

@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cddm.model.dropout import Dropout
+
 MIN_KEYS: Final = 16  # shortest attention row that avoids the slow CPU softmax path
 
 
@@ -80,7 +82,7 @@ class EncoderLayer(nn.Module):
         self.ff2 = nn.Linear(d_ff, d_model)
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
 
     def _attention(self, x: Tensor) -> Tensor:
         b, p, d = x.shape

@@ -57,6 +57,7 @@ from cddm.eval.evaluate import (
     resolve_precision,
     val_subset,
 )
+from cddm.model import dropout
 from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
@@ -486,6 +487,7 @@ def card_template(cfg: DistillConfig, origin: Provenance, teacher_steps: int, de
             "val_student": "fp32",
             "val_teacher": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",
+            "dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
         },
     )
 

@@ -28,6 +28,7 @@ from cddm.data.features import collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
 from cddm.eval.evaluate import autocast, evaluate_windows, resolve_precision, val_subset
+from cddm.model import dropout
 from cddm.model.trajectory import ModelConfig, TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, Role
@@ -252,6 +253,7 @@ def _card(
             "train": resolve_precision(cfg.precision, device),
             "val": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",  # torch.compile was no faster here (results/bench_train.json)
+            "dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
         },
     )
 
@@ -308,6 +310,9 @@ def pretrain(
                 **{f"val_{k}": v for k, v in val.items()},
                 "precision": resolve_precision(cfg.precision, run.device),
                 "val_precision": resolve_precision(cfg.eval_precision, run.device),
+                "dropout": dropout.impl_for(
+                    run.device, resolve_precision(cfg.precision, run.device)
+                ),
                 "best": improved,
             }
             log.write(json.dumps(record) + "\n")

@@ -329,5 +329,30 @@ def test_bf16_training_runs_and_is_logged(tmp_path: Path, synthetic_windows) -> 
     assert rec["precision"] == "bf16" and np.isfinite(rec["train_loss"])
     # weights, EMA and checkpoints stay fp32; the card says what ran
     model, card = checkpoint.load_checkpoint(info.best_dir)
-    assert card.precision == {"train": "bf16", "val": "fp32", "compile": "eager"}
+    want = {"train": "bf16", "val": "fp32", "compile": "eager", "dropout": "torch"}
+    assert card.precision == want  # bf16 activations: torch's dropout masks
     assert {p.dtype for p in model.parameters()} == {torch.float32}
+
+
+def test_the_card_and_log_say_which_dropout_masks_trained(
+    tmp_path: Path, synthetic_windows
+) -> None:
+    from cddm.model import dropout
+
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=1)
+    want = "native" if dropout.available() else "torch"
+    info = pretrain(
+        cfg, role="teacher", train_set=train, val_set=val, out=tmp_path / "n", data=DATA,
+        progress=False,
+    )  # fmt: skip
+    (rec,) = _epochs(tmp_path / "n")
+    _, card = checkpoint.load_checkpoint(info.best_dir)
+    assert rec["dropout"] == want and card.precision["dropout"] == want
+    with dropout.use("torch"):
+        info = pretrain(
+            cfg, role="teacher", train_set=train, val_set=val, out=tmp_path / "t", data=DATA,
+            progress=False,
+        )  # fmt: skip
+    _, card = checkpoint.load_checkpoint(info.best_dir)
+    assert card.precision["dropout"] == "torch"
