@@ -69,7 +69,7 @@ from cddm.data.windows import WindowSet, load_windows
 from cddm.diffusion import losses
 from cddm.diffusion.target import distillation_target
 from cddm.eval.machine import describe
-from cddm.model import dropout
+from cddm.model import dropout, fused
 from cddm.model.cost import flop_counter
 from cddm.model.layers import EncoderLayer
 from cddm.model.trajectory import TrajectoryModel
@@ -102,15 +102,18 @@ class Variant:
     optimizer: str = "default"  # AdamW implementation: default (for-loop), foreach, fused
     flush_denormal: bool = False
     mask: str = "torch"  # dropout masks: torch's bernoulli_ or cddm.model.dropout's native
+    native_context: bool = False  # the frozen encoder's f by cddm.model.fused.FrozenEncoder
     kinds: tuple[str, ...] = KINDS
 
 
 VARIANTS: tuple[Variant, ...] = (
-    Variant("eager-fp32", "the training step before native dropout masks (torch's dropout)"),
+    Variant("eager-fp32", "the training step before the native masks and context (torch's)"),
+    Variant("native-dropout", "dropout masks from cddm.model.dropout (native)", mask="native"),
     Variant(
-        "native-dropout",
-        "dropout masks from cddm.model.dropout (Philox, native): the adopted step",
+        "adopted",
+        "native-dropout + the frozen encoder's f natively (fused.FrozenEncoder): training's step",
         mask="native",
+        native_context=True,
     ),
     Variant("bf16-autocast", "torch.autocast cpu bf16 around forward + loss", bf16=True),
     Variant("compile-bf16", "torch.compile(denoiser) + bf16 autocast", bf16=True, compile=True),
@@ -322,11 +325,14 @@ def build_pretrain(kind: str, v: Variant) -> StepFn:
     model.train()
     if frozen:
         model.encoder.eval()
+    native = fused.FrozenEncoder(model.encoder) if frozen and v.native_context else None
 
     def step(inp: Inputs, fwd: FwdCtx) -> list[float]:
         with fwd():
             if inp.f is not None:
                 f = inp.f
+            elif native is not None:
+                f = native(inp.batch)
             else:
                 with torch.set_grad_enabled(not frozen):
                     f = model.encode(inp.batch)
@@ -354,11 +360,14 @@ def build_cpd(v: Variant, student_steps: int) -> StepFn:
     learn_cfg = replace(cfg, iterations=TOTAL_STEPS)
     s_learn, a_learn = make_learner(student, learn_cfg), make_learner(accel, learn_cfg)
     _adapt(v, [s_learn, a_learn], [teacher, student, accel])
+    native = fused.FrozenEncoder(teacher.encoder) if v.native_context else None
 
     def step(inp: Inputs, fwd: FwdCtx) -> list[float]:
         with fwd():
             if inp.f is not None:
                 f = inp.f
+            elif native is not None:
+                f = native(inp.batch)
             else:
                 with torch.no_grad():
                     f = teacher.encode(inp.batch)

@@ -11,7 +11,8 @@ output is ``x * mask``: autograd saves the mask and the gradient is
 ``grad * mask``, as torch's.
 
 Where the native module is missing, the tensor is not a float32 CPU tensor
-(bf16 autocast, CUDA) or :func:`use` says ``"torch"``, it is torch's dropout.
+(bf16 autocast, CUDA), or :func:`use` (or ``CDDM_DROPOUT=torch`` in the
+environment, for a whole process) says ``"torch"``, it is torch's dropout.
 The two draw different masks from the same seed: a run is repeatable under one
 implementation, and the training card records which (``precision["dropout"]``,
 from :func:`impl_for`; each epoch's log line too).
@@ -20,6 +21,7 @@ from :func:`impl_for`; each epoch's log line too).
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Iterator
 from typing import Final, Literal
 
@@ -35,7 +37,17 @@ except ImportError:  # not built (no compiler at install): torch's dropout
 Impl = Literal["native", "torch"]
 IMPLS: Final = ("native", "torch")
 _SPAN: Final = 65536  # the mask's 16 bits per element: p is quantised to 1/65536
-_impl: Impl = "native"
+ENV: Final = "CDDM_DROPOUT"
+
+
+def _from_env() -> Impl:
+    value = os.environ.get(ENV, "native")
+    if value not in IMPLS:
+        raise ValueError(f"{ENV} must be one of {IMPLS}, got {value!r}")
+    return value  # type: ignore[return-value]
+
+
+_impl: Impl = _from_env()
 
 
 def available() -> bool:

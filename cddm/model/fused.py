@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from cddm.data.features import Batch, integrate_velocity
+from cddm.model.encoder import ContextEncoder
 from cddm.model.inference import InferencePlan
 from cddm.model.trajectory import TrajectoryModel
 
@@ -77,6 +78,116 @@ def fold_flops(model: TrajectoryModel) -> tuple[int, int]:
 
 def _f32(t: Tensor) -> Tensor:
     return t.detach().to(torch.float32).contiguous().clone()
+
+
+def _encoder_weights(
+    enc: ContextEncoder, w_c: Tensor, b_c: Tensor
+) -> tuple[list[Tensor], tuple[int, int, int, int]]:
+    """The encoder's weights as the native encoder reads them, and its dims: each
+    LSTM's [W_ih | W_hh] transposed with one bias, the attention projections
+    transposed, and the output layer folded into the projection ``w_c``, ``b_c`` that
+    follows it (its output: b_c + w_c (W_out [ego, infl] + b_out))."""
+    f64 = torch.float64
+
+    def cell(c: torch.nn.LSTMCell) -> list[Tensor]:
+        w = torch.cat([c.weight_ih, c.weight_hh], dim=1).T
+        return [_f32(w), _f32(c.bias_ih + c.bias_hh)]
+
+    w_c = w_c.to(f64)
+    cond_wt = (w_c @ enc.out.weight.to(f64)).T
+    cond_b = b_c.to(f64) + w_c @ enc.out.bias.to(f64)
+    dims = (
+        enc.config.state_dim,
+        enc.config.history_hidden,
+        enc.config.edge_hidden,
+        int(w_c.shape[0]),
+    )
+    weights = [
+        *cell(enc.history),
+        *cell(enc.edge),
+        _f32(enc.query.weight.T),
+        _f32(enc.query.bias),
+        _f32(enc.key.weight.T),
+        _f32(enc.key.bias),
+        _f32(cond_wt),
+        _f32(cond_b),
+    ]
+    return weights, dims
+
+
+def _encode(batch: Batch, weights: tuple[int, ...], dims: tuple[int, int, int, int]) -> Tensor:
+    """One native encoder call on a batch's features (``weights``: their addresses)."""
+    assert _fused is not None  # checked by the callers
+    state, hh, he, n_out = dims
+    hist = batch.hist.to(torch.float32).contiguous()
+    rows, steps = hist.shape[:2]
+    nbr = batch.nbr.to(torch.float32).contiguous()
+    hist_mask = batch.hist_mask.to(torch.bool).contiguous()
+    nbr_mask = batch.nbr_mask.to(torch.bool).contiguous()
+    slots = nbr.shape[1]
+    if hist.shape[2] != state or nbr.shape != (rows, slots, steps, state):
+        raise ValueError(f"batch features {tuple(hist.shape)} / {tuple(nbr.shape)} do not fit")
+    if hist_mask.shape != (rows, steps) or nbr_mask.shape != (rows, slots, steps):
+        raise ValueError("batch masks do not fit its features")
+    out = torch.empty(rows, n_out, dtype=torch.float32)
+    if rows == 0:
+        return out
+    ptrs = (
+        tuple(t.data_ptr() for t in (hist, hist_mask, nbr, nbr_mask)) + weights + (out.data_ptr(),)
+    )
+    _fused.encode(ptrs, (rows, slots, steps, state, hh, he, n_out))
+    return out
+
+
+class FrozenEncoder:
+    """A frozen context encoder's f [B, F] in one native call, for training on it.
+
+    A student trains on its teacher's encoder, frozen: every batch's context is the
+    encoder's eval-mode forward without a gradient, which in torch is ~150 small ops
+    (two masked LSTMs over 8 steps, the attention over neighbours) and, measured by
+    ``scripts/bench_train.py``, over a third of the H=16 student's step. This is the
+    fused sampler's native encoder with an identity after the output layer: the same
+    math in fp32, f equal to ``encoder(batch)`` to ~1e-6 (tests/model/test_fused.py).
+    The weights are read once: build it after the encoder is frozen (a later change to
+    the encoder's weights is not seen).
+    """
+
+    def __init__(self, encoder: ContextEncoder) -> None:
+        why = encoder_unsupported(encoder)
+        if why is not None:
+            raise RuntimeError(f"native encoder unavailable: {why}")
+        f = encoder.config.context_dim
+        eye = torch.eye(f, dtype=torch.float64)
+        self._weights, self._dims = _encoder_weights(
+            encoder, eye, torch.zeros(f, dtype=torch.float64)
+        )
+        self._ptrs = tuple(t.data_ptr() for t in self._weights)
+
+    @torch.no_grad()
+    def __call__(self, batch: Batch) -> Tensor:
+        return _encode(batch, self._ptrs, self._dims)
+
+
+def frozen_context(
+    encoder: ContextEncoder, device: str | torch.device, precision: str
+) -> FrozenEncoder | None:
+    """The native context of a frozen ``encoder`` where it computes what training on
+    ``device`` at ``precision`` would (the CPU in fp32), else None (use the encoder)."""
+    if torch.device(device).type != "cpu" or precision != "fp32":
+        return None
+    if encoder_unsupported(encoder) is not None:
+        return None
+    return FrozenEncoder(encoder)
+
+
+def encoder_unsupported(encoder: ContextEncoder) -> str | None:
+    """Why ``encoder`` cannot run natively, or None when it can."""
+    if _fused is None:
+        return "the native module cddm.model._fused is not built"
+    c = encoder.config
+    if c.history_hidden % 8 or c.edge_hidden % 8 or c.context_dim % 8:
+        return "encoder widths must be multiples of 8"
+    return None
 
 
 class FusedPlan(InferencePlan):
@@ -149,61 +260,14 @@ class FusedPlan(InferencePlan):
         )
 
     def _fold_encoder(self, model: TrajectoryModel) -> list[Tensor]:
-        """The encoder's weights as the native encoder reads them: each LSTM's
-        [W_ih | W_hh] transposed with one bias, the attention projections
-        transposed, and the output layer folded into the gate projection
+        """The encoder's weights with its output layer folded into the gate projection
         (cond_f = cond_b + W_c (W_out [ego, infl] + b_out), one product)."""
-        enc = model.encoder
-        f64 = torch.float64
-
-        def cell(c: torch.nn.LSTMCell) -> list[Tensor]:
-            w = torch.cat([c.weight_ih, c.weight_hh], dim=1).T
-            return [_f32(w), _f32(c.bias_ih + c.bias_hh)]
-
-        w_c = self._cond_w_f.to(f64)
-        cond_wt = (w_c @ enc.out.weight.to(f64)).T
-        cond_b = self._cond_b.to(f64) + w_c @ enc.out.bias.to(f64)
-        self._enc_dims = (
-            enc.config.state_dim,
-            enc.config.history_hidden,
-            enc.config.edge_hidden,
-            int(self._cond_w_f.shape[0]),
-        )
-        return [
-            *cell(enc.history),
-            *cell(enc.edge),
-            _f32(enc.query.weight.T),
-            _f32(enc.query.bias),
-            _f32(enc.key.weight.T),
-            _f32(enc.key.bias),
-            _f32(cond_wt),
-            _f32(cond_b),
-        ]
+        weights, self._enc_dims = _encoder_weights(model.encoder, self._cond_w_f, self._cond_b)
+        return weights
 
     def _context(self, batch: Batch) -> Tensor:
         """The encoder and the gate projection in one native call."""
-        assert _fused is not None  # checked at construction
-        state, hh, he, n_cond = self._enc_dims
-        hist = batch.hist.to(torch.float32).contiguous()
-        rows, steps = hist.shape[:2]
-        nbr = batch.nbr.to(torch.float32).contiguous()
-        hist_mask = batch.hist_mask.to(torch.bool).contiguous()
-        nbr_mask = batch.nbr_mask.to(torch.bool).contiguous()
-        slots = nbr.shape[1]
-        if hist.shape[2] != state or nbr.shape != (rows, slots, steps, state):
-            raise ValueError(f"batch features {tuple(hist.shape)} / {tuple(nbr.shape)} do not fit")
-        if hist_mask.shape != (rows, steps) or nbr_mask.shape != (rows, slots, steps):
-            raise ValueError("batch masks do not fit its features")
-        cond_f = torch.empty(rows, n_cond, dtype=torch.float32)
-        if rows == 0:
-            return cond_f
-        ptrs = (
-            tuple(t.data_ptr() for t in (hist, hist_mask, nbr, nbr_mask))
-            + self._encoder_ptrs
-            + (cond_f.data_ptr(),)
-        )
-        _fused.encode(ptrs, (rows, slots, steps, state, hh, he, n_cond))
-        return cond_f
+        return _encode(batch, self._encoder_ptrs, self._enc_dims)
 
     @torch.inference_mode()
     def sample_positions(

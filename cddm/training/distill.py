@@ -46,7 +46,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from cddm.data.features import collate
+from cddm.data.features import Batch, collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
 from cddm.diffusion.target import TARGETS, DistillTarget, Target, distillation_target
@@ -57,7 +57,7 @@ from cddm.eval.evaluate import (
     resolve_precision,
     val_subset,
 )
-from cddm.model import dropout
+from cddm.model import dropout, fused
 from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
@@ -185,13 +185,15 @@ def round_inputs(
     student_steps: int,
     convention: str,
     device: torch.device,
+    encode: Callable[[Batch], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, DistillTarget]:
     """Steps 1-2 of an iteration: a batch's shared context f and the teacher's target.
 
     1. A batch (drawn with replacement, randomly rotated) and the noisy input at a
        student grid time. 2. The frozen teacher's two DDIM half-steps give the target,
        in fp32 whatever the training precision: a 2-step target is a small
-       difference of large terms.
+       difference of large terms. ``encode``: the frozen encoder's context natively
+       (:func:`frozen_encode`), else the teacher's encoder computes it.
     """
     idx = torch.randint(0, len(train_set), (cfg.batch_size,), generator=gen).numpy()
     batch = collate(train_set, idx, rotate=True, generator=gen, **feature_args(teacher.config)).to(
@@ -199,7 +201,7 @@ def round_inputs(
     )
     t = losses.discrete_times(len(idx), student_steps, gen).to(device)
     eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
-    f = teacher.encode(batch)
+    f = teacher.encode(batch) if encode is None else encode(batch)
     tgt = distillation_target(
         partial(_velocity, teacher, f=f),
         y0=batch.fut_vel,
@@ -210,6 +212,13 @@ def round_inputs(
         teacher_convention=convention,
     )
     return f, tgt
+
+
+def frozen_encode(teacher: TrajectoryModel) -> Callable[[Batch], torch.Tensor] | None:
+    """The chain's frozen encoder (every teacher, student and accelerated copy shares its
+    weights) natively for :func:`round_inputs`, where it can run (CPU; f is fp32)."""
+    device = next(teacher.parameters()).device
+    return fused.frozen_context(teacher.encoder, device, "fp32")
 
 
 def distill_round(
@@ -242,6 +251,7 @@ def distill_round(
     learners = {"s": s_learn} | ({"a": a_learn} if a_learn is not None else {})
     conv = teacher.config.sampler
     device = next(teacher.parameters()).device
+    encode = frozen_encode(teacher)
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
     done, before, t0 = 0, 0.0, time.perf_counter()
     if state_dir is not None:
@@ -255,7 +265,7 @@ def distill_round(
         range(done, cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False
     )
     for it in bar:
-        f, tgt = round_inputs(cfg, teacher, train_set, gen, student_steps, conv, device)
+        f, tgt = round_inputs(cfg, teacher, train_set, gen, student_steps, conv, device, encode)
         # 3. the student regresses the teacher's v and the data's v
         with autocast(cfg.precision, device):
             v_s = student.velocity(tgt.z_t, tgt.label, f)
@@ -467,8 +477,16 @@ class _Chain:
         return checkpoint.load_checkpoint(path)[0].to(self.device)
 
 
-def card_template(cfg: DistillConfig, origin: Provenance, teacher_steps: int, device: str) -> Card:
-    """The fields every card of the run shares; each round sets its role, steps and round."""
+def card_template(
+    cfg: DistillConfig,
+    origin: Provenance,
+    teacher_steps: int,
+    device: str,
+    teacher: TrajectoryModel | None = None,
+) -> Card:
+    """The fields every card of the run shares; each round sets its role, steps and round
+    (``teacher``: how the frozen encoder's context was computed is recorded)."""
+    native = teacher is not None and frozen_encode(teacher) is not None
     return Card(
         role="student",
         steps=teacher_steps,
@@ -488,6 +506,7 @@ def card_template(cfg: DistillConfig, origin: Provenance, teacher_steps: int, de
             "val_teacher": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",
             "dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
+            "frozen_encoder": "native" if native else "torch",
         },
     )
 
@@ -727,7 +746,7 @@ def distill(
         },
     )
     _check_clash(out, schedule_k, registry, model_name)
-    template = card_template(cfg, origin, teacher_steps, device)
+    template = card_template(cfg, origin, teacher_steps, device, teacher.to(device))
     conv = "paper" if cfg.target == "paper" else "standard"
     chain = _Chain(
         cfg=cfg,

@@ -16,19 +16,21 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
-from cddm.data.features import collate
+from cddm.data.features import Batch, collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
 from cddm.eval.evaluate import autocast, evaluate_windows, resolve_precision, val_subset
-from cddm.model import dropout
+from cddm.model import dropout, fused
 from cddm.model.trajectory import ModelConfig, TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, Role
@@ -63,6 +65,9 @@ class _Run:
     learner: Learner[TrajectoryModel]
     gen: torch.Generator
     frozen_encoder: bool
+    # the frozen encoder's context natively (cddm.model.fused.FrozenEncoder), or None:
+    # the model's own encoder (a teacher's trains; bf16, CUDA or no native module)
+    frozen_context: Callable[[Batch], Tensor] | None
     device: torch.device
     per_epoch: int
     batches_per_epoch: int
@@ -126,12 +131,20 @@ def _start(
         ema_decay=cfg.ema_decay,
         total_steps=cfg.epochs * batches,
     )
+    frozen_context = None
+    if encoder_from is not None:
+        frozen_context = fused.frozen_context(
+            model.encoder, device, resolve_precision(cfg.precision, device)
+        )
+        how = "native" if frozen_context is not None else "torch"
+        card = card.with_(precision={**(card.precision or {}), "frozen_encoder": how})
     run = _Run(
         cfg=cfg,
         card=card,
         learner=Learner(model, optim),
         gen=torch.Generator().manual_seed(cfg.seed),
         frozen_encoder=encoder_from is not None,
+        frozen_context=frozen_context,
         device=device,
         per_epoch=per_epoch,
         batches_per_epoch=batches,
@@ -193,8 +206,11 @@ def _train_epoch(
         t = losses.discrete_times(len(idx), cfg.steps, gen).to(run.device)
         eps = torch.randn(batch.fut_vel.shape, generator=gen).to(run.device)
         with autocast(cfg.precision, run.device):
-            with torch.set_grad_enabled(not run.frozen_encoder):
-                f = model.encode(batch)
+            if run.frozen_context is not None:
+                f = run.frozen_context(batch)
+            else:
+                with torch.set_grad_enabled(not run.frozen_encoder):
+                    f = model.encode(batch)
             loss = losses.v_loss(model.velocity, batch.fut_vel, f, t, eps)
         grad_norm = learner.step(loss)
         loss_sum += loss.item()

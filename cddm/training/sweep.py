@@ -38,6 +38,7 @@ from cddm.training.distill import (
     card_template,
     clear_round_state,
     frozen_copy,
+    frozen_encode,
     load_round_state,
     make_learner,
     round_dir,
@@ -76,6 +77,7 @@ def _round(
     sums = {lam: 0.0 for lam in students}
     done = {lam: 0 for lam in students}
     active = set(students)
+    encode = frozen_encode(teacher)
     start, before, t0 = 0, 0.0, time.perf_counter()
     names = {f"lam{lam:g}": lam for lam in students}
     if state_dir is not None:
@@ -95,7 +97,9 @@ def _round(
     for it in range(start, any_cfg.iterations):
         if not active:
             break
-        f, tgt = round_inputs(any_cfg, teacher, train_set, gen, k, teacher.config.sampler, device)
+        f, tgt = round_inputs(
+            any_cfg, teacher, train_set, gen, k, teacher.config.sampler, device, encode
+        )
         for lam in sorted(active):
             with autocast(any_cfg.precision, device):
                 v_s = students[lam].velocity(tgt.z_t, tgt.label, f)
@@ -260,7 +264,7 @@ def _save_lambda_round(
 ) -> dict[str, Any]:
     """Evaluate a lambda's EMA student on the val subset and save its checkpoint."""
     s_val = val_metrics(ema, val[0], val[1], k, cfg, "fp32")
-    card = card_template(cfg, origin, teacher_card.steps, device).with_(
+    card = card_template(cfg, origin, teacher_card.steps, device, ema).with_(  # its encoder
         round=n,
         steps=k,
         parent=parent,

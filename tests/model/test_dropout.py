@@ -102,3 +102,18 @@ def test_the_model_trains_with_it_and_keeps_its_state_dict_keys() -> None:
     a = layer(x)
     torch.manual_seed(4)
     assert torch.equal(a, layer(x)) and not torch.equal(a, layer.eval()(x))
+
+
+def test_the_environment_chooses_for_a_process() -> None:
+    import os
+    import subprocess
+    import sys
+
+    code = "from cddm.model import dropout; print(dropout.current())"
+    for value, want in (("torch", "torch"), ("native", "native")):
+        env = {**os.environ, D.ENV: value}
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+        assert out.stdout.strip() == want
+    env = {**os.environ, D.ENV: "fast"}
+    bad = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert bad.returncode != 0 and "CDDM_DROPOUT must be one of" in bad.stderr

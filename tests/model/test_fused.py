@@ -180,3 +180,25 @@ def test_a_request_in_pieces_gives_the_whole_answer(path, cuts) -> None:
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="not within"):
         plan.advance(noise, cond_f, steps=7, start=3, stop=3)
+
+
+@BUILT
+def test_the_frozen_encoder_gives_the_encoders_context(synthetic_windows) -> None:
+    """FrozenEncoder (students train on it) against the eval-mode torch encoder: masked
+    short histories, full ones, egos with and without neighbours, the default widths."""
+    torch.manual_seed(5)
+    model = _randomise(TrajectoryModel(ModelConfig().with_hidden(16)), 3)
+    encoder = model.encoder.eval()
+    native = fused.FrozenEncoder(encoder)
+    train, val = synthetic_windows
+    for ws in (train, val):
+        batch = collate(ws, np.arange(min(64, len(ws))), rotate=True, generator=None)
+        with torch.no_grad():
+            want = encoder(batch)
+        got = native(batch)
+        assert got.shape == want.shape and not got.requires_grad
+        torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
+    lone = _scene(4, 0, seed=1)  # no neighbour slots at all
+    with torch.no_grad():
+        torch.testing.assert_close(native(lone), encoder(lone), atol=2e-5, rtol=1e-5)
+    assert native(collate(val, np.arange(0), rotate=False, generator=None)).shape == (0, 256)

@@ -127,6 +127,11 @@ def test_student_shares_the_frozen_teacher_encoder(tmp_path: Path, synthetic_win
         assert torch.equal(a, b), k
     assert s_card.encoder_from == t_card.weights_sha256
     assert s_card.hidden == 4 and s_card.role == "student"
+    from cddm.model import fused
+
+    native = fused.encoder_unsupported(t_model.encoder) is None
+    assert s_card.precision["frozen_encoder"] == ("native" if native else "torch")
+    assert "frozen_encoder" not in t_card.precision  # a teacher's encoder trains
     with pytest.raises(ValueError, match="encoder_from"):
         pretrain(
             TINY,
@@ -356,3 +361,33 @@ def test_the_card_and_log_say_which_dropout_masks_trained(
         )  # fmt: skip
     _, card = checkpoint.load_checkpoint(info.best_dir)
     assert card.precision["dropout"] == "torch"
+
+
+def test_a_student_on_the_native_frozen_context_trains_as_on_torchs(
+    tmp_path: Path, synthetic_windows, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from cddm.model import fused
+
+    if fused.available() is False:
+        pytest.skip("cddm.model._fused not built")
+    train, val = synthetic_windows
+    teacher = pretrain(
+        TINY, role="teacher", train_set=train, val_set=val, out=tmp_path / "t", data=DATA,
+        progress=False,
+    )  # fmt: skip
+
+    def student(out: str) -> list[dict]:
+        pretrain(
+            TINY.override(hidden=4, epochs=2), role="student", train_set=train, val_set=val,
+            out=tmp_path / out, data=DATA, encoder_from=teacher.best_dir, progress=False,
+        )  # fmt: skip
+        return _epochs(tmp_path / out)
+
+    native = student("native")
+    monkeypatch.setattr(fused, "frozen_context", lambda *a: None)
+    torch_ctx = student("torch")
+    _, card = checkpoint.load_checkpoint(tmp_path / "torch" / "best")
+    assert card.precision["frozen_encoder"] == "torch"
+    for a, b in zip(native, torch_ctx, strict=True):  # f agrees to ~1e-6: the same run
+        assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)
+        assert a["val_min_ade"] == pytest.approx(b["val_min_ade"], rel=1e-4)
