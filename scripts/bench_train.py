@@ -44,6 +44,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import statistics
 import sys
 import tempfile
@@ -694,6 +695,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--contention-wait-s", type=float, default=300.0, help="total cap")
     p.add_argument("--data-root", default=None, help=f"default ${DATA_ROOT_ENV}, else ../shared")
     p.add_argument("--out", default=str(REPO / "results" / "bench_train.json"))
+    p.add_argument(
+        "--pause",
+        type=int,
+        nargs="*",
+        default=[],
+        help="PIDs to stop (SIGSTOP) for the run and resume after (background training)",
+    )
     return p.parse_args(argv)
 
 
@@ -934,6 +942,7 @@ def assemble_report(
         "mkldnn_bf16_supported": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
         "native_bf16_by_gemm": gemm.native_bf16,
         "threads": torch.get_num_threads(),
+        "paused_pids": len(args.pause),
         "load": {
             "wait": start.wait,
             "start": start.load_start,
@@ -976,6 +985,16 @@ def write_report(
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
+    for pid in args.pause:
+        os.kill(pid, signal.SIGSTOP)
+    try:
+        _main(args, argv)
+    finally:
+        for pid in args.pause:
+            os.kill(pid, signal.SIGCONT)
+
+
+def _main(args: argparse.Namespace, argv: list[str] | None) -> None:
     start = set_up(args)
     ws, data = load_data(args)
     gemm = measure_gemm()

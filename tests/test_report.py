@@ -207,6 +207,19 @@ def test_training_speed_verdicts_follow_the_measured_ratios(tmp_path: Path) -> N
     assert "student step >= 2x eager fp32: **NOT met**" in text and "no-dropout 3.00x" in text
     assert "amx_bf16" in text and "0.20 s at the fp32 GEMM rate" in text
     assert training_speed_section(tmp_path / "none") == []
+    assert "Does the adopted step keep" not in text  # no check run yet
+    check = tmp_path / "dropout_check"
+    check.mkdir()
+    fdes = {("torch", 0): 0.50, ("torch", 1): 0.54, ("native", 0): 0.51, ("native", 1): 0.52}
+    for (impl, seed), fde in fdes.items():
+        summary = {"preset": "cpu", "epochs": 3, "scene": "eth", "seconds_per_epoch": 100.0}
+        summary["best_val"] = {"min_ade": fde / 2, "min_fde": fde}
+        (check / f"{impl}-seed{seed}.json").write_text(json.dumps(summary))
+    (check / "torch-seed0.log.jsonl").write_text("{}\n")  # the logs beside them are not read
+    text = "\n".join(training_speed_section(tmp_path))
+    assert "| native | 1 | 0.260 / 0.520 | 100 |" in text
+    # means 0.520 (torch) and 0.515 (native): 0.005 apart; seeds up to 0.040 apart
+    assert "by 0.005 m against 0.040 m between seeds" in text
 
 
 def test_full_runs_progress_from_logs(tmp_path: Path) -> None:

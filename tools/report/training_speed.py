@@ -12,7 +12,11 @@ KINDS = (("teacher", "teacher H=256 step"), ("student", "student H=16 step"), ("
 TARGET_SPEEDUP = {"teacher": 3.0, "student": 2.0}
 # Variants that train the same model on the same data recipe (dropout, batch size and
 # the frozen-context cache change what is trained, so they cannot be adopted silently).
+# The native masks are dropout at the same rate from another generator, the native
+# context the same function of the batch (scripts/check_dropout.sh, tests).
 SAME_RECIPE = (
+    "native-dropout",
+    "adopted",
     "bf16-autocast",
     "compile-bf16",
     "compile-fp32",
@@ -86,6 +90,56 @@ def _targets(bench: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _dropout_check(results_root: Path) -> list[str]:
+    """scripts/check_dropout.sh: the same short teacher run with torch's and the native
+    masks, two seeds each (val, the best epoch's minADE20 / minFDE20 at K = 8)."""
+    root = results_root / "dropout_check"
+    runs = {}
+    for path in sorted(root.glob("*-seed*.json")):
+        name, number = path.stem.rsplit("-seed", 1)
+        runs[(name, int(number))] = json.loads(path.read_text())
+    if not runs:
+        return []
+    any_run = next(iter(runs.values()))
+    lines = [
+        "",
+        "### Does the adopted step keep the metrics? (`scripts/check_dropout.sh`)",
+        "",
+        f"The same H=256 teacher run (`{any_run['preset']}` preset, {any_run['epochs']} epochs, "
+        f"{any_run['scene']}, one torch thread, beside the background training) with torch's "
+        "dropout masks and with the native ones, two seeds each; val minADE20 / minFDE20 at "
+        "K = 8 of the best epoch (val only: a check of the training tool).",
+        "",
+        "| masks | seed | best val | s per epoch |",
+        "|---|---|---|---|",
+    ]
+    for (impl, seed), r in sorted(runs.items()):
+        v = r["best_val"]
+        lines.append(
+            f"| {impl} | {seed} | {v['min_ade']:.3f} / {v['min_fde']:.3f} | "
+            f"{r['seconds_per_epoch']:.0f} |"
+        )
+    by = {impl: [r for (i, _), r in runs.items() if i == impl] for impl in ("torch", "native")}
+    if all(len(v) == 2 for v in by.values()):
+
+        def mean(rs: list[dict[str, Any]], m: str) -> float:
+            return sum(r["best_val"][m] for r in rs) / len(rs)
+
+        impl_gap = abs(mean(by["native"], "min_fde") - mean(by["torch"], "min_fde"))
+        seed_gap = max(
+            abs(rs[0]["best_val"]["min_fde"] - rs[1]["best_val"]["min_fde"]) for rs in by.values()
+        )
+        means = {}
+        for impl, rs in by.items():
+            means[impl] = f"{mean(rs, 'min_ade'):.3f} / {mean(rs, 'min_fde'):.3f}"
+        lines += [
+            "",
+            f"Means: torch {means['torch']}, native {means['native']}; the masks move minFDE20 "
+            f"by {impl_gap:.3f} m against {seed_gap:.3f} m between seeds of one implementation.",
+        ]
+    return lines
+
+
 def training_speed_section(results_root: Path) -> list[str]:
     path = results_root / "bench_train.json"
     if not path.is_file():
@@ -115,5 +169,10 @@ def training_speed_section(results_root: Path) -> list[str]:
         "`*`: far slower than eager, timed on one batch and left out of later rounds.",
         "",
         *_targets(bench),
+        "* Adopted in training: `adopted` (dropout masks from Philox4x32-10 in native code, "
+        "`cddm.model.dropout`; a frozen encoder's context natively, `cddm.model.fused."
+        "FrozenEncoder`); eager fp32, no compile, the same recipe. Cards record both "
+        '(`precision["dropout"]`, `precision["frozen_encoder"]`).',
+        *_dropout_check(results_root),
     ]
     return lines
