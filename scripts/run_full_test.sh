@@ -10,7 +10,8 @@
 #   cddm      every round of the chosen configuration's student, each at its own K
 # recorded in RESULTS/manifest.jsonl under those run names (split test). Then
 # REGISTRY/<scene> (registry-benchmark/ by default) receives the chosen
-# configuration's student of every round, and the registry is verified.
+# configuration's student of every round, and the registry is verified; each model's
+# seeded answers are recorded for tests/service/test_golden.py (GOLDEN_DIR/<scene>.json).
 # Resumable: finished evaluations are skipped, published versions kept.
 #   nohup scripts/run_full_test.sh > runs/full_test.log 2>&1 &
 set -euo pipefail
@@ -22,6 +23,7 @@ RESULTS="${RESULTS:-results/full}"
 SCENES="${SCENES:-eth hotel univ zara1 zara2}"
 TEACHER_WINDOWS="${TEACHER_WINDOWS:-256}"
 REGISTRY="${REGISTRY:-registry-benchmark}"
+GOLDEN_DIR="${GOLDEN_DIR:-tests/service/golden/benchmark}"
 : "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
 manifest="$RESULTS/manifest.jsonl"
 students=()  # every test window unless WINDOWS is set
@@ -51,4 +53,8 @@ for scene in $SCENES; do
   "$CDDM" registry publish --root "$REGISTRY" --model "$scene" --checkpoint "${cks[@]}" > /dev/null
 done
 "$CDDM" registry verify --root "$REGISTRY"
+mkdir -p "$GOLDEN_DIR"
+for scene in $SCENES; do
+  "$PY" -m tools.golden --registry "$REGISTRY" --model "$scene" --out "$GOLDEN_DIR/$scene.json"
+done
 echo "$(date -u +%H:%M:%S) done"

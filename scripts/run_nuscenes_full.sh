@@ -13,7 +13,8 @@
 #             CHOICE="<target> <lambda>"), written to results/full/nuscenes/choice.txt;
 #             on the official test samples: the teacher at 128 steps (TEACHER_WINDOWS of
 #             them), the DDIM student at K = 4 and 2, every PD and CDDM round at its K;
-#             then registry-benchmark/nuscenes gets the chosen student of every round
+#             then registry-benchmark/nuscenes gets the chosen student of every round,
+#             and its seeded answers are recorded (GOLDEN_DIR/nuscenes.json)
 # One torch thread by default (two runs share the two cores). Finished parts are skipped.
 #   CDDM_NUSCENES_ROOT=... STAGE=pretrain nohup scripts/run_nuscenes_full.sh > runs/ns.log 2>&1 &
 set -euo pipefail
@@ -27,6 +28,7 @@ RUNS="${RUNS:-runs/full}"
 RESULTS="${RESULTS:-results/full}"
 TEACHER_WINDOWS="${TEACHER_WINDOWS:-512}"
 REGISTRY="${REGISTRY:-registry-benchmark}"
+GOLDEN_DIR="${GOLDEN_DIR:-tests/service/golden/benchmark}"
 : "${CDDM_NUSCENES_ROOT:?set CDDM_NUSCENES_ROOT to the nuScenes prediction labels}"
 export OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
 run="$RUNS/nuscenes"; res="$RESULTS/nuscenes"; manifest="$RESULTS/manifest.jsonl"
@@ -82,5 +84,8 @@ if want test; then
   mapfile -t cks < <(cut -f2 <<< "$rounds")
   "$CDDM" registry publish --root "$REGISTRY" --model nuscenes --checkpoint "${cks[@]}" > /dev/null
   "$CDDM" registry verify --root "$REGISTRY"
+  mkdir -p "$GOLDEN_DIR"
+  "$PY" -m tools.golden --registry "$REGISTRY" --model nuscenes \
+    --request tests/service/golden/request_vehicle.json --out "$GOLDEN_DIR/nuscenes.json"
 fi
 echo "$(stamp) done ($STAGE)"

@@ -7,7 +7,9 @@
 # until the sweep is complete; or CHOICE="<target> <lambda>"). A serving model: it has
 # seen parts of every scene, so it never enters the benchmark tables.
 # The new model is built and verified in a staging registry first; only then does it
-# replace DEST/pedestrian (the old versions stay in git's history). Resumable.
+# replace DEST/pedestrian (the old versions stay in git's history), and its pinned
+# answers (tests/service/test_golden.py) are recorded anew (GOLDEN; by default only
+# for the shipped registry/pedestrian). Resumable.
 #   CDDM_DATA_ROOT=... nohup scripts/ship_full_registry.sh > runs/ship.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,6 +21,9 @@ RESULTS="${RESULTS:-results/full}"
 DEST="${DEST:-registry}"
 MODEL="${MODEL:-pedestrian}"
 THREADS="${THREADS:-1}"
+default_golden=""
+[ "$DEST" = registry ] && [ "$MODEL" = pedestrian ] && default_golden=tests/service/golden/shipped_answers.json
+GOLDEN="${GOLDEN:-$default_golden}"
 : "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
 export OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
 stamp() { date -u +%H:%M:%S; }
@@ -49,6 +54,7 @@ mv "$fresh/$MODEL" "$DEST/$MODEL"
 rm -rf "${DEST:?}/$MODEL.old" "$fresh"
 "$CDDM" registry verify --root "$DEST"
 "$CDDM" registry list --root "$DEST"
+[ -z "$GOLDEN" ] || "$PY" -m tools.golden --registry "$DEST" --model "$MODEL" --out "$GOLDEN"
 mkdir -p "$RESULTS/all"
 cp "$run/cpd-$target-lam$lam/summary.json" "$RESULTS/all/cpd-train.json"
 echo "$target $lam" > "$RESULTS/all/choice.txt"

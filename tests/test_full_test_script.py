@@ -4,6 +4,7 @@ registry-benchmark/ built from the chosen student of every round."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -35,6 +36,7 @@ def test_full_test_driver_evaluates_once_and_publishes(
         "WINDOWS": "8",
         "TEACHER_WINDOWS": "4",
         "REGISTRY": str(reg),
+        "GOLDEN_DIR": str(tmp_path / "golden"),
         "CDDM_DATA_ROOT": str(synthetic_root),
         "CDDM": str(Path(sys.executable).parent / "cddm"),
         "PY": sys.executable,
@@ -71,3 +73,6 @@ def test_full_test_driver_evaluates_once_and_publishes(
     assert registry.models() == ["eth"]
     assert set(registry.servable("eth")) == {4, 2}
     assert all(registry.card("eth", v).lam == 0.5 for v in registry.versions("eth"))
+    answers = json.loads((tmp_path / "golden" / "eth.json").read_text())  # pinned answers
+    assert [a["model"] for a in answers.values()] == ["eth", "eth"]
+    assert {a["version"] for a in answers.values()} == set(registry.servable("eth").values())

@@ -5,6 +5,7 @@ shipped model, whose every version is a sealed student of the new chain."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -40,6 +41,7 @@ def test_ship_rebuilds_the_pedestrian_model_from_the_chosen_chain(
         "RUNS": str(runs),
         "RESULTS": str(tmp_path / "results"),
         "DEST": str(dest),
+        "GOLDEN": str(tmp_path / "answers.json"),
         "CDDM_DATA_ROOT": str(five_scenes),
         "CDDM": str(Path(sys.executable).parent / "cddm"),
         "PY": sys.executable,
@@ -75,3 +77,8 @@ def test_ship_rebuilds_the_pedestrian_model_from_the_chosen_chain(
     assert all(c.weights_sha256 != old[v] for v, c in rounds.items())
     assert sorted(p.name for p in dest.iterdir()) == ["pedestrian"]  # no staging left behind
     assert (tmp_path / "results" / "all" / "choice.txt").read_text().split() == ["paper", "0.25"]
+    # the new model's seeded answers, recorded for the pinned-answer test
+    answers = json.loads((tmp_path / "answers.json").read_text())
+    assert {a["version"] for a in answers.values()} == {
+        v for v, c in rounds.items() if c.steps in (4, 2)
+    }

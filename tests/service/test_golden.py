@@ -1,10 +1,18 @@
-"""The shipped registry keeps serving the same seeded answers.
+"""The served registries keep serving the same seeded answers.
 
-``golden/shipped_answers.json`` was recorded from the shipped ``registry/`` with
-``golden/request.json`` (three agents, one with a short history, N = 5,
-seed 7) at K = 4 and K = 2 before the package layout changed; it may only be
-re-recorded when the shipped registry itself is rebuilt. REST and gRPC must
-both reproduce it.
+Each case is a registry model, a request and its pinned answers at K = 4 and 2,
+recorded with ``python -m tools.golden`` (which serves the registry and posts the
+request over REST) and re-recorded only when that registry itself is rebuilt:
+
+* the shipped ``registry/``: ``pedestrian`` with ``golden/request.json`` (three
+  agents, one with a short history, N = 5, seed 7; recorded before the package
+  layout changed) and ``vehicle`` with ``golden/request_vehicle.json`` (the same at
+  2 Hz, vehicle speeds);
+* ``registry-benchmark/`` (issue 11 and 14's models, one per benchmark scene): every
+  ``golden/benchmark/<model>.json`` there is, with the pedestrian request (nuScenes:
+  the vehicle request); ``CDDM_REGISTRY=registry-benchmark cddm serve`` serves them.
+
+REST and gRPC, on the PyTorch and the fused sampler, must all reproduce them.
 """
 
 from __future__ import annotations
@@ -23,68 +31,120 @@ from service.proto import load
 from tests.service.conftest import LiveService, settings_for
 
 GOLDEN = Path(__file__).parent / "golden"
-SHIPPED = Path(__file__).resolve().parents[2] / "registry"
-REQUEST = json.loads((GOLDEN / "request.json").read_text())
-ANSWERS = json.loads((GOLDEN / "shipped_answers.json").read_text())
+ROOT = Path(__file__).resolve().parents[2]
+PED, VEH = GOLDEN / "request.json", GOLDEN / "request_vehicle.json"
+# (registry, model, request, pinned answers)
+CASES = [
+    ("registry", "pedestrian", PED, GOLDEN / "shipped_answers.json"),
+    ("registry", "vehicle", VEH, GOLDEN / "vehicle_answers.json"),
+] + [
+    ("registry-benchmark", p.stem, VEH if p.stem == "nuscenes" else PED, p)
+    for p in sorted((GOLDEN / "benchmark").glob("*.json"))
+]
 # On the machine that recorded them the answers are bit for bit the same; another CPU
 # (other kernels, other summation order) may differ in the last float32 digits of
-# positions up to ~10 m. 0.1 mm still pins every sample.
+# positions up to ~100 m. 0.1 mm still pins every sample.
 ATOL_M = 1e-4
 FUSED_BUILT = pytest.mark.skipif(not fused.available(), reason="cddm.model._fused not built")
-
-
 SAMPLERS = ["torch", pytest.param("fused", marks=FUSED_BUILT)]
+HEAD = ("model", "version", "steps", "num_samples", "dt", "horizon")
 
 
 @pytest.fixture(scope="module", params=SAMPLERS)
-def shipped(request: pytest.FixtureRequest) -> Iterator[LiveService]:
-    """The shipped registry served by each sampler: the same answers on both paths."""
-    svc = LiveService(settings_for(SHIPPED, default_model="pedestrian", sampler=request.param))
-    svc.wait_ready()
-    r = httpx.get(f"http://127.0.0.1:{svc.running.http_port}/v1/models", timeout=10)
-    assert {m["sampler"] for m in r.json()["models"]} == {request.param}
-    yield svc
-    svc.stop()
+def sampler(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+@pytest.fixture(scope="module")
+def services(sampler: str) -> Iterator[dict[str, LiveService]]:
+    """Each registry the cases name, served by ``sampler`` (started once, when asked)."""
+    running: dict[str, LiveService] = {}
+
+    class Lazy(dict[str, LiveService]):
+        def __missing__(self, registry: str) -> LiveService:
+            root = ROOT / registry
+            assert root.is_dir(), f"{registry}/ has pinned answers but is not in the repository"
+            default = next(m for reg, m, _, _ in CASES if reg == registry)
+            svc = LiveService(settings_for(root, default_model=default, sampler=sampler))
+            svc.wait_ready()
+            r = httpx.get(f"http://127.0.0.1:{svc.running.http_port}/v1/models", timeout=10)
+            assert {m["sampler"] for m in r.json()["models"]} == {sampler}
+            running[registry] = self[registry] = svc
+            return svc
+
+    yield Lazy()
+    for svc in running.values():
+        svc.stop()
 
 
 def _samples(answer: dict) -> dict[str, np.ndarray]:
     return {p["id"]: np.asarray(p["samples"], np.float32) for p in answer["predictions"]}
 
 
-@pytest.mark.parametrize("steps", ["4", "2"])
-def test_rest_answer_is_pinned(shipped: LiveService, steps: str) -> None:
+def _cases() -> list[pytest.param]:
+    out = []
+    for registry, model, request, answers in CASES:
+        for k in json.loads(answers.read_text()):
+            out.append(pytest.param(registry, model, request, answers, k, id=f"{model}-k{k}"))
+    return out
+
+
+@pytest.mark.parametrize(("registry", "model", "request_file", "answers", "steps"), _cases())
+def test_rest_answer_is_pinned(
+    services: dict[str, LiveService],
+    registry: str,
+    model: str,
+    request_file: Path,
+    answers: Path,
+    steps: str,
+) -> None:
+    svc = services[registry]
+    request, want = json.loads(request_file.read_text()), json.loads(answers.read_text())[steps]
     r = httpx.post(
-        f"http://127.0.0.1:{shipped.running.http_port}/v1/predict",
-        json={**REQUEST, "steps": int(steps)},
+        f"http://127.0.0.1:{svc.running.http_port}/v1/predict",
+        json={**request, "model": model, "steps": int(steps)},
         timeout=30,
     )
     assert r.status_code == 200, r.text
-    got, want = r.json(), ANSWERS[steps]
-    assert {k: got[k] for k in ("model", "version", "steps", "num_samples", "dt", "horizon")} == {
-        k: want[k] for k in ("model", "version", "steps", "num_samples", "dt", "horizon")
-    }
+    got = r.json()
+    assert {k: got[k] for k in HEAD} == {k: want[k] for k in HEAD}
     g, w = _samples(got), _samples(want)
-    assert list(g) == list(w) == ["p1", "p2", "p3"]
+    assert list(g) == list(w) == [a["id"] for a in request["agents"]]
     for aid in w:
-        assert g[aid].shape == (5, 12, 2)
+        assert g[aid].shape == (request["num_samples"], want["horizon"], 2)
         np.testing.assert_allclose(g[aid], w[aid], rtol=0, atol=ATOL_M)
 
 
-@pytest.mark.parametrize("steps", ["4", "2"])
-def test_grpc_answer_is_pinned(shipped: LiveService, steps: str) -> None:
+@pytest.mark.parametrize(("registry", "model", "request_file", "answers", "steps"), _cases())
+def test_grpc_answer_is_pinned(
+    services: dict[str, LiveService],
+    registry: str,
+    model: str,
+    request_file: Path,
+    answers: Path,
+    steps: str,
+) -> None:
+    svc = services[registry]
+    request, want = json.loads(request_file.read_text()), json.loads(answers.read_text())[steps]
     pb2, pb2_grpc = load()
     agents = [
         pb2.Agent(id=a["id"], history=[v for p in a["history"] for v in p])
-        for a in REQUEST["agents"]
+        for a in request["agents"]
     ]
     req = pb2.PredictRequest(
-        agents=agents, steps=int(steps), num_samples=REQUEST["num_samples"], seed=REQUEST["seed"]
+        model=model,
+        agents=agents,
+        steps=int(steps),
+        num_samples=request["num_samples"],
+        seed=request["seed"],
     )
-    with grpc.insecure_channel(f"127.0.0.1:{shipped.running.grpc_port}") as ch:
+    with grpc.insecure_channel(f"127.0.0.1:{svc.running.grpc_port}") as ch:
         res = pb2_grpc.TrajectoryPredictorStub(ch).Predict(req, timeout=30)
-    want = ANSWERS[steps]
     assert res.version == want["version"]
     w = _samples(want)
+    shape = (request["num_samples"], want["horizon"], 2)
+    assert [p.id for p in res.predictions] == list(w)
     for p in res.predictions:
-        got = np.asarray(p.samples, np.float32).reshape(5, 12, 2)
-        np.testing.assert_allclose(got, w[p.id], rtol=0, atol=ATOL_M)
+        np.testing.assert_allclose(
+            np.asarray(p.samples, np.float32).reshape(shape), w[p.id], rtol=0, atol=ATOL_M
+        )

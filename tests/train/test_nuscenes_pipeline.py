@@ -128,6 +128,7 @@ def test_the_vehicle_driver_runs_every_stage_and_chooses_on_its_own_val(
         "WINDOWS": "8",
         "TEACHER_WINDOWS": "4",
         "REGISTRY": str(reg),
+        "GOLDEN_DIR": str(tmp_path / "golden"),
         "CDDM_NUSCENES_ROOT": str(root),
         "CDDM": str(Path(sys.executable).parent / "cddm"),
         "PY": sys.executable,
