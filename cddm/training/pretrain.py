@@ -131,20 +131,13 @@ def _start(
         ema_decay=cfg.ema_decay,
         total_steps=cfg.epochs * batches,
     )
-    frozen_context = None
-    if encoder_from is not None:
-        frozen_context = fused.frozen_context(
-            model.encoder, device, resolve_precision(cfg.precision, device)
-        )
-        how = "native" if frozen_context is not None else "torch"
-        card = card.with_(precision={**(card.precision or {}), "frozen_encoder": how})
     run = _Run(
         cfg=cfg,
         card=card,
         learner=Learner(model, optim),
         gen=torch.Generator().manual_seed(cfg.seed),
         frozen_encoder=encoder_from is not None,
-        frozen_context=frozen_context,
+        frozen_context=None,  # set below, from the weights the run trains with
         device=device,
         per_epoch=per_epoch,
         batches_per_epoch=batches,
@@ -168,6 +161,12 @@ def _start(
         if "global_rng" in tensors:  # dropout's generator
             torch.set_rng_state(tensors["global_rng"])
         run.meta = {k: v for k, v in meta.items() if k != "train_config"}
+    if encoder_from is not None:  # after the state: the encoder it holds is the one to fold
+        run.frozen_context = fused.frozen_context(
+            model.encoder, device, resolve_precision(cfg.precision, device)
+        )
+        how = "native" if run.frozen_context is not None else "torch"
+        run.card = card.with_(precision={**(card.precision or {}), "frozen_encoder": how})
     return run
 
 
