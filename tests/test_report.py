@@ -498,3 +498,10 @@ def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path
     assert "| Baseline (H=256) | 128 | 0.47 / 0.76 | 0.328 / 0.400 |" in text
     assert "| PD (H=16) | 4 | 0.62 / 1.09 | not run yet |" in text
     assert (out.parent / "nuscenes_steps.png").stat().st_size > 0
+    assert "Constant velocity" not in text
+    cv = {"nuscenes": {s: {"ade": 1.5, "fde": 3.25, "windows": 5466} for s in ("val", "test")}}
+    (results / "cv_baseline.json").write_text(json.dumps(cv))
+    text = write_results(results, out).read_text()
+    assert (
+        "| Constant velocity (no parameters, one future) | – | – | 1.500 / 3.250 | 5,466 |" in text
+    )

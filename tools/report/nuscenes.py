@@ -97,6 +97,13 @@ def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
         p = f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "–"
         size = 256 if run == "baseline" else 16
         lines.append(f"| {method} (H={size}) | {k} | {p} | {cell} | {windows} | {goal} |")
+    cv_path = results_root / "cv_baseline.json"
+    if cv_path.is_file():  # scripts/cv_baseline.py: a floor every model must beat
+        cv = json.loads(cv_path.read_text())["nuscenes"]["test"]
+        lines.append(
+            f"| Constant velocity (no parameters, one future) | – | – | "
+            f"{cv['ade']:.3f} / {cv['fde']:.3f} | {cv['windows']:,} | – |"
+        )
     if docs is not None and _plot(test, docs / "nuscenes_steps.png"):
         lines += ["", "![nuScenes accuracy against steps](nuscenes_steps.png)"]
     return lines
