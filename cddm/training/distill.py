@@ -486,7 +486,9 @@ def card_template(
 ) -> Card:
     """The fields every card of the run shares; each round sets its role, steps and round
     (``teacher``: how the frozen encoder's context was computed is recorded)."""
-    native = teacher is not None and frozen_encode(teacher) is not None
+    native = False  # the caller's teacher is read where it is, not moved
+    if teacher is not None:
+        native = fused.frozen_context(teacher.encoder, device, "fp32") is not None
     return Card(
         role="student",
         steps=teacher_steps,
@@ -746,7 +748,7 @@ def distill(
         },
     )
     _check_clash(out, schedule_k, registry, model_name)
-    template = card_template(cfg, origin, teacher_steps, device, teacher.to(device))
+    template = card_template(cfg, origin, teacher_steps, device, teacher)
     conv = "paper" if cfg.target == "paper" else "standard"
     chain = _Chain(
         cfg=cfg,

@@ -223,6 +223,13 @@ def test_rounds_publish_and_resume(tmp_path: Path, pretrained, synthetic_windows
     assert card.config.sampler == ("paper" if target == "paper" else "standard")
     assert reg.card("ped", "r02-teacher-k2").role == "teacher"
     assert reg.verify() == []
+    # how the run drew its dropout masks and its frozen encoder's context
+    from cddm.model import dropout, fused
+
+    assert card.precision is not None
+    assert card.precision["dropout"] == dropout.impl_for("cpu", "fp32")
+    native = fused.encoder_unsupported(teacher.encoder) is None
+    assert card.precision["frozen_encoder"] == ("native" if native else "torch")
     # Running again skips finished rounds (and does not re-publish).
     again = distill(
         cfg,
