@@ -89,6 +89,14 @@ def _cases() -> list[pytest.param]:
     return out
 
 
+def _case(
+    services: dict[str, LiveService], registry: str, request_file: Path, answers: Path, steps: str
+) -> tuple[LiveService, dict, dict]:
+    """The service of a case's registry, its request and its pinned answer at ``steps``."""
+    request, want = json.loads(request_file.read_text()), json.loads(answers.read_text())[steps]
+    return services[registry], request, want
+
+
 @pytest.mark.parametrize(("registry", "model", "request_file", "answers", "steps"), _cases())
 def test_rest_answer_is_pinned(
     services: dict[str, LiveService],
@@ -98,8 +106,7 @@ def test_rest_answer_is_pinned(
     answers: Path,
     steps: str,
 ) -> None:
-    svc = services[registry]
-    request, want = json.loads(request_file.read_text()), json.loads(answers.read_text())[steps]
+    svc, request, want = _case(services, registry, request_file, answers, steps)
     r = httpx.post(
         f"http://127.0.0.1:{svc.running.http_port}/v1/predict",
         json={**request, "model": model, "steps": int(steps)},
@@ -124,8 +131,7 @@ def test_grpc_answer_is_pinned(
     answers: Path,
     steps: str,
 ) -> None:
-    svc = services[registry]
-    request, want = json.loads(request_file.read_text()), json.loads(answers.read_text())[steps]
+    svc, request, want = _case(services, registry, request_file, answers, steps)
     pb2, pb2_grpc = load()
     agents = [
         pb2.Agent(id=a["id"], history=[v for p in a["history"] for v in p])
