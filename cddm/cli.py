@@ -86,7 +86,7 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
     from cddm.training.pretrain import pretrain
 
     cfg = get_preset(args.preset).for_role(role)
-    cfg = cfg.override(epochs=args.epochs, seed=args.seed)
+    cfg = cfg.override(epochs=args.epochs, seed=args.seed, val_windows=args.val_windows)
     data = _load_data(args)
     info = pretrain(
         cfg,
@@ -396,6 +396,12 @@ def _training_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="cpu", help="smoke | cpu | full | gpu | paper")
     p.add_argument("--out", required=True, help="run directory (resumes if it has state/)")
     p.add_argument("--epochs", type=int, default=None, help="override the preset's epochs")
+    p.add_argument(
+        "--val-windows",
+        type=int,
+        default=None,
+        help="override the preset's val subset for selection (a larger one is less noisy)",
+    )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still written)")
     p.add_argument("--device", default="cpu", help="where to train: cpu (default) or cuda")

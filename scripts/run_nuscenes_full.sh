@@ -27,6 +27,9 @@ PRESET="${PRESET:-full}"             # training and distillation preset
 RUNS="${RUNS:-runs/full}"
 RESULTS="${RESULTS:-results/full}"
 TEACHER_WINDOWS="${TEACHER_WINDOWS:-512}"
+# val windows that select the epoch: 512 of the 4,936 (the preset's 128 / 256 move the
+# vehicles' minADE by about +-0.04 m from epoch to epoch by sampling noise alone)
+VAL_WINDOWS="${VAL_WINDOWS:-512}"
 REGISTRY="${REGISTRY:-registry-benchmark}"
 GOLDEN_DIR="${GOLDEN_DIR:-tests/service/golden/benchmark}"
 : "${CDDM_NUSCENES_ROOT:?set CDDM_NUSCENES_ROOT to the nuScenes prediction labels}"
@@ -43,11 +46,12 @@ keep() {  # the run's summary, log and best card next to the results
 want() { [ "$STAGE" = all ] || [ "$STAGE" = "$1" ]; }
 if want pretrain; then
   echo "$(stamp) teacher nuscenes"
-  "$CDDM" train "${data[@]}" --role teacher --preset "$PRESET" --out "$run/teacher" --no-progress
+  "$CDDM" train "${data[@]}" --role teacher --preset "$PRESET" --out "$run/teacher" --no-progress \
+    --val-windows "$VAL_WINDOWS"
   keep teacher
   echo "$(stamp) student nuscenes"
   "$CDDM" train "${data[@]}" --role student --preset "$PRESET" --out "$run/student" \
-    --encoder-from "$run/teacher/best" --no-progress
+    --encoder-from "$run/teacher/best" --no-progress --val-windows "$VAL_WINDOWS"
   keep student
 fi
 if want pd; then

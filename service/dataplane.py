@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cddm.data.features import Batch, batch_from_positions
+from cddm.data.features import Batch, Placement, batch_from_positions
 from cddm.model.fused import FusedPlan
 from cddm.model.inference import InferencePlan
 from cddm.model.trajectory import ModelConfig
@@ -78,6 +78,8 @@ def positions_batch(
         history=config.history,
         horizon=config.horizon,
         std=config.standardisation,
+        frame=config.frame,
+        cv_residual=config.cv_residual,
     )
 
 
@@ -87,7 +89,7 @@ class _PieceState:
 
     plan: InferencePlan
     noise: Tensor
-    context: dict[int, tuple[Tensor, Tensor]] = field(default_factory=dict)  # by first row
+    context: dict[int, tuple[Tensor, Placement]] = field(default_factory=dict)  # by first row
     state: dict[int, Tensor] = field(default_factory=dict)  # z after the last piece
 
 
@@ -359,7 +361,7 @@ class DataPlane:
             z = st.noise[rows]
         else:
             z = st.state.pop(piece.row)
-        cond_f, origin = st.context[piece.row]
+        cond_f, placement = st.context[piece.row]
         last = piece.stop == work.steps
         out = plan.advance(
             z,
@@ -367,7 +369,7 @@ class DataPlane:
             steps=work.steps,
             start=piece.start,
             stop=piece.stop,
-            origin=origin if last else None,
+            placement=placement if last else None,
         )
         if not last:
             st.state[piece.row] = out

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Final
+from typing import Final, NamedTuple
 
 import numpy as np
 import torch
@@ -38,6 +38,22 @@ diffusion target is O(1) without rescaling."""
 
 STATE_DIM: Final = 8
 """Per-step features: rel. position (2), velocity (2), acceleration (2), heading (2)."""
+
+FRAMES: Final = ("world", "heading")
+"""The frame a model sees each agent in. ``world``: the world's axes, every training
+window rotated at random about the agent's current position (MID's pedestrians); the
+model has to learn that the world's orientation carries no information. ``heading``:
+rotated about the current position so that the agent's current heading is +x (the
+agent-centric frame of vehicle forecasting); the model's answer is rotated back. The
+vehicles' frame (``scripts/frame_ab.py`` compares the two on nuScenes val)."""
+
+HEADING_MIN_SPEED: Final = 0.5
+"""m/s; below it the last step's displacement is annotation noise rather than a heading,
+and the heading frame falls back to the whole observed history's displacement."""
+
+HEADING_MIN_TRAVEL: Final = 0.5
+"""m; the whole history's displacement below which an agent has no heading to align
+(the world's axes are kept)."""
 
 
 @dataclass(frozen=True)
@@ -230,6 +246,15 @@ class Batch:
             (possibly rotated) world frame (zeros at inference).
         origin: float32 ``[B, 2]`` ego current position (world m); rotation is
             about this point, so it is unchanged by augmentation.
+        rotation: float32 ``[B, 2, 2]``, the rotation (world offsets to the model's
+            frame) that :func:`batch_from_positions` applied to a ``heading``-frame
+            model's inputs, undone on its answers (:attr:`placement`); None when the
+            inputs are in the caller's frame (every training batch: there the
+            rotation is part of the window).
+        drift: float32 ``[B, 2]``, for a model that predicts the deviation from
+            constant velocity (``cv_residual``): the ego's last observed step (m per
+            step, in the batch's frame; 0 without one), which ``fut_vel`` excludes and
+            the model's positions get back (:attr:`placement`); else None.
     """
 
     hist: Tensor
@@ -239,6 +264,8 @@ class Batch:
     fut_vel: Tensor
     fut_pos: Tensor
     origin: Tensor
+    rotation: Tensor | None = None
+    drift: Tensor | None = None
 
     def __post_init__(self) -> None:
         b = self.hist.shape[0]
@@ -260,6 +287,20 @@ class Batch:
                     f"Batch.{name}: got {tuple(tensor.shape)} {tensor.dtype}, "
                     f"expected {shape} {dtype}"
                 )
+        if self.rotation is not None and (
+            tuple(self.rotation.shape) != (b, 2, 2) or self.rotation.dtype != torch.float32
+        ):
+            raise ValueError(
+                f"Batch.rotation: got {tuple(self.rotation.shape)} {self.rotation.dtype}, "
+                f"expected {(b, 2, 2)} torch.float32"
+            )
+        if self.drift is not None and (
+            tuple(self.drift.shape) != (b, 2) or self.drift.dtype != torch.float32
+        ):
+            raise ValueError(
+                f"Batch.drift: got {tuple(self.drift.shape)} {self.drift.dtype}, "
+                f"expected {(b, 2)} torch.float32"
+            )
         if m < 1:
             raise ValueError("Batch.nbr needs at least one (possibly empty) neighbour slot")
         if t < 1 or p < 1:
@@ -267,6 +308,11 @@ class Batch:
 
     def __len__(self) -> int:
         return int(self.hist.shape[0])
+
+    @property
+    def placement(self) -> Placement:
+        """How the model's positions for this batch map to the caller's world."""
+        return Placement(self.origin, self.rotation, self.drift)
 
     def to(self, device: torch.device | str) -> Batch:
         """Copy of the batch with every tensor on ``device``."""
@@ -278,6 +324,8 @@ class Batch:
             fut_vel=self.fut_vel.to(device),
             fut_pos=self.fut_pos.to(device),
             origin=self.origin.to(device),
+            rotation=None if self.rotation is None else self.rotation.to(device),
+            drift=None if self.drift is None else self.drift.to(device),
         )
 
 
@@ -289,14 +337,18 @@ def _make_batch(
     fut: Tensor,
     dt: float,
     std: Standardisation,
+    cv_residual: bool = False,
 ) -> Batch:
     """Features from world positions: ego ``[B, T, 2]``, nbr ``[B, M, T, 2]``, fut ``[B, P, 2]``.
 
     The training batches' inputs (serving computes the same in NumPy,
-    :func:`batch_from_positions`).
+    :func:`batch_from_positions`). ``cv_residual``: the target is the future's
+    deviation from holding the last observed step (:func:`last_step`).
     """
     origin = ego[:, -1, :]
-    fut_pos, fut_vel = fut, future_velocity(fut, origin, dt, std)
+    drift = last_step(ego, ego_mask) if cv_residual else None
+    ahead = 0 if drift is None else _ahead(fut.shape[-2]) * drift[:, None, :]
+    fut_pos, fut_vel = fut, future_velocity(fut - ahead, origin, dt, std)
     return Batch(
         hist=state_features(ego, ego_mask, origin, dt, std),
         hist_mask=ego_mask,
@@ -305,7 +357,28 @@ def _make_batch(
         fut_vel=fut_vel,
         fut_pos=fut_pos,
         origin=origin,
+        drift=drift,
     )
+
+
+def _ahead(steps: int) -> Tensor:
+    """``[P, 1]`` float32 1..P: how many steps ahead each future step is."""
+    return torch.arange(1, steps + 1, dtype=torch.float32)[:, None]
+
+
+def last_step(ego: Tensor | np.ndarray, mask: Tensor | np.ndarray) -> Tensor:
+    """float32 ``[B, 2]``: each ego's last observed step ``p_T - p_{T-1}`` (m) where both
+    points are observed, else 0; the constant-velocity future that a ``cv_residual``
+    model predicts the deviation from is ``p_T + k * last_step``. From ``ego`` [B, T, 2]
+    and bool ``mask`` [B, T] (torch or NumPy: the same float32 values)."""
+    ego_np = np.asarray(ego, np.float32)
+    mask_np = np.asarray(mask, bool)
+    b = ego_np.shape[0]
+    if ego_np.shape[1] < 2:
+        return torch.zeros(b, 2)
+    both = mask_np[:, -1] & mask_np[:, -2]
+    step = np.where(both[:, None], ego_np[:, -1] - ego_np[:, -2], np.float32(0.0))
+    return torch.from_numpy(np.ascontiguousarray(step, np.float32))
 
 
 def random_rotations(n: int, generator: torch.Generator | None) -> Tensor:
@@ -313,6 +386,82 @@ def random_rotations(n: int, generator: torch.Generator | None) -> Tensor:
     theta = torch.rand(n, generator=generator, dtype=torch.float64) * (2.0 * math.pi)
     c, s = torch.cos(theta), torch.sin(theta)
     return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2).float()
+
+
+def heading_rotations_np(pos: np.ndarray, mask: np.ndarray, dt: float) -> np.ndarray:
+    """float32 ``[B, 2, 2]`` rotations ``R`` taking world offsets to each agent's heading
+    frame (``R @ d`` for a column offset ``d``): the agent's heading becomes +x.
+
+    Args:
+        pos: ``[B, T, 2]`` world positions, the last step the current (observed) one;
+            values at masked steps are ignored. mask: bool ``[B, T]``.
+
+    The heading is the last step's displacement where both ends are observed and the
+    speed is at least :data:`HEADING_MIN_SPEED`; else the displacement from the first
+    observed point, if at least :data:`HEADING_MIN_TRAVEL`; else none (identity).
+    Computed in float64 from positions only: a served request and a training window
+    of the same positions get the same frame.
+    """
+    pos = np.asarray(pos, np.float64)
+    mask = np.asarray(mask, bool)
+    b, t = mask.shape
+    cur = pos[:, -1]
+    step = np.zeros_like(cur)
+    step_ok = np.zeros(b, bool)
+    if t > 1:
+        step = cur - np.where(mask[:, -2:-1], pos[:, -2], cur)
+        step_ok = mask[:, -2] & (np.hypot(step[:, 0], step[:, 1]) >= HEADING_MIN_SPEED * dt)
+    first = pos[np.arange(b), np.argmax(mask, axis=1)]
+    travel = cur - first
+    travel_ok = np.hypot(travel[:, 0], travel[:, 1]) >= HEADING_MIN_TRAVEL
+    d = np.where(step_ok[:, None], step, np.where(travel_ok[:, None], travel, [1.0, 0.0]))
+    norm = np.hypot(d[:, 0], d[:, 1])
+    c, s = d[:, 0] / norm, d[:, 1] / norm  # cos and sin of the heading: R is its inverse
+    return np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], -2).astype(np.float32)
+
+
+def into_frame_np(
+    ego: np.ndarray, nbr: np.ndarray, origin: np.ndarray, rotation: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``ego`` [B, T, 2] and ``nbr`` [B, M, T, 2] rotated by ``rotation`` [B, 2, 2] about
+    ``origin`` [B, 2] (float32; NaN at masked steps stays NaN, and ignored)."""
+    o = origin[:, None, :]
+    ego_r = o + np.einsum("bij,btj->bti", rotation, ego - o)
+    nbr_r = o[:, None] + np.einsum("bij,bmtj->bmti", rotation, nbr - o[:, None])
+    return ego_r.astype(np.float32, copy=False), nbr_r.astype(np.float32, copy=False)
+
+
+class Placement(NamedTuple):
+    """Where a model's positions lie in the caller's world: the agents' current
+    positions ``origin`` [B, 2]; the rotation ``rotation`` [B, 2, 2] (world offsets to
+    the model's frame) that :func:`batch_from_positions` applied, or None; and the
+    constant-velocity ``drift`` [B, 2] (m per step, model frame) that a ``cv_residual``
+    model's positions exclude, or None."""
+
+    origin: Tensor
+    rotation: Tensor | None = None
+    drift: Tensor | None = None
+
+    def to_world(self, pos: Tensor) -> Tensor:
+        """``pos`` [B, ..., P, 2], the model's positions (about ``origin``), in world metres."""
+        if self.drift is not None:
+            pos = pos + _ahead(pos.shape[-2]) * self.drift.reshape(
+                pos.shape[0], *([1] * (pos.dim() - 2)), 2
+            )
+        if self.rotation is None:
+            return pos
+        b = pos.shape[0]
+        o = self.origin.reshape(b, *([1] * (pos.dim() - 2)), 2)
+        off = (pos - o).reshape(b, -1, 2)
+        return o + torch.einsum("bji,bnj->bni", self.rotation, off).reshape(pos.shape)
+
+    def rows(self, sl: slice) -> Placement:
+        """The placement of rows ``sl``."""
+        return Placement(
+            self.origin[sl],
+            None if self.rotation is None else self.rotation[sl],
+            None if self.drift is None else self.drift[sl],
+        )
 
 
 def collate(
@@ -324,15 +473,23 @@ def collate(
     dt: float = DT,
     max_neighbours: int | None = None,
     std: Standardisation = PEDESTRIAN,
+    frame: str = "world",
+    cv_residual: bool = False,
 ) -> Batch:
     """Gather windows ``idx`` (int ``[B]``) of ``ws`` into a :class:`Batch`.
 
     Neighbours are padded to the batch maximum ``M`` (at least 1); with
     ``max_neighbours`` only the nearest ones at t0 are kept (the WindowSet
-    stores them nearest first). With ``rotate``, each window is rotated by an
-    angle drawn uniformly in [0, 2*pi) from ``generator`` about the ego's
-    current position (ego history, neighbour histories and future together).
+    stores them nearest first). ``frame`` (:data:`FRAMES`) ``world``: with
+    ``rotate``, each window is rotated by an angle drawn uniformly in [0, 2*pi)
+    from ``generator`` about the ego's current position (ego history, neighbour
+    histories and future together); ``heading``: each window is rotated into its
+    ego's heading frame (:func:`heading_rotations_np`), with or without ``rotate``.
+    ``cv_residual``: ``fut_vel`` is the deviation from constant velocity
+    (:attr:`Batch.drift`).
     """
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
     b = idx.shape[0]
     starts = ws.nbr_offsets[idx]
@@ -355,15 +512,19 @@ def collate(
     fut = torch.from_numpy(ws.fut[idx])
     nbr = torch.from_numpy(nbr_np)
     nbr_mask = torch.from_numpy(nbr_mask_np)
-    if rotate:
+    rot = None
+    if frame == "heading":
+        rot = torch.from_numpy(heading_rotations_np(ws.hist[idx], ws.hist_mask[idx], dt))
+    elif rotate:
         rot = random_rotations(b, generator)  # [B, 2, 2]
+    if rot is not None:
         origin = ego[:, -1, :]
         ego = origin[:, None] + torch.einsum("bij,btj->bti", rot, ego - origin[:, None])
         fut = origin[:, None] + torch.einsum("bij,btj->bti", rot, fut - origin[:, None])
         nbr = origin[:, None, None] + torch.einsum(
             "bij,bmtj->bmti", rot, nbr - origin[:, None, None]
         )
-    return _make_batch(ego, ego_mask, nbr, nbr_mask, fut, dt, std)
+    return _make_batch(ego, ego_mask, nbr, nbr_mask, fut, dt, std, cv_residual)
 
 
 def batch_from_positions(
@@ -376,6 +537,8 @@ def batch_from_positions(
     history: int = OBS_LEN,
     horizon: int = PRED_LEN,
     std: Standardisation = PEDESTRIAN,
+    frame: str = "world",
+    cv_residual: bool = False,
 ) -> Batch:
     """Inference batch from raw world positions (m); ``fut_vel``/``fut_pos`` are zeros.
 
@@ -385,7 +548,11 @@ def batch_from_positions(
         nbr_hist: ``[B, M, T, 2]`` (``M`` may be 0); masked values may be NaN.
         nbr_mask: bool ``[B, M, T]``.
         dt: seconds per step.
-        history, horizon, std: the model's (its card's) steps and scales.
+        history, horizon, std, frame: the model's (its card's) steps, scales and
+            frame; in the ``heading`` frame the positions are rotated into each ego's
+            frame and the batch keeps the rotation (:attr:`Batch.placement`).
+        cv_residual: the model predicts the deviation from constant velocity (the
+            batch keeps the drift its positions get back).
 
     ``T < history`` is left-padded with masked steps; ``T > history`` keeps the
     last ``history`` steps. ``M = 0`` becomes one empty slot. Computed in NumPy
@@ -420,6 +587,12 @@ def batch_from_positions(
         nbr = np.zeros((b, 1, history, 2), np.float32)
         nbr_m = np.zeros((b, 1, history), bool)
     origin = np.ascontiguousarray(ego[:, -1, :])
+    rotation = None
+    if frame == "heading":
+        rotation = heading_rotations_np(ego, ego_m, dt)
+        ego, nbr = into_frame_np(ego, nbr, origin, rotation)
+    elif frame != "world":
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     fut_pos = torch.zeros(b, horizon, 2)
     # ego and neighbours in one pass: the ego as slot 0 (features are per slot)
     feats = state_features_np(
@@ -437,4 +610,6 @@ def batch_from_positions(
         fut_vel=torch.zeros_like(fut_pos),
         fut_pos=fut_pos,
         origin=torch.from_numpy(origin),
+        rotation=None if rotation is None else torch.from_numpy(rotation),
+        drift=last_step(ego, ego_m) if cv_residual else None,
     )

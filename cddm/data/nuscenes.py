@@ -45,7 +45,7 @@ from typing import Final
 import numpy as np
 
 from cddm.data.ethucy import DataError, Recording
-from cddm.data.features import HEADING_EPS, Standardisation
+from cddm.data.features import HEADING_EPS, Standardisation, last_step
 from cddm.data.windows import WindowSet, build_windows
 
 SPLITS: Final = ("train", "val", "test")
@@ -68,6 +68,16 @@ ego's neighbours. Chosen on val by ``scripts/nuscenes_radius.py`` (docs/results.
 smallest candidate that holds 95% of the vehicles present at t0 that come within 10 m
 of the ego in its 3 s future (96%; 30 m, Trajectron++'s vehicle radius, holds 91%:
 oncoming traffic closes 40+ m in 3 s), at 2.3 neighbours per sample on average."""
+
+FRAME: Final = "heading"
+"""Vehicles are seen in their own heading frame (:data:`cddm.data.features.FRAMES`): a
+short teacher run scored lower val errors than in the randomly rotated world frame
+(``scripts/frame_ab.py``, docs/results.md)."""
+
+CV_RESIDUAL: Final = True
+"""Vehicle models predict the future's deviation from constant velocity (the last
+observed step held): in the heading frame this scored lower val errors than the
+future velocities themselves (``scripts/frame_ab.py``, docs/results.md)."""
 
 DATA_ROOT_ENV: Final = "CDDM_NUSCENES_ROOT"
 """Environment variable consulted when no ``--data-root`` is given."""
@@ -268,16 +278,20 @@ def _two_digits(x: float) -> float:
     return float(f"{x:.2g}")
 
 
-def standardisation_from(train: WindowSet, dt: float = DT) -> Standardisation:
+def standardisation_from(
+    train: WindowSet, dt: float = DT, cv_residual: bool = CV_RESIDUAL
+) -> Standardisation:
     """Vehicle scales measured on the training windows (train; train + val for the served
     ``trainval`` model; never test).
 
-    Training rotates every window at random, so each scale is the per-component RMS
-    over observed values (the std of one component after rotation): relative
+    Each scale is the per-component RMS over observed values (the std of one
+    component after a random rotation; one scale for both components in the heading
+    frame too): relative
     positions of the ego's and the neighbours' observed points to the ego's current
     position, velocities and accelerations as backward differences of observed
     consecutive points, and the future velocities the diffusion models (from the
-    current position on), so that the target is O(1). The heading's epsilon stays
+    current position on; with ``cv_residual`` their deviation from the last observed
+    step's velocity), so that the target is O(1). The heading's epsilon stays
     the pedestrians' 0.1 m/s: below it a vehicle is standing and its heading is noise.
     """
 
@@ -296,6 +310,8 @@ def standardisation_from(train: WindowSet, dt: float = DT) -> Standardisation:
     acc = np.diff(vel, axis=1) / dt
     fut = np.concatenate([origin, train.fut], axis=1)
     fut_vel = np.diff(fut, axis=1) / dt
+    if cv_residual:
+        fut_vel = fut_vel - last_step(train.hist, train.hist_mask).numpy()[:, None, :] / dt
     return Standardisation(
         pos_scale_m=_two_digits(rms(np.concatenate(rel))),
         vel_scale_m_s=_two_digits(rms(vel[both])),

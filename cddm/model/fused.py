@@ -22,7 +22,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cddm.data.features import Batch, integrate_velocity
+from cddm.data.features import (
+    Batch,
+    Placement,
+    heading_rotations_np,
+    integrate_velocity,
+    into_frame_np,
+    last_step,
+)
 from cddm.model.encoder import ContextEncoder
 from cddm.model.inference import InferencePlan
 from cddm.model.trajectory import TrajectoryModel
@@ -286,15 +293,16 @@ class FusedPlan(InferencePlan):
         observed, ``nbr`` ``[B, M, T, 2]`` (``M`` may be 0), bool masks ``[B, T]`` and
         ``[B, M, T]`` (values at masked steps are ignored, even NaN). The same result
         as ``sample(batch_from_positions(...))`` to float32 rounding (tested)."""
-        cond_f, origin = self.context_positions(ego, ego_mask, nbr, nbr_mask)
+        cond_f, placement = self.context_positions(ego, ego_mask, nbr, nbr_mask)
         self._check_noise(noise, cond_f.shape[0])
-        return self._denoise(noise, cond_f, steps, origin=origin)
+        return placement.to_world(self._denoise(noise, cond_f, steps, origin=placement.origin))
 
     @torch.inference_mode()
     def context_positions(
         self, ego: np.ndarray, ego_mask: np.ndarray, nbr: np.ndarray, nbr_mask: np.ndarray
-    ) -> tuple[Tensor, Tensor]:
-        """:meth:`context` from world positions (the arrays of :meth:`sample_positions`)."""
+    ) -> tuple[Tensor, Placement]:
+        """:meth:`context` from world positions (the arrays of :meth:`sample_positions`);
+        a ``heading``-frame model's are rotated into each ego's frame first."""
         ego = np.ascontiguousarray(ego, np.float32)
         nbr = np.ascontiguousarray(nbr, np.float32)
         ego_m = np.ascontiguousarray(ego_mask, bool)
@@ -308,6 +316,11 @@ class FusedPlan(InferencePlan):
             raise ValueError(f"nbr_mask {nbr_m.shape} vs nbr {nbr.shape}")
         if rows and not ego_m[:, -1].all():
             raise ValueError("the ego's current (last) step must be observed")
+        origin = np.ascontiguousarray(ego[:, -1, :])
+        rotation = None
+        if self.config.frame == "heading" and rows:
+            rotation = heading_rotations_np(ego, ego_m, self.config.dt)
+            ego, nbr = (np.ascontiguousarray(a) for a in into_frame_np(ego, nbr, origin, rotation))
         assert _fused is not None
         state, hh, he, n_cond = self._enc_dims
         cond_f = torch.empty(rows, n_cond, dtype=torch.float32)
@@ -316,20 +329,34 @@ class FusedPlan(InferencePlan):
             ptrs = tuple(a.ctypes.data for a in arrays) + self._encoder_ptrs + (cond_f.data_ptr(),)
             dims = (rows, nbr.shape[1], hist, state, hh, he, n_cond)
             _fused.encode(ptrs, dims, self._feature_scales)
-        return cond_f, torch.from_numpy(np.ascontiguousarray(ego[:, -1, :]))
+        return cond_f, Placement(
+            torch.from_numpy(origin),
+            None if rotation is None else torch.from_numpy(rotation),
+            last_step(ego, ego_m) if self.config.cv_residual else None,
+        )
 
     @torch.inference_mode()
-    def context(self, batch: Batch) -> tuple[Tensor, Tensor]:
-        return self._context(batch), batch.origin.to(torch.float32).contiguous()
+    def context(self, batch: Batch) -> tuple[Tensor, Placement]:
+        return self._context(batch), batch.placement._replace(
+            origin=batch.origin.to(torch.float32).contiguous()
+        )
 
     def _advance(
-        self, z: Tensor, cond_f: Tensor, steps: int, start: int, stop: int, origin: Tensor | None
+        self,
+        z: Tensor,
+        cond_f: Tensor,
+        steps: int,
+        start: int,
+        stop: int,
+        placement: Placement | None,
     ) -> Tensor:
         """Natively: the pieces' answers equal one call's bit for bit (every sequence is
         a lane of its own, the state kept in float32)."""
-        if origin is not None:
-            origin = origin.to(torch.float32).contiguous()
-        return self._denoise(z, cond_f, steps, origin=origin, start=start, stop=stop)
+        if placement is None:
+            return self._denoise(z, cond_f, steps, start=start, stop=stop)
+        origin = placement.origin.to(torch.float32).contiguous()
+        out = self._denoise(z, cond_f, steps, origin=origin, start=start, stop=stop)
+        return placement.to_world(out)
 
     def _step_tables(self, steps: int) -> tuple[Tensor, Tensor, Tensor]:
         """cond_t [K, C], c_z [K], c_v [K] of a step count, built once."""
@@ -350,7 +377,9 @@ class FusedPlan(InferencePlan):
         rows = batch.hist.shape[0]
         self._check_noise(noise, rows)
         origin = batch.origin.to(torch.float32).contiguous()
-        return self._denoise(noise, self._context(batch), steps, origin=origin)
+        return batch.placement.to_world(
+            self._denoise(noise, self._context(batch), steps, origin=origin)
+        )
 
     def _denoise(
         self,

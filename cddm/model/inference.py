@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from cddm.data.features import Batch, integrate_velocity
+from cddm.data.features import Batch, Placement, integrate_velocity
 from cddm.diffusion import sampler, schedule
 from cddm.model.layers import MIN_KEYS, ConcatSquashLinear, EncoderLayer, sinusoidal_time_embedding
 from cddm.model.trajectory import TrajectoryModel
@@ -185,8 +185,10 @@ class InferencePlan:
         self._check_noise(noise, batch.hist.shape[0])
         cond_f = self._context(batch)
         z = self._denoise(noise, cond_f, steps)
-        return integrate_velocity(
-            z, batch.origin[:, None, :], self.config.dt, self.config.standardisation
+        return batch.placement.to_world(
+            integrate_velocity(
+                z, batch.origin[:, None, :], self.config.dt, self.config.standardisation
+            )
         )
 
     def _check_noise(self, noise: Tensor, rows: int) -> None:
@@ -211,10 +213,10 @@ class InferencePlan:
     # -- a request in pieces (the service's large requests: a few ms of work per call,
     # so that other requests, deadlines and cancellations get a turn in between) ------
     @torch.inference_mode()
-    def context(self, batch: Batch) -> tuple[Tensor, Tensor]:
-        """(cond_f [B, C], origin [B, 2]): what every step of ``batch``'s rows needs,
+    def context(self, batch: Batch) -> tuple[Tensor, Placement]:
+        """(cond_f [B, C], placement): what every step of ``batch``'s rows needs,
         computed once (:meth:`sample` = ``context`` + ``advance`` over all steps)."""
-        return self._context(batch), batch.origin
+        return self._context(batch), batch.placement
 
     @torch.inference_mode()
     def advance(
@@ -225,23 +227,31 @@ class InferencePlan:
         steps: int,
         start: int,
         stop: int,
-        origin: Tensor | None = None,
+        placement: Placement | None = None,
     ) -> Tensor:
         """Steps ``[start, stop)`` of the K = ``steps`` schedule from ``z`` [B, N, P, 2]
-        (the noise at ``start == 0``); with ``origin`` (give it with ``stop == steps``)
-        world positions, else the state for the next piece. Pieces that cover
-        ``[0, steps)`` in order give :meth:`sample`'s answer."""
+        (the noise at ``start == 0``); with ``placement`` (:meth:`context`'s; give it
+        with ``stop == steps``) world positions, else the state for the next piece.
+        Pieces that cover ``[0, steps)`` in order give :meth:`sample`'s answer."""
         if not 0 <= start < stop <= steps:
             raise ValueError(f"steps [{start}, {stop}) are not within [0, {steps})")
         self._check_noise(z, cond_f.shape[0])
-        return self._advance(z, cond_f, steps, start, stop, origin)
+        return self._advance(z, cond_f, steps, start, stop, placement)
 
     def _advance(
-        self, z: Tensor, cond_f: Tensor, steps: int, start: int, stop: int, origin: Tensor | None
+        self,
+        z: Tensor,
+        cond_f: Tensor,
+        steps: int,
+        start: int,
+        stop: int,
+        placement: Placement | None,
     ) -> Tensor:
         z = self._run(z, cond_f, steps, start, stop)
-        if origin is None:
+        if placement is None:
             return z
-        return integrate_velocity(
-            z, origin[:, None, :], self.config.dt, self.config.standardisation
+        return placement.to_world(
+            integrate_velocity(
+                z, placement.origin[:, None, :], self.config.dt, self.config.standardisation
+            )
         )

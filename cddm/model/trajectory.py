@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from cddm.data.ethucy import DT
-from cddm.data.features import PEDESTRIAN, Batch, Standardisation, integrate_velocity
+from cddm.data.features import FRAMES, PEDESTRIAN, Batch, Standardisation, integrate_velocity
 from cddm.data.neighbours import NEIGHBOUR_RADIUS
 from cddm.data.windows import OBS_LEN, PRED_LEN
 from cddm.diffusion import sampler
@@ -31,8 +31,14 @@ class ModelConfig:
     # the serving contract's data side (pedestrians' unless the dataset says otherwise)
     standardisation: Standardisation = PEDESTRIAN
     neighbour_radius: float = NEIGHBOUR_RADIUS  # metres, at the current step
+    frame: str = "world"  # cddm.data.features.FRAMES: the frame each agent is seen in
+    # the diffusion target: future velocities (False) or their deviation from holding
+    # the last observed step (True; cddm.data.features.last_step)
+    cv_residual: bool = False
 
     def __post_init__(self) -> None:
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
         if self.sampler not in sampler.CONVENTIONS:
             raise ValueError(f"sampler must be one of {sampler.CONVENTIONS}, got {self.sampler!r}")
         if self.encoder.context_dim != self.denoiser.context_dim:
@@ -59,6 +65,8 @@ class ModelConfig:
             "sampler": self.sampler,
             "standardisation": self.standardisation.to_dict(),
             "neighbour_radius": self.neighbour_radius,
+            "frame": self.frame,
+            "cv_residual": self.cv_residual,
         }
 
     @classmethod
@@ -75,6 +83,8 @@ class ModelConfig:
             if "standardisation" in d
             else PEDESTRIAN,
             neighbour_radius=float(d.get("neighbour_radius", NEIGHBOUR_RADIUS)),
+            frame=str(d.get("frame", "world")),  # cards before the heading frame: world
+            cv_residual=bool(d.get("cv_residual", False)),
         )
 
     def with_hidden(self, hidden: int) -> ModelConfig:
@@ -84,8 +94,14 @@ class ModelConfig:
 
 def feature_args(config: ModelConfig) -> dict[str, Any]:
     """The data side of ``config`` as :func:`cddm.data.features.collate` takes it: the
-    features and targets of a model are built by its own dt and standardisation."""
-    return {"dt": config.dt, "std": config.standardisation}
+    features and targets of a model are built by its own dt, standardisation, frame
+    and target."""
+    return {
+        "dt": config.dt,
+        "std": config.standardisation,
+        "frame": config.frame,
+        "cv_residual": config.cv_residual,
+    }
 
 
 class TrajectoryModel(nn.Module):
@@ -134,8 +150,10 @@ class TrajectoryModel(nn.Module):
         vel = sampler.ddim_sample(
             lambda z, t: self.velocity(z, t, f), noise, steps, convention=self.config.sampler
         )
-        return integrate_velocity(
-            vel, batch.origin[:, None, :], self.config.dt, self.config.standardisation
+        return batch.placement.to_world(
+            integrate_velocity(
+                vel, batch.origin[:, None, :], self.config.dt, self.config.standardisation
+            )
         )
 
 

@@ -64,6 +64,8 @@ def load_training_data(root: Path, scene: str, dataset: str = "eth_ucy") -> Trai
         "horizon": nuscenes.PRED_LEN,
         "standardisation": std,
         "neighbour_radius": nuscenes.NEIGHBOUR_RADIUS,
+        "frame": nuscenes.FRAME,
+        "cv_residual": nuscenes.CV_RESIDUAL,
     }
     split = "train+val" if scene == "trainval" else "train"
     info = _info(dataset, scene, split, train, val)

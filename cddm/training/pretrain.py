@@ -103,6 +103,8 @@ def _data_side(config: ModelConfig) -> tuple[Any, ...]:
         config.horizon,
         config.standardisation,
         config.neighbour_radius,
+        config.frame,
+        config.cv_residual,
     )
 
 

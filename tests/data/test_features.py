@@ -9,12 +9,14 @@ import torch
 from cddm.data.ethucy import DT, Recording
 from cddm.data.features import (
     HEADING_EPS,
+    HEADING_MIN_SPEED,
     STATE_DIM,
     VEL_SCALE,
     Batch,
     batch_from_positions,
     collate,
     future_velocity,
+    heading_rotations_np,
     integrate_velocity,
     state_features,
 )
@@ -142,7 +144,8 @@ def test_rotation_invariants_and_determinism(windows: WindowSet) -> None:
     again = collate(windows, idx, rotate=True, generator=torch.Generator().manual_seed(7))
     other = collate(windows, idx, rotate=True, generator=torch.Generator().manual_seed(8))
     for a, b in zip(vars(rot).values(), vars(again).values(), strict=True):
-        assert torch.equal(a, b)
+        assert (a is None and b is None) or torch.equal(a, b)
+    assert rot.rotation is None  # a training batch's rotation is part of its windows
     assert not torch.allclose(rot.fut_pos, other.fut_pos)
     assert not torch.allclose(rot.nbr, plain.nbr)
     torch.testing.assert_close(rot.origin, plain.origin)
@@ -234,3 +237,139 @@ def test_numpy_features_equal_the_torch_features_bit_for_bit() -> None:
         got = state_features_np(pos, mask, origin, 0.4)
         assert got.dtype == np.float32
         np.testing.assert_array_equal(got, want)
+
+
+def _turn(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]], np.float32)
+
+
+def _rotated_windows(ws: WindowSet, rot: np.ndarray, shift: np.ndarray) -> WindowSet:
+    """The same windows with every position turned by ``rot`` and moved by ``shift``."""
+    from dataclasses import replace as dc_replace
+
+    def move(a: np.ndarray) -> np.ndarray:
+        return (a @ rot.T + shift).astype(np.float32)
+
+    return dc_replace(ws, hist=move(ws.hist), fut=move(ws.fut), nbr_hist=move(ws.nbr_hist))
+
+
+def test_heading_rotations_put_the_heading_on_x() -> None:
+    """The last step's displacement where it is fast enough, else the whole history's,
+    else the world's axes; every matrix a rotation."""
+    dt = 0.5
+    pos = np.zeros((4, 4, 2), np.float32)
+    mask = np.ones((4, 4), bool)
+    pos[0, :, :] = np.arange(4)[:, None] * np.array([0.0, 2.0])  # north at 4 m/s
+    pos[1, :3] = [[0, 0], [1, 1], [2, 2]]  # north-east, then a creep west at 0.2 m/s
+    pos[1, 3] = [1.9, 2.0]
+    pos[2, :, :] = 5.0  # standing still: identity
+    pos[3, 3] = [-3.0, 0.0]  # only the current step observed (and it went west, unseen)
+    mask[3, :3] = False
+    rot = heading_rotations_np(pos, mask, dt)
+    np.testing.assert_allclose(
+        rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(2), rot.shape), atol=1e-6
+    )
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-6)
+    np.testing.assert_allclose(rot[0] @ [0.0, 1.0], [1.0, 0.0], atol=1e-6)
+    # the creep (0.2 m/s < HEADING_MIN_SPEED) is noise: the whole history's heading, +x
+    assert 0.1 / dt < HEADING_MIN_SPEED
+    d = pos[1, 3] - pos[1, 0]
+    np.testing.assert_allclose(rot[1] @ (d / np.linalg.norm(d)), [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(rot[2], np.eye(2), atol=0)
+    np.testing.assert_allclose(rot[3], np.eye(2), atol=0)
+
+
+def test_the_heading_frame_does_not_see_the_worlds_orientation(windows: WindowSet) -> None:
+    """Turning and moving every window of the world gives the same heading-frame batch
+    (features and targets) for every agent that has a heading: the world's orientation
+    is not an input. Agents standing still keep the world's axes."""
+    rot = heading_rotations_np(windows.hist, windows.hist_mask, DT)
+    idx = np.flatnonzero(np.abs(rot - np.eye(2)).sum(axis=(1, 2)) > 0)
+    assert 0 < len(idx) < len(windows)  # both kinds of agent are in the crowd
+    a = collate(windows, idx, rotate=False, generator=None, frame="heading")
+    moved = _rotated_windows(windows, _turn(2.2), np.array([40.0, -7.0], np.float32))
+    b = collate(
+        moved, idx, rotate=True, generator=torch.Generator().manual_seed(1), frame="heading"
+    )
+    for name in ("hist", "nbr", "fut_vel"):
+        torch.testing.assert_close(getattr(b, name), getattr(a, name), atol=1e-4, rtol=1e-4)
+    still = np.setdiff1d(np.arange(len(windows)), idx)[:4]
+    plain = collate(windows, still, rotate=False, generator=None)
+    torch.testing.assert_close(
+        collate(windows, still, rotate=False, generator=None, frame="heading").hist, plain.hist
+    )
+    assert a.rotation is None and b.rotation is None
+    # where the last step is fast enough to give the heading, the ego's current
+    # velocity lies along +x
+    vel = a.hist[:, -1, 2:4] * VEL_SCALE
+    fast = vel.norm(dim=-1) >= HEADING_MIN_SPEED * 1.01
+    assert fast.sum() > 10
+    torch.testing.assert_close(vel[fast, 1], torch.zeros(int(fast.sum())), atol=1e-5, rtol=0)
+    assert (vel[fast, 0] > 0).all()
+    with pytest.raises(ValueError, match="frame must be one of"):
+        collate(windows, idx[:2], rotate=False, generator=None, frame="ego")
+
+
+def test_serving_batch_in_the_heading_frame_matches_training(windows: WindowSet) -> None:
+    """batch_from_positions in the heading frame gives collate's heading-frame features,
+    and its placement maps the model's positions back to the caller's world."""
+    idx = np.arange(0, len(windows), 3)
+    train = collate(windows, idx, rotate=False, generator=None, frame="heading")
+    starts = windows.nbr_offsets[idx]
+    counts = windows.nbr_offsets[idx + 1] - starts
+    m = max(int(counts.max()), 1)
+    nbr = np.zeros((len(idx), m, OBS_LEN, 2), np.float32)
+    nbr_mask = np.zeros((len(idx), m, OBS_LEN), bool)
+    for row, (s0, c) in enumerate(zip(starts, counts, strict=True)):
+        nbr[row, :c] = windows.nbr_hist[s0 : s0 + c]
+        nbr_mask[row, :c] = windows.nbr_mask[s0 : s0 + c]
+    serve = batch_from_positions(
+        windows.hist[idx], windows.hist_mask[idx], nbr, nbr_mask, frame="heading"
+    )
+    torch.testing.assert_close(serve.hist, train.hist, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(serve.nbr, train.nbr, atol=1e-5, rtol=1e-5)
+    assert serve.rotation is not None
+    # the heading-frame future (collate's) placed back in the world is the real future
+    model_frame_future = train.fut_pos[:, None]  # [B, 1, P, 2]
+    back = serve.placement.to_world(model_frame_future)[:, 0]
+    torch.testing.assert_close(back, torch.from_numpy(windows.fut[idx]), atol=1e-4, rtol=1e-5)
+    with pytest.raises(ValueError, match="frame must be one of"):
+        batch_from_positions(windows.hist[idx], windows.hist_mask[idx], nbr, nbr_mask, frame="x")
+
+
+@pytest.mark.parametrize("frame", ["world", "heading"])
+def test_the_cv_residual_target_round_trips_to_the_future(windows: WindowSet, frame) -> None:
+    """A cv_residual batch's target, integrated and placed (the drift added back), is
+    its future; a walker at constant velocity has a zero target; serving's drift is
+    training's."""
+    idx = np.arange(len(windows))
+    batch = collate(windows, idx, rotate=False, generator=None, frame=frame, cv_residual=True)
+    plain = collate(windows, idx, rotate=False, generator=None, frame=frame)
+    assert batch.drift is not None and plain.drift is None
+    torch.testing.assert_close(batch.hist, plain.hist)
+    assert not torch.allclose(batch.fut_vel, plain.fut_vel)
+    pos = integrate_velocity(batch.fut_vel, batch.origin, DT)
+    back = batch.placement.to_world(pos)
+    torch.testing.assert_close(back, batch.fut_pos, atol=1e-4, rtol=1e-5)
+    # the drift is the last observed step: the velocity feature of the current step
+    vel = batch.hist[:, -1, 2:4] * VEL_SCALE
+    torch.testing.assert_close(batch.drift / DT, vel, atol=1e-5, rtol=1e-5)
+
+    steps = OBS_LEN + PRED_LEN
+    walk = _walker(steps).numpy().astype(np.float64)
+    ws = build_windows(
+        [Recording("w", np.arange(steps, dtype=np.int64), np.zeros(steps, np.int64), walk)],
+        full_only=True,
+    )
+    assert len(ws) >= 1
+    one = collate(
+        ws, np.arange(len(ws)), rotate=False, generator=None, frame=frame, cv_residual=True
+    )
+    torch.testing.assert_close(one.fut_vel, torch.zeros_like(one.fut_vel), atol=1e-5, rtol=0)
+
+    serve = batch_from_positions(
+        windows.hist[:5], windows.hist_mask[:5], np.zeros((5, 0, OBS_LEN, 2), np.float32),
+        np.zeros((5, 0, OBS_LEN), bool), frame=frame, cv_residual=True,
+    )  # fmt: skip
+    torch.testing.assert_close(serve.drift, batch.drift[:5], atol=1e-5, rtol=1e-5)

@@ -18,7 +18,7 @@ from tests.model.test_inference import _randomise
 BUILT = pytest.mark.skipif(not fused.available(), reason="cddm.model._fused not built")
 
 
-def _scene(agents: int, neighbours: int, seed: int):
+def _scene(agents: int, neighbours: int, seed: int, frame: str = "world", residual: bool = False):
     gen = torch.Generator().manual_seed(seed)
     ego = torch.cumsum(torch.randn(agents, 8, 2, generator=gen) * 0.3, dim=1)
     nbr = ego[:, None] + torch.randn(agents, neighbours, 8, 2, generator=gen)
@@ -27,6 +27,8 @@ def _scene(agents: int, neighbours: int, seed: int):
         torch.ones(agents, 8, dtype=torch.bool),
         nbr,
         torch.ones(agents, neighbours, 8, dtype=torch.bool),
+        frame=frame,
+        cv_residual=residual,
     )
 
 
@@ -105,13 +107,20 @@ def test_make_plan_selects_falls_back_and_names_the_reason(tiny_model, monkeypat
         fused.make_plan(tiny_model, "fused")
 
 
+VEHICLE_LIKE = [("world", False), ("heading", False), ("heading", True)]
+
+
 @BUILT
+@pytest.mark.parametrize(("frame", "residual"), VEHICLE_LIKE)
 @pytest.mark.parametrize("neighbours", [0, 1, 5])
-def test_sample_positions_computes_the_features_natively(neighbours) -> None:
+def test_sample_positions_computes_the_features_natively(neighbours, frame, residual) -> None:
     """From raw positions (short histories, masked neighbour steps with NaN behind
-    the mask, absent slots): what sample(batch_from_positions(...)) gives."""
+    the mask, absent slots): what sample(batch_from_positions(...)) gives, in either
+    frame (the heading frame's rotation applied to the positions and undone on the
+    answer) and either target (the constant-velocity drift added back)."""
     torch.manual_seed(0)
-    model = _randomise(TrajectoryModel(ModelConfig().with_hidden(16)), 3)
+    config = ModelConfig(frame=frame, cv_residual=residual).with_hidden(16)
+    model = _randomise(TrajectoryModel(config), 3)
     rng = np.random.default_rng(neighbours)
     agents = 4
     ego = np.cumsum(rng.normal(0, 0.4, (agents, 8, 2)), axis=1).astype(np.float32) + 3.0
@@ -129,7 +138,11 @@ def test_sample_positions_computes_the_features_natively(neighbours) -> None:
         torch.from_numpy(ego_mask),
         torch.from_numpy(nbr),
         torch.from_numpy(nbr_mask),
+        frame=frame,
+        cv_residual=residual,
     )
+    assert (batch.rotation is not None) == (frame == "heading")
+    assert (batch.drift is not None) == residual
     plan = fused.FusedPlan(model)
     want = model.sample(batch, num_samples=20, steps=2, noise=noise)
     got = plan.sample_positions(ego, ego_mask, nbr, nbr_mask, steps=2, noise=noise)
@@ -151,18 +164,20 @@ def test_the_native_module_is_built_where_a_compiler_is() -> None:
 
 
 @pytest.mark.parametrize("path", ["fused", "torch"])
+@pytest.mark.parametrize(("frame", "residual"), VEHICLE_LIKE)
 @pytest.mark.parametrize("cuts", [(0, 7), (0, 1, 7), (0, 3, 4, 7), tuple(range(8))])
-def test_a_request_in_pieces_gives_the_whole_answer(path, cuts) -> None:
+def test_a_request_in_pieces_gives_the_whole_answer(path, cuts, frame, residual) -> None:
     """context + advance over step ranges (and row groups) = sample: bit for bit natively."""
     if path == "fused" and not fused.available():
         pytest.skip("cddm.model._fused not built")
     torch.manual_seed(5)
-    model = _randomise(TrajectoryModel(ModelConfig().with_hidden(16)), 3)
+    config = ModelConfig(frame=frame, cv_residual=residual).with_hidden(16)
+    model = _randomise(TrajectoryModel(config), 3)
     plan = fused.FusedPlan(model) if path == "fused" else InferencePlan(model)
-    batch = _scene(5, 3, seed=2)
+    batch = _scene(5, 3, seed=2, frame=frame, residual=residual)
     noise = torch.randn(5, 9, 12, 2, generator=torch.Generator().manual_seed(1))
     want = plan.sample(batch, steps=7, noise=noise)
-    cond_f, origin = plan.context(batch)
+    cond_f, placement = plan.context(batch)
     parts = []
     for rows in (slice(0, 2), slice(2, 5)):  # row groups, each over the step pieces
         z = noise[rows]
@@ -170,7 +185,7 @@ def test_a_request_in_pieces_gives_the_whole_answer(path, cuts) -> None:
             last = stop == 7
             z = plan.advance(
                 z, cond_f[rows], steps=7, start=start, stop=stop,
-                origin=origin[rows] if last else None,
+                placement=placement.rows(rows) if last else None,
             )  # fmt: skip
         parts.append(z)
     got = torch.cat(parts)
@@ -202,3 +217,50 @@ def test_the_frozen_encoder_gives_the_encoders_context(synthetic_windows) -> Non
     with torch.no_grad():
         torch.testing.assert_close(native(lone), encoder(lone), atol=2e-5, rtol=1e-5)
     assert native(collate(val, np.arange(0), rotate=False, generator=None)).shape == (0, 256)
+
+
+@pytest.mark.parametrize("residual", [False, True])
+@pytest.mark.parametrize("path", ["model", "torch", "fused", "fused-positions"])
+def test_a_heading_frame_model_turns_with_the_world(path, residual) -> None:
+    """The heading frame's contract at serving: turning and moving the whole scene
+    turns and moves every answer the same way (same noise), on every sampler; a
+    world-frame model, which sees the world's axes, does not."""
+    if path.startswith("fused") and not fused.available():
+        pytest.skip("cddm.model._fused not built")
+    rng = np.random.default_rng(3)
+    agents, neighbours = 4, 3
+    ego = np.cumsum(rng.normal(0.8, 0.3, (agents, 8, 2)), axis=1).astype(np.float32)
+    nbr = (ego[:, None] + rng.normal(0, 3, (agents, neighbours, 8, 2))).astype(np.float32)
+    ego_mask = np.ones((agents, 8), bool)
+    ego_mask[1, :4] = False
+    nbr_mask = rng.random((agents, neighbours, 8)) > 0.2
+    nbr_mask[:, :, -1] = True
+    noise = torch.randn(agents, 6, 12, 2, generator=torch.Generator().manual_seed(2))
+    theta, shift = 1.1, np.array([-20.0, 35.0], np.float32)
+    turn = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]], np.float32)
+
+    def answer(model, e, n):
+        if path == "fused-positions":
+            return fused.FusedPlan(model).sample_positions(
+                e, ego_mask, n, nbr_mask, steps=3, noise=noise
+            )
+        batch = batch_from_positions(
+            e, ego_mask, n, nbr_mask, frame=model.config.frame, cv_residual=residual
+        )
+        if path == "model":
+            return model.sample(batch, num_samples=6, steps=3, noise=noise)
+        plan = fused.FusedPlan(model) if path == "fused" else InferencePlan(model)
+        return plan.sample(batch, steps=3, noise=noise)
+
+    for frame in ("heading", "world"):
+        torch.manual_seed(4)
+        config = ModelConfig(frame=frame, cv_residual=residual).with_hidden(16)
+        model = _randomise(TrajectoryModel(config), 3)
+        model.eval()
+        base = answer(model, ego, nbr)
+        moved = answer(model, ego @ turn.T + shift, nbr @ turn.T + shift)
+        expected = base @ torch.from_numpy(turn).T + torch.from_numpy(shift)
+        if frame == "heading":
+            torch.testing.assert_close(moved, expected, atol=2e-4, rtol=1e-4)
+        else:
+            assert not torch.allclose(moved, expected, atol=1e-2)

@@ -30,9 +30,13 @@ def test_training_data_fixes_the_models_data_side(root: Path) -> None:
     assert md["dt"] == 0.5 and md["history"] == 8 and md["horizon"] == 6
     assert md["neighbour_radius"] == nuscenes.NEIGHBOUR_RADIUS
     std = md["standardisation"]
-    # vehicles at 5-12 m/s: velocity and future-velocity scales of that order (not the
-    # pedestrians' 2 and 1), measured on train
-    assert 3.0 < std.vel_scale_m_s < 12.0 and 3.0 < std.future_vel_scale_m_s < 12.0
+    # vehicles at 5-12 m/s: a velocity scale of that order (not the pedestrians' 2),
+    # measured on train; the target is the deviation from constant velocity, smaller
+    assert md["frame"] == "heading" and md["cv_residual"] is True
+    assert 3.0 < std.vel_scale_m_s < 12.0
+    assert 0.0 < std.future_vel_scale_m_s < std.vel_scale_m_s
+    plain = nuscenes.standardisation_from(data.train, cv_residual=False)
+    assert 3.0 < plain.future_vel_scale_m_s < 12.0
     assert data.info["standardisation"] == std.to_dict()
     both = load_training_data(root, "trainval", "nuscenes")
     assert len(both.train) > len(data.train) and both.info["train_split"] == "train+val"
@@ -46,6 +50,7 @@ def test_cli_trains_distils_and_evaluates_vehicles(root: Path, tmp_path: Path) -
     cfg = student.config
     assert (cfg.dt, cfg.history, cfg.horizon, cfg.neighbour_radius) == (0.5, 8, 6, 40.0)
     assert cfg.standardisation.vel_scale_m_s > 3.0
+    assert cfg.frame == "heading" and cfg.cv_residual
     assert card.data["dataset"] == "nuscenes" and card.data["scene"] == "train"
     assert main(
         [
