@@ -248,6 +248,9 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     assert "3 / 90 (unfinished)" in row and "| 2 |" in row and "0.300 / 0.600" in row
     assert "0.400 / 0.800" in row and "2.0 min" in row and "snapshot after epoch [2]" in row
     assert full_runs_section(tmp_path / "nothing") == []
+    (d / "superseded.txt").write_text("a better recipe\n")
+    (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
+    assert "3 / 90 (stopped by hand: a better recipe)" in row
 
 
 def test_the_cpd_configuration_is_chosen_by_the_stated_val_rule(tmp_path: Path) -> None:
@@ -505,3 +508,38 @@ def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path
     assert (
         "| Constant velocity (no parameters, one future) | – | – | 1.500 / 3.250 | 5,466 |" in text
     )
+
+
+def test_nuscenes_frame_table_compares_with_the_pedestrians_recipe(tmp_path: Path) -> None:
+    """scripts/frame_ab.py's runs: each variant's val score and its change against the
+    world frame / velocity target; none: no table."""
+    results = tmp_path / "results"
+    (results / "frame_ab").mkdir(parents=True)
+    radius = {
+        "split": "val", "samples": 10, "close_m": 10.0, "recall_goal": 0.95,
+        "benchmark_windows": {"train": 1, "val": 2, "test": 3},
+        "rows": [{"radius_m": 40.0, "neighbours_mean": 2.3, "neighbours_p95": 8.0,
+                  "neighbours_max": 13, "close_vehicles": 5, "recall": 0.96}],
+        "chosen_radius_m": 40.0, "configured_radius_m": 40.0, "wall_s": 1.0,
+    }  # fmt: skip
+    (results / "nuscenes_radius.json").write_text(json.dumps(radius))
+    out = tmp_path / "docs" / "results.md"
+    assert "### Frame and target" not in write_results(results, out).read_text()
+
+    def run(frame: str, target: str, ade: float, fde: float) -> None:
+        r = {
+            "frame": frame, "target": target, "val": {"min_ade": ade, "min_fde": fde},
+            "eval_windows": 1024, "eval_steps": 8, "best_epoch": 6, "epochs": 6,
+            "windows_per_epoch": 16384, "batch_size": 256, "preset": "full",
+            "train_seconds": 1500.0, "eval_seconds": 300.0, "threads": 1,
+            "machine": {"cpu": "Test CPU"},
+        }  # fmt: skip
+        (results / "frame_ab" / f"{frame}-{target}.json").write_text(json.dumps(r))
+
+    run("heading", "cv-residual", 0.6, 1.0)
+    run("world", "velocity", 0.8, 1.25)
+    text = write_results(results, out).read_text()
+    assert "### Frame and target (val)" in text and "Test CPU" in text
+    assert "| world | velocity | 0.800 / 1.250 | – | 6 of 6 | 30 min |" in text
+    assert "| heading | cv-residual | 0.600 / 1.000 | -25% / -20% | 6 of 6 | 30 min |" in text
+    assert text.index("| world | velocity") < text.index("| heading | cv-residual")

@@ -17,7 +17,9 @@ def _events(log: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
 
 
-def _row(scene: str, role: str, events: list[dict[str, Any]]) -> str | None:
+def _row(
+    scene: str, role: str, events: list[dict[str, Any]], superseded: str | None = None
+) -> str | None:
     # one record per epoch: a run killed between its log line and its state save
     # repeats that epoch when it resumes (the later record is the one that counts)
     epochs = list({e["epoch"]: e for e in events if e.get("event") == "epoch"}.values())
@@ -29,6 +31,8 @@ def _row(scene: str, role: str, events: list[dict[str, Any]]) -> str | None:
     stopped = any(e.get("event") == "early_stop" for e in events)
     restored = [e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"]
     state = "stopped early" if stopped else ("done" if len(epochs) >= cfg.epochs else "unfinished")
+    if superseded is not None and not stopped and len(epochs) < cfg.epochs:
+        state = f"stopped by hand: {superseded}"
     note = f"; restored from a snapshot after epoch {restored}" if restored else ""
     return (
         f"| {scene} | {role} | {len(epochs)} / {cfg.epochs} ({state}) | {best['epoch']} | "
@@ -44,8 +48,10 @@ def full_runs_section(results_root: Path) -> list[str]:
     for scene_dir in sorted(p for p in root.glob("*") if p.is_dir()):
         for role in ROLES:
             log = scene_dir / f"{role}_log.jsonl"
+            note = scene_dir / "superseded.txt"  # a run given up for a better recipe
+            why = note.read_text().strip() if note.is_file() else None
             if log.is_file():
-                row = _row(scene_dir.name, role, _events(log))
+                row = _row(scene_dir.name, role, _events(log), why)
                 if row is not None:
                     rows.append(row)
     if not rows:

@@ -142,4 +142,64 @@ def nuscenes_section(results_root: Path, docs: Path | None = None) -> list[str]:
             f"| {row['radius_m']:g} | {row['neighbours_mean']:.2f} | "
             f"{row['neighbours_p95']:g} | {row['neighbours_max']} | {row['recall']:.1%} |"
         )
-    return lines + _results_table(results_root, docs)
+    return lines + _frame_table(results_root) + _results_table(results_root, docs)
+
+
+FRAME_ORDER = (
+    ("world", "velocity"),
+    ("heading", "velocity"),
+    ("world", "cv-residual"),
+    ("heading", "cv-residual"),
+)
+
+
+def _frame_table(results_root: Path) -> list[str]:
+    """``scripts/frame_ab.py``: the vehicles' frame and diffusion target, on val."""
+    runs = {}
+    for frame, target in FRAME_ORDER:
+        path = results_root / "frame_ab" / f"{frame}-{target}.json"
+        if path.is_file():
+            runs[frame, target] = json.loads(path.read_text())
+    if not runs:
+        return []
+    first = next(iter(runs.values()))
+    base = runs.get(("world", "velocity"))
+    machine = first["machine"]
+    lines = [
+        "",
+        "### Frame and target (val)",
+        "",
+        "`python scripts/frame_ab.py --frame <frame> --target <target>`: the same short "
+        f"run of the `{first['preset']}` preset's H=256 teacher ({first['epochs']} epochs of "
+        f"{first['windows_per_epoch']:,} windows, batch {first['batch_size']}, seed 0, the "
+        "best epoch by the preset's val subset), then minADE20 / minFDE20 at "
+        f"K={first['eval_steps']} on {first['eval_windows']:,} other val windows (the same "
+        "for every run; test is not read). *world*: windows randomly rotated, the "
+        "pedestrians' recipe; *heading*: each window turned so the ego's heading is +x. "
+        "*velocity*: the diffusion models the future velocities; *cv-residual*: their "
+        "deviation from the last observed step's. "
+        f"Machine: {machine.get('cpu', '?')}, {first['threads']} torch thread per run, two "
+        "runs at a time beside the training queue.",
+        "",
+        "| frame | target | val minADE20 / minFDE20 | vs world / velocity | best epoch | "
+        "wall time |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (frame, target), r in runs.items():
+        v = r["val"]
+        rel = "–"
+        if base is not None and r is not base:
+            b = base["val"]
+            rel = f"{v['min_ade'] / b['min_ade'] - 1:+.0%} / {v['min_fde'] / b['min_fde'] - 1:+.0%}"
+        wall = (r["train_seconds"] + r["eval_seconds"]) / 60
+        lines.append(
+            f"| {frame} | {target} | {v['min_ade']:.3f} / {v['min_fde']:.3f} | {rel} | "
+            f"{r['best_epoch']} of {r['epochs']} | {wall:.0f} min |"
+        )
+    lines += [
+        "",
+        "The vehicle models are trained in the heading frame on the cv-residual target "
+        "(`cddm.data.nuscenes.FRAME`, `CV_RESIDUAL`); the pedestrians keep the world frame "
+        "and the velocity target of the paper.",
+    ]
+    return lines
