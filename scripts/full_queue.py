@@ -71,12 +71,15 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
         out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",)))
         out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
+        # the served vehicle model, on train + val with the configuration test used
+        out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ("test-nuscenes",)))
     # The running teachers first (`all` is the shipped model), then the vehicles' chain
     # (a whole benchmark, about a tenth of the pedestrians' work), then ETH's chain and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
     # sweep, so the order among them does not move the pedestrians' end.
     order = {"pretrain-eth": 0, "pretrain-all": 1}
     order.update({f"{k}-nuscenes": 2 for k in ("pretrain", "pd", "sweep", "test")})
+    order["ship-vehicle"] = 2
     order.update({"pd-eth": 3, "sweep-eth": 3})
     out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes

@@ -15,6 +15,11 @@
 #             them), the DDIM student at K = 4 and 2, every PD and CDDM round at its K;
 #             then registry-benchmark/nuscenes gets the chosen student of every round,
 #             and its seeded answers are recorded (GOLDEN_DIR/nuscenes.json)
+#   ship      the served model (`vehicle` in SHIP_DEST, registry/ by default): teacher
+#             and student on train + val (`--scene trainval`, same recipe and selection),
+#             CPD with the configuration chosen on val in `test`, every round's student
+#             swapped in by scripts/ship_full_registry.sh (which re-records the pinned
+#             answers of registry/vehicle)
 # One torch thread by default (two runs share the two cores). Finished parts are skipped.
 #   CDDM_NUSCENES_ROOT=... STAGE=pretrain nohup scripts/run_nuscenes_full.sh > runs/ns.log 2>&1 &
 set -euo pipefail
@@ -91,5 +96,19 @@ if want test; then
   mkdir -p "$GOLDEN_DIR"
   "$PY" -m tools.golden --registry "$REGISTRY" --model nuscenes \
     --request tests/service/golden/request_vehicle.json --out "$GOLDEN_DIR/nuscenes.json"
+fi
+if want ship; then
+  serve="$RUNS/nuscenes-trainval"
+  echo "$(stamp) teacher + student nuscenes trainval"
+  tv=(--dataset nuscenes --scene trainval --preset "$PRESET" --no-progress --val-windows "$VAL_WINDOWS")
+  "$CDDM" train "${tv[@]}" --role teacher --out "$serve/teacher"
+  "$CDDM" train "${tv[@]}" --role student --out "$serve/student" --encoder-from "$serve/teacher/best"
+  mkdir -p "$RESULTS/nuscenes-trainval"
+  for role in teacher student; do
+    cp "$serve/$role/log.jsonl" "$RESULTS/nuscenes-trainval/${role}_log.jsonl"
+  done
+  DATASET=nuscenes SCENE=trainval RUN="$serve" MODEL=vehicle DEST="${SHIP_DEST:-registry}" \
+    CHOICE="${CHOICE:-$(cat "$res/choice.txt")}" PRESET="$PRESET" RUNS="$RUNS" \
+    RESULTS="$RESULTS" CDDM="$CDDM" PY="$PY" THREADS="$THREADS" scripts/ship_full_registry.sh
 fi
 echo "$(stamp) done ($STAGE)"

@@ -94,7 +94,7 @@ def test_a_job_started_by_an_earlier_queue_is_adopted_not_started_again(
 
 def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     names = [j.name for j in queue.jobs(nuscenes=False)]
-    assert not any("nuscenes" in n for n in names)
+    assert not any("nuscenes" in n or "vehicle" in n for n in names)
     jobs = queue.jobs(nuscenes=True)
     names = [j.name for j in jobs]
     ns = ["pretrain-nuscenes", "pd-nuscenes", "sweep-nuscenes", "test-nuscenes"]
@@ -111,6 +111,10 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert not any("nuscenes" not in a for n in ns for a in by_name[n].after)
     assert set(by_name["test-nuscenes"].after) == {"pd-nuscenes", "sweep-nuscenes"}
     assert all(j.env.get("STAGE") for j in jobs if j.name in ns)
+    # the served vehicle model uses the configuration the benchmark's test stage used
+    assert by_name["ship-vehicle"].after == ("test-nuscenes",)
+    assert by_name["ship-vehicle"].env == {"STAGE": "ship"}
+    assert names.index("ship-vehicle") < names.index("pretrain-hotel")
 
 
 def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:

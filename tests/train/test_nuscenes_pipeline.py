@@ -116,7 +116,8 @@ def test_the_vehicle_driver_runs_every_stage_and_chooses_on_its_own_val(
     root: Path, tmp_path: Path
 ) -> None:
     """scripts/run_nuscenes_full.sh on the smoke preset: pretrain, PD, its own val sweep,
-    then test with the configuration its val chose, and registry-benchmark/nuscenes."""
+    then test with the configuration its val chose, registry-benchmark/nuscenes, and the
+    served `vehicle` model rebuilt from train + val with that configuration."""
     import os
     import subprocess
     import sys
@@ -134,6 +135,8 @@ def test_the_vehicle_driver_runs_every_stage_and_chooses_on_its_own_val(
         "TEACHER_WINDOWS": "4",
         "REGISTRY": str(reg),
         "GOLDEN_DIR": str(tmp_path / "golden"),
+        "SHIP_DEST": str(tmp_path / "shipped"),
+        "GOLDEN": str(tmp_path / "golden" / "vehicle.json"),
         "CDDM_NUSCENES_ROOT": str(root),
         "CDDM": str(Path(sys.executable).parent / "cddm"),
         "PY": sys.executable,
@@ -170,3 +173,13 @@ def test_the_vehicle_driver_runs_every_stage_and_chooses_on_its_own_val(
     assert all(
         registry.card("nuscenes", v).lam == float(lam) for v in registry.versions("nuscenes")
     )
+    shipped = Registry(tmp_path / "shipped")
+    # the pretrained student (round 0) and every CPD round's, as for pedestrians
+    assert shipped.models() == ["vehicle"] and set(shipped.servable("vehicle")) == {8, 4, 2}
+    for v in shipped.versions("vehicle"):
+        card = shipped.card("vehicle", v)
+        assert card.role == "student" and card.method in ("pretrain", "cpd")
+        assert card.method == "pretrain" or card.lam == float(lam)
+        assert card.data["scene"] == "trainval" and card.data["train_split"] == "train+val"
+    assert (results / "nuscenes-trainval" / "choice.txt").read_text().split() == [target, lam]
+    assert json.loads((tmp_path / "golden" / "vehicle.json").read_text())
