@@ -180,6 +180,15 @@ class DataPlane:
     def ready(self) -> bool:
         return self.store.ready and not self.draining
 
+    def admit(self) -> None:
+        """The front ends' first check of a predict call, before any parsing: a draining
+        server refuses it as unavailable (503 / UNAVAILABLE: go to another replica),
+        whatever its load; else the batcher sheds it if overloaded (429 /
+        RESOURCE_EXHAUSTED: retry here shortly)."""
+        if self.draining:
+            raise ServiceError("unavailable", "server is shutting down", retry_after_s=1.0)
+        self.batcher.check_admission()
+
     @property
     def status(self) -> str:
         """/readyz says: ready, draining, loading, or failed (the load pass is over and the
@@ -264,7 +273,7 @@ class DataPlane:
         self, req: PredictRequest, alive: Callable[[], bool] | None = None
     ) -> PredictResult:
         self.store.check_available(req.model or self.settings.default_model)
-        if self.draining:
+        if self.draining:  # (again: it may have begun while the body was read)
             raise ServiceError("unavailable", "server is shutting down", retry_after_s=1.0)
         work = validate(req, self.store, self.settings)
         work.alive = alive

@@ -106,7 +106,7 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
     async def Predict(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         t0 = time.monotonic()
         try:
-            self.plane.batcher.check_admission()  # overloaded: shed before any conversion
+            self.plane.admit()  # draining, or overloaded: refuse before any conversion
         except ServiceError as exc:
             self.plane.record_rejection("grpc", exc.code)
             await context.abort(exc.grpc_code, exc.message)

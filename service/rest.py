@@ -186,7 +186,7 @@ class FastPredict:
             return
         t0 = time.monotonic()
         try:
-            self.plane.batcher.check_admission()  # overloaded: shed before any parsing
+            self.plane.admit()  # draining, or overloaded: refuse before any parsing
             body = await read_body(scope, receive, self.limit, self.timeout_s)
         except ServiceError as exc:
             self.plane.record_rejection("rest", exc.code)

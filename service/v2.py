@@ -664,7 +664,7 @@ async def _infer(plane: DataPlane, name: str, version: str | None, request: Requ
     t0 = time.monotonic()
     counted = PredictRequest(agents=(), model=name)  # labels a refusal with its model
     try:
-        plane.batcher.check_admission()  # overloaded: shed before any parsing
+        plane.admit()  # draining, or overloaded: refuse before any parsing
         _summary(plane, name)  # an unknown model is 404 whatever the body (as Triton)
         body = await request.body()
         call = parse_infer(body, request.headers.get(HEADER_LENGTH))

@@ -152,6 +152,14 @@ def test_admission_sheds_by_estimated_wait(tiny_registry: Path) -> None:
             await plane.predict(
                 PredictRequest(agents=BIG, num_samples=20, steps=4, deadline=0.0), protocol="rest"
             )
+        with pytest.raises(ServiceError) as info:  # the front ends' check before parsing
+            plane.admit()
+        assert info.value.code == "resource_exhausted"
+        plane.draining = True  # an overloaded server that drains says go elsewhere
+        with pytest.raises(ServiceError) as info:
+            plane.admit()
+        assert info.value.code == "unavailable"
+        plane.draining = False
         gate.set()
         await first
         await second
