@@ -44,8 +44,8 @@ FRAMES: Final = ("world", "heading")
 window rotated at random about the agent's current position (MID's pedestrians); the
 model has to learn that the world's orientation carries no information. ``heading``:
 rotated about the current position so that the agent's current heading is +x (the
-agent-centric frame of vehicle forecasting); the model's answer is rotated back. The
-vehicles' frame (``scripts/frame_ab.py`` compares the two on nuScenes val)."""
+agent-centric frame of vehicle forecasting); the model's answer is rotated back.
+Vehicles use ``heading`` (``scripts/frame_ab.py`` compares the two on nuScenes val)."""
 
 HEADING_MIN_SPEED: Final = 0.5
 """m/s; below it the last step's displacement is annotation noise rather than a heading,
@@ -361,9 +361,9 @@ def _make_batch(
     )
 
 
-def _ahead(steps: int) -> Tensor:
+def _ahead(steps: int, device: torch.device | str = "cpu") -> Tensor:
     """``[P, 1]`` float32 1..P: how many steps ahead each future step is."""
-    return torch.arange(1, steps + 1, dtype=torch.float32)[:, None]
+    return torch.arange(1, steps + 1, dtype=torch.float32, device=device)[:, None]
 
 
 def last_step(ego: Tensor | np.ndarray, mask: Tensor | np.ndarray) -> Tensor:
@@ -445,7 +445,7 @@ class Placement(NamedTuple):
     def to_world(self, pos: Tensor) -> Tensor:
         """``pos`` [B, ..., P, 2], the model's positions (about ``origin``), in world metres."""
         if self.drift is not None:
-            pos = pos + _ahead(pos.shape[-2]) * self.drift.reshape(
+            pos = pos + _ahead(pos.shape[-2], pos.device) * self.drift.reshape(
                 pos.shape[0], *([1] * (pos.dim() - 2)), 2
             )
         if self.rotation is None:
