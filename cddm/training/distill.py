@@ -300,6 +300,8 @@ def distill_round(
                 extra={"sums": sums, "seconds": before + time.perf_counter() - t0},
                 gen=gen,
             )
+            if log is not None:  # the log on disk reaches as far as the state a resume takes
+                log.flush()
     means = {k: v / max(done, 1) for k, v in sums.items()}
     means["seconds"] = before + time.perf_counter() - t0
     stop.restore_best()

@@ -127,6 +127,7 @@ def _round(
                 extra=extra,
                 gen=gen,
             )
+            log.flush()  # the log on disk reaches as far as the state a resume takes
     for stop in stops.values():
         stop.restore_best()
     means = {

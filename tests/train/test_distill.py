@@ -178,6 +178,44 @@ def test_an_interrupted_round_resumes_bit_for_bit(synthetic_windows, tmp_path: P
     assert m_res == m_ref
 
 
+def test_an_interrupted_round_leaves_its_log_as_far_as_its_state(
+    synthetic_windows, tmp_path: Path
+) -> None:
+    """A killed process loses what its log had buffered: each state save flushes the log,
+    so the lines on disk cover every iteration that a resume will not run again."""
+    train, _ = synthetic_windows
+    cfg = DistillConfig(iterations=12, batch_size=16, val_every=2, round_patience=100)
+    calls = {"n": 0}
+
+    def score(model: TrajectoryModel) -> float:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise _Interrupted  # dies inside the check at iteration 6; state saved at 4
+        return float(calls["n"])
+
+    teacher, student, accelerate = _round_models()
+    path = tmp_path / "log.jsonl"
+    with path.open("a", buffering=1 << 20) as log:
+        with pytest.raises(_Interrupted):
+            distill_round(
+                cfg,
+                teacher=teacher,
+                student=student,
+                accelerate=accelerate,
+                student_steps=4,
+                train_set=train,
+                gen=torch.Generator().manual_seed(1),
+                score=score,
+                state_dir=tmp_path,
+                log=log,
+            )
+        # read before the file closes: what a killed process would have left
+        on_disk = [json.loads(line) for line in path.read_text().splitlines()]
+    vals = [r["iter"] for r in on_disk if r["event"] == "round_val"]
+    assert vals == [2, 4]
+    assert [r["iter"] for r in on_disk if r["event"] == "iter"] == [0]
+
+
 @pytest.fixture
 def pretrained(tmp_path: Path, tiny_model):
     t_dir = tmp_path / "teacher"
@@ -484,6 +522,8 @@ def test_an_interrupted_lambda_sweep_round_resumes_bit_for_bit(
     def score(model: TrajectoryModel) -> float:
         calls["n"] += 1
         if calls["n"] == calls["fail_at"]:
+            # what a process killed here leaves on disk (the log's buffer is never written)
+            calls["disk"] = (tmp_path / "log.jsonl").read_text()
             raise _Interrupted  # inside iteration 4's checks (after the save at 2)
         return float(sum(p.double().abs().sum() for p in model.denoiser.parameters()))
 
@@ -491,15 +531,18 @@ def test_an_interrupted_lambda_sweep_round_resumes_bit_for_bit(
         teacher, student, _ = _round_models()
         students = {lam: copy.deepcopy(student) for lam in cfgs}
         gen = torch.Generator().manual_seed(1)
-        with (tmp_path / "log.jsonl").open("a") as log:
+        with (tmp_path / "log.jsonl").open("a", buffering=1 << 20) as log:
             return _round(
                 cfgs, teacher, students, 4, train, gen, dict.fromkeys(cfgs, score), log, state_dir
             )
 
     ref, m_ref = run(None)
     calls.update(n=0, fail_at=3)
+    (tmp_path / "log.jsonl").unlink()
     with pytest.raises(_Interrupted):
         run(tmp_path / "round")
+    on_disk = [json.loads(line) for line in str(calls["disk"]).splitlines()]
+    assert [r["iter"] for r in on_disk if r["event"] == "round_val"] == [2, 2]  # both lambdas
     calls.update(n=0, fail_at=-1)
     res, m_res = run(tmp_path / "round")
     assert calls["n"] == 6  # two lambdas scored at 4, 6 and 8: it went on from iteration 2
