@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cddm.model import trunk
 from cddm.model.layers import (
     ConcatSquashLinear,
     EncoderLayer,
@@ -84,8 +85,11 @@ class Denoiser(nn.Module):
         ctx = self.context(t, f)
         x = self.embed(y, ctx) + self.positions
         x = x.reshape(r * s, p, -1)
-        for layer in self.transformer:
-            x = layer(x)
+        if trunk.applies(self.transformer, x):  # a student in training: natively
+            x = trunk.run(self.transformer, x)
+        else:
+            for layer in self.transformer:
+                x = layer(x)
         x = x.reshape(r, s, p, -1)
         for i, lin in enumerate(self.head):
             x = lin(x, ctx)

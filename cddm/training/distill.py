@@ -57,7 +57,7 @@ from cddm.eval.evaluate import (
     resolve_precision,
     val_subset,
 )
-from cddm.model import dropout, fused
+from cddm.model import dropout, fused, trunk
 from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
@@ -515,6 +515,17 @@ def card_template(
     )
 
 
+def trained_card(
+    card: Card, model: TrajectoryModel, cfg: DistillConfig, device: str | torch.device
+) -> Card:
+    """``card`` with how ``model``'s denoiser trunk ran in training (``precision["trunk"]``:
+    cddm.model.trunk's native layers for the small model, torch's for the large)."""
+    how = trunk.impl_for(
+        model.denoiser.config.hidden, device, resolve_precision(cfg.precision, device)
+    )
+    return card.with_(precision={**(card.precision or {}), "trunk": how})
+
+
 def _round0(template: Card) -> Card:
     """The pretrained small model, published as round 0 at the teacher's step count."""
     return template.with_(
@@ -684,6 +695,7 @@ def _run_round(
         parent=chain.parent["student"],
         metrics={f"val_{m}@{k}": v for m, v in s_val.items()},
     )
+    s_card = trained_card(s_card, s_ema, cfg, chain.device)
     s_full = checkpoint.save_checkpoint(rdir / "student", s_ema, s_card)
     versions = {"student": s_full.version_name()}
     if a_ema is not None:
@@ -694,6 +706,7 @@ def _run_round(
             parent=chain.parent["teacher"],
             metrics={f"val_{m}@{k}": v for m, v in a_val.items()},
         )
+        a_card = trained_card(a_card, a_ema, cfg, chain.device)
         a_full = checkpoint.save_checkpoint(rdir / "teacher", a_ema, a_card)
         versions["teacher"] = a_full.version_name()
         chain.parent["teacher"] = a_full.weights_sha256

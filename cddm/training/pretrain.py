@@ -30,7 +30,7 @@ from cddm.data.features import Batch, collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
 from cddm.eval.evaluate import autocast, evaluate_windows, resolve_precision, val_subset
-from cddm.model import dropout, fused
+from cddm.model import dropout, fused, trunk
 from cddm.model.trajectory import ModelConfig, TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, Role
@@ -271,6 +271,7 @@ def _card(
             "val": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",  # torch.compile was no faster here (results/bench_train.json)
             "dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
+            "trunk": trunk.impl_for(cfg.hidden, device, resolve_precision(cfg.precision, device)),
         },
     )
 
@@ -329,6 +330,9 @@ def pretrain(
                 "val_precision": resolve_precision(cfg.eval_precision, run.device),
                 "dropout": dropout.impl_for(
                     run.device, resolve_precision(cfg.precision, run.device)
+                ),
+                "trunk": trunk.impl_for(
+                    cfg.hidden, run.device, resolve_precision(cfg.precision, run.device)
                 ),
                 "best": improved,
             }

@@ -47,6 +47,7 @@ from cddm.training.distill import (
     save_every,
     save_round_state,
     trainable_copy,
+    trained_card,
     val_metrics,
 )
 
@@ -271,7 +272,7 @@ def _save_lambda_round(
         parent=parent,
         metrics={f"val_{m}@{k}": v for m, v in s_val.items()},
     )
-    full = checkpoint.save_checkpoint(rdir / "student", ema, card)
+    full = checkpoint.save_checkpoint(rdir / "student", ema, trained_card(card, ema, cfg, device))
     return {
         "round": n,
         "steps": k,

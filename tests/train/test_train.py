@@ -335,18 +335,20 @@ def test_bf16_training_runs_and_is_logged(tmp_path: Path, synthetic_windows) -> 
     # weights, EMA and checkpoints stay fp32; the card says what ran
     model, card = checkpoint.load_checkpoint(info.best_dir)
     want = {"train": "bf16", "val": "fp32", "compile": "eager", "dropout": "torch"}
-    assert card.precision == want  # bf16 activations: torch's dropout masks
+    assert card.precision == {**want, "trunk": "torch"}  # bf16: torch's masks and layers
     assert {p.dtype for p in model.parameters()} == {torch.float32}
 
 
-def test_the_card_and_log_say_which_dropout_masks_trained(
+def test_the_card_and_log_say_which_dropout_masks_and_trunk_trained(
     tmp_path: Path, synthetic_windows
 ) -> None:
-    from cddm.model import dropout
+    from cddm.model import dropout, trunk
 
     train, val = synthetic_windows
     cfg = TINY.override(epochs=1)
+    assert 2 * cfg.hidden <= trunk.MAX_WIDTH  # the tiny model is a trunk the native one runs
     want = "native" if dropout.available() else "torch"
+    want_trunk = "native" if trunk.available() else "torch"
     info = pretrain(
         cfg, role="teacher", train_set=train, val_set=val, out=tmp_path / "n", data=DATA,
         progress=False,
@@ -354,13 +356,16 @@ def test_the_card_and_log_say_which_dropout_masks_trained(
     (rec,) = _epochs(tmp_path / "n")
     _, card = checkpoint.load_checkpoint(info.best_dir)
     assert rec["dropout"] == want and card.precision["dropout"] == want
-    with dropout.use("torch"):
+    assert rec["trunk"] == want_trunk and card.precision["trunk"] == want_trunk
+    with dropout.use("torch"), trunk.use("torch"):
         info = pretrain(
             cfg, role="teacher", train_set=train, val_set=val, out=tmp_path / "t", data=DATA,
             progress=False,
         )  # fmt: skip
+    (rec,) = _epochs(tmp_path / "t")
     _, card = checkpoint.load_checkpoint(info.best_dir)
     assert card.precision["dropout"] == "torch"
+    assert rec["trunk"] == "torch" and card.precision["trunk"] == "torch"
 
 
 def test_a_student_on_the_native_frozen_context_trains_as_on_torchs(
