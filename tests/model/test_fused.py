@@ -217,6 +217,11 @@ def test_the_frozen_encoder_gives_the_encoders_context(synthetic_windows) -> Non
     with torch.no_grad():
         torch.testing.assert_close(native(lone), encoder(lone), atol=2e-5, rtol=1e-5)
     assert native(collate(val, np.arange(0), rotate=False, generator=None)).shape == (0, 256)
+    # rows split over threads (one native call per range): the same rows, bit for bit
+    batch = collate(train, np.arange(min(37, len(train))), rotate=True, generator=None)
+    one = fused._encode(batch, native._ptrs, native._dims, threads=1)
+    for threads in (2, 3, 64):
+        assert torch.equal(fused._encode(batch, native._ptrs, native._dims, threads), one)
 
 
 @pytest.mark.parametrize("residual", [False, True])
