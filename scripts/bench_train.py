@@ -70,7 +70,7 @@ from cddm.data.windows import WindowSet, load_windows
 from cddm.diffusion import losses
 from cddm.diffusion.target import distillation_target
 from cddm.eval.machine import describe
-from cddm.model import dropout, fused
+from cddm.model import dropout, fused, trunk
 from cddm.model.cost import flop_counter
 from cddm.model.layers import EncoderLayer
 from cddm.model.trajectory import TrajectoryModel
@@ -104,6 +104,7 @@ class Variant:
     flush_denormal: bool = False
     mask: str = "torch"  # dropout masks: torch's bernoulli_ or cddm.model.dropout's native
     native_context: bool = False  # the frozen encoder's f by cddm.model.fused.FrozenEncoder
+    trunk: str = "torch"  # the small denoiser's layers in training: torch's or cddm.model.trunk
     kinds: tuple[str, ...] = KINDS
 
 
@@ -111,10 +112,17 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("eager-fp32", "the training step before the native masks and context (torch's)"),
     Variant("native-dropout", "dropout masks from cddm.model.dropout (native)", mask="native"),
     Variant(
+        "native-trunk",
+        "native-dropout + the H=16 trunk forward and backward natively (cddm.model.trunk)",
+        mask="native",
+        trunk="native",
+    ),
+    Variant(
         "adopted",
-        "native-dropout + the frozen encoder's f natively (fused.FrozenEncoder): training's step",
+        "native-trunk + the frozen encoder's f natively (fused.FrozenEncoder): training's step",
         mask="native",
         native_context=True,
+        trunk="native",
     ),
     Variant("bf16-autocast", "torch.autocast cpu bf16 around forward + loss", bf16=True),
     Variant("compile-bf16", "torch.compile(denoiser) + bf16 autocast", bf16=True, compile=True),
@@ -413,6 +421,17 @@ def _flush_denormal(on: bool) -> Iterator[None]:
         torch.set_flush_denormal(False)
 
 
+@contextlib.contextmanager
+def _implementations(v: Variant) -> Iterator[None]:
+    """The variant's dropout masks, trunk and denormal mode around its steps."""
+    with (
+        _flush_denormal(v.flush_denormal),
+        dropout.use(v.mask),  # type: ignore[arg-type]
+        trunk.use(v.trunk),  # type: ignore[arg-type]
+    ):
+        yield
+
+
 @dataclass
 class Run:
     """One (variant, step kind): its step function, its batches, its measurements."""
@@ -501,7 +520,7 @@ class Bench:
         k = run.next_k
         inp = self.inputs(run, k)
         torch.manual_seed(DROPOUT_SEED + k)
-        with _flush_denormal(v.flush_denormal), dropout.use(v.mask):  # type: ignore[arg-type]
+        with _implementations(v):
             t0 = time.perf_counter()
             out = run.step(inp, _fwd_ctx(v))
             seconds = time.perf_counter() - t0
@@ -526,10 +545,11 @@ def count_flops(bench: Bench) -> dict[str, dict[str, Any]]:
             return counters[-1]  # type: ignore[no-any-return]
 
         torch.manual_seed(DROPOUT_SEED)
-        step(inp, fwd)
+        with _implementations(eager):  # torch's ops, which the counter sees
+            step(inp, fwd)
         forward = sum(int(c.get_total_flops()) for c in counters)
         torch.manual_seed(DROPOUT_SEED)
-        with flop_counter() as total:
+        with flop_counter() as total, _implementations(eager):
             step(inp, contextlib.nullcontext)
         counted = int(total.get_total_flops())
         out[kind] = {
@@ -552,7 +572,7 @@ def profile_step(bench: Bench, run: Run, top: int = 12) -> dict[str, Any]:
     inp = bench.inputs(run, run.next_k)
     torch.manual_seed(DROPOUT_SEED)
     assert run.step is not None
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+    with profile(activities=[ProfilerActivity.CPU]) as prof, _implementations(run.variant):
         t0 = time.perf_counter()
         run.step(inp, _fwd_ctx(run.variant))
         wall = time.perf_counter() - t0

@@ -13,9 +13,11 @@ TARGET_SPEEDUP = {"teacher": 3.0, "student": 2.0}
 # Variants that train the same model on the same data recipe (dropout, batch size and
 # the frozen-context cache change what is trained, so they cannot be adopted silently).
 # The native masks are dropout at the same rate from another generator, the native
-# context the same function of the batch (scripts/check_dropout.sh, tests).
+# context the same function of the batch, the native trunk the same layers (scripts/
+# check_impl.sh, tests).
 SAME_RECIPE = (
     "native-dropout",
+    "native-trunk",
     "adopted",
     "bf16-autocast",
     "compile-bf16",
@@ -90,10 +92,22 @@ def _targets(bench: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _dropout_check(results_root: Path) -> list[str]:
-    """scripts/check_dropout.sh: the same short teacher run with torch's and the native
-    masks, two seeds each (val, the best epoch's minADE20 / minFDE20 at K = 8)."""
-    root = results_root / "dropout_check"
+CHECKS = {  # scripts/check_impl.sh KIND=<kind>: what was compared, in words
+    "dropout": ("masks", "dropout masks", "H=256 teacher"),
+    "trunk": (
+        "trunk",
+        "denoiser trunks (cddm.model.trunk's layers, native masks both)",
+        "H=16 student",
+    ),
+}
+
+
+def _impl_check(results_root: Path, kind: str) -> list[str]:
+    """scripts/check_impl.sh: the same short run with torch's and the native
+    implementation of one piece of the step, two seeds each (val, the best epoch's
+    minADE20 / minFDE20 at K = 8)."""
+    column, what, model = CHECKS[kind]
+    root = results_root / f"{kind}_check"
     runs = {}
     for path in sorted(root.glob("*-seed*.json")):
         name, number = path.stem.rsplit("-seed", 1)
@@ -103,14 +117,14 @@ def _dropout_check(results_root: Path) -> list[str]:
     any_run = next(iter(runs.values()))
     lines = [
         "",
-        "### Does the adopted step keep the metrics? (`scripts/check_dropout.sh`)",
+        f"### Does the adopted step keep the metrics? (`KIND={kind} scripts/check_impl.sh`)",
         "",
-        f"The same H=256 teacher run (`{any_run['preset']}` preset, {any_run['epochs']} epochs, "
+        f"The same {model} run (`{any_run['preset']}` preset, {any_run['epochs']} epochs, "
         f"{any_run['scene']}, one torch thread, beside the background training) with torch's "
-        "dropout masks and with the native ones, two seeds each; val minADE20 / minFDE20 at "
+        f"{what} and with the native ones, two seeds each; val minADE20 / minFDE20 at "
         "K = 8 of the best epoch (val only: a check of the training tool).",
         "",
-        "| masks | seed | best val | s per epoch |",
+        f"| {column} | seed | best val | s per epoch |",
         "|---|---|---|---|",
     ]
     for (impl, seed), r in sorted(runs.items()):
@@ -134,8 +148,9 @@ def _dropout_check(results_root: Path) -> list[str]:
             means[impl] = f"{mean(rs, 'min_ade'):.3f} / {mean(rs, 'min_fde'):.3f}"
         lines += [
             "",
-            f"Means: torch {means['torch']}, native {means['native']}; the masks move minFDE20 "
-            f"by {impl_gap:.3f} m against {seed_gap:.3f} m between seeds of one implementation.",
+            f"Means: torch {means['torch']}, native {means['native']}; the {column} move "
+            f"minFDE20 by {impl_gap:.3f} m against {seed_gap:.3f} m between seeds of one "
+            "implementation.",
         ]
     return lines
 
@@ -170,9 +185,12 @@ def training_speed_section(results_root: Path) -> list[str]:
         "",
         *_targets(bench),
         "* Adopted in training: `adopted` (dropout masks from Philox4x32-10 in native code, "
-        "`cddm.model.dropout`; a frozen encoder's context natively, `cddm.model.fused."
-        "FrozenEncoder`); eager fp32, no compile, the same recipe. Cards record both "
-        '(`precision["dropout"]`, `precision["frozen_encoder"]`).',
-        *_dropout_check(results_root),
+        "`cddm.model.dropout`; a frozen encoder's context natively, its rows split over the "
+        "torch threads, `cddm.model.fused.FrozenEncoder`; the H=16 denoiser's Transformer "
+        "layers forward and backward natively, `cddm.model.trunk`); eager fp32, no compile, "
+        'the same recipe. Cards record each (`precision["dropout"]`, '
+        '`precision["frozen_encoder"]`, `precision["trunk"]`).',
+        *_impl_check(results_root, "dropout"),
+        *_impl_check(results_root, "trunk"),
     ]
     return lines
