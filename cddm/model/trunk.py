@@ -106,6 +106,7 @@ def applies(layers: Sequence[EncoderLayer], x: Tensor) -> bool:
         and torch.is_grad_enabled()
         and x.dtype == torch.float32
         and x.device.type == "cpu"
+        and x.shape[0] > 0
         and not torch.is_autocast_enabled("cpu")
         and all(layer.training for layer in layers)
         and fits(layers, x.shape[1])

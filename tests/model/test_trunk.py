@@ -162,6 +162,7 @@ def test_where_it_does_not_apply() -> None:
     with trunk.use("torch"):
         assert not trunk.applies(layers, x)
     assert not trunk.applies(layers, x.double())
+    assert not trunk.applies(layers, x[:0])  # an empty batch: torch's layers
     wide = _layers(0.1, d=2 * trunk.MAX_WIDTH, ff=2 * trunk.MAX_WIDTH)
     assert not trunk.applies(wide, torch.randn(B, P, 2 * trunk.MAX_WIDTH))
     assert trunk.impl_for(16, "cpu", "fp32") == "native"
