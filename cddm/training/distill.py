@@ -90,9 +90,12 @@ class DistillConfig:
     # Round length by val: every ``val_every`` iterations the EMA student is scored
     # (val minADE + minFDE at the round's K, on ``val_windows`` windows); the round
     # ends after ``round_patience`` scores without improvement (``iterations`` is then
-    # the most a round may run) and keeps the EMA weights of its best score.
+    # the most a round may run) and keeps the EMA weights of its best score. A score
+    # improves when it is below (1 - ``round_min_delta``) times the score of the last
+    # improvement (0: any decrease); the weights kept are the lowest score's either way.
     val_every: int | None = None
     round_patience: int = 3
+    round_min_delta: float = 0.0
 
     def __post_init__(self) -> None:
         if self.method not in ("cpd", "pd"):
@@ -112,6 +115,10 @@ class DistillConfig:
             raise ValueError(f"DistillConfig.lam must be in [0, 1], got {self.lam}")
         if self.val_every is not None and self.val_every < 1:
             raise ValueError(f"DistillConfig.val_every must be >= 1, got {self.val_every}")
+        if not 0.0 <= self.round_min_delta < 1.0:
+            raise ValueError(
+                f"DistillConfig.round_min_delta must be in [0, 1), got {self.round_min_delta}"
+            )
         for name in (
             "final_steps",
             "iterations",
@@ -320,7 +327,8 @@ class RoundStop:
     ) -> None:
         self.cfg, self.score = cfg, score
         self.learners = [lr for lr in learners if lr is not None]
-        self.best: float | None = None
+        self.best: float | None = None  # the lowest score: its EMA weights are kept
+        self.anchor: float | None = None  # the score of the last improvement by min_delta
         self.best_states: list[dict[str, torch.Tensor]] = []
         self.stale = 0
 
@@ -333,10 +341,12 @@ class RoundStop:
         if log is not None:
             log.write(json.dumps({"event": "round_val", "iter": done, "score": value}) + "\n")
         if self.best is None or value < self.best:
-            self.best, self.stale = value, 0
+            self.best = value
             self.best_states = [
                 {k: v.clone() for k, v in lr.ema.state_dict().items()} for lr in self.learners
             ]
+        if self.anchor is None or value < self.anchor * (1.0 - self.cfg.round_min_delta):
+            self.anchor, self.stale = value, 0
             return False
         self.stale += 1
         return self.stale >= self.cfg.round_patience
@@ -352,12 +362,14 @@ class RoundStop:
             for i, st in enumerate(self.best_states)
             for k, v in st.items()
         }
-        return tensors, {"best": self.best, "stale": self.stale, "kept": len(self.best_states)}
+        meta = {"best": self.best, "anchor": self.anchor, "stale": self.stale}
+        return tensors, {**meta, "kept": len(self.best_states)}
 
     def load_state(
         self, prefix: str, tensors: dict[str, torch.Tensor], meta: dict[str, Any]
     ) -> None:
         self.best, self.stale = meta["best"], meta["stale"]
+        self.anchor = meta.get("anchor", self.best)  # saved before min_delta: the best
         self.best_states = []
         for i in range(meta["kept"]):
             head = f"{prefix}best{i}."
@@ -572,10 +584,27 @@ def _check_record(out: Path, wanted: dict[str, Any]) -> None:
     # a record written before a setting existed has that setting's default
     with contextlib.suppress(TypeError, ValueError, KeyError):
         had["distill_config"] = DistillConfig(**had["distill_config"]).to_dict()
-    if had != wanted:
+    if _without_stop_rule(had) != _without_stop_rule(wanted):
         raise ValueError(
             f"{out} holds a run with another configuration ({record}); use a new --out directory"
         )
+    if had != wanted:  # only when a round ends changed: what was trained stays valid
+        changes = {
+            k: [had["distill_config"].get(k), wanted["distill_config"][k]] for k in STOP_RULE
+        }
+        with (out / "log.jsonl").open("a") as log:
+            log.write(json.dumps({"event": "stop_rule_changed", "from_to": changes}) + "\n")
+        record.write_text(json.dumps(wanted, indent=2) + "\n")
+
+
+# The settings that only decide when a round ends: a resumed run may change them (the
+# rounds trained so far are what they are; the change is logged and recorded).
+STOP_RULE = ("round_patience", "round_min_delta")
+
+
+def _without_stop_rule(record: dict[str, Any]) -> dict[str, Any]:
+    cfg = {k: v for k, v in record.get("distill_config", {}).items() if k not in STOP_RULE}
+    return {**record, "distill_config": cfg}
 
 
 def _check_clash(
@@ -813,13 +842,22 @@ PRESETS: dict[str, DistillConfig] = {
     # ~600 trains at ~85-100% of the peak rate, its EMA (and the pick of its best score)
     # doing the averaging that a full decay would; whether a decay matched to the round's
     # real length does better is for the val sweep to show.
+    # A score counts as better when it is 0.25% below the last better one: without that,
+    # eth's first CPD round went on past 1,100 iterations (~5 s each here) on gains of
+    # 0.01-0.02% a check, where the rounds were planned at ~600 (above).
     "full": DistillConfig(
-        iterations=4000, val_every=100, round_patience=5, val_windows=256, eval_precision="auto"
+        iterations=4000,
+        val_every=100,
+        round_patience=5,
+        round_min_delta=0.0025,
+        val_windows=256,
+        eval_precision="auto",
     ),
     "gpu": DistillConfig(
         iterations=4000,
         val_every=100,
         round_patience=5,
+        round_min_delta=0.0025,
         val_windows=512,
         precision="auto",
         eval_precision="auto",

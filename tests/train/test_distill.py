@@ -23,9 +23,11 @@ from cddm.store.registry import Registry
 from cddm.training.config import model_config
 from cddm.training.distill import (
     DistillConfig,
+    RoundStop,
     apply_ablation,
     distill,
     distill_round,
+    make_learner,
     round_schedule,
 )
 from tests.conftest import TINY
@@ -116,6 +118,35 @@ def test_a_round_ends_when_val_stops_improving_and_keeps_its_best(synthetic_wind
     assert means["iterations"] == 10  # checks at 2, 4 (best), 6, 8, 10: three without gain
     assert len(seen) == 5
     assert torch.equal(next(s_ema.denoiser.parameters()), seen[1])
+
+
+def test_a_round_needs_gains_of_min_delta_to_go_on_and_keeps_its_lowest_score() -> None:
+    """round_min_delta: gains below it count as none for the patience, but the weights
+    kept are still the lowest score's; a resumed stop without a saved anchor uses its best."""
+    cfg = DistillConfig(val_every=1, round_patience=2, round_min_delta=0.01)
+    model = TrajectoryModel(model_config(TINY.override(hidden=4)))
+    learner = make_learner(model, cfg)
+    scores = iter([1.0, 0.995, 0.98, 0.979, 0.978])
+
+    def score(m: TrajectoryModel) -> float:
+        value = next(scores)
+        with torch.no_grad():
+            next(m.denoiser.parameters()).fill_(value)  # the kept weights say which check
+        return value
+
+    stop = RoundStop(cfg, score, learner)
+    ends = [stop.check(i, None) for i in range(1, 6)]
+    # 0.995: < 1% below 1.0 (stale 1); 0.98: 2% below (anchor); 0.979, 0.978: stale 1, 2
+    assert ends == [False, False, False, False, True]
+    assert stop.best == 0.978 and stop.anchor == 0.98
+    stop.restore_best()
+    assert float(next(learner.ema.denoiser.parameters()).flatten()[0]) == pytest.approx(0.978)
+    tensors, meta = stop.state("s.")
+    again = RoundStop(cfg, score, learner)
+    again.load_state("s.", tensors, {k: v for k, v in meta.items() if k != "anchor"})
+    assert again.anchor == again.best == 0.978
+    with pytest.raises(ValueError, match="round_min_delta"):
+        DistillConfig(round_min_delta=1.0)
 
 
 def _round_models() -> tuple[TrajectoryModel, TrajectoryModel, TrajectoryModel]:
@@ -436,6 +467,14 @@ def test_resume_republishes_and_refuses_changed_config(
     assert "r02-student-k2" in reg.versions("ped") and reg.verify() == []
     with pytest.raises(ValueError, match="another configuration"):
         distill(replace(cfg, lam=0.1), out=tmp_path / "run", model_name="ped", **kw)
+    # when a round ends may change on resume: logged, and the record says the new rule
+    looser = replace(cfg, round_patience=7, round_min_delta=0.01)
+    distill(looser, out=tmp_path / "run", model_name="ped", **kw)
+    events = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    (changed,) = [e for e in events if e["event"] == "stop_rule_changed"]
+    assert changed["from_to"] == {"round_patience": [3, 7], "round_min_delta": [0.0, 0.01]}
+    record = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert record["distill_config"]["round_min_delta"] == 0.01
     with pytest.raises(ValueError, match="already has"):
         distill(cfg, out=tmp_path / "other", model_name="ped", **kw)
 
