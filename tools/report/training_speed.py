@@ -80,6 +80,16 @@ def _targets(bench: dict[str, Any]) -> list[str]:
         f"measured in the same run, against {eager['median_s']:.2f} s for the whole step: no "
         f"fp32 variant can be faster than {eager['median_s'] / floor:.2f}x on this machine."
     )
+    student = bench["variants"].get("adopted", {}).get("steps", {}).get("student", {})
+    if "median_s" in student:
+        s_floor = bench["flops"]["student"]["used"] / 1e9 / bench["gemm_peak_gflops"]["float32"]
+        lines.append(
+            f"* The student step's counted arithmetic (most of it the frozen encoder's LSTMs) "
+            f"takes {1e3 * s_floor:.0f} ms at that rate, against {1e3 * student['median_s']:.0f} "
+            "ms for the adopted step: most of the rest is per-op overhead, in the parts still run "
+            "as torch ops (the embedding, the head and the loss, forward and backward; the "
+            "optimiser's, the gradient clip's and the EMA's per-tensor work)."
+        )
     prep = bench.get("pretensor_prep", {}).get("student", {})
     if "context_s" in prep:
         per_batch = prep["context_s"] / prep["batches"]
@@ -92,12 +102,13 @@ def _targets(bench: dict[str, Any]) -> list[str]:
     return lines
 
 
-CHECKS = {  # scripts/check_impl.sh KIND=<kind>: what was compared, in words
-    "dropout": ("masks", "dropout masks", "H=256 teacher"),
+CHECKS = {  # scripts/check_impl.sh KIND=<kind>: (table column, what differs, the run, note)
+    "dropout": ("masks", "dropout masks", "H=256 teacher", ""),
     "trunk": (
-        "trunk",
-        "denoiser trunks (cddm.model.trunk's layers, native masks both)",
+        "layers",
+        "Transformer layers",
         "H=16 student",
+        " (`cddm.model.trunk`; the native dropout masks in both)",
     ),
 }
 
@@ -106,7 +117,7 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
     """scripts/check_impl.sh: the same short run with torch's and the native
     implementation of one piece of the step, two seeds each (val, the best epoch's
     minADE20 / minFDE20 at K = 8)."""
-    column, what, model = CHECKS[kind]
+    column, what, model, note = CHECKS[kind]
     root = results_root / f"{kind}_check"
     runs = {}
     for path in sorted(root.glob("*-seed*.json")):
@@ -121,7 +132,7 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
         "",
         f"The same {model} run (`{any_run['preset']}` preset, {any_run['epochs']} epochs, "
         f"{any_run['scene']}, one torch thread, beside the background training) with torch's "
-        f"{what} and with the native ones, two seeds each; val minADE20 / minFDE20 at "
+        f"{what} and with the native ones{note}, two seeds each; val minADE20 / minFDE20 at "
         "K = 8 of the best epoch (val only: a check of the training tool).",
         "",
         f"| {column} | seed | best val | s per epoch |",
@@ -148,7 +159,7 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
             means[impl] = f"{mean(rs, 'min_ade'):.3f} / {mean(rs, 'min_fde'):.3f}"
         lines += [
             "",
-            f"Means: torch {means['torch']}, native {means['native']}; the {column} move "
+            f"Means: torch {means['torch']}, native {means['native']}; the {what} move "
             f"minFDE20 by {impl_gap:.3f} m against {seed_gap:.3f} m between seeds of one "
             "implementation.",
         ]
