@@ -8,31 +8,24 @@ are False)."""
 
 from setuptools import Extension, setup
 
+
+def native(name: str, *flags: str, depends: tuple[str, ...] = ()) -> Extension:
+    """cddm/model/<name>.cpp as the optional extension cddm.model.<name>: -O3, C++17."""
+    return Extension(
+        f"cddm.model.{name}",
+        sources=[f"cddm/model/{name}.cpp"],
+        depends=list(depends),
+        language="c++",
+        extra_compile_args=["-O3", "-std=c++17", *flags, "-Wno-psabi"],
+        optional=True,
+    )
+
+
+# -fno-math-errno lets sqrt vectorise; no -ffast-math (results must stay IEEE fp32).
 setup(
     ext_modules=[
-        Extension(
-            "cddm.model._fused",
-            sources=["cddm/model/_fused.cpp"],
-            depends=["cddm/model/_lanes.h"],
-            language="c++",
-            # -fno-math-errno lets sqrt vectorise; no -ffast-math (results must stay IEEE fp32).
-            extra_compile_args=["-O3", "-std=c++17", "-fno-math-errno", "-Wno-psabi"],
-            optional=True,
-        ),
-        Extension(
-            "cddm.model._trunk",
-            sources=["cddm/model/_trunk.cpp"],
-            depends=["cddm/model/_lanes.h"],
-            language="c++",
-            extra_compile_args=["-O3", "-std=c++17", "-fno-math-errno", "-Wno-psabi"],
-            optional=True,
-        ),
-        Extension(
-            "cddm.model._dropout",
-            sources=["cddm/model/_dropout.cpp"],
-            language="c++",
-            extra_compile_args=["-O3", "-std=c++17", "-Wno-psabi"],
-            optional=True,
-        ),
+        native("_fused", "-fno-math-errno", depends=("cddm/model/_lanes.h",)),
+        native("_trunk", "-fno-math-errno", depends=("cddm/model/_lanes.h",)),
+        native("_dropout"),
     ]
 )

@@ -492,17 +492,24 @@ bool parse_layers(PyObject* ptrs, PyObject* eps, Py_ssize_t first, const Dims& n
   return !PyErr_Occurred();
 }
 
+// Parses (ptrs, dims, eps), `head` pointers before the layers'; false with an error set.
+bool parse_call(PyObject* args, Py_ssize_t head, Dims* n, int* threads, Layer* L,
+                PyObject** ptrs) {
+  PyObject *dims, *eps;
+  if (!PyArg_ParseTuple(args, "O!O!O!", &PyTuple_Type, ptrs, &PyTuple_Type, &dims,
+                        &PyTuple_Type, &eps))
+    return false;
+  return parse_dims(dims, n, threads) && parse_layers(*ptrs, eps, head, *n, L);
+}
+
 // forward(ptrs, dims, eps) -> None
 //   ptrs = (x, y, workspace, masks or 0, 16 per layer: see parse_layers)
 PyObject* py_forward(PyObject*, PyObject* args) {
-  PyObject *ptrs, *dims, *eps;
-  if (!PyArg_ParseTuple(args, "O!O!O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims,
-                        &PyTuple_Type, &eps))
-    return nullptr;
   Dims n{};
   int threads = 1;
   Layer L[kMaxLayers];
-  if (!parse_dims(dims, &n, &threads) || !parse_layers(ptrs, eps, 4, n, L)) return nullptr;
+  PyObject* ptrs = nullptr;
+  if (!parse_call(args, 4, &n, &threads, L, &ptrs)) return nullptr;
   const float* x = ptr_at(ptrs, 0);
   float* y = const_cast<float*>(ptr_at(ptrs, 1));
   v8* ws = reinterpret_cast<v8*>(const_cast<float*>(ptr_at(ptrs, 2)));
@@ -520,14 +527,11 @@ PyObject* py_forward(PyObject*, PyObject* args) {
 //   ptrs = (dy, dx, workspace, masks or 0, grads, 16 per layer: see parse_layers)
 //   grads: every layer's parameter gradients, flat, in GradSlots order
 PyObject* py_backward(PyObject*, PyObject* args) {
-  PyObject *ptrs, *dims, *eps;
-  if (!PyArg_ParseTuple(args, "O!O!O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims,
-                        &PyTuple_Type, &eps))
-    return nullptr;
   Dims n{};
   int threads = 1;
   Layer L[kMaxLayers];
-  if (!parse_dims(dims, &n, &threads) || !parse_layers(ptrs, eps, 5, n, L)) return nullptr;
+  PyObject* ptrs = nullptr;
+  if (!parse_call(args, 5, &n, &threads, L, &ptrs)) return nullptr;
   const float* dy = ptr_at(ptrs, 0);
   float* dx = const_cast<float*>(ptr_at(ptrs, 1));
   const v8* ws = reinterpret_cast<const v8*>(ptr_at(ptrs, 2));

@@ -20,34 +20,22 @@ from :func:`impl_for`; each epoch's log line too).
 
 from __future__ import annotations
 
-import contextlib
-import os
-from collections.abc import Iterator
-from typing import Final, Literal
+from typing import Final
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from cddm.model.switch import Impl, Switch
 
 try:
     from cddm.model import _dropout  # type: ignore[attr-defined]
 except ImportError:  # not built (no compiler at install): torch's dropout
     _dropout = None
 
-Impl = Literal["native", "torch"]
-IMPLS: Final = ("native", "torch")
-_SPAN: Final = 65536  # the mask's 16 bits per element: p is quantised to 1/65536
 ENV: Final = "CDDM_DROPOUT"
-
-
-def _from_env() -> Impl:
-    value = os.environ.get(ENV, "native")
-    if value not in IMPLS:
-        raise ValueError(f"{ENV} must be one of {IMPLS}, got {value!r}")
-    return value  # type: ignore[return-value]
-
-
-_impl: Impl = _from_env()
+_SPAN: Final = 65536  # the mask's 16 bits per element: p is quantised to 1/65536
+_switch = Switch(ENV, _dropout is not None, "dropout")
 
 
 def available() -> bool:
@@ -57,7 +45,10 @@ def available() -> bool:
 
 def current() -> Impl:
     """The implementation a float32 CPU tensor gets now."""
-    return "native" if _impl == "native" and available() else "torch"
+    return _switch.current()
+
+
+use = _switch.use
 
 
 def impl_for(device: str | torch.device, precision: str) -> Impl:
@@ -65,19 +56,6 @@ def impl_for(device: str | torch.device, precision: str) -> Impl:
     (bf16 autocast's activations are not float32: torch's)."""
     native = torch.device(device).type == "cpu" and precision == "fp32"
     return "native" if native and current() == "native" else "torch"
-
-
-@contextlib.contextmanager
-def use(impl: Impl) -> Iterator[None]:
-    """Within the block, dropout uses ``impl`` (where it can)."""
-    global _impl
-    if impl not in IMPLS:
-        raise ValueError(f"dropout implementation must be one of {IMPLS}, got {impl!r}")
-    before, _impl = _impl, impl
-    try:
-        yield
-    finally:
-        _impl = before
 
 
 def keep_mask(shape: torch.Size | tuple[int, ...], p: float) -> Tensor:

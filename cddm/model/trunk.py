@@ -20,38 +20,26 @@ or :func:`use`, keeps torch's layers). Cards record which (``precision["trunk"]`
 
 from __future__ import annotations
 
-import contextlib
-import os
-from collections.abc import Iterator, Sequence
-from typing import Any, Final, Literal
+from collections.abc import Sequence
+from typing import Any, Final
 
 import torch
 from torch import Tensor, nn
 
 from cddm.model import dropout
 from cddm.model.layers import EncoderLayer
+from cddm.model.switch import Impl, Switch
 
 try:
     from cddm.model import _trunk  # type: ignore[attr-defined]
 except ImportError:  # not built (no compiler at install): torch's layers
     _trunk = None
 
-Impl = Literal["native", "torch"]
-IMPLS: Final = ("native", "torch")
 ENV: Final = "CDDM_TRUNK"
 MAX_WIDTH: Final = 128  # widest d_model (2H) run natively: the students' sizes
 MAX_TOKENS: Final = 64  # _trunk.cpp's kMaxTokens
 MAX_LAYERS: Final = 8  # _trunk.cpp's kMaxLayers
-
-
-def _from_env() -> Impl:
-    value = os.environ.get(ENV, "native")
-    if value not in IMPLS:
-        raise ValueError(f"{ENV} must be one of {IMPLS}, got {value!r}")
-    return value  # type: ignore[return-value]
-
-
-_impl: Impl = _from_env()
+_switch = Switch(ENV, _trunk is not None, "trunk")
 
 
 def available() -> bool:
@@ -61,20 +49,10 @@ def available() -> bool:
 
 def current() -> Impl:
     """What a trunk that fits gets now."""
-    return "native" if _impl == "native" and available() else "torch"
+    return _switch.current()
 
 
-@contextlib.contextmanager
-def use(impl: Impl) -> Iterator[None]:
-    """Within the block, trunks use ``impl`` (where they can)."""
-    global _impl
-    if impl not in IMPLS:
-        raise ValueError(f"trunk implementation must be one of {IMPLS}, got {impl!r}")
-    before, _impl = _impl, impl
-    try:
-        yield
-    finally:
-        _impl = before
+use = _switch.use
 
 
 def fits(layers: Sequence[EncoderLayer], tokens: int) -> bool:

@@ -167,6 +167,22 @@ class _Interrupted(Exception):
     pass
 
 
+def _round_of(cfg: DistillConfig, train, score, **kw):
+    """distill_round on _round_models() (4 student steps, the generator seeded 1)."""
+    teacher, student, accelerate = _round_models()
+    return distill_round(
+        cfg,
+        teacher=teacher,
+        student=student,
+        accelerate=accelerate,
+        student_steps=4,
+        train_set=train,
+        gen=torch.Generator().manual_seed(1),
+        score=score,
+        **kw,
+    )
+
+
 def test_an_interrupted_round_resumes_bit_for_bit(synthetic_windows, tmp_path: Path) -> None:
     train, _ = synthetic_windows
     cfg = DistillConfig(iterations=12, batch_size=16, val_every=2, round_patience=100)
@@ -179,18 +195,7 @@ def test_an_interrupted_round_resumes_bit_for_bit(synthetic_windows, tmp_path: P
         return float(sum(p.double().abs().sum() for p in model.denoiser.parameters()))
 
     def run(state_dir: Path | None, fail_at: int | None = None):
-        teacher, student, accelerate = _round_models()
-        return distill_round(
-            cfg,
-            teacher=teacher,
-            student=student,
-            accelerate=accelerate,
-            student_steps=4,
-            train_set=train,
-            gen=torch.Generator().manual_seed(1),
-            score=partial(score, fail_at=fail_at),
-            state_dir=state_dir,
-        )
+        return _round_of(cfg, train, partial(score, fail_at=fail_at), state_dir=state_dir)
 
     s_ref, a_ref, m_ref = run(None)
     calls["n"] = 0
@@ -224,22 +229,10 @@ def test_an_interrupted_round_leaves_its_log_as_far_as_its_state(
             raise _Interrupted  # dies inside the check at iteration 6; state saved at 4
         return float(calls["n"])
 
-    teacher, student, accelerate = _round_models()
     path = tmp_path / "log.jsonl"
     with path.open("a", buffering=1 << 20) as log:
         with pytest.raises(_Interrupted):
-            distill_round(
-                cfg,
-                teacher=teacher,
-                student=student,
-                accelerate=accelerate,
-                student_steps=4,
-                train_set=train,
-                gen=torch.Generator().manual_seed(1),
-                score=score,
-                state_dir=tmp_path,
-                log=log,
-            )
+            _round_of(cfg, train, score, state_dir=tmp_path, log=log)
         # read before the file closes: what a killed process would have left
         on_disk = [json.loads(line) for line in path.read_text().splitlines()]
     vals = [r["iter"] for r in on_disk if r["event"] == "round_val"]
