@@ -20,8 +20,8 @@ or :func:`use`, keeps torch's layers). Cards record which (``precision["trunk"]`
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any, Final
+from collections.abc import Iterable, Sequence
+from typing import Any, Final, cast
 
 import torch
 from torch import Tensor, nn
@@ -77,8 +77,19 @@ def impl_for(hidden: int, device: str | torch.device, precision: str) -> Impl:
     return "native" if native and 2 * hidden <= MAX_WIDTH and current() == "native" else "torch"
 
 
-def applies(layers: Sequence[EncoderLayer], x: Tensor) -> bool:
+def _encoder_layers(layers: Iterable[nn.Module]) -> list[EncoderLayer]:
+    seq = list(layers)
+    if not all(isinstance(layer, EncoderLayer) for layer in seq):
+        raise TypeError("the native trunk runs cddm.model.layers.EncoderLayer layers only")
+    return cast(list[EncoderLayer], seq)
+
+
+def applies(modules: Iterable[nn.Module], x: Tensor) -> bool:
     """Whether ``run(layers, x)`` goes native: training, gradients on, fp32 CPU, fits."""
+    seq = list(modules)
+    if not all(isinstance(layer, EncoderLayer) for layer in seq):
+        return False
+    layers = _encoder_layers(seq)
     return (
         current() == "native"
         and torch.is_grad_enabled()
@@ -130,7 +141,7 @@ def sizes(dims: tuple[int, ...]) -> tuple[int, int, int, int]:
     return _trunk.sizes(dims)
 
 
-def mask_views(masks: Tensor, dims: tuple[int, ...]) -> list[tuple[Tensor, ...]]:
+def mask_views(masks: Tensor, dims: tuple[int, ...]) -> list[tuple[Tensor, Tensor, Tensor, Tensor]]:
     """The masks of a call in sequence layout, per layer: (probabilities [B, heads, P, P],
     m_1 [B, P, D], m_2 [B, P, F], m_3 [B, P, D]); ``masks`` [groups, layers, floats] holds
     each group's 8 sequences as the last axis of every slot."""
@@ -189,10 +200,10 @@ class _Trunk(torch.autograd.Function):
         return (dx, None, None, *out)
 
 
-def run(layers: nn.ModuleList | Sequence[EncoderLayer], x: Tensor) -> Tensor:
+def run(modules: Iterable[nn.Module], x: Tensor) -> Tensor:
     """The layers applied to ``x`` [B, P, D] in training mode, natively (see
     :func:`applies`): dropout masks drawn here, one native call forward, one backward."""
-    seq = list(layers)
+    seq = _encoder_layers(modules)
     b, p, d = x.shape
     first = seq[0]
     dims = (b, p, d, first.nhead, first.ff1.out_features, len(seq), torch.get_num_threads())
