@@ -25,6 +25,7 @@ from typing import Any, Final, cast
 
 import torch
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from cddm.model import dropout
 from cddm.model.layers import EncoderLayer
@@ -70,11 +71,25 @@ def fits(layers: Sequence[EncoderLayer], tokens: int) -> bool:
     )
 
 
-def impl_for(hidden: int, device: str | torch.device, precision: str) -> Impl:
-    """What a denoiser of width ``hidden`` training on ``device`` at ``precision`` runs its
-    trunk with (for the card: the shape rules of :func:`fits` on width 2H)."""
+def impl_for(denoiser: nn.Module, device: str | torch.device, precision: str) -> Impl:
+    """What ``denoiser`` (a :class:`cddm.model.denoiser.Denoiser`) training on ``device``
+    at ``precision`` runs its trunk with: what :func:`applies` will say of its layers on
+    its horizon (for the card and the log)."""
+    layers = list(getattr(denoiser, "transformer", ()))
+    tokens = int(getattr(getattr(denoiser, "config", None), "horizon", 0))
     native = torch.device(device).type == "cpu" and precision == "fp32"
-    return "native" if native and 2 * hidden <= MAX_WIDTH and current() == "native" else "torch"
+    ok = native and current() == "native" and _static_fit(layers, tokens)
+    return "native" if ok else "torch"
+
+
+def _static_fit(seq: list[nn.Module], tokens: int) -> bool:
+    """The layers are EncoderLayers the kernel runs on ``tokens`` tokens, with masks it can
+    draw: native ones (the trunk never mixes torch's masks into its layers)."""
+    if not seq or not all(isinstance(layer, EncoderLayer) for layer in seq):
+        return False
+    layers = cast(list[EncoderLayer], seq)
+    p = layers[0].dropout.p
+    return fits(layers, tokens) and (p == 0.0 or dropout.current() == "native")
 
 
 def _encoder_layers(layers: Iterable[nn.Module]) -> list[EncoderLayer]:
@@ -85,21 +100,21 @@ def _encoder_layers(layers: Iterable[nn.Module]) -> list[EncoderLayer]:
 
 
 def applies(modules: Iterable[nn.Module], x: Tensor) -> bool:
-    """Whether ``run(layers, x)`` goes native: training, gradients on, fp32 CPU, fits."""
+    """Whether ``run(layers, x)`` goes native: training, gradients on, fp32 CPU, x of shape
+    [B >= 1, P >= 1, D] with D the layers' width, and :func:`fits`."""
     seq = list(modules)
-    if not all(isinstance(layer, EncoderLayer) for layer in seq):
-        return False
-    layers = _encoder_layers(seq)
     return (
         current() == "native"
         and torch.is_grad_enabled()
         and x.dtype == torch.float32
         and x.device.type == "cpu"
+        and x.dim() == 3
         and x.shape[0] > 0
+        and x.shape[1] > 0
         and not torch.is_autocast_enabled("cpu")
-        and all(layer.training for layer in layers)
-        and fits(layers, x.shape[1])
-        and (layers[0].dropout.p == 0.0 or dropout.available())
+        and _static_fit(seq, x.shape[1])
+        and all(cast(EncoderLayer, layer).training for layer in seq)
+        and x.shape[2] == cast(EncoderLayer, seq[0]).qkv.in_features
     )
 
 
@@ -177,6 +192,7 @@ class _Trunk(torch.autograd.Function):
         return y
 
     @staticmethod
+    @once_differentiable  # one native call: no graph of its own to differentiate again
     def backward(ctx: Any, dy: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         dims, eps = ctx.meta
         saved = ctx.saved_tensors

@@ -532,9 +532,7 @@ def trained_card(
 ) -> Card:
     """``card`` with how ``model``'s denoiser trunk ran in training (``precision["trunk"]``:
     cddm.model.trunk's native layers for the small model, torch's for the large)."""
-    how = trunk.impl_for(
-        model.denoiser.config.hidden, device, resolve_precision(cfg.precision, device)
-    )
+    how = trunk.impl_for(model.denoiser, device, resolve_precision(cfg.precision, device))
     return card.with_(precision={**(card.precision or {}), "trunk": how})
 
 
@@ -783,6 +781,7 @@ def distill(
     teacher_steps = teacher_card.steps  # the schedule starts from the card, never a file name
     schedule_k = round_schedule(teacher_steps, cfg.final_steps)
     student = _check_inputs(cfg, teacher, student)
+    _check_clash(out, schedule_k, registry, model_name)  # first: a refused run writes nothing
     _check_record(
         out,
         {
@@ -791,7 +790,6 @@ def distill(
             "teachers_from": str(teachers_from) if teachers_from else None,
         },
     )
-    _check_clash(out, schedule_k, registry, model_name)
     template = card_template(cfg, origin, teacher_steps, device, teacher)
     conv = "paper" if cfg.target == "paper" else "standard"
     chain = _Chain(

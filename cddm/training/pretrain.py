@@ -163,6 +163,9 @@ def _start(
         if "global_rng" in tensors:  # dropout's generator
             torch.set_rng_state(tensors["global_rng"])
         run.meta = {k: v for k, v in meta.items() if k != "train_config"}
+    how_trunk = trunk.impl_for(model.denoiser, device, resolve_precision(cfg.precision, device))
+    card = card.with_(precision={**(card.precision or {}), "trunk": how_trunk})
+    run.card = card
     if encoder_from is not None:  # after the state: the encoder it holds is the one to fold
         run.frozen_context = fused.frozen_context(
             model.encoder, device, resolve_precision(cfg.precision, device)
@@ -271,7 +274,6 @@ def _card(
             "val": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",  # torch.compile was no faster here (results/bench_train.json)
             "dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
-            "trunk": trunk.impl_for(cfg.hidden, device, resolve_precision(cfg.precision, device)),
         },
     )
 
@@ -332,7 +334,9 @@ def pretrain(
                     run.device, resolve_precision(cfg.precision, run.device)
                 ),
                 "trunk": trunk.impl_for(
-                    cfg.hidden, run.device, resolve_precision(cfg.precision, run.device)
+                    run.learner.model.denoiser,
+                    run.device,
+                    resolve_precision(cfg.precision, run.device),
                 ),
                 "best": improved,
             }

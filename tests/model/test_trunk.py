@@ -120,6 +120,14 @@ def test_the_denoiser_trains_natively_with_torchs_results_without_dropout() -> N
         torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-6)
 
 
+def test_no_second_order_gradients() -> None:
+    layers = _layers(0.0)
+    x = torch.randn(B, P, D, requires_grad=True)
+    (g,) = torch.autograd.grad(trunk.run(layers, x).sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError):
+        g.sum().backward()  # once_differentiable: an error, not a silently wrong gradient
+
+
 def test_dropout_follows_the_seed_and_is_on_only_in_training() -> None:
     layers = _layers(0.1)
     x = torch.randn(B, P, D)
@@ -165,8 +173,22 @@ def test_where_it_does_not_apply() -> None:
     assert not trunk.applies(layers, x[:0])  # an empty batch: torch's layers
     wide = _layers(0.1, d=2 * trunk.MAX_WIDTH, ff=2 * trunk.MAX_WIDTH)
     assert not trunk.applies(wide, torch.randn(B, P, 2 * trunk.MAX_WIDTH))
-    assert trunk.impl_for(16, "cpu", "fp32") == "native"
-    assert trunk.impl_for(256, "cpu", "fp32") == "torch"
-    assert trunk.impl_for(16, "cpu", "bf16") == "torch"
+    # shapes the layers do not take: torch's layers (and their errors)
+    assert not trunk.applies(layers, torch.randn(B, P, D // 2))
+    assert not trunk.applies(layers, torch.randn(B, P, 2 * D))
+    assert not trunk.applies(layers, torch.randn(B, 2, P, D))
+    assert not trunk.applies(layers, torch.randn(B, 0, D))
+    assert not trunk.applies([nn.Linear(D, D)], x)
+    with dropout.use("torch"):  # the trunk draws native masks only: torch's masks, torch's layers
+        assert not trunk.applies(layers, x)
+    # what cards record: what applies() will say of a denoiser on its horizon
+    student, teacher = Denoiser(DenoiserConfig(hidden=16)), Denoiser(DenoiserConfig(hidden=256))
+    assert trunk.impl_for(student, "cpu", "fp32") == "native"
+    assert trunk.impl_for(teacher, "cpu", "fp32") == "torch"
+    assert trunk.impl_for(student, "cpu", "bf16") == "torch"
+    deep = Denoiser(DenoiserConfig(hidden=16, layers=trunk.MAX_LAYERS + 1))
+    assert trunk.impl_for(deep, "cpu", "fp32") == "torch"
+    with dropout.use("torch"):
+        assert trunk.impl_for(student, "cpu", "fp32") == "torch"
     with pytest.raises(ValueError, match="trunk implementation"), trunk.use("fast"):  # type: ignore[arg-type]
         pass
