@@ -901,6 +901,7 @@ PROFILED = (
     ("no-dropout", "teacher"),
     ("compile-fp32", "teacher"),
     ("eager-fp32", "student"),
+    ("adopted", "student"),  # where the adopted student step's time goes now
     ("eager-fp32", "cpd"),
 )
 
