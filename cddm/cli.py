@@ -86,7 +86,12 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
     from cddm.training.pretrain import pretrain
 
     cfg = get_preset(args.preset).for_role(role)
-    cfg = cfg.override(epochs=args.epochs, seed=args.seed, val_windows=args.val_windows)
+    cfg = cfg.override(
+        epochs=args.epochs,
+        seed=args.seed,
+        val_windows=args.val_windows,
+        val_every=args.val_every,
+    )
     data = _load_data(args)
     info = pretrain(
         cfg,
@@ -401,6 +406,12 @@ def _training_args(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="override the preset's val subset for selection (a larger one is less noisy)",
+    )
+    p.add_argument(
+        "--val-every",
+        type=int,
+        default=None,
+        help="score val every N epochs (and after the last); a resumed run may change it",
     )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still written)")

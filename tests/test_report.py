@@ -242,15 +242,17 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
         epoch(2, 0.3),
         {"event": "restored_from_snapshot", "epoch": 2},
         epoch(3, 0.4),
+        # val_every > 1: an epoch without a score counts as trained, not as the last score
+        {"event": "epoch", "epoch": 4, "seconds": 120.0, "val_seconds": 0.0, "validated": False},
     ]
     (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
-    assert "3 / 90 (unfinished)" in row and "| 2 |" in row and "0.300 / 0.600" in row
+    assert "4 / 90 (unfinished)" in row and "| 2 |" in row and "0.300 / 0.600" in row
     assert "0.400 / 0.800" in row and "2.0 min" in row and "snapshot after epoch [2]" in row
     assert full_runs_section(tmp_path / "nothing") == []
     (d / "superseded.txt").write_text("a better recipe\n")
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
-    assert "3 / 90 (stopped by hand: a better recipe)" in row
+    assert "4 / 90 (stopped by hand: a better recipe)" in row
 
 
 def test_the_cpd_configuration_is_chosen_by_the_stated_val_rule(tmp_path: Path) -> None:

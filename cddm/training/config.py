@@ -53,6 +53,9 @@ class TrainConfig:
     # Early stopping: end the run when the val score has not improved for this many
     # epochs (None: run every epoch). The learning-rate schedule still spans ``epochs``.
     patience: int | None = None
+    # Score val every this many epochs (and always after the schedule's last epoch);
+    # patience is still counted in epochs. A resumed run may change it (logged).
+    val_every: int = 1
 
     def __post_init__(self) -> None:
         positive = (
@@ -65,6 +68,7 @@ class TrainConfig:
             "val_steps",
             "encoder_history_hidden",
             "encoder_edge_hidden",
+            "val_every",
         )
         for name in positive:
             if getattr(self, name) < 1:
@@ -150,9 +154,17 @@ PRESETS: dict[str, Preset] = {
     # early stopping after 20 epochs without a better val score: the EMA (0.999 over
     # ~150 steps an epoch) averages ~7 epochs, so 20 is about three of its horizons,
     # long enough that a noisy val subset does not stop a run that is still improving.
+    # The teacher is scored every second epoch: its val is 15% of an epoch on 128
+    # pedestrian windows and 36% on nuScenes' 512, and scores one epoch apart are of
+    # nearly the same EMA (eth's and all's teachers, earlier, were scored every epoch).
     "full": Preset(
         teacher=TrainConfig(
-            hidden=256, epochs=90, val_windows=128, eval_precision="auto", patience=20
+            hidden=256,
+            epochs=90,
+            val_windows=128,
+            eval_precision="auto",
+            patience=20,
+            val_every=2,
         ),
         student=TrainConfig(hidden=16, epochs=90, val_windows=256, patience=20),
     ),

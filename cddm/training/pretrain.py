@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -73,6 +73,8 @@ class _Run:
     batches_per_epoch: int
     val_idx: np.ndarray
     meta: dict[str, Any]
+    # settings of RESUME_MAY_CHANGE this call changed from the saved state's: [had, now]
+    changed: dict[str, list[Any]] = field(default_factory=dict)
 
 
 def _build_model(
@@ -154,10 +156,13 @@ def _start(
                 f"{where} is training state of an older layout (before the Learner); "
                 "start a new --out directory"
             )
-        if meta.get("train_config", cfg.to_dict()) != cfg.to_dict():
+        had = TrainConfig.from_dict(meta.get("train_config", cfg.to_dict())).to_dict()
+        wanted = cfg.to_dict()
+        if _without(had, RESUME_MAY_CHANGE) != _without(wanted, RESUME_MAY_CHANGE):
             raise ValueError(
                 f"{out} holds a run with another training configuration; use a new --out directory"
             )
+        run.changed = {k: [had[k], wanted[k]] for k in RESUME_MAY_CHANGE if had[k] != wanted[k]}
         run.learner.load_state(tensors, meta.pop("learner"))
         run.gen.set_state(tensors["rng"])
         if "global_rng" in tensors:  # dropout's generator
@@ -173,6 +178,20 @@ def _start(
         how = "native" if run.frozen_context is not None else "torch"
         run.card = card.with_(precision={**(card.precision or {}), "frozen_encoder": how})
     return run
+
+
+# What a resumed run may change: only when val is scored (the epochs trained so far are
+# what they are; the change is logged and recorded in the state and the cards).
+RESUME_MAY_CHANGE = ("val_every",)
+
+
+def _without(cfg: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
+    return {k: v for k, v in cfg.items() if k not in keys}
+
+
+def _validates(cfg: TrainConfig, epoch: int) -> bool:
+    """Whether ``epoch`` (from 0) ends with a val score: every ``val_every``-th and the last."""
+    return (epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs
 
 
 def _save(run: _Run, out: Path) -> None:
@@ -317,16 +336,22 @@ def pretrain(
         last_epoch = 0
     with (out / LOG_FILE).open("a") as log:
         for epoch in range(int(run.meta["epoch"]), last_epoch):
+            if run.changed:  # logged once, where the changed run trains on (then saved)
+                event = {"event": "config_changed", "epoch": epoch, "from_to": run.changed}
+                log.write(json.dumps(event) + "\n")
+                run.changed = {}
             t0 = time.perf_counter()
             train_loss = _train_epoch(run, train_set, epoch, log, progress)
             train_seconds = time.perf_counter() - t0
-            val, improved = _select(run, val_set, epoch, out)
+            scored = _validates(cfg, epoch)
+            val, improved = _select(run, val_set, epoch, out) if scored else ({}, False)
             record = {
                 "event": "epoch",
                 "epoch": epoch + 1,
                 "train_loss": train_loss,
                 "seconds": train_seconds,
                 "val_seconds": time.perf_counter() - t0 - train_seconds,
+                "validated": scored,
                 **{f"val_{k}": v for k, v in val.items()},
                 "precision": resolve_precision(cfg.precision, run.device),
                 "val_precision": resolve_precision(cfg.eval_precision, run.device),
@@ -346,7 +371,7 @@ def pretrain(
                 tqdm.write(json.dumps(record))
             run.meta["epoch"] = epoch + 1
             run.meta["seconds"] = time.perf_counter() - t_run
-            if _patience_ran_out(cfg, run.meta):
+            if scored and _patience_ran_out(cfg, run.meta):
                 run.meta["stopped_early"] = epoch + 1
                 log.write(json.dumps({"event": "early_stop", "epoch": epoch + 1}) + "\n")
             _save(run, out)

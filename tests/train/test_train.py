@@ -318,6 +318,65 @@ def test_early_stopping_ends_the_run_after_patience_epochs_without_improvement(
     assert again.epochs_run == info.epochs_run and len(_epochs(out)) == len(epochs)
 
 
+def test_val_every_scores_every_nth_epoch_and_the_last(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=5, lr=3e-3, val_every=2)
+    out = tmp_path / "v"
+    info = pretrain(
+        cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False
+    )
+    epochs = _epochs(out)
+    assert [r["validated"] for r in epochs] == [False, True, False, True, True]
+    for r in epochs:  # an epoch without a score has no val fields and is never the best
+        assert ("val_min_ade" in r) == r["validated"]
+        assert r["validated"] or not r["best"]
+    assert info.best_epoch in (2, 4, 5)
+    card = checkpoint.read_card(info.best_dir)
+    assert card.epoch == info.best_epoch and card.train_config["val_every"] == 2
+
+
+def test_patience_is_checked_only_after_a_scored_epoch(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    # lr ~ 0: nothing improves after the first score (epoch 2); patience 3 runs out at 5,
+    # which has no score, so the run stops at the next scored epoch, 6
+    cfg = TINY.override(epochs=9, lr=1e-12, patience=3, val_every=2)
+    out = tmp_path / "p"
+    info = pretrain(
+        cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False
+    )
+    assert info.best_epoch == 2 and info.stopped_early and info.epochs_run == 6
+
+
+def test_a_resumed_run_may_change_only_val_every(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=4)
+    kw = {"role": "teacher", "train_set": train, "val_set": val, "data": DATA, "progress": False}
+    pretrain(cfg, out=tmp_path / "a", **kw)
+    out = tmp_path / "c"
+    pretrain(cfg, out=out, stop_after=2, **kw)
+    # a state written before the setting existed: its train_config has no val_every
+    state_json = out / "state" / "state.json"
+    meta = json.loads(state_json.read_text())
+    del meta["train_config"]["val_every"]
+    state_json.write_text(json.dumps(meta))
+    pretrain(cfg.override(val_every=2), out=out, **kw)
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    changed = [r for r in rows if r["event"] == "config_changed"]
+    assert changed == [{"event": "config_changed", "epoch": 2, "from_to": {"val_every": [1, 2]}}]
+    assert [r["validated"] for r in _epochs(out)] == [True, True, False, True]
+    saved = json.loads(state_json.read_text())["train_config"]
+    assert saved["val_every"] == 2
+    # scoring val less often does not move the training: the same weights as run a
+    a = checkpoint.load_tensors(tmp_path / "a" / "state" / "state.safetensors")
+    c = checkpoint.load_tensors(out / "state" / "state.safetensors")
+    for k in a:
+        if k.startswith("model."):
+            torch.testing.assert_close(a[k], c[k], msg=f"{k} differs")
+    # any other change is still refused
+    with pytest.raises(ValueError, match="another training configuration"):
+        pretrain(cfg.override(val_every=2, lr=2e-3), out=out, **kw)
+
+
 def test_bf16_training_runs_and_is_logged(tmp_path: Path, synthetic_windows) -> None:
     train, val = synthetic_windows
     cfg = TINY.override(epochs=1, precision="bf16")

@@ -60,7 +60,8 @@ def _budget_note(cpu: Path) -> list[str]:
         batches = tc["epochs"] * -(-(tc["windows_per_epoch"] or 0) // tc["batch_size"])
         per_batch = sum(e["seconds"] for e in ep) / max(batches, 1)
         rows.append((sc, seen, card["data"]["train_windows"], per_batch, tc["batch_size"]))
-        falling += len(ep) >= 3 and ep[-1]["val_min_ade"] < ep[-3]["val_min_ade"]
+        sc_ep = _scored(ep)
+        falling += len(sc_ep) >= 3 and sc_ep[-1]["val_min_ade"] < sc_ep[-3]["val_min_ade"]
     if not rows:
         return []
     paper = get_preset("paper").teacher
@@ -119,6 +120,11 @@ def _epochs(log: Path) -> list[dict[str, Any]]:
     return [r for r in rows if r.get("event") == "epoch"]
 
 
+def _scored(epochs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The epochs that have a val score (``val_every`` > 1 skips some)."""
+    return [e for e in epochs if "val_min_ade" in e]
+
+
 def _plot_val_curves(root: Path, out_png: Path) -> bool:
     import matplotlib
 
@@ -129,7 +135,7 @@ def _plot_val_curves(root: Path, out_png: Path) -> bool:
     drawn = False
     for role, ax in zip(("teacher", "student"), axes, strict=True):
         for scene in SCENES:
-            ep = _epochs(root / scene / f"{role}_log.jsonl")
+            ep = _scored(_epochs(root / scene / f"{role}_log.jsonl"))
             if ep:
                 ax.plot(
                     [e["epoch"] for e in ep],
@@ -390,7 +396,7 @@ def _ema_section(cpu: Path) -> list[str]:
 def _teacher_trend(cpu: Path) -> list[str]:
     trend = []
     for sc in SCENES:
-        ep = _epochs(cpu / sc / "teacher_log.jsonl")
+        ep = _scored(_epochs(cpu / sc / "teacher_log.jsonl"))
         if len(ep) >= 3:
             a, b = ep[-3]["val_min_ade"], ep[-1]["val_min_ade"]
             trend.append(f"{sc} {(a - b) / a:.0%}")
