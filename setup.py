@@ -9,7 +9,9 @@ are False)."""
 from setuptools import Extension, setup
 
 
-def native(name: str, *flags: str, depends: tuple[str, ...] = ()) -> Extension:
+def native(
+    name: str, *flags: str, depends: tuple[str, ...] = (), link: tuple[str, ...] = ()
+) -> Extension:
     """cddm/model/<name>.cpp as the optional extension cddm.model.<name>: -O3, C++17."""
     return Extension(
         f"cddm.model.{name}",
@@ -17,15 +19,23 @@ def native(name: str, *flags: str, depends: tuple[str, ...] = ()) -> Extension:
         depends=list(depends),
         language="c++",
         extra_compile_args=["-O3", "-std=c++17", *flags, "-Wno-psabi"],
+        extra_link_args=list(link),
         optional=True,
     )
 
 
-# -fno-math-errno lets sqrt vectorise; no -ffast-math (results must stay IEEE fp32).
-setup(
-    ext_modules=[
-        native("_fused", "-fno-math-errno", depends=("cddm/model/_lanes.h",)),
-        native("_trunk", "-fno-math-errno", depends=("cddm/model/_lanes.h",)),
-        native("_dropout"),
-    ]
-)
+def lanes(name: str) -> Extension:
+    """A kernel on _lanes.h's SIMD lanes: -fno-math-errno lets sqrt vectorise (no
+    -ffast-math: results must stay IEEE fp32); -fopenmp because work split over threads
+    runs on torch's OpenMP threads (on_workers in _lanes.h: imported after torch, the
+    extension shares its libgomp)."""
+    return native(
+        name,
+        "-fno-math-errno",
+        "-fopenmp",
+        depends=("cddm/model/_lanes.h",),
+        link=("-fopenmp",),
+    )
+
+
+setup(ext_modules=[lanes("_fused"), lanes("_trunk"), native("_dropout")])

@@ -651,8 +651,37 @@ PyObject* py_sample(PyObject*, PyObject* args) {
   Py_RETURN_NONE;
 }
 
+// Rows [r0, r1) of an encoder call: every input and the output offset by r0 rows.
+Enc rows_of(const Enc& e, long r0, long r1) {
+  Enc part = e;
+  const long per_step = e.raw ? 2 : e.state;  // floats per step of hist and nbr
+  part.rows = static_cast<int>(r1 - r0);
+  part.hist += r0 * e.steps * per_step;
+  part.hist_mask += r0 * e.steps;
+  part.nbr += r0 * e.slots * e.steps * per_step;
+  part.nbr_mask += r0 * e.slots * e.steps;
+  part.cond_f += r0 * e.n_cond;
+  return part;
+}
+
+// The rows in `threads` contiguous ranges side by side (on_workers): every row's
+// result is the same at any thread count.
+bool encode_rows(const Enc* e, int threads) {
+  const int n = threads < 1 ? 1 : (threads > e->rows ? e->rows : threads);
+  if (n == 1) return encode_all(e);
+  std::vector<char> done(n, 0);
+  const bool ok = on_workers(n, [&](int w) {
+    const Enc part = rows_of(*e, static_cast<long>(e->rows) * w / n,
+                             static_cast<long>(e->rows) * (w + 1) / n);
+    done[w] = part.rows == 0 || encode_all(&part);
+  });
+  for (char c : done)
+    if (!c) return false;
+  return ok;
+}
+
 // encode(ptrs, dims[, scales]) -> None
-//   dims = (rows, slots, steps, state, hist_hidden, edge_hidden, n_cond)
+//   dims = (rows, slots, steps, state, hist_hidden, edge_hidden, n_cond[, threads])
 //   scales = (dt, pos, vel, acc, heading_eps^2): hist and nbr are world positions
 //   ([rows, steps, 2] and [rows, slots, steps, 2]) whose features are computed here;
 //   without it they are the features ([.., steps, state]).
@@ -663,12 +692,13 @@ PyObject* py_encode(PyObject*, PyObject* args) {
   if (!PyArg_ParseTuple(args, "O!O!|O!", &PyTuple_Type, &ptrs, &PyTuple_Type, &dims,
                         &PyTuple_Type, &scales))
     return nullptr;
-  if (PyTuple_GET_SIZE(dims) != 7 || PyTuple_GET_SIZE(ptrs) != 15) {
-    PyErr_SetString(PyExc_ValueError, "encode takes 15 pointers and 7 dims");
+  const Py_ssize_t n_dims = PyTuple_GET_SIZE(dims);
+  if ((n_dims != 7 && n_dims != 8) || PyTuple_GET_SIZE(ptrs) != 15) {
+    PyErr_SetString(PyExc_ValueError, "encode takes 15 pointers and 7 dims (8 with threads)");
     return nullptr;
   }
-  long dv[7];
-  for (int i = 0; i < 7; i++) {
+  long dv[8] = {0, 0, 0, 0, 0, 0, 0, 1};
+  for (int i = 0; i < n_dims; i++) {
     dv[i] = PyLong_AsLong(PyTuple_GET_ITEM(dims, i));
     if (dv[i] < 0 || (i != 1 && dv[i] < 1)) {
       if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "dims must be positive");
@@ -705,7 +735,7 @@ PyObject* py_encode(PyObject*, PyObject* args) {
   bool ok = false;
   Py_BEGIN_ALLOW_THREADS;
   try {
-    ok = encode_all(&e);
+    ok = encode_rows(&e, static_cast<int>(dv[7]));
   } catch (const std::bad_alloc&) {
     ok = false;
   }
@@ -714,7 +744,11 @@ PyObject* py_encode(PyObject*, PyObject* args) {
   Py_RETURN_NONE;
 }
 
+// openmp() -> the OpenMP version this was built with (0: none; on_workers in _lanes.h)
+PyObject* py_openmp(PyObject*, PyObject*) { return PyLong_FromLong(kOpenMP); }
+
 PyMethodDef methods[] = {
+    {"openmp", py_openmp, METH_NOARGS, "OpenMP version built with (0: none)."},
     {"sample", py_sample, METH_VARARGS, "K DDIM steps of the denoiser (see cddm.model.fused)."},
     {"encode", py_encode, METH_VARARGS, "Context encoder + gate projection (cddm.model.fused)."},
     {nullptr, nullptr, 0, nullptr},

@@ -1,7 +1,7 @@
 // SIMD helpers shared by the native kernels (_fused.cpp, _trunk.cpp): 8 fp32 lanes of
 // GCC vector extensions, one sequence a lane, activations laid out [token][feature][lane];
 // a linear layer over such activations with torch's weight layout; 2^x for softmax.
-// Included inside each file's anonymous namespace.
+// Included inside each file's anonymous namespace (after <new> and <vector>).
 #pragma once
 
 constexpr int kLanes = 8;
@@ -93,3 +93,31 @@ CDDM_INLINE void linear(const v8* x, int tokens, int din, const float* w, const 
   for (; t < tokens; t++) lin_rows<1, EPI>(x, din, w, b, y, dout, t);
 }
 
+// fn(w) for every worker w in [0, workers), side by side on OpenMP threads; false if one
+// ran out of memory. The extensions are built with -fopenmp and loaded after torch,
+// whose libgomp (same soname) they then share: the workers are torch's own intra-op
+// threads. Threads of their own (std::thread) would compete for the cores with those,
+// which spin for milliseconds after each of torch's parallel ops: measured here, that
+// spin took all of a second thread's gain. What a worker computes depends on w only,
+// never on which thread runs it, so results depend on `workers`, not on timing.
+#ifdef _OPENMP
+constexpr long kOpenMP = _OPENMP;  // the OpenMP version built against (yyyymm)
+#else
+constexpr long kOpenMP = 0;  // built without -fopenmp: workers run one after another
+#endif
+
+template <typename Fn>
+bool on_workers(int workers, Fn fn) {
+  std::vector<char> ok(workers, 1);
+#pragma omp parallel for schedule(static, 1) num_threads(workers) if (workers > 1)
+  for (int w = 0; w < workers; w++) {
+    try {
+      fn(w);
+    } catch (const std::bad_alloc&) {
+      ok[w] = 0;
+    }
+  }
+  for (char c : ok)
+    if (!c) return false;
+  return true;
+}

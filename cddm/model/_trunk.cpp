@@ -19,9 +19,9 @@
 // The forward pass keeps what the backward pass reads in a workspace (per group of 8
 // sequences and layer: x, qkv, the probabilities, o, LN1's normalised input and inverse
 // deviation, x1, relu(W_1 x1 + b_1), LN2's); the backward pass returns dL/dx and every
-// parameter's gradient. Groups are split over `threads` std::threads in fixed
-// contiguous ranges, each summing its own gradients, added in thread order: a result
-// depends on the thread count, not on timing.
+// parameter's gradient. Groups are split over `threads` workers (OpenMP, see
+// on_workers in _lanes.h) in fixed contiguous ranges, each summing its own gradients,
+// added in worker order: a result depends on the thread count, not on timing.
 //
 // Built at install (setup.py, optional). The Python wrapper checks shapes, dtypes and
 // contiguity before it hands pointers here; this file trusts them.
@@ -35,7 +35,6 @@
 #include <cstring>
 #include <memory>
 #include <new>
-#include <thread>
 #include <vector>
 
 namespace {
@@ -384,29 +383,13 @@ CDDM_CLONES void backward_range(const Dims& n, const Layer* L, const float* dy, 
   }
 }
 
-// fn(worker, first group, end group) on `threads` workers; false if one ran out of memory.
+// fn(worker, first group, end group) on `threads` workers (fixed contiguous ranges);
+// false if one ran out of memory.
 template <typename Fn>
 bool in_ranges(long groups, int threads, Fn fn) {
-  std::vector<char> ok(threads, 1);
-  auto run = [&](int w) {
-    try {
-      fn(w, groups * w / threads, groups * (w + 1) / threads);
-    } catch (const std::bad_alloc&) {
-      ok[w] = 0;
-    }
-  };
-  std::vector<std::thread> pool;
-  try {
-    for (int w = 1; w < threads; w++) pool.emplace_back(run, w);
-  } catch (...) {
-    for (auto& t : pool) t.join();
-    return false;
-  }
-  run(0);
-  for (auto& t : pool) t.join();
-  for (char c : ok)
-    if (!c) return false;
-  return true;
+  return on_workers(threads, [&](int w) {
+    fn(w, groups * w / threads, groups * (w + 1) / threads);
+  });
 }
 
 int workers(const Dims& n, int threads) {
@@ -558,7 +541,11 @@ PyObject* py_sizes(PyObject*, PyObject* args) {
                        MaskSlots(n).total * kLanes, GradSlots(n).total);
 }
 
+// openmp() -> the OpenMP version this was built with (0: none; on_workers in _lanes.h)
+PyObject* py_openmp(PyObject*, PyObject*) { return PyLong_FromLong(kOpenMP); }
+
 PyMethodDef methods[] = {
+    {"openmp", py_openmp, METH_NOARGS, "OpenMP version built with (0: none)."},
     {"forward", py_forward, METH_VARARGS, "The trunk's training forward (cddm.model.trunk)."},
     {"backward", py_backward, METH_VARARGS, "The trunk's backward (cddm.model.trunk)."},
     {"sizes", py_sizes, METH_VARARGS, "Groups, workspace, mask and gradient sizes."},

@@ -17,7 +17,6 @@ when it is not.
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -126,9 +125,9 @@ def _encoder_weights(
 def _encode(
     batch: Batch, weights: tuple[int, ...], dims: tuple[int, int, int, int], threads: int = 1
 ) -> Tensor:
-    """The native encoder on a batch's features (``weights``: their addresses): one call,
-    or with ``threads`` > 1 one per contiguous range of rows, run side by side (the
-    native call releases the GIL; every row's result is the same either way)."""
+    """The native encoder on a batch's features (``weights``: their addresses), its rows
+    split over ``threads`` OpenMP workers in the native call (every row's result is the
+    same at any thread count)."""
     assert _fused is not None  # checked by the callers
     state, hh, he, n_out = dims
     hist = batch.hist.to(torch.float32).contiguous()
@@ -144,22 +143,9 @@ def _encode(
     out = torch.empty(rows, n_out, dtype=torch.float32)
     if rows == 0:
         return out
-
-    def part(r0: int, r1: int) -> None:
-        views = (hist[r0:r1], hist_mask[r0:r1], nbr[r0:r1], nbr_mask[r0:r1])
-        ptrs = tuple(t.data_ptr() for t in views) + weights + (out[r0:r1].data_ptr(),)
-        _fused.encode(ptrs, (r1 - r0, slots, steps, state, hh, he, n_out))
-
-    n = max(1, min(threads, rows))
-    bounds = [rows * i // n for i in range(n + 1)]
-    if n == 1:
-        part(0, rows)
-        return out
-    with ThreadPoolExecutor(n - 1) as pool:
-        rest = [pool.submit(part, bounds[i], bounds[i + 1]) for i in range(1, n)]
-        part(bounds[0], bounds[1])
-        for r in rest:
-            r.result()
+    views = (hist, hist_mask, nbr, nbr_mask)
+    ptrs = tuple(t.data_ptr() for t in views) + weights + (out.data_ptr(),)
+    _fused.encode(ptrs, (rows, slots, steps, state, hh, he, n_out, max(1, threads)))
     return out
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -154,11 +156,29 @@ def test_threads_split_sequences_without_changing_results() -> None:
             torch.set_num_threads(n)
             torch.manual_seed(9)
             out[n] = _grads(layers, x, lambda xi: trunk.run(layers, xi), weight)
+        torch.set_num_threads(3)
+        torch.manual_seed(9)
+        again = _grads(layers, x, lambda xi: trunk.run(layers, xi), weight)
     finally:
         torch.set_num_threads(before)
     assert torch.equal(out[1][0], out[3][0])  # the forward is per sequence
     for a, b in zip(out[1], out[3], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)  # sums in another order
+    for a, b in zip(out[3], again, strict=True):  # the thread count decides, not timing
+        assert torch.equal(a, b)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")
+def test_the_kernels_work_on_torchs_own_openmp_threads() -> None:
+    """Threads of their own would compete with torch's OpenMP threads, which spin after
+    each parallel op (measured: no gain from a second thread): the native kernels are
+    built with OpenMP and, loaded after torch, share its one libgomp."""
+    from cddm.model import _fused, _trunk  # type: ignore[attr-defined]
+
+    assert _trunk.openmp() > 0 and _fused.openmp() > 0
+    maps = Path("/proc/self/maps").read_text().splitlines()
+    gomps = {line.split()[-1] for line in maps if "libgomp" in line}
+    assert len(gomps) == 1, gomps
 
 
 def test_where_it_does_not_apply() -> None:
