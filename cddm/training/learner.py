@@ -105,6 +105,14 @@ class Learner(Generic[M]):
         self._average = AveragedModel(model, multi_avg_fn=warmup_ema(cfg.ema_decay))
         self._average.update_parameters(model)  # the first "average" is a copy
         freeze(self._average.module)
+        # What each step averages: the trained tensors only. A frozen one (a student's
+        # shared encoder) is its own average, since the lerp of a copy with itself is
+        # that copy bit for bit. Views made once, in place of AveragedModel's per-tensor
+        # detach and grouping every step (together ~1 ms of a student step).
+        pairs = zip(self.ema.parameters(), model.parameters(), strict=True)
+        moving = [(e.detach(), m.detach()) for e, m in pairs if m.requires_grad]
+        self._ema_moving = [e for e, _ in moving]
+        self._model_moving = [m for _, m in moving]
 
     @property
     def ema(self) -> M:
@@ -127,8 +135,16 @@ class Learner(Generic[M]):
         grad_norm = nn.utils.clip_grad_norm_(self.params, self.cfg.grad_clip)
         self.opt.step()
         self.schedule.step()
-        self._average.update_parameters(self.model)
+        self._update_ema()
         return float(grad_norm)
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        """``AveragedModel.update_parameters`` with :func:`warmup_ema`, on the trained tensors."""
+        n = self._average.n_averaged
+        d = ema_decay_at(self.cfg.ema_decay, int(n) - 1)
+        torch._foreach_lerp_(self._ema_moving, self._model_moving, 1.0 - d)
+        n += 1
 
     # -- resumable state -----------------------------------------------------
     def state(self) -> tuple[dict[str, Tensor], dict[str, Any]]:

@@ -56,6 +56,31 @@ def test_learning_rate_decays_linearly_to_zero_and_ema_follows_the_formula() -> 
     assert not any(p.requires_grad for p in learner.ema.parameters())
 
 
+def test_a_frozen_part_is_its_own_average_and_the_rest_follows_the_formula() -> None:
+    model = _net(0)
+    freeze(model[0])  # as a student's shared encoder
+    learner = Learner(model, _cfg())
+    frozen = [p.detach().clone() for p in model[0].parameters()]
+    ema = [p.detach().clone() for p in model[2].parameters()]
+    reference = AveragedModel(model, multi_avg_fn=warmup_ema(0.9))  # every tensor, each step
+    reference.update_parameters(model)
+    for step in range(5):
+        learner.step(_loss(model, step))
+        reference.update_parameters(model)
+        d = ema_decay_at(0.9, step)
+        ema = [
+            d * e + (1 - d) * p.detach() for e, p in zip(ema, model[2].parameters(), strict=True)
+        ]
+    for f, p in zip(frozen, learner.ema[0].parameters(), strict=True):
+        assert torch.equal(p, f)
+    for e, p in zip(ema, learner.ema[2].parameters(), strict=True):
+        torch.testing.assert_close(p, e)
+    assert not torch.equal(learner.ema[2].weight, model[2].weight)  # it did average
+    for a, b in zip(learner.ema.parameters(), reference.module.parameters(), strict=True):
+        assert torch.equal(a, b)  # bit for bit what averaging every tensor gives
+    assert int(learner.state()[0]["ema_updates"]) == int(reference.n_averaged) == 6
+
+
 def test_gradients_are_clipped() -> None:
     model = _net(0)
     learner = Learner(model, _cfg(grad_clip=1e-3))
