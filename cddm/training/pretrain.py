@@ -5,9 +5,10 @@ teacher's encoder is copied in and frozen (eval mode, no gradient), so teacher
 and student see one shared context f, which distillation needs.
 
 Every epoch: one pass of the :class:`~cddm.training.learner.Learner` over the
-(sampled) training windows; then the EMA model is scored on a fixed, seeded
-subset of the **val** split (minADE20 + minFDE20 with DDIM at ``val_steps``)
-and the best one is kept in ``best/``. The test split is never read here.
+(sampled) training windows; then (every ``val_every``-th epoch and after the
+last) the EMA model is scored on a fixed, seeded subset of the **val** split
+(minADE20 + minFDE20 with DDIM at ``val_steps``) and the best one is kept in
+``best/``. The test split is never read here.
 Training state (Learner state, RNG, log position) is saved in ``state/``
 after every epoch, so an interrupted run resumes where it stopped.
 """
