@@ -293,6 +293,16 @@ else
 fi
 found=$($E exec "$NAME" sh -c 'for c in gcc g++ cc c++ ld pip pip3; do command -v $c; done' || true)
 [ -z "$found" ] && pass "no compiler, linker or pip in the image" || fail "build tools in the image: $found"
+# The native kernels are optional at install (setup.py): a build that dropped them would
+# still serve, on the slower PyTorch sampler. They must load in the runtime image, on
+# torch's one libgomp (they are built with -fopenmp).
+native=$($E exec "$NAME" /opt/venv/bin/python -c '
+import torch
+from cddm.model import _fused, fused, trunk
+gomp = {l.split()[-1] for l in open("/proc/self/maps") if "libgomp" in l}
+print(fused.available(), trunk.available(), _fused.openmp() > 0, len(gomp))' 2>&1 || true)
+[ "$native" = "True True True 1" ] && pass "native sampler and trunk load in the image (OpenMP, one libgomp)" \
+  || fail "native kernels in the image: $native"
 info "inside: /opt/venv $($E exec "$NAME" du -sm /opt/venv | cut -f1) MB, of which torch $($E exec "$NAME" du -sm /opt/venv/lib/python3.11/site-packages/torch | cut -f1) MB"
 
 # Health: Docker probes by itself (interval 10 s); podman without systemd runs the check
