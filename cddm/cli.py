@@ -142,6 +142,16 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(s: str) -> int:
+    try:
+        value = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {s!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {s!r}")
+    return value
+
+
 def _int_list(s: str, minimum: int = 1) -> list[int]:
     try:
         values = [int(x) for x in s.split(",") if x.strip()]
@@ -409,9 +419,10 @@ def _training_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--val-every",
-        type=int,
+        type=_positive_int,
         default=None,
-        help="score val every N epochs (and after the last); a resumed run may change it",
+        help="score val every N epochs (and after the last; every model the command trains); "
+        "a resumed run may change it",
     )
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still written)")

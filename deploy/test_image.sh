@@ -298,10 +298,14 @@ found=$($E exec "$NAME" sh -c 'for c in gcc g++ cc c++ ld pip pip3; do command -
 # torch's one libgomp (they are built with -fopenmp).
 native=$($E exec "$NAME" /opt/venv/bin/python -c '
 import torch
-from cddm.model import _fused, fused, trunk
-gomp = {l.split()[-1] for l in open("/proc/self/maps") if "libgomp" in l}
-print(fused.available(), trunk.available(), _fused.openmp() > 0, len(gomp))' 2>&1 || true)
-[ "$native" = "True True True 1" ] && pass "native sampler and trunk load in the image (OpenMP, one libgomp)" \
+from cddm.model import _fused, _trunk, fused, trunk
+omp = {"libgomp", "libomp", "libiomp5"}
+paths = {ln.split()[-1] for ln in open("/proc/self/maps")}
+runtimes = {p for p in paths if any(r in p for r in omp)}
+print(fused.available(), trunk.available(), min(_fused.openmp(), _trunk.openmp()) > 0,
+      len(runtimes))' 2>&1 || true)
+[ "$(echo "$native" | tail -n 1)" = "True True True 1" ] \
+  && pass "native sampler and trunk load in the image (OpenMP, one runtime: torch's)" \
   || fail "native kernels in the image: $native"
 info "inside: /opt/venv $($E exec "$NAME" du -sm /opt/venv | cut -f1) MB, of which torch $($E exec "$NAME" du -sm /opt/venv/lib/python3.11/site-packages/torch | cut -f1) MB"
 

@@ -23,6 +23,18 @@ def test_every_subcommand_has_help(capsys: pytest.CaptureFixture[str]) -> None:
     assert "serve" in build_parser().format_help()
 
 
+@pytest.mark.parametrize("value", ["0", "-2", "two"])
+def test_val_every_must_be_a_positive_integer(
+    value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["train", "--role", "teacher", "--out", "x", "--val-every", value]
+    with pytest.raises(SystemExit) as info:
+        main(args)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--val-every" in err and "expected an integer >= 1" in err
+
+
 @pytest.mark.parametrize("module", ["tools.report", "tools.loadtest"])
 def test_tools_run_as_modules_from_the_repository(module: str) -> None:
     res = subprocess.run(

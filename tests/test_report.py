@@ -250,6 +250,12 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     assert "4 / 90 (unfinished)" in row and "| 2 |" in row and "0.300 / 0.600" in row
     assert "0.400 / 0.800" in row and "2.0 min" in row and "snapshot after epoch [2]" in row
     assert full_runs_section(tmp_path / "nothing") == []
+    # a run that has trained but not yet been scored (val_every 2, epoch 1) is listed too
+    (tmp_path / "full" / "hotel").mkdir()
+    unscored = {"event": "epoch", "epoch": 1, "seconds": 60.0, "validated": False}
+    (tmp_path / "full" / "hotel" / "teacher_log.jsonl").write_text(json.dumps(unscored) + "\n")
+    (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| hotel")]
+    assert "1 / 90 (unfinished) | – | – | – | 1.0 min" in row
     (d / "superseded.txt").write_text("a better recipe\n")
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
     assert "4 / 90 (stopped by hand: a better recipe)" in row

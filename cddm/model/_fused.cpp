@@ -666,18 +666,14 @@ Enc rows_of(const Enc& e, long r0, long r1) {
 
 // The rows in `threads` contiguous ranges side by side (on_workers): every row's
 // result is the same at any thread count.
-bool encode_rows(const Enc* e, int threads) {
-  const int n = threads < 1 ? 1 : (threads > e->rows ? e->rows : threads);
+bool encode_rows(const Enc* e, long threads) {
+  const int n = static_cast<int>(threads > e->rows ? e->rows : threads);  // threads >= 1
   if (n == 1) return encode_all(e);
-  std::vector<char> done(n, 0);
-  const bool ok = on_workers(n, [&](int w) {
+  return on_workers(n, [&](int w) {
     const Enc part = rows_of(*e, static_cast<long>(e->rows) * w / n,
                              static_cast<long>(e->rows) * (w + 1) / n);
-    done[w] = part.rows == 0 || encode_all(&part);
+    if (!encode_all(&part)) throw std::bad_alloc();  // recorded by on_workers
   });
-  for (char c : done)
-    if (!c) return false;
-  return ok;
 }
 
 // encode(ptrs, dims[, scales]) -> None
@@ -735,7 +731,7 @@ PyObject* py_encode(PyObject*, PyObject* args) {
   bool ok = false;
   Py_BEGIN_ALLOW_THREADS;
   try {
-    ok = encode_rows(&e, static_cast<int>(dv[7]));
+    ok = encode_rows(&e, dv[7]);
   } catch (const std::bad_alloc&) {
     ok = false;
   }

@@ -94,12 +94,13 @@ CDDM_INLINE void linear(const v8* x, int tokens, int din, const float* w, const 
 }
 
 // fn(w) for every worker w in [0, workers), side by side on OpenMP threads; false if one
-// ran out of memory. The extensions are built with -fopenmp and loaded after torch,
+// threw (out of memory; nothing may leave an OpenMP region). The extensions are built with -fopenmp and loaded after torch,
 // whose libgomp (same soname) they then share: the workers are torch's own intra-op
 // threads. Threads of their own (std::thread) would compete for the cores with those,
 // which spin for milliseconds after each of torch's parallel ops: measured here, that
 // spin took all of a second thread's gain. What a worker computes depends on w only,
-// never on which thread runs it, so results depend on `workers`, not on timing.
+// never on which thread runs it, so results depend on `workers`, not on timing (built
+// without OpenMP the workers run one after another: the same results, no gain).
 #ifdef _OPENMP
 constexpr long kOpenMP = _OPENMP;  // the OpenMP version built against (yyyymm)
 #else
@@ -108,12 +109,13 @@ constexpr long kOpenMP = 0;  // built without -fopenmp: workers run one after an
 
 template <typename Fn>
 bool on_workers(int workers, Fn fn) {
+  if (workers < 1) workers = 1;
   std::vector<char> ok(workers, 1);
 #pragma omp parallel for schedule(static, 1) num_threads(workers) if (workers > 1)
   for (int w = 0; w < workers; w++) {
     try {
       fn(w);
-    } catch (const std::bad_alloc&) {
+    } catch (...) {
       ok[w] = 0;
     }
   }

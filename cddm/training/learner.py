@@ -113,6 +113,9 @@ class Learner(Generic[M]):
         moving = [(e.detach(), m.detach()) for e, m in pairs if m.requires_grad]
         self._ema_moving = [e for e, _ in moving]
         self._model_moving = [m for _, m in moving]
+        # buffers are kept in sync, not averaged (AveragedModel, use_buffers=False)
+        buffers = zip(self.ema.buffers(), model.buffers(), strict=True)
+        self._buffer_pairs = [(e.detach(), m.detach()) for e, m in buffers]
 
     @property
     def ema(self) -> M:
@@ -141,10 +144,11 @@ class Learner(Generic[M]):
     @torch.no_grad()
     def _update_ema(self) -> None:
         """``AveragedModel.update_parameters`` with :func:`warmup_ema`, on the trained tensors."""
-        n = self._average.n_averaged
-        d = ema_decay_at(self.cfg.ema_decay, int(n) - 1)
+        d = ema_decay_at(self.cfg.ema_decay, int(self._average.n_averaged) - 1)
         torch._foreach_lerp_(self._ema_moving, self._model_moving, 1.0 - d)
-        n += 1
+        for e, m in self._buffer_pairs:
+            e.copy_(m)
+        self._average.n_averaged += 1
 
     # -- resumable state -----------------------------------------------------
     def state(self) -> tuple[dict[str, Tensor], dict[str, Any]]:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -157,8 +157,9 @@ def _start(
                 f"{where} is training state of an older layout (before the Learner); "
                 "start a new --out directory"
             )
-        had = TrainConfig.from_dict(meta.get("train_config", cfg.to_dict())).to_dict()
         wanted = cfg.to_dict()
+        # a state from before a setting existed has its default (val_every: 1)
+        had = {**_DEFAULTS, **meta.get("train_config", wanted)}
         if _without(had, RESUME_MAY_CHANGE) != _without(wanted, RESUME_MAY_CHANGE):
             raise ValueError(
                 f"{out} holds a run with another training configuration; use a new --out directory"
@@ -184,6 +185,9 @@ def _start(
 # What a resumed run may change: only when val is scored (the epochs trained so far are
 # what they are; the change is logged and recorded in the state and the cards).
 RESUME_MAY_CHANGE = ("val_every",)
+
+
+_DEFAULTS = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
 
 
 def _without(cfg: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:

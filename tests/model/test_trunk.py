@@ -172,13 +172,18 @@ def test_threads_split_sequences_without_changing_results() -> None:
 def test_the_kernels_work_on_torchs_own_openmp_threads() -> None:
     """Threads of their own would compete with torch's OpenMP threads, which spin after
     each parallel op (measured: no gain from a second thread): the native kernels are
-    built with OpenMP and, loaded after torch, share its one libgomp."""
-    from cddm.model import _fused, _trunk  # type: ignore[attr-defined]
+    built with OpenMP and, loaded after torch, share its one OpenMP runtime."""
+    from cddm.model import _trunk, fused  # type: ignore[attr-defined]
 
-    assert _trunk.openmp() > 0 and _fused.openmp() > 0
+    assert _trunk.openmp() > 0
+    if fused.available():
+        from cddm.model import _fused  # type: ignore[attr-defined]
+
+        assert _fused.openmp() > 0
     maps = Path("/proc/self/maps").read_text().splitlines()
-    gomps = {line.split()[-1] for line in maps if "libgomp" in line}
-    assert len(gomps) == 1, gomps
+    runtimes = {"libgomp", "libomp", "libiomp5"}
+    loaded = {ln.split()[-1] for ln in maps if any(r in ln.split()[-1] for r in runtimes)}
+    assert len(loaded) == 1, loaded
 
 
 def test_where_it_does_not_apply() -> None:

@@ -58,6 +58,7 @@ def test_learning_rate_decays_linearly_to_zero_and_ema_follows_the_formula() -> 
 
 def test_a_frozen_part_is_its_own_average_and_the_rest_follows_the_formula() -> None:
     model = _net(0)
+    model[1].register_buffer("counter", torch.zeros(2))  # kept in sync, not averaged
     freeze(model[0])  # as a student's shared encoder
     learner = Learner(model, _cfg())
     frozen = [p.detach().clone() for p in model[0].parameters()]
@@ -66,6 +67,7 @@ def test_a_frozen_part_is_its_own_average_and_the_rest_follows_the_formula() -> 
     reference.update_parameters(model)
     for step in range(5):
         learner.step(_loss(model, step))
+        model[1].counter += 1
         reference.update_parameters(model)
         d = ema_decay_at(0.9, step)
         ema = [
@@ -78,6 +80,7 @@ def test_a_frozen_part_is_its_own_average_and_the_rest_follows_the_formula() -> 
     assert not torch.equal(learner.ema[2].weight, model[2].weight)  # it did average
     for a, b in zip(learner.ema.parameters(), reference.module.parameters(), strict=True):
         assert torch.equal(a, b)  # bit for bit what averaging every tensor gives
+    assert torch.equal(learner.ema[1].counter, torch.full((2,), 4.0))  # synced at each step
     assert int(learner.state()[0]["ema_updates"]) == int(reference.n_averaged) == 6
 
 

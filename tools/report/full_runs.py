@@ -27,9 +27,6 @@ def _row(
         return None
     cfg = get_preset("full").for_role(role)  # type: ignore[arg-type]
     scored = [e for e in epochs if "val_min_ade" in e]  # val_every > 1 skips some epochs
-    if not scored:
-        return None
-    best = min(scored, key=lambda e: e["val_min_ade"] + e["val_min_fde"])
     per_epoch = sum(e["seconds"] + e.get("val_seconds", 0.0) for e in epochs) / len(epochs)
     stopped = any(e.get("event") == "early_stop" for e in events)
     restored = [e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"]
@@ -37,10 +34,17 @@ def _row(
     if superseded is not None and not stopped and len(epochs) < cfg.epochs:
         state = f"stopped by hand: {superseded}"
     note = f"; restored from a snapshot after epoch {restored}" if restored else ""
+    if scored:
+        best = min(scored, key=lambda e: e["val_min_ade"] + e["val_min_fde"])
+        last = scored[-1]
+        vals = (
+            f"{best['epoch']} | {best['val_min_ade']:.3f} / {best['val_min_fde']:.3f} | "
+            f"{last['val_min_ade']:.3f} / {last['val_min_fde']:.3f}"
+        )
+    else:  # trained, not scored yet
+        vals = "– | – | –"
     return (
-        f"| {scene} | {role} | {len(epochs)} / {cfg.epochs} ({state}) | {best['epoch']} | "
-        f"{best['val_min_ade']:.3f} / {best['val_min_fde']:.3f} | "
-        f"{scored[-1]['val_min_ade']:.3f} / {scored[-1]['val_min_fde']:.3f} | "
+        f"| {scene} | {role} | {len(epochs)} / {cfg.epochs} ({state}) | {vals} | "
         f"{per_epoch / 60:.1f} min{note} |"
     )
 
