@@ -337,14 +337,17 @@ def test_val_every_scores_every_nth_epoch_and_the_last(tmp_path: Path, synthetic
 
 def test_patience_is_checked_only_after_a_scored_epoch(tmp_path: Path, synthetic_windows) -> None:
     train, val = synthetic_windows
-    # lr ~ 0: nothing improves after the first score (epoch 2); patience 3 runs out at 5,
-    # which has no score, so the run stops at the next scored epoch, 6
+    # lr ~ 0: nothing (beyond rounding) improves after the first score, at epoch 2;
+    # patience 3 runs out at best + 3, which has no score, so the run stops at the next
+    # scored epoch, best + 4
     cfg = TINY.override(epochs=9, lr=1e-12, patience=3, val_every=2)
     out = tmp_path / "p"
     info = pretrain(
         cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False
     )
-    assert info.best_epoch == 2 and info.stopped_early and info.epochs_run == 6
+    best = max(r["epoch"] for r in _epochs(out) if r["best"])
+    assert best in (2, 4) and info.best_epoch == best
+    assert info.stopped_early and info.epochs_run == best + 4
 
 
 def test_a_resumed_run_may_change_only_val_every(tmp_path: Path, synthetic_windows) -> None:
