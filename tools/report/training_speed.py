@@ -196,9 +196,10 @@ def training_speed_section(results_root: Path) -> list[str]:
         "",
         *_targets(bench),
         "* Adopted in training: `adopted` (dropout masks from Philox4x32-10 in native code, "
-        "`cddm.model.dropout`; a frozen encoder's context natively, its rows split over the "
-        "torch threads, `cddm.model.fused.FrozenEncoder`; the H=16 denoiser's Transformer "
-        "layers forward and backward natively, `cddm.model.trunk`); eager fp32, no compile, "
+        "`cddm.model.dropout`; a frozen encoder's context natively, its rows split over "
+        "torch's OpenMP threads, `cddm.model.fused.FrozenEncoder`; the H=16 denoiser's "
+        "Transformer layers forward and backward natively, on the same threads, "
+        "`cddm.model.trunk`); eager fp32, no compile, "
         'the same recipe. Cards record each (`precision["dropout"]`, '
         '`precision["frozen_encoder"]`, `precision["trunk"]`).',
         *_impl_check(results_root, "dropout"),
