@@ -16,6 +16,7 @@ the running ones: it adopts them. A failed job is not retried unless
 
     CDDM_DATA_ROOT=... nohup .venv/bin/python scripts/full_queue.py > runs/queue.log 2>&1 &
     .venv/bin/python scripts/full_queue.py --list     # the jobs and their state
+    .venv/bin/python scripts/full_queue.py --collect  # running pretraining logs -> results/
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 QUEUE = ROOT / "runs" / "queue"
+RUNS, RESULTS = ROOT / "runs" / "full", ROOT / "results" / "full"
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 
 
@@ -193,6 +195,26 @@ def run(all_jobs: list[Job], slots: int, threads: int, poll: float) -> int:
         time.sleep(poll)
 
 
+def collect(runs: Path, results: Path) -> list[Path]:
+    """Copy every pretraining log (``runs/<scene>/<role>/log.jsonl``) that changed to
+    ``results/<scene>/<role>_log.jsonl``, where the report's progress table reads it (a
+    finished stage copies its own; this is for the ones still running). Returns the
+    copies made."""
+    copied = []
+    for log in sorted(runs.glob("*/*/log.jsonl")):
+        role = log.parent.name
+        if role not in ("teacher", "student"):
+            continue
+        dest = results / log.parent.parent.name / f"{role}_log.jsonl"
+        text = log.read_bytes()
+        if dest.is_file() and dest.read_bytes() == text:
+            continue
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        dest.write_bytes(text)
+        copied.append(dest)
+    return copied
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--slots", type=int, default=2, help="jobs at once (default 2)")
@@ -200,8 +222,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenes", default=",".join(SCENES), help="leave-one-out scenes")
     ap.add_argument("--retry", action="store_true", help="run failed jobs again")
     ap.add_argument("--list", action="store_true", help="print the jobs and their state")
+    ap.add_argument(
+        "--collect", action="store_true", help="copy changed pretraining logs into results/"
+    )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.collect:
+        for path in collect(RUNS, RESULTS):
+            print(f"copied {path.relative_to(ROOT)}")
+        return 0
     all_jobs = jobs(tuple(s for s in args.scenes.split(",") if s))
     QUEUE.mkdir(parents=True, exist_ok=True)
     if args.list:

@@ -123,3 +123,22 @@ def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:
     assert set(ship.after) == {"pretrain-all", *(f"sweep-{s}" for s in queue.SCENES)}
     assert ship.command == ["scripts/ship_full_registry.sh"]
     assert "ship-all" not in {j.name for j in queue.jobs(("eth",), nuscenes=False)}
+
+
+def test_collect_copies_changed_pretraining_logs_only(queue, tmp_path: Path) -> None:
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    for scene, role, text in (
+        ("eth", "teacher", "a\n"),
+        ("nuscenes", "student", "b\n"),
+        ("eth", "pd-exact", "c\n"),  # a distillation run: its stage copies its results
+    ):
+        (runs / scene / role).mkdir(parents=True)
+        (runs / scene / role / "log.jsonl").write_text(text)
+    (results / "eth").mkdir(parents=True)
+    (results / "eth" / "teacher_log.jsonl").write_text("a\n")  # already up to date
+    assert queue.collect(runs, results) == [results / "nuscenes" / "student_log.jsonl"]
+    assert (results / "nuscenes" / "student_log.jsonl").read_text() == "b\n"
+    assert not (results / "eth" / "pd-exact_log.jsonl").exists()
+    (runs / "eth" / "teacher" / "log.jsonl").write_text("a\nmore\n")
+    assert queue.collect(runs, results) == [results / "eth" / "teacher_log.jsonl"]
+    assert queue.collect(runs, results) == []
