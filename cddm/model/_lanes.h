@@ -94,9 +94,9 @@ CDDM_INLINE void linear(const v8* x, int tokens, int din, const float* w, const 
 }
 
 // fn(w) for every worker w in [0, workers), side by side on OpenMP threads; false if one
-// threw (out of memory; nothing may leave an OpenMP region). The extensions are built with -fopenmp and loaded after torch,
-// whose libgomp (same soname) they then share: the workers are torch's own intra-op
-// threads. Threads of their own (std::thread) would compete for the cores with those,
+// threw (out of memory; nothing may leave an OpenMP region). The extensions are built
+// with -fopenmp and loaded after torch, whose libgomp (same soname) they then share: the
+// workers are torch's own intra-op threads. Threads of their own (std::thread) would compete for the cores with those,
 // which spin for milliseconds after each of torch's parallel ops: measured here, that
 // spin took all of a second thread's gain. What a worker computes depends on w only,
 // never on which thread runs it, so results depend on `workers`, not on timing (built
