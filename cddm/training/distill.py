@@ -63,7 +63,7 @@ from cddm.store import checkpoint
 from cddm.store.card import Card, version_name
 from cddm.store.registry import Registry
 from cddm.training.learner import Learner, OptimConfig, freeze, frozen_copy
-from cddm.training.state import STATE_DIR, latest_state, load_state, save_state
+from cddm.training.state import STATE_DIR, exclusive, latest_state, load_state, save_state
 
 Method = Literal["cpd", "pd"]
 
@@ -811,7 +811,7 @@ def distill(
         _publish(registry, model_name, student, _round0(template))
     val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
     reports: list[dict[str, Any]] = []
-    with (out / "log.jsonl").open("a") as log:
+    with exclusive(out), (out / "log.jsonl").open("a") as log:
         for n, k in enumerate(schedule_k, start=1):
             rdir = round_dir(out, n, k)
             if (rdir / "report.json").is_file():  # finished earlier: resume after it

@@ -3,12 +3,19 @@
 A save writes ``state.tmp/`` completely, then swaps it in with two renames;
 at every instant either ``state/`` or ``state.old/`` is complete, and
 :func:`latest_state` picks the one to resume from.
+
+:func:`exclusive` keeps a second process from training into the same directory
+(both would save state over each other's).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +26,28 @@ from cddm.store import checkpoint
 STATE_DIR = "state"
 _TENSORS = "state.safetensors"
 _META = "state.json"
+_LOCK = ".lock"
+
+
+@contextlib.contextmanager
+def exclusive(out: Path) -> Iterator[None]:
+    """Hold ``out``'s lock while a run trains into it; a second holder is refused with
+    the pid of the first (the lock goes with the process, so a killed run leaves none)."""
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out / _LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            raise RuntimeError(
+                f"{out} is in use by another run (pid {holder}); wait for it or stop it"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def save_state(out: Path, tensors: dict[str, Tensor], meta: dict[str, Any]) -> None:

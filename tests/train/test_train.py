@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +16,7 @@ from cddm.data.features import collate
 from cddm.eval.evaluate import evaluate_checkpoint
 from cddm.store import checkpoint
 from cddm.store.card import Card
+from cddm.training import state as run_state
 from cddm.training.config import PRESETS
 from cddm.training.pretrain import pretrain
 from tests.conftest import TINY
@@ -378,6 +381,43 @@ def test_a_resumed_run_may_change_only_val_every(tmp_path: Path, synthetic_windo
     # any other change is still refused
     with pytest.raises(ValueError, match="another training configuration"):
         pretrain(cfg.override(val_every=2, lr=2e-3), out=out, **kw)
+
+
+def test_a_finished_run_is_known_without_its_training_state(
+    tmp_path: Path, synthetic_windows
+) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=3)
+    kw = {"role": "teacher", "train_set": train, "val_set": val, "data": DATA, "progress": False}
+    out = tmp_path / "f"
+    pretrain(cfg, out=out, stop_after=2, **kw)
+    assert not (out / "finished.json").exists()  # interrupted: not finished
+    info = pretrain(cfg, out=out, **kw)
+    record = json.loads((out / "finished.json").read_text())
+    assert record["epoch"] == 3 and record["train_config"] == cfg.to_dict()
+    # the state (four models' worth) is not carried between machines; the record is
+    shutil.rmtree(out / "state")
+    again = pretrain(cfg, out=out, **kw)
+    assert again == info and len(_epochs(out)) == 3
+    with pytest.raises(ValueError, match="another training configuration"):
+        pretrain(cfg.override(lr=2e-3), out=out, **kw)
+    shutil.rmtree(out / "best")
+    with pytest.raises(ValueError, match="best/ checkpoint is missing"):
+        pretrain(cfg, out=out, **kw)
+
+
+def test_a_second_run_into_the_same_directory_is_refused(tmp_path: Path, synthetic_windows) -> None:
+    train, val = synthetic_windows
+    out = tmp_path / "busy"
+    busy = rf"in use by another run \(pid {os.getpid()}\)"
+    with run_state.exclusive(out), pytest.raises(RuntimeError, match=busy):
+        pretrain(
+            TINY, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False
+        )
+    assert not (out / "state").exists()
+    # the lock goes with its holder
+    pretrain(TINY, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False)
+    assert (out / "state").is_dir()
 
 
 def test_bf16_training_runs_and_is_logged(tmp_path: Path, synthetic_windows) -> None:
