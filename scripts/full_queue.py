@@ -17,22 +17,35 @@ the running ones: it adopts them. A failed job is not retried unless
     CDDM_DATA_ROOT=... nohup .venv/bin/python scripts/full_queue.py > runs/queue.log 2>&1 &
     .venv/bin/python scripts/full_queue.py --list     # the jobs and their state
     .venv/bin/python scripts/full_queue.py --collect  # running pretraining logs -> results/
+    .venv/bin/python scripts/full_queue.py --park     # runs/ -> parked/, then commit it
+
+A new checkout of main is all that goes from one machine to the next, and ``runs/``
+is not tracked: at the end of a session ``--park`` copies what the runs need to go on
+(every run's state or, once finished, its best checkpoint; done markers) into the
+tracked ``parked/``, and a queue started in a new checkout restores it run by run
+before it starts anything. Stop the jobs first (they save at every epoch or val
+score), or the parked logs may run a little ahead of the parked state, as after a crash.
 """
 
 from __future__ import annotations
 
 import argparse
 import fcntl
+import hashlib
+import json
 import os
+import shutil
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 QUEUE = ROOT / "runs" / "queue"
 RUNS, RESULTS = ROOT / "runs" / "full", ROOT / "results" / "full"
+PARKED = ROOT / "parked"  # tracked: what a new checkout needs to go on (--park)
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 
 
@@ -215,6 +228,176 @@ def collect(runs: Path, results: Path) -> list[Path]:
     return copied
 
 
+# What --park leaves out: a save in progress or superseded (the state that counts is
+# ``state/``, or ``state.old/`` in the instant of a swap), locks, the queue's logs and pid
+# files, and the training state of a finished pretraining run (``finished.json`` says it
+# finished; its ``best/`` checkpoint is what the next stage reads).
+_SKIP_DIRS = {"state.tmp", "__pycache__"}
+_SKIP_FILES = {".lock"}
+_STATE_DIRS = ("state", "state.old")
+
+
+def _parked_files(runs: Path) -> list[Path]:
+    """The files under ``runs`` that a new checkout needs to go on where this one stopped."""
+    out = []
+    for path in sorted(runs.rglob("*")):
+        if not path.is_file() or path.name in _SKIP_FILES or path.suffix == ".tmp":
+            continue
+        rel = path.relative_to(runs)
+        parts = set(rel.parts[:-1])
+        if parts & _SKIP_DIRS:
+            continue
+        state_dirs = [i for i, part in enumerate(rel.parts[:-1]) if part in _STATE_DIRS]
+        if state_dirs:
+            i = state_dirs[0]
+            owner = runs.joinpath(*rel.parts[:i])
+            if (owner / "finished.json").is_file():
+                continue  # a finished run: no state needed
+            if rel.parts[i] == "state.old" and (owner / "state" / "state.json").is_file():
+                continue  # superseded by a complete state/
+        out.append(rel)
+    return out
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _state_owners(runs: Path, files: list[Path]) -> dict[Path, int]:
+    """Every directory whose training state is parked, with the bytes of that state."""
+    owners: dict[Path, int] = {}
+    for f in files:
+        hits = [i for i, part in enumerate(f.parts[:-1]) if part in _STATE_DIRS]
+        if hits:
+            owner = Path(*f.parts[: hits[0]])
+            owners[owner] = owners.get(owner, 0) + (runs / f).stat().st_size
+    return owners
+
+
+def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dict[str, Any]:
+    """Copy what a new checkout needs from ``runs`` (``runs/full`` and the queue's done
+    markers) into ``dest`` (tracked in git: a new checkout of main is all that is carried
+    between machines), replacing what ``dest`` held. Returns the manifest written to
+    ``dest/MANIFEST.json`` (every file with its size and SHA-256).
+
+    Files are copied as they are, except training state above ``compact_mb`` (an H=256
+    model's, 88 MB with its EMA and AdamW moments): an unfinished pretraining run is
+    parked as its snapshot (``cddm.training.snapshot``: fp16, no moments, ~32 MB; the
+    restored run is marked), and the state of a distillation round in progress is left
+    out (that round starts again; finished rounds are carried). Refused above ``max_mb``
+    (git keeps every parked version in its history)."""
+    from cddm.training import snapshot  # torch: only when parking
+
+    files = [
+        f
+        for f in _parked_files(runs)
+        if f.parts[0] == "full" or (f.parts[0] == "queue" and f.suffix == ".done")
+    ]
+    snapshots, dropped = [], []
+    for owner, size in _state_owners(runs, files).items():
+        if size <= compact_mb * 1e6:
+            continue
+        meta = json.loads(run_json(runs / owner).read_text())
+        if "learner" in meta:  # a pretraining run: all of it goes in its snapshot
+            snapshots.append(owner)
+            files = [f for f in files if not f.is_relative_to(owner)]
+        else:
+            dropped.append(owner)
+            files = [f for f in files if not _in_state(f, owner)]
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for f in files:
+        (tmp / "runs" / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(runs / f, tmp / "runs" / f)
+    for owner in snapshots:
+        snapshot.save_snapshot(runs / owner, tmp / "snapshots" / owner)
+    parked = sorted(p for p in tmp.rglob("*") if p.is_file())
+    total = sum(p.stat().st_size for p in parked)
+    if total > max_mb * 1e6:
+        sizes: dict[str, int] = {}
+        for p in parked:
+            unit = "/".join(p.relative_to(tmp).parts[:4])
+            sizes[unit] = sizes.get(unit, 0) + p.stat().st_size
+        big = ", ".join(f"{u} {b / 1e6:.0f} MB" for u, b in sorted(sizes.items()) if b > 1e6)
+        shutil.rmtree(tmp)
+        raise ValueError(f"{total / 1e6:.0f} MB to park is above --max-mb {max_mb:g} ({big})")
+    manifest: dict[str, Any] = {
+        "parked": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "snapshots": [f"runs/{o.as_posix()}" for o in snapshots],
+        "state_left_out": [f"runs/{o.as_posix()}" for o in dropped],
+        "files": {
+            p.relative_to(tmp).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+            for p in parked
+        },
+    }
+    (tmp / "MANIFEST.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+    return manifest
+
+
+def run_json(owner: Path) -> Path:
+    """The metadata of the state that ``owner`` would resume from."""
+    for name in _STATE_DIRS:
+        if (owner / name / "state.json").is_file():
+            return owner / name / "state.json"
+    raise FileNotFoundError(f"{owner}: no complete training state")
+
+
+def _in_state(f: Path, owner: Path) -> bool:
+    return f.is_relative_to(owner) and f.relative_to(owner).parts[0] in _STATE_DIRS
+
+
+def _unit(rel: Path) -> Path:
+    """The directory restored as a whole: a run (``runs/full/<scene>/<run>``) or the queue."""
+    return Path(*rel.parts[:4]) if rel.parts[1] == "full" else Path(*rel.parts[:2])
+
+
+def unpark(src: Path, root: Path) -> list[Path]:
+    """Restore into ``root`` what :func:`park` wrote to ``src``, run by run: a run that
+    ``root/runs`` already has (this machine went on after the park) is left as it is;
+    done markers are added where missing. Every file is checked against the manifest
+    first. Returns the runs restored."""
+    manifest_path = src / "MANIFEST.json"
+    if not manifest_path.is_file():
+        return []
+    manifest: dict[str, Any] = json.loads(manifest_path.read_text())
+    files: dict[str, dict[str, Any]] = manifest["files"]
+    for name, want in files.items():
+        got = src / name
+        if not got.is_file() or _sha256(got) != want["sha256"]:
+            raise ValueError(f"{got} is missing or differs from {manifest_path}")
+    restored: list[Path] = []
+    for owner in manifest.get("snapshots", []):
+        if not (root / owner).exists():
+            from cddm.training import snapshot  # torch: only when there is one
+
+            snapshot.restore_snapshot(
+                src / "snapshots" / Path(owner).relative_to("runs"), root / owner
+            )
+            restored.append(Path(owner))
+    units: dict[Path, list[str]] = {}
+    for name in files:
+        if name.startswith("snapshots/"):
+            continue
+        rel = Path(name)
+        key = rel if rel.parts[1] == "queue" else _unit(rel)
+        units.setdefault(key, []).append(name)
+    for unit, names in sorted(units.items()):
+        if (root / unit).exists():
+            continue
+        for name in names:
+            (root / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / name, root / name)
+        restored.append(unit)
+    return sorted(restored)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--slots", type=int, default=2, help="jobs at once (default 2)")
@@ -225,8 +408,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--collect", action="store_true", help="copy changed pretraining logs into results/"
     )
+    ap.add_argument(
+        "--park",
+        action="store_true",
+        help="copy what a new checkout needs to go on into parked/ (then commit it)",
+    )
+    ap.add_argument(
+        "--max-mb", type=float, default=250.0, help="--park refuses above this (default 250)"
+    )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.park:
+        manifest = park(ROOT / "runs", PARKED, args.max_mb)
+        total = sum(f["bytes"] for f in manifest["files"].values())
+        print(f"parked {len(manifest['files'])} files, {total / 1e6:.1f} MB, in parked/")
+        return 0
     if args.collect:
         for path in collect(RUNS, RESULTS):
             print(f"copied {path.relative_to(ROOT)}")
@@ -247,6 +443,8 @@ def main(argv: list[str] | None = None) -> int:
     except BlockingIOError:
         print("another queue runs on this machine (runs/queue/queue.lock)", file=sys.stderr)
         return 2
+    for unit in unpark(PARKED, ROOT):  # a new checkout: go on from the parked runs
+        print(f"restored {unit} from parked/", flush=True)
     if args.retry:
         for j in all_jobs:
             (QUEUE / f"{j.name}.failed").unlink(missing_ok=True)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib.util
+import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -142,3 +144,102 @@ def test_collect_copies_changed_pretraining_logs_only(queue, tmp_path: Path) -> 
     (runs / "eth" / "teacher" / "log.jsonl").write_text("a\nmore\n")
     assert queue.collect(runs, results) == [results / "eth" / "teacher_log.jsonl"]
     assert queue.collect(runs, results) == []
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
+    queue, tmp_path: Path
+) -> None:
+    here, parked, fresh = tmp_path / "here", tmp_path / "parked", tmp_path / "fresh"
+    files = {
+        # a running teacher: its state, best checkpoint and log
+        "runs/full/eth/teacher/state/state.json": b"{}",
+        "runs/full/eth/teacher/state/state.safetensors": b"s" * 100,
+        "runs/full/eth/teacher/best/weights.safetensors": b"w",
+        "runs/full/eth/teacher/log.jsonl": b"a\n",
+        # a finished student: its best checkpoint and record, not its state
+        "runs/full/eth/student/finished.json": b"{}",
+        "runs/full/eth/student/state/state.safetensors": b"big",
+        "runs/full/eth/student/best/weights.safetensors": b"v",
+        # a distillation round in progress: the state of the moment of a swap
+        "runs/full/eth/cpd-exact/round1-k64/state.old/state.json": b"{}",
+        "runs/full/eth/cpd-exact/round1-k64/state.tmp/state.json": b"half",
+        "runs/full/eth/cpd-exact/.lock": b"123\n",
+        "runs/queue/pretrain-eth.done": b"12:00\n",
+        "runs/queue/pretrain-eth.log": b"log\n",
+        "runs/queue/sweep-eth.pid": b"123\n",
+        "runs/ns.log": b"x\n",
+    }
+    for name, data in files.items():
+        (here / name).parent.mkdir(parents=True, exist_ok=True)
+        (here / name).write_bytes(data)
+    manifest = queue.park(here / "runs", parked, max_mb=1)
+    carried = {
+        "runs/full/eth/teacher/state/state.json",
+        "runs/full/eth/teacher/state/state.safetensors",
+        "runs/full/eth/teacher/best/weights.safetensors",
+        "runs/full/eth/teacher/log.jsonl",
+        "runs/full/eth/student/finished.json",
+        "runs/full/eth/student/best/weights.safetensors",
+        "runs/full/eth/cpd-exact/round1-k64/state.old/state.json",
+        "runs/queue/pretrain-eth.done",
+    }
+    assert set(manifest["files"]) == carried
+    assert set(_tree(parked)) == carried | {"MANIFEST.json"}
+    # a new checkout gets every run back as it was parked
+    assert queue.unpark(parked, fresh) == sorted(
+        Path(p) for p in ("runs/full/eth/cpd-exact", "runs/full/eth/student",
+                          "runs/full/eth/teacher", "runs/queue/pretrain-eth.done")
+    )  # fmt: skip
+    assert _tree(fresh) == {name: files[name] for name in carried}
+    # a machine that went on after the park keeps its newer runs
+    (fresh / "runs/full/eth/teacher/log.jsonl").write_bytes(b"a\nb\n")
+    shutil.rmtree(fresh / "runs/full/eth/student")
+    assert queue.unpark(parked, fresh) == [Path("runs/full/eth/student")]
+    assert (fresh / "runs/full/eth/teacher/log.jsonl").read_bytes() == b"a\nb\n"
+    # a parked file that does not match its manifest is refused before anything is copied
+    (parked / "runs/full/eth/teacher/log.jsonl").write_bytes(b"changed\n")
+    with pytest.raises(ValueError, match="differs"):
+        queue.unpark(parked, tmp_path / "other")
+    assert not (tmp_path / "other").exists()
+    # too much to park is refused, naming what is big
+    (here / "runs/full/eth/teacher/state/state.safetensors").write_bytes(b"s" * 2_000_000)
+    with pytest.raises(ValueError, match=r"full/eth/teacher 2 MB"):
+        queue.park(here / "runs", parked, max_mb=1)
+
+
+def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) -> None:
+    from cddm.training.pretrain import pretrain
+    from tests.conftest import TINY
+
+    train, val = synthetic_windows
+    runs = tmp_path / "here" / "runs"
+    teacher = runs / "full" / "eth" / "teacher"
+    kw = {"role": "teacher", "train_set": train, "val_set": val, "progress": False}
+    kw["data"] = {"dataset": "synthetic"}
+    pretrain(TINY.override(epochs=3), out=teacher, stop_after=1, **kw)
+    # a distillation round in progress
+    rnd = runs / "full" / "eth" / "cpd-exact" / "round1-k64"
+    (rnd / "state").mkdir(parents=True)
+    (rnd / "state" / "state.json").write_text('{"learners": {}}')
+    (rnd / "state" / "state.safetensors").write_bytes(b"x" * 10)
+    (rnd.parent / "log.jsonl").write_text("r\n")
+    parked = tmp_path / "parked"
+    manifest = queue.park(runs, parked, max_mb=10, compact_mb=0)  # every state is "big"
+    assert manifest["snapshots"] == ["runs/full/eth/teacher"]
+    assert manifest["state_left_out"] == ["runs/full/eth/cpd-exact/round1-k64"]
+    assert not any(name.startswith("runs/full/eth/teacher") for name in manifest["files"])
+    assert "runs/full/eth/cpd-exact/log.jsonl" in manifest["files"]
+    fresh = tmp_path / "fresh"
+    assert queue.unpark(parked, fresh) == [
+        Path("runs/full/eth/cpd-exact"), Path("runs/full/eth/teacher")
+    ]  # fmt: skip
+    assert not (fresh / "runs/full/eth/cpd-exact/round1-k64").exists()  # starts again
+    meta = json.loads((fresh / "runs/full/eth/teacher/state/state.json").read_text())
+    assert meta["epoch"] == 1 and meta["restored_from_snapshot"] == [1]
+    # and the restored run goes on to its end
+    info = pretrain(TINY.override(epochs=3), out=fresh / "runs/full/eth/teacher", **kw)
+    assert info.epochs_run == 3
