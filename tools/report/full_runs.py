@@ -31,8 +31,9 @@ def _row(
     stopped = any(e.get("event") == "early_stop" for e in events)
     restored = [e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"]
     state = "stopped early" if stopped else ("done" if len(epochs) >= cfg.epochs else "unfinished")
-    if superseded is not None and not stopped and len(epochs) < cfg.epochs:
-        state = f"stopped by hand: {superseded}"
+    if superseded is not None:  # given up for a better recipe, or lost with a machine
+        unfinished = not stopped and len(epochs) < cfg.epochs
+        state = f"stopped by hand: {superseded}" if unfinished else f"{state}; {superseded}"
     note = f"; restored from a snapshot after epoch {restored}" if restored else ""
     if scored:
         best = min(scored, key=lambda e: e["val_min_ade"] + e["val_min_fde"])
