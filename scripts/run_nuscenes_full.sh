@@ -35,6 +35,11 @@ TEACHER_WINDOWS="${TEACHER_WINDOWS:-512}"
 # val windows that select the epoch: 512 of the 4,936 (the preset's 128 / 256 move the
 # vehicles' minADE by about +-0.04 m from epoch to epoch by sampling noise alone)
 VAL_WINDOWS="${VAL_WINDOWS:-512}"
+# the teacher scores val every 4th epoch (the preset's 2): one val pass over those 512
+# windows (20 samples x 8 DDIM steps of the H=256 model) takes about as long as a training
+# epoch here (87 s against 92 s at 2 threads), and scores 4 epochs apart are of nearly the
+# same EMA (decay 0.999: about 1,000 steps, 5 epochs of 198 batches)
+TEACHER_VAL_EVERY="${TEACHER_VAL_EVERY:-4}"
 REGISTRY="${REGISTRY:-registry-benchmark}"
 GOLDEN_DIR="${GOLDEN_DIR:-tests/service/golden/benchmark}"
 : "${CDDM_NUSCENES_ROOT:?set CDDM_NUSCENES_ROOT to the nuScenes prediction labels}"
@@ -52,7 +57,7 @@ want() { [ "$STAGE" = all ] || [ "$STAGE" = "$1" ]; }
 if want pretrain; then
   echo "$(stamp) teacher nuscenes"
   "$CDDM" train "${data[@]}" --role teacher --preset "$PRESET" --out "$run/teacher" --no-progress \
-    --val-windows "$VAL_WINDOWS"
+    --val-windows "$VAL_WINDOWS" --val-every "$TEACHER_VAL_EVERY"
   keep teacher
   echo "$(stamp) student nuscenes"
   "$CDDM" train "${data[@]}" --role student --preset "$PRESET" --out "$run/student" \
@@ -101,7 +106,7 @@ if want ship; then
   serve="$RUNS/nuscenes-trainval"
   echo "$(stamp) teacher + student nuscenes trainval"
   tv=(--dataset nuscenes --scene trainval --preset "$PRESET" --no-progress --val-windows "$VAL_WINDOWS")
-  "$CDDM" train "${tv[@]}" --role teacher --out "$serve/teacher"
+  "$CDDM" train "${tv[@]}" --role teacher --out "$serve/teacher" --val-every "$TEACHER_VAL_EVERY"
   "$CDDM" train "${tv[@]}" --role student --out "$serve/student" --encoder-from "$serve/teacher/best"
   mkdir -p "$RESULTS/nuscenes-trainval"
   for role in teacher student; do
