@@ -287,9 +287,9 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
     Files are copied as they are, except training state above ``compact_mb`` (an H=256
     model's, 88 MB with its EMA and AdamW moments): an unfinished pretraining run is
     parked as its snapshot (``cddm.training.snapshot``: fp16, no moments, ~32 MB; the
-    restored run is marked), and the state of a distillation round in progress is left
-    out (that round starts again; finished rounds are carried). Refused above ``max_mb``
-    (git keeps every parked version in its history)."""
+    restored run is marked), and the state of a distillation round in progress is
+    compacted the same way (``compact_round_state``; the resumed round logs it). Refused
+    above ``max_mb`` (git keeps every parked version in its history)."""
     from cddm.training import snapshot  # torch: only when parking
 
     files = [
@@ -297,7 +297,7 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
         for f in _parked_files(runs)
         if f.parts[0] == "full" or (f.parts[0] == "queue" and f.suffix == ".done")
     ]
-    snapshots, dropped = [], []
+    snapshots, compacted = [], []
     for owner, size in _state_owners(runs, files).items():
         if size <= compact_mb * 1e6:
             continue
@@ -305,8 +305,8 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
         if "learner" in meta:  # a pretraining run: all of it goes in its snapshot
             snapshots.append(owner)
             files = [f for f in files if not f.is_relative_to(owner)]
-        else:
-            dropped.append(owner)
+        else:  # a distillation round: its state compacted
+            compacted.append(owner)
             files = [f for f in files if not _in_state(f, owner)]
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -316,6 +316,8 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
         shutil.copy2(runs / f, tmp / "runs" / f)
     for owner in snapshots:
         snapshot.save_snapshot(runs / owner, tmp / "snapshots" / owner)
+    for owner in compacted:
+        snapshot.compact_round_state(runs / owner, tmp / "runs" / owner)
     parked = sorted(p for p in tmp.rglob("*") if p.is_file())
     total = sum(p.stat().st_size for p in parked)
     if total > max_mb * 1e6:
@@ -329,7 +331,7 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
     manifest: dict[str, Any] = {
         "parked": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "snapshots": [f"runs/{o.as_posix()}" for o in snapshots],
-        "state_left_out": [f"runs/{o.as_posix()}" for o in dropped],
+        "compacted": [f"runs/{o.as_posix()}" for o in compacted],
         "files": {
             p.relative_to(tmp).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
             for p in parked

@@ -212,7 +212,11 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
 
 
 def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) -> None:
+    import torch
+
+    from cddm.store.checkpoint import load_tensors
     from cddm.training.pretrain import pretrain
+    from cddm.training.state import save_state
     from tests.conftest import TINY
 
     train, val = synthetic_windows
@@ -221,23 +225,28 @@ def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) ->
     kw = {"role": "teacher", "train_set": train, "val_set": val, "progress": False}
     kw["data"] = {"dataset": "synthetic"}
     pretrain(TINY.override(epochs=3), out=teacher, stop_after=1, **kw)
-    # a distillation round in progress
+    # a distillation round in progress: a learner's weights and AdamW moments
     rnd = runs / "full" / "eth" / "cpd-exact" / "round1-k64"
-    (rnd / "state").mkdir(parents=True)
-    (rnd / "state" / "state.json").write_text('{"learners": {}}')
-    (rnd / "state" / "state.safetensors").write_bytes(b"x" * 10)
+    save_state(
+        rnd,
+        {"a.model.w": torch.ones(3), "a.opt.0.exp_avg": torch.ones(3), "rng": torch.ones(2)},
+        {"done": 300, "extra": {"sums": {}, "seconds": 1.0}, "learners": {}, "stops": {}},
+    )
     (rnd.parent / "log.jsonl").write_text("r\n")
     parked = tmp_path / "parked"
     manifest = queue.park(runs, parked, max_mb=10, compact_mb=0)  # every state is "big"
     assert manifest["snapshots"] == ["runs/full/eth/teacher"]
-    assert manifest["state_left_out"] == ["runs/full/eth/cpd-exact/round1-k64"]
+    assert manifest["compacted"] == ["runs/full/eth/cpd-exact/round1-k64"]
     assert not any(name.startswith("runs/full/eth/teacher") for name in manifest["files"])
     assert "runs/full/eth/cpd-exact/log.jsonl" in manifest["files"]
     fresh = tmp_path / "fresh"
     assert queue.unpark(parked, fresh) == [
         Path("runs/full/eth/cpd-exact"), Path("runs/full/eth/teacher")
     ]  # fmt: skip
-    assert not (fresh / "runs/full/eth/cpd-exact/round1-k64").exists()  # starts again
+    round_state = fresh / "runs/full/eth/cpd-exact/round1-k64/state"
+    tensors = load_tensors(round_state / "state.safetensors")
+    assert set(tensors) == {"a.model.w", "rng"} and tensors["a.model.w"].dtype == torch.float16
+    assert json.loads((round_state / "state.json").read_text())["extra"]["compacted_at"] == [300]
     meta = json.loads((fresh / "runs/full/eth/teacher/state/state.json").read_text())
     assert meta["epoch"] == 1 and meta["restored_from_snapshot"] == [1]
     # and the restored run goes on to its end

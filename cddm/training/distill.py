@@ -261,13 +261,16 @@ def distill_round(
     encode = frozen_encode(teacher)
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
     done, before, t0 = 0, 0.0, time.perf_counter()
+    carried: dict[str, Any] = {}  # what a later save must keep saying about this round
     if state_dir is not None:
         resumed = load_round_state(state_dir, learners=learners, stops={"s": stop}, gen=gen)
         if resumed is not None:
             done, sums, before = resumed[0], resumed[1]["sums"], resumed[1]["seconds"]
             if log is not None:
-                log.write(json.dumps({"event": "resume", "steps": student_steps, "iter": done}))
-                log.write("\n")
+                event = {"event": "resume", "steps": student_steps, "iter": done}
+                if "compacted_at" in resumed[1]:  # fp16, no AdamW moments (parked)
+                    carried["compacted_at"] = event["compacted_at"] = resumed[1]["compacted_at"]
+                log.write(json.dumps(event) + "\n")
     bar = tqdm(
         range(done, cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False
     )
@@ -304,7 +307,7 @@ def distill_round(
                 done=done,
                 learners=learners,
                 stops={"s": stop},
-                extra={"sums": sums, "seconds": before + time.perf_counter() - t0},
+                extra={"sums": sums, "seconds": before + time.perf_counter() - t0, **carried},
                 gen=gen,
             )
             if log is not None:  # the log on disk reaches as far as the state a resume takes

@@ -14,6 +14,9 @@ keeps what the run cannot do without, small enough to copy between machines
   restart at the learning rate the schedule has reached (AdamW's bias
   correction makes the first steps well scaled).
 
+The state of a distillation round in progress is compacted the same way
+(:func:`compact_round_state`, about 33 MB for a CPD round instead of 110).
+
 ``python -m cddm.training.snapshot save RUN DEST`` / ``restore DEST RUN``.
 A restored run is marked (``restored_from_snapshot`` in its state metadata and
 log), so its results say it was continued this way.
@@ -67,6 +70,27 @@ def save_snapshot(run: Path, dest: Path) -> Path:
     shutil.rmtree(dest, ignore_errors=True)
     tmp.rename(dest)
     return dest
+
+
+def compact_round_state(rdir: Path, dest: Path) -> int:
+    """Write the state of a distillation round in progress (``rdir``) to ``dest`` as a
+    snapshot would keep it: every learner's weights and EMA and the stop rule's best EMAs
+    in fp16, no AdamW moments (a warm restart where the schedule is, as for a restored
+    pretraining run), the generators exact. The resumed round logs ``compacted_at``.
+    Returns the iterations the state had done."""
+    where = run_state.latest_state(rdir)
+    if where is None:
+        raise FileNotFoundError(f"{rdir}: no round state to compact")
+    tensors, meta = run_state.load_state(where)
+    kept = {
+        k: (v.half() if v.is_floating_point() else v)
+        for k, v in tensors.items()
+        if k.split(".")[1:2] != ["opt"]  # "<learner>.opt.<param>.<moment>"
+    }
+    extra = meta["extra"]
+    extra["compacted_at"] = [*extra.get("compacted_at", []), int(meta["done"])]
+    run_state.save_state(dest, kept, meta)
+    return int(meta["done"])
 
 
 def restore_snapshot(dest: Path, run: Path) -> Path:

@@ -30,6 +30,7 @@ from cddm.training.distill import (
     make_learner,
     round_schedule,
 )
+from cddm.training.snapshot import compact_round_state
 from tests.conftest import TINY
 
 
@@ -212,6 +213,42 @@ def test_an_interrupted_round_resumes_bit_for_bit(synthetic_windows, tmp_path: P
             assert torch.equal(x, y), name
     m_ref.pop("seconds"), m_res.pop("seconds")
     assert m_res == m_ref
+
+
+def test_a_compacted_round_state_resumes_as_a_warm_restart(
+    synthetic_windows, tmp_path: Path
+) -> None:
+    """What --park carries of a round in progress: fp16 weights and EMAs, no moments."""
+    train, _ = synthetic_windows
+    cfg = DistillConfig(iterations=12, batch_size=16, val_every=2, round_patience=100)
+    calls = {"n": 0}
+
+    def score(model: TrajectoryModel) -> float:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise _Interrupted  # dies inside the check at iteration 6; state saved at 4
+        return float(calls["n"])
+
+    here, there = tmp_path / "here", tmp_path / "there"
+    with pytest.raises(_Interrupted):
+        _round_of(cfg, train, score, state_dir=here)
+    assert compact_round_state(here, there) == 4
+    tensors = checkpoint.load_tensors(there / "state" / "state.safetensors")
+    assert not [k for k in tensors if ".opt." in k]
+    assert {v.dtype for k, v in tensors.items() if ".model." in k} == {torch.float16}
+    exact = checkpoint.load_tensors(here / "state" / "state.safetensors")
+    assert torch.equal(tensors["rng"], exact["rng"])
+    calls["n"] = -100  # no more interruptions
+    with (tmp_path / "log.jsonl").open("a") as log:
+        s_ema, a_ema, means = _round_of(cfg, train, score, state_dir=there, log=log)
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r for r in rows if r["event"] == "resume"] == [
+        {"event": "resume", "steps": 4, "iter": 4, "compacted_at": [4]}
+    ]
+    assert means["iterations"] == 12
+    assert a_ema is not None
+    for model in (s_ema, a_ema):  # trained on from the fp16 weights, in fp32
+        assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
 
 
 def test_an_interrupted_round_leaves_its_log_as_far_as_its_state(
