@@ -58,7 +58,7 @@ class Job:
 
 
 def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list[Job]:
-    """The pipeline in priority order: ETH's whole chain first, then scene by scene;
+    """The pipeline in priority order: the vehicles', ETH's, then scene by scene;
     ``nuscenes``: the vehicles' chain too (None: where CDDM_NUSCENES_ROOT is set)."""
     out: list[Job] = []
     for scene in (*scenes, "all"):
@@ -88,14 +88,13 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
         # the served vehicle model, on train + val with the configuration test used
         out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ("test-nuscenes",)))
-    # The running teachers first (`all` is the shipped model), then the vehicles' chain
-    # (a whole benchmark, about a tenth of the pedestrians' work), then ETH's chain and
+    # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
+    # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
     # sweep, so the order among them does not move the pedestrians' end.
-    order = {"pretrain-eth": 0, "pretrain-all": 1}
-    order.update({f"{k}-nuscenes": 2 for k in ("pretrain", "pd", "sweep", "test")})
-    order["ship-vehicle"] = 2
-    order.update({"pd-eth": 3, "sweep-eth": 3})
+    order = {f"{k}-nuscenes": 0 for k in ("pretrain", "pd", "sweep", "test")}
+    order["ship-vehicle"] = 0
+    order.update({"pretrain-eth": 1, "pd-eth": 1, "sweep-eth": 1, "pretrain-all": 2})
     out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes
     if tuple(scenes) == SCENES:

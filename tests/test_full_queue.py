@@ -64,9 +64,9 @@ def test_two_slots_run_two_jobs_at_once(queue, tmp_path: Path) -> None:
 
 
 def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
-    jobs = queue.jobs()
+    jobs = queue.jobs(nuscenes=False)
     names = [j.name for j in jobs]
-    assert names[:2] == ["pretrain-eth", "pretrain-all"]
+    assert names[:4] == ["pretrain-eth", "pd-eth", "sweep-eth", "pretrain-all"]
     for scene in queue.SCENES:
         assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
     assert all(set(j.after) <= set(names) for j in jobs)
@@ -101,11 +101,11 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     names = [j.name for j in jobs]
     ns = ["pretrain-nuscenes", "pd-nuscenes", "sweep-nuscenes", "test-nuscenes"]
     assert set(ns) <= set(names) and all(set(j.after) <= set(names) for j in jobs)
-    # after the running teachers, before ETH's chain and the other leave-one-out scenes
+    # first: the benchmark closest to its end, then ETH's chain, `all`, the other scenes
     assert (
-        names.index("pretrain-all")
-        < names.index("pretrain-nuscenes")
+        names.index("pretrain-nuscenes")
         < names.index("sweep-eth")
+        < names.index("pretrain-all")
         < names.index("pretrain-hotel")
     )
     by_name = {j.name: j for j in jobs}
