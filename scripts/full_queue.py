@@ -17,6 +17,7 @@ the running ones: it adopts them. A failed job is not retried unless
     CDDM_DATA_ROOT=... nohup .venv/bin/python scripts/full_queue.py > runs/queue.log 2>&1 &
     .venv/bin/python scripts/full_queue.py --list     # the jobs and their state
     .venv/bin/python scripts/full_queue.py --collect  # running pretraining logs -> results/
+    .venv/bin/python scripts/full_queue.py --stop     # the queue and its jobs, at the end
     .venv/bin/python scripts/full_queue.py --park     # runs/ -> parked/, then commit it
 
 A new checkout of main is all that goes from one machine to the next, and ``runs/``
@@ -30,11 +31,13 @@ score), or the parked logs may run a little ahead of the parked state, as after 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fcntl
 import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -399,6 +402,35 @@ def unpark(src: Path, root: Path) -> list[Path]:
     return sorted(restored)
 
 
+def stop(grace: float = 30.0) -> list[str]:
+    """Stop the queue and every running job (SIGTERM to its process group, SIGKILL after
+    ``grace`` seconds), as at the end of a session: each job loses only the work since
+    its last save (an epoch, or 100 distillation iterations) and goes on from there when
+    a queue starts again; the exit statuses of the stop are not recorded as failures.
+    Returns the jobs stopped."""
+    pids: dict[str, int] = {}
+    for pid_file in sorted(QUEUE.glob("*.pid")):
+        if _alive(pid_file):
+            pids[pid_file.stem] = int(pid_file.read_text().strip())
+    queue_pid = pids.pop("queue", None)
+    if queue_pid is not None:  # first, so that it starts nothing in the meantime
+        os.kill(queue_pid, signal.SIGTERM)
+    for pid in pids.values():
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace
+    while time.monotonic() < deadline and any(_alive(QUEUE / f"{n}.pid") for n in pids):
+        time.sleep(0.5)
+    for name, pid in pids.items():
+        if _alive(QUEUE / f"{name}.pid"):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(pid, signal.SIGKILL)
+        for suffix in (".rc", ".rc.tmp", ".pid"):  # stopped, not finished
+            (QUEUE / f"{name}{suffix}").unlink(missing_ok=True)
+    (QUEUE / "queue.pid").unlink(missing_ok=True)
+    return sorted(pids)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--slots", type=int, default=2, help="jobs at once (default 2)")
@@ -418,7 +450,13 @@ def main(argv: list[str] | None = None) -> int:
         "--max-mb", type=float, default=250.0, help="--park refuses above this (default 250)"
     )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--stop", action="store_true", help="stop the queue and its jobs (end of a session)"
+    )
     args = ap.parse_args(argv)
+    if args.stop:
+        print(f"stopped {', '.join(stop()) or 'nothing'}")
+        return 0
     if args.park:
         manifest = park(ROOT / "runs", PARKED, args.max_mb)
         total = sum(f["bytes"] for f in manifest["files"].values())
@@ -444,6 +482,7 @@ def main(argv: list[str] | None = None) -> int:
     except BlockingIOError:
         print("another queue runs on this machine (runs/queue/queue.lock)", file=sys.stderr)
         return 2
+    (QUEUE / "queue.pid").write_text(f"{os.getpid()}\n")
     for unit in unpark(PARKED, ROOT):  # a new checkout: go on from the parked runs
         print(f"restored {unit} from parked/", flush=True)
     if args.retry:

@@ -6,6 +6,7 @@ import importlib.util
 import json
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -92,6 +93,22 @@ def test_a_job_started_by_an_earlier_queue_is_adopted_not_started_again(
         other.kill()
         other.wait()
     assert queue.state(job) == "done" and not order.exists()  # never run a second time
+
+
+def test_stop_ends_the_running_jobs_without_recording_a_failure(queue, tmp_path: Path) -> None:
+    job = _sh(queue, "long", "sleep 30")
+    child = queue.start(job, threads=1)
+    pid_file = tmp_path / "queue" / "long.pid"
+    for _ in range(200):  # the wrapper writes its pid first
+        if pid_file.is_file() and pid_file.read_text().strip():
+            break
+        time.sleep(0.01)
+    assert queue.state(job) == "running"
+    assert queue.stop(grace=5) == ["long"]
+    assert child.wait(timeout=5) != 0
+    time.sleep(0.1)  # had the wrapper outlived its child, it would have written long.rc
+    assert queue.state(job) == "waiting"  # to be started again, not failed
+    assert [p.name for p in (tmp_path / "queue").glob("long.*")] == ["long.log"]
 
 
 def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
