@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
-import hashlib
 import json
 import os
 import shutil
@@ -262,11 +261,9 @@ def _parked_files(runs: Path) -> list[Path]:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    from cddm.store.checkpoint import sha256_file  # torch: only when parking
+
+    return sha256_file(path)
 
 
 def _state_owners(runs: Path, files: list[Path]) -> dict[Path, int]:

@@ -334,71 +334,34 @@ def pretrain(
         done = _finished(cfg, out)
         if done is not None:
             return done
-        return _pretrain(
-            cfg, role, train_set, val_set, out, data, preset, encoder_from, progress,
-            stop_after, device, model_data,
-        )  # fmt: skip
-
-
-# A finished run's record (``out/finished.json``): the run's progress record and
-# config, written when its last epoch (or its early stop) is saved. With it a
-# finished run is known as finished without its training state, which is the size
-# of four models and is not carried between machines (scripts/full_queue.py --park).
-FINISHED_FILE = "finished.json"
-
-
-def _finished(cfg: TrainConfig, out: Path) -> RunInfo | None:
-    """The finished run in ``out`` when it has no training state left, else None."""
-    if run_state.latest_state(out) is not None or not (out / FINISHED_FILE).is_file():
-        return None
-    meta: dict[str, Any] = json.loads((out / FINISHED_FILE).read_text())
-    had = {**_DEFAULTS, **meta["train_config"]}
-    if _without(had, RESUME_MAY_CHANGE) != _without(cfg.to_dict(), RESUME_MAY_CHANGE):
-        raise ValueError(
-            f"{out} holds a run with another training configuration; use a new --out directory"
+        card = _card(cfg, role, data, preset, device)
+        run = _start(
+            cfg, card, train_set, val_set, out, encoder_from, torch.device(device), model_data or {}
         )
-    if not (out / BEST_DIR).is_dir():
-        raise ValueError(f"{out} says it finished, but its {BEST_DIR}/ checkpoint is missing")
-    return _info(cfg, out, meta)
+        t_run = time.perf_counter() - float(run.meta["seconds"])
+        last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
+        if run.meta.get("stopped_early"):  # resumed after an early stop: nothing left to do
+            last_epoch = 0
+        _epochs(run, train_set, val_set, out, last_epoch, t_run, progress)
+        if run.meta.get("stopped_early") or int(run.meta["epoch"]) >= cfg.epochs:
+            finished = {**run.meta, "train_config": run.cfg.to_dict()}
+            tmp = out / (FINISHED_FILE + ".tmp")
+            tmp.write_text(json.dumps(finished, indent=2) + "\n")
+            tmp.replace(out / FINISHED_FILE)
+        return _info(cfg, out, run.meta)
 
 
-def _info(cfg: TrainConfig, out: Path, meta: dict[str, Any]) -> RunInfo:
-    seconds = float(meta["seconds"])
-    epochs_run = int(meta["epoch"])
-    return RunInfo(
-        best_dir=out / BEST_DIR,
-        best_epoch=int(meta["best_epoch"]) + 1,
-        best_val=meta["best_val"] or {},
-        seconds=seconds,
-        seconds_per_epoch=seconds / max(epochs_run, 1),
-        epochs=cfg.epochs,
-        epochs_run=epochs_run,
-        stopped_early=meta.get("stopped_early") is not None,
-    )
-
-
-def _pretrain(
-    cfg: TrainConfig,
-    role: Role,
+def _epochs(
+    run: _Run,
     train_set: WindowSet,
     val_set: WindowSet,
     out: Path,
-    data: dict[str, Any],
-    preset: str | None,
-    encoder_from: Path | None,
+    last_epoch: int,
+    t_run: float,
     progress: bool,
-    stop_after: int | None,
-    device: str,
-    model_data: dict[str, Any] | None,
-) -> RunInfo:
-    card = _card(cfg, role, data, preset, device)
-    run = _start(
-        cfg, card, train_set, val_set, out, encoder_from, torch.device(device), model_data or {}
-    )
-    t_run = time.perf_counter() - float(run.meta["seconds"])
-    last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
-    if run.meta.get("stopped_early"):  # resumed after an early stop: nothing left to do
-        last_epoch = 0
+) -> None:
+    """Train, score and save epoch by epoch up to ``last_epoch`` or an early stop."""
+    cfg = run.cfg
     with (out / LOG_FILE).open("a") as log:
         for epoch in range(int(run.meta["epoch"]), last_epoch):
             if run.changed:  # logged once, where the changed run trains on (then saved)
@@ -442,9 +405,40 @@ def _pretrain(
             _save(run, out)
             if run.meta.get("stopped_early"):
                 break
-    if run.meta.get("stopped_early") or int(run.meta["epoch"]) >= cfg.epochs:
-        finished = {**run.meta, "train_config": run.cfg.to_dict()}
-        tmp = out / (FINISHED_FILE + ".tmp")
-        tmp.write_text(json.dumps(finished, indent=2) + "\n")
-        tmp.replace(out / FINISHED_FILE)
-    return _info(cfg, out, run.meta)
+
+
+# A finished run's record (``out/finished.json``): the run's progress record and
+# config, written when its last epoch (or its early stop) is saved. With it a
+# finished run is known as finished without its training state, which is the size
+# of four models and is not carried between machines (scripts/full_queue.py --park).
+FINISHED_FILE = "finished.json"
+
+
+def _finished(cfg: TrainConfig, out: Path) -> RunInfo | None:
+    """The finished run in ``out`` when it has no training state left, else None."""
+    if run_state.latest_state(out) is not None or not (out / FINISHED_FILE).is_file():
+        return None
+    meta: dict[str, Any] = json.loads((out / FINISHED_FILE).read_text())
+    had = {**_DEFAULTS, **meta["train_config"]}
+    if _without(had, RESUME_MAY_CHANGE) != _without(cfg.to_dict(), RESUME_MAY_CHANGE):
+        raise ValueError(
+            f"{out} holds a run with another training configuration; use a new --out directory"
+        )
+    if not (out / BEST_DIR).is_dir():
+        raise ValueError(f"{out} says it finished, but its {BEST_DIR}/ checkpoint is missing")
+    return _info(cfg, out, meta)
+
+
+def _info(cfg: TrainConfig, out: Path, meta: dict[str, Any]) -> RunInfo:
+    seconds = float(meta["seconds"])
+    epochs_run = int(meta["epoch"])
+    return RunInfo(
+        best_dir=out / BEST_DIR,
+        best_epoch=int(meta["best_epoch"]) + 1,
+        best_val=meta["best_val"] or {},
+        seconds=seconds,
+        seconds_per_epoch=seconds / max(epochs_run, 1),
+        epochs=cfg.epochs,
+        epochs_run=epochs_run,
+        stopped_early=meta.get("stopped_early") is not None,
+    )

@@ -28,6 +28,7 @@ import argparse
 import json
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -44,17 +45,18 @@ KEPT_PREFIXES = ("model.", "ema.")
 KEPT_KEYS = ("rng", "global_rng", "ema_updates")
 
 
+def _fp16(tensors: dict[str, torch.Tensor], keep: Callable[[str], bool]) -> dict[str, torch.Tensor]:
+    """The tensors ``keep`` names, floating ones rounded to fp16 (generators exact)."""
+    return {k: (v.half() if v.is_floating_point() else v) for k, v in tensors.items() if keep(k)}
+
+
 def save_snapshot(run: Path, dest: Path) -> Path:
     """Write the snapshot of the run in ``run`` to ``dest`` (replaced)."""
     where = run_state.latest_state(run)
     if where is None:
         raise FileNotFoundError(f"{run}: no training state to snapshot")
     tensors, meta = run_state.load_state(where)
-    kept = {
-        k: (v.half() if v.is_floating_point() else v)
-        for k, v in tensors.items()
-        if k.startswith(KEPT_PREFIXES) or k in KEPT_KEYS
-    }
+    kept = _fp16(tensors, lambda k: k.startswith(KEPT_PREFIXES) or k in KEPT_KEYS)
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -82,11 +84,7 @@ def compact_round_state(rdir: Path, dest: Path) -> int:
     if where is None:
         raise FileNotFoundError(f"{rdir}: no round state to compact")
     tensors, meta = run_state.load_state(where)
-    kept = {
-        k: (v.half() if v.is_floating_point() else v)
-        for k, v in tensors.items()
-        if k.split(".")[1:2] != ["opt"]  # "<learner>.opt.<param>.<moment>"
-    }
+    kept = _fp16(tensors, lambda k: k.split(".")[1:2] != ["opt"])  # <learner>.opt.<p>.<m>
     extra = meta["extra"]
     extra["compacted_at"] = [*extra.get("compacted_at", []), int(meta["done"])]
     run_state.save_state(dest, kept, meta)

@@ -215,6 +215,15 @@ def test_an_interrupted_round_resumes_bit_for_bit(synthetic_windows, tmp_path: P
     assert m_res == m_ref
 
 
+def _dies_at_the_third_check(calls: dict[str, int], model: TrajectoryModel) -> float:
+    """A score that counts its calls and raises in the 3rd (iteration 6 at val_every 2,
+    the state saved at 4), as a killed process would stop."""
+    calls["n"] += 1
+    if calls["n"] == 3:
+        raise _Interrupted
+    return float(calls["n"])
+
+
 def test_a_compacted_round_state_resumes_as_a_warm_restart(
     synthetic_windows, tmp_path: Path
 ) -> None:
@@ -222,12 +231,7 @@ def test_a_compacted_round_state_resumes_as_a_warm_restart(
     train, _ = synthetic_windows
     cfg = DistillConfig(iterations=12, batch_size=16, val_every=2, round_patience=100)
     calls = {"n": 0}
-
-    def score(model: TrajectoryModel) -> float:
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise _Interrupted  # dies inside the check at iteration 6; state saved at 4
-        return float(calls["n"])
+    score = partial(_dies_at_the_third_check, calls)
 
     here, there = tmp_path / "here", tmp_path / "there"
     with pytest.raises(_Interrupted):
@@ -259,12 +263,7 @@ def test_an_interrupted_round_leaves_its_log_as_far_as_its_state(
     train, _ = synthetic_windows
     cfg = DistillConfig(iterations=12, batch_size=16, val_every=2, round_patience=100)
     calls = {"n": 0}
-
-    def score(model: TrajectoryModel) -> float:
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise _Interrupted  # dies inside the check at iteration 6; state saved at 4
-        return float(calls["n"])
+    score = partial(_dies_at_the_third_check, calls)
 
     path = tmp_path / "log.jsonl"
     with path.open("a", buffering=1 << 20) as log:
