@@ -277,31 +277,69 @@ def _state_owners(runs: Path, files: list[Path]) -> dict[Path, int]:
     return owners
 
 
+def _held(lock: Path) -> bool:
+    """Whether a live process holds the flock on ``lock`` (a run training, the queue)."""
+    try:
+        fd = os.open(lock, os.O_RDWR)
+    except FileNotFoundError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+    return False
+
+
+def _finished_record(meta: dict[str, Any]) -> dict[str, Any] | None:
+    """``finished.json`` for a pretraining state that has finished (a run finished by code
+    from before the record existed), else None."""
+    cfg = meta.get("train_config", {})
+    if meta.get("stopped_early") or int(meta.get("epoch", 0)) >= int(cfg.get("epochs", 1 << 30)):
+        return {k: v for k, v in meta.items() if k != "learner"}
+    return None
+
+
 def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dict[str, Any]:
     """Copy what a new checkout needs from ``runs`` (``runs/full`` and the queue's done
     markers) into ``dest`` (tracked in git: a new checkout of main is all that is carried
     between machines), replacing what ``dest`` held. Returns the manifest written to
-    ``dest/MANIFEST.json`` (every file with its size and SHA-256).
+    ``dest/MANIFEST.json`` (every file with its size and SHA-256). Refused while a run
+    trains (its lock is held) or the queue runs: ``--stop`` first.
 
     Files are copied as they are, except training state above ``compact_mb`` (an H=256
     model's, 88 MB with its EMA and AdamW moments): an unfinished pretraining run is
     parked as its snapshot (``cddm.training.snapshot``: fp16, no moments, ~32 MB; the
     restored run is marked), and the state of a distillation round in progress is
-    compacted the same way (``compact_round_state``; the resumed round logs it). Refused
+    compacted the same way (``compact_round_state``; the resumed round logs it). A
+    finished pretraining run is parked without its state, by ``finished.json``. Refused
     above ``max_mb`` (git keeps every parked version in its history)."""
     from cddm.training import snapshot  # torch: only when parking
 
+    busy = [lock.parent for lock in sorted(runs.rglob(".lock")) if _held(lock)]
+    if _held(runs / "queue" / "queue.lock"):
+        busy.append(runs / "queue")
+    if busy:
+        names = ", ".join(str(b.relative_to(runs)) for b in busy)
+        raise RuntimeError(f"still running: {names}; stop them first (--stop)")
     files = [
         f
         for f in _parked_files(runs)
         if f.parts[0] == "full" or (f.parts[0] == "queue" and f.suffix == ".done")
     ]
-    snapshots, compacted = [], []
+    snapshots, compacted, records = [], [], {}
     for owner, size in _state_owners(runs, files).items():
+        meta = json.loads(run_json(runs / owner).read_text())
+        if "learner" in meta:  # a pretraining run
+            record = _finished_record(meta)
+            if record is not None:  # finished: its best/ and the record, not its state
+                records[owner] = record
+                files = [f for f in files if not _in_state(f, owner)]
+                continue
         if size <= compact_mb * 1e6:
             continue
-        meta = json.loads(run_json(runs / owner).read_text())
-        if "learner" in meta:  # a pretraining run: all of it goes in its snapshot
+        if "learner" in meta:  # unfinished: all of it goes in its snapshot
             snapshots.append(owner)
             files = [f for f in files if not f.is_relative_to(owner)]
         else:  # a distillation round: its state compacted
@@ -309,36 +347,40 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
             files = [f for f in files if not _in_state(f, owner)]
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for f in files:
-        (tmp / "runs" / f).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(runs / f, tmp / "runs" / f)
-    for owner in snapshots:
-        snapshot.save_snapshot(runs / owner, tmp / "snapshots" / owner)
-    for owner in compacted:
-        snapshot.compact_round_state(runs / owner, tmp / "runs" / owner)
-    parked = sorted(p for p in tmp.rglob("*") if p.is_file())
-    total = sum(p.stat().st_size for p in parked)
-    if total > max_mb * 1e6:
-        sizes: dict[str, int] = {}
-        for p in parked:
-            unit = "/".join(p.relative_to(tmp).parts[:4])
-            sizes[unit] = sizes.get(unit, 0) + p.stat().st_size
-        big = ", ".join(f"{u} {b / 1e6:.0f} MB" for u, b in sorted(sizes.items()) if b > 1e6)
-        shutil.rmtree(tmp)
-        raise ValueError(f"{total / 1e6:.0f} MB to park is above --max-mb {max_mb:g} ({big})")
-    manifest: dict[str, Any] = {
-        "parked": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "snapshots": [f"runs/{o.as_posix()}" for o in snapshots],
-        "compacted": [f"runs/{o.as_posix()}" for o in compacted],
-        "files": {
-            p.relative_to(tmp).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
-            for p in parked
-        },
-    }
-    (tmp / "MANIFEST.json").write_text(json.dumps(manifest, indent=1) + "\n")
-    shutil.rmtree(dest, ignore_errors=True)
-    tmp.rename(dest)
+    try:
+        tmp.mkdir(parents=True)
+        for f in files:
+            (tmp / "runs" / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(runs / f, tmp / "runs" / f)
+        for owner, record in records.items():
+            (tmp / "runs" / owner / "finished.json").write_text(json.dumps(record, indent=2))
+        for owner in snapshots:
+            snapshot.save_snapshot(runs / owner, tmp / "snapshots" / owner)
+        for owner in compacted:
+            snapshot.compact_round_state(runs / owner, tmp / "runs" / owner)
+        parked = sorted(p for p in tmp.rglob("*") if p.is_file())
+        total = sum(p.stat().st_size for p in parked)
+        if total > max_mb * 1e6:
+            sizes: dict[str, int] = {}
+            for p in parked:
+                unit = "/".join(p.relative_to(tmp).parts[:4])
+                sizes[unit] = sizes.get(unit, 0) + p.stat().st_size
+            big = ", ".join(f"{u} {b / 1e6:.0f} MB" for u, b in sorted(sizes.items()) if b > 1e6)
+            raise ValueError(f"{total / 1e6:.0f} MB to park is above --max-mb {max_mb:g} ({big})")
+        manifest: dict[str, Any] = {
+            "parked": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "snapshots": [f"runs/{o.as_posix()}" for o in snapshots],
+            "compacted": [f"runs/{o.as_posix()}" for o in compacted],
+            "files": {
+                p.relative_to(tmp).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+                for p in parked
+            },
+        }
+        (tmp / "MANIFEST.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        shutil.rmtree(dest, ignore_errors=True)
+        tmp.rename(dest)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return manifest
 
 
@@ -359,13 +401,22 @@ def _unit(rel: Path) -> Path:
     return Path(*rel.parts[:4]) if rel.parts[1] == "full" else Path(*rel.parts[:2])
 
 
+APPLIED = "unparked.sha256"  # in runs/queue/: the manifest this checkout restored
+
+
 def unpark(src: Path, root: Path) -> list[Path]:
-    """Restore into ``root`` what :func:`park` wrote to ``src``, run by run: a run that
-    ``root/runs`` already has (this machine went on after the park) is left as it is;
-    done markers are added where missing. Every file is checked against the manifest
-    first. Returns the runs restored."""
+    """Restore into ``root`` what :func:`park` wrote to ``src``, once per parked version
+    (a run deleted on purpose afterwards stays deleted), run by run: each run is built
+    beside its place and renamed in, and a run that ``root/runs`` already has (this
+    machine went on after the park) is left as it is. The queue's done markers come back
+    only into a checkout with no runs at all, where they vouch for what was restored.
+    Every file is checked against the manifest first. Returns the runs restored."""
     manifest_path = src / "MANIFEST.json"
     if not manifest_path.is_file():
+        return []
+    applied = root / "runs" / "queue" / APPLIED
+    digest = _sha256(manifest_path)
+    if applied.is_file() and applied.read_text().strip() == digest:
         return []
     manifest: dict[str, Any] = json.loads(manifest_path.read_text())
     files: dict[str, dict[str, Any]] = manifest["files"]
@@ -373,29 +424,36 @@ def unpark(src: Path, root: Path) -> list[Path]:
         got = src / name
         if not got.is_file() or _sha256(got) != want["sha256"]:
             raise ValueError(f"{got} is missing or differs from {manifest_path}")
+    fresh = not (root / "runs" / "full").exists()
     restored: list[Path] = []
     for owner in manifest.get("snapshots", []):
         if not (root / owner).exists():
             from cddm.training import snapshot  # torch: only when there is one
 
-            snapshot.restore_snapshot(
-                src / "snapshots" / Path(owner).relative_to("runs"), root / owner
-            )
+            tmp = (root / owner).with_name(Path(owner).name + ".unpark.tmp")
+            shutil.rmtree(tmp, ignore_errors=True)
+            snapshot.restore_snapshot(src / "snapshots" / Path(owner).relative_to("runs"), tmp)
+            tmp.rename(root / owner)
             restored.append(Path(owner))
     units: dict[Path, list[str]] = {}
     for name in files:
-        if name.startswith("snapshots/"):
-            continue
         rel = Path(name)
-        key = rel if rel.parts[1] == "queue" else _unit(rel)
-        units.setdefault(key, []).append(name)
+        if rel.parts[0] != "runs" or (rel.parts[1] == "queue" and not fresh):
+            continue
+        units.setdefault(rel if rel.parts[1] == "queue" else _unit(rel), []).append(name)
     for unit, names in sorted(units.items()):
         if (root / unit).exists():
             continue
+        tmp = (root / unit).with_name(unit.name + ".unpark.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
         for name in names:
-            (root / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src / name, root / name)
+            target = tmp / Path(name).relative_to(unit)  # a unit that is one file: tmp
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / name, target)
+        tmp.rename(root / unit)
         restored.append(unit)
+    applied.parent.mkdir(parents=True, exist_ok=True)
+    applied.write_text(digest + "\n")
     return sorted(restored)
 
 
@@ -403,28 +461,39 @@ def stop(grace: float = 30.0) -> list[str]:
     """Stop the queue and every running job (SIGTERM to its process group, SIGKILL after
     ``grace`` seconds), as at the end of a session: each job loses only the work since
     its last save (an epoch, or 100 distillation iterations) and goes on from there when
-    a queue starts again; the exit statuses of the stop are not recorded as failures.
-    Returns the jobs stopped."""
-    pids: dict[str, int] = {}
-    for pid_file in sorted(QUEUE.glob("*.pid")):
-        if _alive(pid_file):
-            pids[pid_file.stem] = int(pid_file.read_text().strip())
-    queue_pid = pids.pop("queue", None)
-    if queue_pid is not None:  # first, so that it starts nothing in the meantime
-        os.kill(queue_pid, signal.SIGTERM)
+    a queue starts again; the exit statuses of the stop are not recorded as failures (a
+    job that had ended before the stop keeps its own). Returns the jobs stopped."""
+    lock, queue_pid = QUEUE / "queue.lock", QUEUE / "queue.pid"
+    if _held(lock):  # first, so that it starts nothing in the meantime
+        try:
+            pid = int(queue_pid.read_text().strip())
+        except (FileNotFoundError, ValueError):
+            raise RuntimeError(f"a queue holds {lock} but left no pid in {queue_pid}") from None
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        while _held(lock) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        if _held(lock):
+            raise RuntimeError(f"the queue (pid {pid}) did not stop")
+    ended_before = {p.stem for p in QUEUE.glob("*.rc")}
+    pids = {
+        f.stem: int(f.read_text().strip())
+        for f in sorted(QUEUE.glob("*.pid"))
+        if f.stem != "queue" and f.stem not in ended_before and _alive(f)
+    }
     for pid in pids.values():
-        with contextlib.suppress(ProcessLookupError):
+        with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(pid, signal.SIGTERM)
     deadline = time.monotonic() + grace
     while time.monotonic() < deadline and any(_alive(QUEUE / f"{n}.pid") for n in pids):
         time.sleep(0.5)
     for name, pid in pids.items():
         if _alive(QUEUE / f"{name}.pid"):
-            with contextlib.suppress(ProcessLookupError):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(pid, signal.SIGKILL)
         for suffix in (".rc", ".rc.tmp", ".pid"):  # stopped, not finished
             (QUEUE / f"{name}{suffix}").unlink(missing_ok=True)
-    (QUEUE / "queue.pid").unlink(missing_ok=True)
     return sorted(pids)
 
 
@@ -479,13 +548,18 @@ def main(argv: list[str] | None = None) -> int:
     except BlockingIOError:
         print("another queue runs on this machine (runs/queue/queue.lock)", file=sys.stderr)
         return 2
+    # SIGTERM (--stop) ends the queue through its finally: no stale pid is left behind
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     (QUEUE / "queue.pid").write_text(f"{os.getpid()}\n")
-    for unit in unpark(PARKED, ROOT):  # a new checkout: go on from the parked runs
-        print(f"restored {unit} from parked/", flush=True)
-    if args.retry:
-        for j in all_jobs:
-            (QUEUE / f"{j.name}.failed").unlink(missing_ok=True)
-    return run(all_jobs, args.slots, args.threads, args.poll)
+    try:
+        for unit in unpark(PARKED, ROOT):  # a new checkout: go on from the parked runs
+            print(f"restored {unit} from parked/", flush=True)
+        if args.retry:
+            for j in all_jobs:
+                (QUEUE / f"{j.name}.failed").unlink(missing_ok=True)
+        return run(all_jobs, args.slots, args.threads, args.poll)
+    finally:
+        (QUEUE / "queue.pid").unlink(missing_ok=True)
 
 
 if __name__ == "__main__":

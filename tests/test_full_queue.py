@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from cddm.training import state as run_state
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -95,20 +97,44 @@ def test_a_job_started_by_an_earlier_queue_is_adopted_not_started_again(
     assert queue.state(job) == "done" and not order.exists()  # never run a second time
 
 
-def test_stop_ends_the_running_jobs_without_recording_a_failure(queue, tmp_path: Path) -> None:
+def test_stop_ends_the_queue_and_its_jobs_without_recording_a_failure(
+    queue, tmp_path: Path
+) -> None:
+    import subprocess
+
+    q = tmp_path / "queue"
+    # a queue: it holds queue.lock and has written its pid
+    fake_queue = subprocess.Popen(
+        [sys.executable, "-c", (
+            "import fcntl, os, time\n"
+            f"f = open({str(q / 'queue.lock')!r}, 'w')\n"
+            "fcntl.flock(f, fcntl.LOCK_EX)\n"
+            f"open({str(q / 'queue.pid')!r}, 'w').write(str(os.getpid()))\n"
+            "time.sleep(60)\n"
+        )]
+    )  # fmt: skip
     job = _sh(queue, "long", "sleep 30")
     child = queue.start(job, threads=1)
-    pid_file = tmp_path / "queue" / "long.pid"
-    for _ in range(200):  # the wrapper writes its pid first
-        if pid_file.is_file() and pid_file.read_text().strip():
-            break
-        time.sleep(0.01)
-    assert queue.state(job) == "running"
-    assert queue.stop(grace=5) == ["long"]
-    assert child.wait(timeout=5) != 0
-    time.sleep(0.1)  # had the wrapper outlived its child, it would have written long.rc
+    ended = _sh(queue, "ended", "true")  # a job that had ended before the stop
+    (q / "ended.rc").write_text("0\n")
+    try:
+        for _ in range(500):  # both have written their pids
+            pids = (q / "queue.pid", q / "long.pid")
+            if all(f.is_file() and f.read_text().strip() for f in pids):
+                break
+            time.sleep(0.01)
+        assert queue.state(job) == "running" and queue._held(q / "queue.lock")
+        assert queue.stop(grace=5) == ["long"]
+        assert fake_queue.wait(timeout=5) != 0 and child.wait(timeout=5) != 0
+    finally:
+        fake_queue.kill()
+        child.kill()
+    assert not queue._held(q / "queue.lock")
     assert queue.state(job) == "waiting"  # to be started again, not failed
-    assert [p.name for p in (tmp_path / "queue").glob("long.*")] == ["long.log"]
+    assert [p.name for p in q.glob("long.*")] == ["long.log"]
+    queue.settle(ended)
+    assert queue.state(ended) == "done"  # its own exit status kept
+    assert queue.stop(grace=1) == []  # nothing left to stop
 
 
 def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
@@ -171,9 +197,12 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
     queue, tmp_path: Path
 ) -> None:
     here, parked, fresh = tmp_path / "here", tmp_path / "parked", tmp_path / "fresh"
+    running = {"learner": {}, "epoch": 2, "train_config": {"epochs": 90}}
+    # finished by code from before finished.json: known by its state's epoch
+    ended = {"learner": {"big": 1}, "epoch": 90, "best_epoch": 80, "train_config": {"epochs": 90}}
     files = {
         # a running teacher: its state, best checkpoint and log
-        "runs/full/eth/teacher/state/state.json": b"{}",
+        "runs/full/eth/teacher/state/state.json": json.dumps(running).encode(),
         "runs/full/eth/teacher/state/state.safetensors": b"s" * 100,
         "runs/full/eth/teacher/best/weights.safetensors": b"w",
         "runs/full/eth/teacher/log.jsonl": b"a\n",
@@ -181,6 +210,9 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
         "runs/full/eth/student/finished.json": b"{}",
         "runs/full/eth/student/state/state.safetensors": b"big",
         "runs/full/eth/student/best/weights.safetensors": b"v",
+        "runs/full/hotel/teacher/state/state.json": json.dumps(ended).encode(),
+        "runs/full/hotel/teacher/state/state.safetensors": b"big",
+        "runs/full/hotel/teacher/best/weights.safetensors": b"u",
         # a distillation round in progress: the state of the moment of a swap
         "runs/full/eth/cpd-exact/round1-k64/state.old/state.json": b"{}",
         "runs/full/eth/cpd-exact/round1-k64/state.tmp/state.json": b"half",
@@ -193,6 +225,11 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
     for name, data in files.items():
         (here / name).parent.mkdir(parents=True, exist_ok=True)
         (here / name).write_bytes(data)
+    # refused while a run trains into its directory
+    busy = pytest.raises(RuntimeError, match="still running: full/eth/cpd-exact")
+    with run_state.exclusive(here / "runs/full/eth/cpd-exact"), busy:
+        queue.park(here / "runs", parked, max_mb=1)
+    assert not parked.exists() and not (tmp_path / "parked.tmp").exists()
     manifest = queue.park(here / "runs", parked, max_mb=1)
     carried = {
         "runs/full/eth/teacher/state/state.json",
@@ -201,31 +238,43 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
         "runs/full/eth/teacher/log.jsonl",
         "runs/full/eth/student/finished.json",
         "runs/full/eth/student/best/weights.safetensors",
+        "runs/full/hotel/teacher/best/weights.safetensors",
+        "runs/full/hotel/teacher/finished.json",
         "runs/full/eth/cpd-exact/round1-k64/state.old/state.json",
         "runs/queue/pretrain-eth.done",
     }
     assert set(manifest["files"]) == carried
     assert set(_tree(parked)) == carried | {"MANIFEST.json"}
-    # a new checkout gets every run back as it was parked
-    assert queue.unpark(parked, fresh) == sorted(
-        Path(p) for p in ("runs/full/eth/cpd-exact", "runs/full/eth/student",
-                          "runs/full/eth/teacher", "runs/queue/pretrain-eth.done")
-    )  # fmt: skip
-    assert _tree(fresh) == {name: files[name] for name in carried}
-    # a machine that went on after the park keeps its newer runs
-    (fresh / "runs/full/eth/teacher/log.jsonl").write_bytes(b"a\nb\n")
+    record = json.loads((parked / "runs/full/hotel/teacher/finished.json").read_text())
+    assert record == {k: v for k, v in ended.items() if k != "learner"}
+    # a new checkout gets every run back as it was parked, and the done markers
+    units = ["runs/full/eth/cpd-exact", "runs/full/eth/student", "runs/full/eth/teacher",
+             "runs/full/hotel/teacher", "runs/queue/pretrain-eth.done"]  # fmt: skip
+    assert queue.unpark(parked, fresh) == [Path(u) for u in units]
+    got = _tree(fresh)
+    assert got.pop("runs/queue/unparked.sha256")
+    assert got == {name: (parked / name).read_bytes() for name in carried}
+    assert not list(fresh.rglob("*.unpark.tmp"))
+    # once: a run deleted on purpose afterwards stays deleted
     shutil.rmtree(fresh / "runs/full/eth/student")
-    assert queue.unpark(parked, fresh) == [Path("runs/full/eth/student")]
-    assert (fresh / "runs/full/eth/teacher/log.jsonl").read_bytes() == b"a\nb\n"
+    assert queue.unpark(parked, fresh) == []
+    # a machine that went on after the park keeps its newer runs, and its own done markers
+    other = tmp_path / "other"
+    (other / "runs/full/eth/teacher").mkdir(parents=True)
+    (other / "runs/full/eth/teacher/log.jsonl").write_bytes(b"a\nb\n")
+    assert queue.unpark(parked, other) == [Path(u) for u in units[:-1] if "eth/teacher" not in u]
+    assert (other / "runs/full/eth/teacher/log.jsonl").read_bytes() == b"a\nb\n"
+    assert not (other / "runs/queue/pretrain-eth.done").exists()
     # a parked file that does not match its manifest is refused before anything is copied
     (parked / "runs/full/eth/teacher/log.jsonl").write_bytes(b"changed\n")
     with pytest.raises(ValueError, match="differs"):
-        queue.unpark(parked, tmp_path / "other")
-    assert not (tmp_path / "other").exists()
+        queue.unpark(parked, tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
     # too much to park is refused, naming what is big
     (here / "runs/full/eth/teacher/state/state.safetensors").write_bytes(b"s" * 2_000_000)
     with pytest.raises(ValueError, match=r"full/eth/teacher 2 MB"):
-        queue.park(here / "runs", parked, max_mb=1)
+        queue.park(here / "runs", parked, max_mb=1, compact_mb=10)
+    assert not (tmp_path / "parked.tmp").exists()
 
 
 def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) -> None:

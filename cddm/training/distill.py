@@ -777,59 +777,62 @@ def distill(
     ``device``: where the models train ("cpu", "cuda"); checkpoints are saved from the CPU.
     """
     out.mkdir(parents=True, exist_ok=True)
-    # Dropout draws from torch's global generator, which is seeded at random per
-    # process: seed it, or two runs of one configuration differ.
-    torch.manual_seed(cfg.seed)
-    origin = provenance or Provenance()
-    teacher_steps = teacher_card.steps  # the schedule starts from the card, never a file name
-    schedule_k = round_schedule(teacher_steps, cfg.final_steps)
-    student = _check_inputs(cfg, teacher, student)
-    _check_clash(out, schedule_k, registry, model_name)  # first: a refused run writes nothing
-    _check_record(
-        out,
-        {
-            "distill_config": cfg.to_dict(),
-            "teacher": teacher_card.weights_sha256,
-            "teachers_from": str(teachers_from) if teachers_from else None,
-        },
-    )
-    template = card_template(cfg, origin, teacher_steps, device, teacher)
-    conv = "paper" if cfg.target == "paper" else "standard"
-    chain = _Chain(
-        cfg=cfg,
-        conv=conv,
-        template=template,
-        teacher=frozen_copy(teacher).to(device),
-        student=trainable_copy(student, conv).to(device),
-        gen=torch.Generator().manual_seed(cfg.seed),
-        parent={"student": origin.student_parent, "teacher": teacher_card.weights_sha256},
-        teachers_from=teachers_from,
-        device=torch.device(device),
-    )
-    if not cfg.init_student:
-        _reinit(chain.student, cfg.seed)
-    full_chain = cfg.method == "cpd" and cfg.accelerate and cfg.init_student
-    if registry is not None and model_name is not None and full_chain and teachers_from is None:
-        # Round 0: the pretrained small model serves the teacher's step count.
-        _publish(registry, model_name, student, _round0(template))
-    val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
-    reports: list[dict[str, Any]] = []
-    with exclusive(out), (out / "log.jsonl").open("a") as log:
-        for n, k in enumerate(schedule_k, start=1):
-            rdir = round_dir(out, n, k)
-            if (rdir / "report.json").is_file():  # finished earlier: resume after it
-                rep = _resume_round(chain, rdir)
-            else:
-                rep = _run_round(chain, n, k, rdir, (train_set, val_set, val_idx), log, progress)
-                log.write(json.dumps({"event": "round", **rep}) + "\n")
-                log.flush()
-                if progress:
-                    brief = {"round": n, "steps": k, "seconds": round(rep["seconds"], 1)}
-                    tqdm.write(json.dumps({**brief, "student_val": rep["student_val"]}))
-            if registry is not None and model_name is not None:  # also after a crash
-                _publish_round(registry, model_name, rdir, list(rep["versions"]))
-            reports.append(rep)
-    return reports
+    with exclusive(out):  # before anything is written: a refused run changes nothing
+        # Dropout draws from torch's global generator, which is seeded at random per
+        # process: seed it, or two runs of one configuration differ.
+        torch.manual_seed(cfg.seed)
+        origin = provenance or Provenance()
+        teacher_steps = teacher_card.steps  # the schedule starts from the card, never a file name
+        schedule_k = round_schedule(teacher_steps, cfg.final_steps)
+        student = _check_inputs(cfg, teacher, student)
+        _check_clash(out, schedule_k, registry, model_name)  # first: a refused run writes nothing
+        _check_record(
+            out,
+            {
+                "distill_config": cfg.to_dict(),
+                "teacher": teacher_card.weights_sha256,
+                "teachers_from": str(teachers_from) if teachers_from else None,
+            },
+        )
+        template = card_template(cfg, origin, teacher_steps, device, teacher)
+        conv = "paper" if cfg.target == "paper" else "standard"
+        chain = _Chain(
+            cfg=cfg,
+            conv=conv,
+            template=template,
+            teacher=frozen_copy(teacher).to(device),
+            student=trainable_copy(student, conv).to(device),
+            gen=torch.Generator().manual_seed(cfg.seed),
+            parent={"student": origin.student_parent, "teacher": teacher_card.weights_sha256},
+            teachers_from=teachers_from,
+            device=torch.device(device),
+        )
+        if not cfg.init_student:
+            _reinit(chain.student, cfg.seed)
+        full_chain = cfg.method == "cpd" and cfg.accelerate and cfg.init_student
+        if registry is not None and model_name is not None and full_chain and teachers_from is None:
+            # Round 0: the pretrained small model serves the teacher's step count.
+            _publish(registry, model_name, student, _round0(template))
+        val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
+        reports: list[dict[str, Any]] = []
+        with (out / "log.jsonl").open("a") as log:
+            for n, k in enumerate(schedule_k, start=1):
+                rdir = round_dir(out, n, k)
+                if (rdir / "report.json").is_file():  # finished earlier: resume after it
+                    rep = _resume_round(chain, rdir)
+                else:
+                    rep = _run_round(
+                        chain, n, k, rdir, (train_set, val_set, val_idx), log, progress
+                    )
+                    log.write(json.dumps({"event": "round", **rep}) + "\n")
+                    log.flush()
+                    if progress:
+                        brief = {"round": n, "steps": k, "seconds": round(rep["seconds"], 1)}
+                        tqdm.write(json.dumps({**brief, "student_val": rep["student_val"]}))
+                if registry is not None and model_name is not None:  # also after a crash
+                    _publish_round(registry, model_name, rdir, list(rep["versions"]))
+                reports.append(rep)
+        return reports
 
 
 PRESETS: dict[str, DistillConfig] = {

@@ -50,6 +50,7 @@ from cddm.training.distill import (
     trained_card,
     val_metrics,
 )
+from cddm.training.state import exclusive
 
 
 def lam_dir(out: Path, lam: float) -> Path:
@@ -193,7 +194,7 @@ def distill_lambdas(
     parent = {lam: origin.student_parent for lam in lams}
     reports: dict[float, list[dict[str, Any]]] = {lam: [] for lam in lams}
     out.mkdir(parents=True, exist_ok=True)
-    with (out / "log.jsonl").open("a") as log:
+    with exclusive(out), (out / "log.jsonl").open("a") as log:
         for n, k in enumerate(round_schedule(teacher_card.steps, cfg.final_steps), start=1):
             dirs = {lam: round_dir(lam_dir(out, lam), n, k) for lam in lams}
             if all((d / "report.json").is_file() for d in dirs.values()):  # resume after it

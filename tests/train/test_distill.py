@@ -242,7 +242,7 @@ def test_a_compacted_round_state_resumes_as_a_warm_restart(
     assert {v.dtype for k, v in tensors.items() if ".model." in k} == {torch.float16}
     exact = checkpoint.load_tensors(here / "state" / "state.safetensors")
     assert torch.equal(tensors["rng"], exact["rng"])
-    calls["n"] = -100  # no more interruptions
+    calls["n"] = 100  # no more interruptions, and no later score beats the first two
     with (tmp_path / "log.jsonl").open("a") as log:
         s_ema, a_ema, means = _round_of(cfg, train, score, state_dir=there, log=log)
     rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
@@ -251,8 +251,15 @@ def test_a_compacted_round_state_resumes_as_a_warm_restart(
     ]
     assert means["iterations"] == 12
     assert a_ema is not None
-    for model in (s_ema, a_ema):  # trained on from the fp16 weights, in fp32
-        assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
+    # the round ends on its best EMAs, those of the first score (iteration 2), which came
+    # through the park in fp16: the weights are those, back in fp32
+    for i, model in enumerate((s_ema, a_ema)):  # the stop rule keeps both, as s.best<i>.
+        head = f"s.best{i}."
+        best = {k[len(head) :]: v for k, v in tensors.items() if k.startswith(head)}
+        assert best and {v.dtype for v in best.values() if v.is_floating_point()} == {torch.float16}
+        for k, v in model.state_dict().items():
+            if best[k].is_floating_point():
+                assert v.dtype == torch.float32 and torch.equal(v, best[k].float()), k
 
 
 def test_an_interrupted_round_leaves_its_log_as_far_as_its_state(
