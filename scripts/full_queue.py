@@ -71,22 +71,18 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
             "--target", "exact", "--out", f"runs/full/{scene}/pd-exact",
         ]  # fmt: skip
         if scene != "all":  # `all` is the serving model: no benchmark baselines, no sweep
+            # the sweep (the CPD chain, then a student per target x lambda) before PD: it is
+            # the longer, so one free slot starts it first
+            sweep = ["scripts/run_val_sweep.sh"]
+            out.append(Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",)))
             out.append(Job(f"pd-{scene}", pd, {}, (f"pretrain-{scene}",)))
-            out.append(
-                Job(
-                    f"sweep-{scene}",
-                    ["scripts/run_val_sweep.sh"],
-                    {"SCENES": scene},
-                    (f"pretrain-{scene}",),
-                )
-            )
     # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its own val sweep,
     # so its chain needs nothing of the pedestrians' and can finish a benchmark sooner
     if nuscenes or (nuscenes is None and os.environ.get("CDDM_NUSCENES_ROOT")):
         ns = ["scripts/run_nuscenes_full.sh"]
         out.append(Job("pretrain-nuscenes", ns, {"STAGE": "pretrain"}))
-        out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
         out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",)))
+        out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
         out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
         # the served vehicle model, on train + val with the configuration test used
         out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ("test-nuscenes",)))

@@ -69,7 +69,8 @@ def test_two_slots_run_two_jobs_at_once(queue, tmp_path: Path) -> None:
 def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
     jobs = queue.jobs(nuscenes=False)
     names = [j.name for j in jobs]
-    assert names[:4] == ["pretrain-eth", "pd-eth", "sweep-eth", "pretrain-all"]
+    # a scene's longest job first where one slot is free: the sweep before PD
+    assert names[:4] == ["pretrain-eth", "sweep-eth", "pd-eth", "pretrain-all"]
     for scene in queue.SCENES:
         assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
     assert all(set(j.after) <= set(names) for j in jobs)
