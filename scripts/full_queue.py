@@ -453,6 +453,17 @@ def unpark(src: Path, root: Path) -> list[Path]:
     return sorted(restored)
 
 
+def _group_alive(pgid: int) -> bool:
+    """Whether any process of the group ``pgid`` is left."""
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def stop(grace: float = 30.0) -> list[str]:
     """Stop the queue and every running job (SIGTERM to its process group, SIGKILL after
     ``grace`` seconds), as at the end of a session: each job loses only the work since
@@ -478,14 +489,15 @@ def stop(grace: float = 30.0) -> list[str]:
         for f in sorted(QUEUE.glob("*.pid"))
         if f.stem != "queue" and f.stem not in ended_before and _alive(f)
     }
-    for pid in pids.values():
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(pid, signal.SIGTERM)
+    for pid in pids.values():  # a job's wrapper leads its process group (its own session)
+        for sig in (signal.SIGTERM, signal.SIGCONT):  # SIGCONT: a paused job gets it too
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(pid, sig)
     deadline = time.monotonic() + grace
-    while time.monotonic() < deadline and any(_alive(QUEUE / f"{n}.pid") for n in pids):
+    while time.monotonic() < deadline and any(map(_group_alive, pids.values())):
         time.sleep(0.5)
     for name, pid in pids.items():
-        if _alive(QUEUE / f"{name}.pid"):
+        if _group_alive(pid):  # the whole group: the training process outlives its wrapper
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(pid, signal.SIGKILL)
         for suffix in (".rc", ".rc.tmp", ".pid"):  # stopped, not finished

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -114,19 +116,24 @@ def test_stop_ends_the_queue_and_its_jobs_without_recording_a_failure(
             "time.sleep(60)\n"
         )]
     )  # fmt: skip
-    job = _sh(queue, "long", "sleep 30")
+    # the training process under the job's wrapper, paused (as before a park)
+    job = _sh(queue, "long", f"sleep 30 & echo $! > {tmp_path / 'child'}; wait")
     child = queue.start(job, threads=1)
     ended = _sh(queue, "ended", "true")  # a job that had ended before the stop
     (q / "ended.rc").write_text("0\n")
     try:
         for _ in range(500):  # both have written their pids
-            pids = (q / "queue.pid", q / "long.pid")
+            pids = (q / "queue.pid", q / "long.pid", tmp_path / "child")
             if all(f.is_file() and f.read_text().strip() for f in pids):
                 break
             time.sleep(0.01)
         assert queue.state(job) == "running" and queue._held(q / "queue.lock")
+        sleeper = int((tmp_path / "child").read_text())
+        os.kill(sleeper, signal.SIGSTOP)
         assert queue.stop(grace=5) == ["long"]
         assert fake_queue.wait(timeout=5) != 0 and child.wait(timeout=5) != 0
+        with pytest.raises(ProcessLookupError):  # the paused process too, not just its wrapper
+            os.kill(sleeper, 0)
     finally:
         fake_queue.kill()
         child.kill()
