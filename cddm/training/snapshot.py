@@ -3,8 +3,10 @@
 A run's ``state/`` (weights, EMA, AdamW moments, RNG, schedule; about 88 MB
 for an H=256 teacher) is exact but too large to keep in the repository, and a
 CPU run of the paper's budget outlasts one session on one machine. A snapshot
-keeps what the run cannot do without, small enough to copy between machines
-(~32 MB for an H=256 teacher; teachers are not committed to the repository):
+keeps what the run cannot do without (~32 MB for an H=256 teacher). A new
+checkout of main is all that reaches the next machine, so ``scripts/full_queue.py
+--park`` commits the snapshot of an unfinished H=256 run under ``parked/``, where
+git keeps every parked version for good. It holds:
 
 * the model and its EMA in fp16 (rounded: ~5e-4 relative, far below what one
   training step changes), the RNG state, the epoch/selection metadata and the
