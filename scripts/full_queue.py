@@ -17,15 +17,17 @@ the running ones: it adopts them. A failed job is not retried unless
     CDDM_DATA_ROOT=... nohup .venv/bin/python scripts/full_queue.py > runs/queue.log 2>&1 &
     .venv/bin/python scripts/full_queue.py --list     # the jobs and their state
     .venv/bin/python scripts/full_queue.py --collect  # running pretraining logs -> results/
-    .venv/bin/python scripts/full_queue.py --stop     # the queue and its jobs, at the end
-    .venv/bin/python scripts/full_queue.py --park     # runs/ -> parked/, then commit it
+    .venv/bin/python scripts/full_queue.py --park --live  # runs/ -> parked/, runs go on
+    .venv/bin/python scripts/full_queue.py --stop     # the queue and its jobs
+    .venv/bin/python scripts/full_queue.py --park     # runs/ -> parked/, once stopped
 
 A new checkout of main is all that goes from one machine to the next, and ``runs/``
 is not tracked: at the end of a session ``--park`` copies what the runs need to go on
 (every run's state or, once finished, its best checkpoint; done markers) into the
 tracked ``parked/``, and a queue started in a new checkout restores it run by run
-before it starts anything. Stop the jobs first (they save at every epoch or val
-score), or the parked logs may run a little ahead of the parked state, as after a crash.
+before it starts anything. ``--park --live`` leaves the jobs running: it copies each
+running run just after its next save (every epoch, or every val score), paused for the
+copy, and parks the copy; plain ``--park`` wants them stopped first.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,14 +87,18 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",)))
         out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
         out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
-        # the served vehicle model, on train + val with the configuration test used
-        out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ("test-nuscenes",)))
+        # the served vehicle model: trained on train + val beside the benchmark's stages
+        # (a teacher's hours off the chain's critical path), then distilled with the
+        # configuration that test used
+        out.append(Job("pretrain-vehicle", ns, {"STAGE": "trainval"}))
+        ship = ("test-nuscenes", "pretrain-vehicle")
+        out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship))
     # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
     # sweep, so the order among them does not move the pedestrians' end.
     order = {f"{k}-nuscenes": 0 for k in ("pretrain", "pd", "sweep", "test")}
-    order["ship-vehicle"] = 0
+    order["pretrain-vehicle"] = order["ship-vehicle"] = 0
     order.update({"pretrain-eth": 1, "pd-eth": 1, "sweep-eth": 1, "pretrain-all": 2})
     out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes
@@ -302,7 +309,8 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
     markers) into ``dest`` (tracked in git: a new checkout of main is all that is carried
     between machines), replacing what ``dest`` held. Returns the manifest written to
     ``dest/MANIFEST.json`` (every file with its size and SHA-256). Refused while a run
-    trains (its lock is held) or the queue runs: ``--stop`` first.
+    trains (its lock is held) or the queue runs: ``--stop`` first, or park a copy made
+    by :func:`stage_live` (``--park --live``).
 
     Files are copied as they are, except training state above ``compact_mb`` (an H=256
     model's, 88 MB with its EMA and AdamW moments): an unfinished pretraining run is
@@ -378,6 +386,110 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return manifest
+
+
+def _saves(owner: Path) -> dict[Path, tuple[int, int]]:
+    """Every complete state file under a run (``state/state.json``, one per distillation
+    round in progress) with its inode and mtime: a save swaps a new file in."""
+    out = {}
+    for p in owner.rglob("state.json"):
+        if p.parent.name == "state":
+            with contextlib.suppress(FileNotFoundError):
+                st = p.stat()
+                out[p] = (st.st_ino, st.st_mtime_ns)
+    return out
+
+
+def _saving(owner: Path) -> bool:
+    """Whether a save is under way in ``owner`` (its new state not yet swapped in)."""
+    return any(p.is_dir() for name in ("state.tmp", "state.old") for p in owner.rglob(name))
+
+
+def _lock_pid(lock: Path) -> int | None:
+    """The pid that a run wrote into its held lock (``cddm.training.state.exclusive``)."""
+    try:
+        return int(lock.read_text().split()[0])
+    except (FileNotFoundError, IndexError, ValueError):
+        return None
+
+
+def _signal_run(pid: int, sig: int) -> None:
+    """``sig`` to the process group of the run ``pid`` (its job's wrapper with it), or to
+    ``pid`` alone where that group is this process's own (a run started by hand)."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        pgid = os.getpgid(pid)
+        if pgid == os.getpgrp():
+            os.kill(pid, sig)
+        else:
+            os.killpg(pgid, sig)
+
+
+def _copy_tree(src: Path, dest: Path, leave: frozenset[Path] = frozenset()) -> None:
+    """``src`` into ``dest`` without what :func:`park` leaves out anyway (locks, saves in
+    progress) and without the directories in ``leave``."""
+    skip = shutil.ignore_patterns(*_SKIP_FILES, *_SKIP_DIRS, "*.tmp")
+
+    def ignore(where: str, names: list[str]) -> set[str]:
+        return set(skip(where, names)) | {n for n in names if Path(where, n) in leave}
+
+    shutil.copytree(src, dest, ignore=ignore, dirs_exist_ok=True)
+
+
+def stage_live(
+    runs: Path, stage: Path, wait: float = 900.0, settle: float = 1.0, poll: float = 0.1
+) -> dict[str, str]:
+    """Copy ``runs`` (``full/`` and the queue's done markers) into ``stage`` while the
+    runs go on training, for :func:`park` to park from (``--park --live``: the last
+    minutes of a session keep computing, and a machine that is kept goes on with no
+    restart). A run that trains (its lock is held) is copied just after its next state
+    save: ``settle`` seconds after the new state is swapped in (its log is flushed by
+    then), its process group is paused (SIGSTOP) while its files are copied, then
+    resumed. A run that saves nothing within ``wait`` seconds is copied when no save is
+    under way, and its log may then run ahead of its state (as after a crash). Returns
+    each run that trained with how it was copied."""
+    busy = {
+        lock.parent: lock
+        for lock in sorted(runs.rglob(".lock"))
+        if lock.parent != runs / "queue" and _held(lock)
+    }
+    if (runs / "full").is_dir():
+        _copy_tree(runs / "full", stage / "full", frozenset(busy))
+    (stage / "queue").mkdir(parents=True, exist_ok=True)
+    for done in sorted((runs / "queue").glob("*.done")):
+        shutil.copy2(done, stage / "queue" / done.name)
+    seen = {owner: _saves(owner) for owner in busy}
+    saved_at: dict[Path, float] = {}
+    how: dict[str, str] = {}
+    deadline = time.monotonic() + wait
+    while busy:
+        now = time.monotonic()
+        for owner, lock in list(busy.items()):
+            if not _held(lock):  # it ended: nothing to pause
+                _copy_tree(owner, stage / owner.relative_to(runs))
+                how[owner.relative_to(runs).as_posix()] = "ended before its copy"
+                del busy[owner]
+                continue
+            pid = _lock_pid(lock)
+            if pid is None:  # the instant between its flock and its pid
+                continue
+            if owner not in saved_at and _saves(owner) != seen[owner] and not _saving(owner):
+                saved_at[owner] = now
+            late = now >= deadline
+            if not ((owner in saved_at and now - saved_at[owner] >= settle) or late):
+                continue
+            _signal_run(pid, signal.SIGSTOP)
+            try:
+                if _saving(owner):  # caught in a save: let it finish first
+                    continue
+                _copy_tree(owner, stage / owner.relative_to(runs))
+            finally:
+                _signal_run(pid, signal.SIGCONT)
+            after = "after its state save" if owner in saved_at else "without a new save"
+            how[owner.relative_to(runs).as_posix()] = f"copied {after}"
+            del busy[owner]
+        if busy:
+            time.sleep(poll)
+    return how
 
 
 def run_json(owner: Path) -> Path:
@@ -521,6 +633,17 @@ def main(argv: list[str] | None = None) -> int:
         help="copy what a new checkout needs to go on into parked/ (then commit it)",
     )
     ap.add_argument(
+        "--live",
+        action="store_true",
+        help="with --park: park while the runs go on, each copied just after its next save",
+    )
+    ap.add_argument(
+        "--wait",
+        type=float,
+        default=900.0,
+        help="with --live: seconds to wait for a run's save (default 900)",
+    )
+    ap.add_argument(
         "--max-mb", type=float, default=250.0, help="--park refuses above this (default 250)"
     )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
@@ -531,8 +654,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.stop:
         print(f"stopped {', '.join(stop()) or 'nothing'}")
         return 0
-    if args.park:
+    if args.park and args.live:
+        # SIGTERM ends this through its finally blocks: no run is left paused
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
+        with tempfile.TemporaryDirectory(prefix="cddm-park-") as tmp:
+            stage = Path(tmp) / "runs"
+            for name, how in stage_live(ROOT / "runs", stage, args.wait).items():
+                print(f"{name}: {how}", flush=True)
+            manifest = park(stage, PARKED, args.max_mb)
+    elif args.park:
         manifest = park(ROOT / "runs", PARKED, args.max_mb)
+    if args.park:
         total = sum(f["bytes"] for f in manifest["files"].values())
         print(f"parked {len(manifest['files'])} files, {total / 1e6:.1f} MB, in parked/")
         return 0

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # nuScenes vehicles at the paper's budget on this CPU (issue 14), in resumable stages
-# (STAGE=pretrain | pd | sweep | test, or all in order), the ETH-UCY recipe on the second
+# (STAGE=pretrain | pd | sweep | test | trainval | ship, or all in order), the ETH-UCY recipe on the second
 # benchmark (the paper's setting: 8 observed + 6 future steps at 2 Hz):
 #   pretrain  H=256 teacher, then H=16 student on its frozen encoder (`full` preset),
 #             trained on train, selected on val's official samples
@@ -15,11 +15,13 @@
 #             them), the DDIM student at K = 4 and 2, every PD and CDDM round at its K;
 #             then registry-benchmark/nuscenes gets the chosen student of every round,
 #             and its seeded answers are recorded (GOLDEN_DIR/nuscenes.json)
-#   ship      the served model (`vehicle` in SHIP_DEST, registry/ by default): teacher
-#             and student on train + val (`--scene trainval`, same recipe and selection),
-#             CPD with the configuration chosen on val in `test`, every round's student
-#             swapped in by scripts/ship_full_registry.sh (which re-records the pinned
-#             answers of registry/vehicle)
+#   trainval  the served model's teacher and student on train + val (`--scene trainval`,
+#             same recipe and selection); it needs nothing of the benchmark's stages, so
+#             the queue runs it beside them
+#   ship      the served model (`vehicle` in SHIP_DEST, registry/ by default): trainval
+#             (skipped where done), then CPD with the configuration chosen on val in
+#             `test`, every round's student swapped in by scripts/ship_full_registry.sh
+#             (which re-records the pinned answers of registry/vehicle)
 # One torch thread by default (two runs share the two cores). Finished parts are skipped.
 #   CDDM_NUSCENES_ROOT=... STAGE=pretrain nohup scripts/run_nuscenes_full.sh > runs/ns.log 2>&1 &
 set -euo pipefail
@@ -102,8 +104,8 @@ if want test; then
   "$PY" -m tools.golden --registry "$REGISTRY" --model nuscenes \
     --request tests/service/golden/request_vehicle.json --out "$GOLDEN_DIR/nuscenes.json"
 fi
-if want ship; then
-  serve="$RUNS/nuscenes-trainval"
+serve="$RUNS/nuscenes-trainval"
+if want trainval || [ "$STAGE" = ship ]; then  # done already: skipped by `cddm train`
   echo "$(stamp) teacher + student nuscenes trainval"
   tv=(--dataset nuscenes --scene trainval --preset "$PRESET" --no-progress --val-windows "$VAL_WINDOWS")
   "$CDDM" train "${tv[@]}" --role teacher --out "$serve/teacher" --val-every "$TEACHER_VAL_EVERY"
@@ -112,6 +114,8 @@ if want ship; then
   for role in teacher student; do
     cp "$serve/$role/log.jsonl" "$RESULTS/nuscenes-trainval/${role}_log.jsonl"
   done
+fi
+if want ship; then
   DATASET=nuscenes SCENE=trainval RUN="$serve" MODEL=vehicle DEST="${SHIP_DEST:-registry}" \
     CHOICE="${CHOICE:-$(cat "$res/choice.txt")}" PRESET="$PRESET" RUNS="$RUNS" \
     RESULTS="$RESULTS" CDDM="$CDDM" PY="$PY" THREADS="$THREADS" scripts/ship_full_registry.sh

@@ -165,8 +165,12 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert set(by_name["test-nuscenes"].after) == {"pd-nuscenes", "sweep-nuscenes"}
     assert all(j.env.get("STAGE") for j in jobs if j.name in ns)
     # the served vehicle model uses the configuration the benchmark's test stage used
-    assert by_name["ship-vehicle"].after == ("test-nuscenes",)
+    # and is trained on train + val beside the benchmark, right after its stages
+    assert set(by_name["ship-vehicle"].after) == {"test-nuscenes", "pretrain-vehicle"}
     assert by_name["ship-vehicle"].env == {"STAGE": "ship"}
+    assert by_name["pretrain-vehicle"].after == ()
+    assert by_name["pretrain-vehicle"].env == {"STAGE": "trainval"}
+    assert names.index("pd-nuscenes") < names.index("pretrain-vehicle")
     assert names.index("ship-vehicle") < names.index("pretrain-hotel")
 
 
@@ -326,3 +330,94 @@ def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) ->
     # and the restored run goes on to its end
     info = pretrain(TINY.override(epochs=3), out=fresh / "runs/full/eth/teacher", **kw)
     assert info.epochs_run == 3
+
+
+_FAKE_RUN = """
+import json, sys, time
+from pathlib import Path
+import torch
+from cddm.training.state import exclusive, save_state
+out, period, saves = Path(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "saves"
+with exclusive(out), (out / "log.jsonl").open("a") as log:
+    for epoch in range(1, 100_000):
+        time.sleep(period)
+        if not saves:
+            continue
+        log.write(json.dumps({"event": "epoch", "epoch": epoch}) + "\\n")
+        log.flush()
+        meta = {"epoch": epoch, "learner": {}, "train_config": {"epochs": 100_000}}
+        save_state(out, {"w": torch.full((4,), float(epoch))}, meta)
+        log.write(json.dumps({"event": "step", "epoch": epoch}) + "\\n")  # not flushed yet
+"""
+
+
+def _epoch(run: Path) -> int:
+    return int(json.loads((run / "state" / "state.json").read_text())["epoch"])
+
+
+def test_live_park_copies_each_running_run_just_after_its_save_and_lets_it_go_on(
+    queue, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import subprocess
+
+    runs = tmp_path / "runs"
+    saving, silent = runs / "full/eth/teacher", runs / "full/eth/cpd-exact/lam0.5"
+    finished = runs / "full/eth/cpd-exact/lam0"
+    for d in (saving, silent, finished, runs / "queue"):
+        d.mkdir(parents=True)
+    (finished / "report.json").write_text("{}")
+    (runs / "queue/pretrain-eth.done").write_text("12:00\n")
+    (runs / "queue/sweep-eth.log").write_text("log\n")
+    run_state.save_state(silent, {}, {"done": 100})  # a round between two saves
+    cmd = [sys.executable, "-c", _FAKE_RUN]
+    procs = [
+        subprocess.Popen([*cmd, str(saving), "0.4", "saves"], start_new_session=True),
+        subprocess.Popen([*cmd, str(silent), "0.4", "idle"], start_new_session=True),
+    ]
+    try:
+        for _ in range(3000):  # both train: each holds its lock, one has saved
+            locked = all(queue._lock_pid(d / ".lock") for d in (saving, silent))
+            if locked and (saving / "state/state.json").is_file():
+                break
+            time.sleep(0.01)
+        stage = tmp_path / "stage"
+        copy, states = queue._copy_tree, {}
+
+        def watched(src: Path, dest: Path, leave: frozenset[Path] = frozenset()) -> None:
+            if src == saving:  # the process state (T: stopped) while its files are copied
+                states[src] = Path(f"/proc/{procs[0].pid}/stat").read_text().split()[2]
+            copy(src, dest, leave)
+
+        monkeypatch.setattr(queue, "_copy_tree", watched)
+        how = queue.stage_live(runs, stage, wait=3.0, settle=0.05, poll=0.01)
+        assert states == {saving: "T"}
+        assert how == {
+            "full/eth/teacher": "copied after its state save",
+            "full/eth/cpd-exact/lam0.5": "copied without a new save",
+        }
+        # the copy is of one instant: the log on disk reaches exactly the state's epoch
+        staged = stage / "full/eth/teacher"
+        lines = [json.loads(x) for x in (staged / "log.jsonl").read_text().splitlines()]
+        assert lines[-1] == {"event": "epoch", "epoch": _epoch(staged)}
+        assert [x["event"] for x in lines].count("epoch") == _epoch(staged)
+        assert (stage / "full/eth/cpd-exact/lam0/report.json").is_file()
+        assert (stage / "queue/pretrain-eth.done").is_file()
+        assert not (stage / "queue/sweep-eth.log").exists()
+        assert not list(stage.rglob(".lock"))
+        # the runs were not left paused: the saving one goes on saving
+        before = _epoch(saving)
+        for _ in range(500):
+            if _epoch(saving) > before:
+                break
+            time.sleep(0.01)
+        assert _epoch(saving) > before and all(p.poll() is None for p in procs)
+        # and the copy parks while the runs still hold their locks
+        with pytest.raises(RuntimeError, match="still running"):
+            queue.park(runs, tmp_path / "parked", max_mb=1)
+        manifest = queue.park(stage, tmp_path / "parked", max_mb=1)
+        assert "runs/full/eth/teacher/state/state.json" in manifest["files"]
+        assert "runs/full/eth/cpd-exact/lam0.5/state/state.json" in manifest["files"]
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
