@@ -91,8 +91,8 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         # (a teacher's hours off the chain's critical path), then distilled with the
         # configuration that test used
         out.append(Job("pretrain-vehicle", ns, {"STAGE": "trainval"}))
-        ship = ("test-nuscenes", "pretrain-vehicle")
-        out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship))
+        ship_after = ("test-nuscenes", "pretrain-vehicle")
+        out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship_after))
     # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
@@ -230,6 +230,71 @@ def collect(runs: Path, results: Path) -> list[Path]:
         dest.write_bytes(text)
         copied.append(dest)
     return copied
+
+
+def _tail_events(log: Path, nbytes: int = 1 << 18) -> list[dict[str, Any]]:
+    """The events of the last ``nbytes`` of a run's log (a cut first line is dropped)."""
+    try:
+        with log.open("rb") as f:
+            start = max(0, log.stat().st_size - nbytes)
+            f.seek(start)
+            lines = f.read().decode(errors="replace").splitlines()[1 if start else 0 :]
+    except FileNotFoundError:
+        return []
+    out = []
+    for line in lines:
+        with contextlib.suppress(json.JSONDecodeError):
+            out.append(json.loads(line))
+    return out
+
+
+def progress(runs: Path) -> list[str]:
+    """A line for each run that trains now (its lock is held): a pretraining run's epoch,
+    best val epoch, minutes per epoch and the most hours left; a distillation run's
+    round (its K), iteration and last val score."""
+    lines = []
+    for lock in sorted(runs.rglob(".lock")):
+        owner = lock.parent
+        if owner == runs / "queue" or not _held(lock):
+            continue
+        events = _tail_events(owner / "log.jsonl")
+        epochs = [e for e in events if e.get("event") == "epoch"]
+        name = owner.relative_to(runs).as_posix()
+        if epochs:
+            last = epochs[-1]
+            try:
+                meta = json.loads(run_json(owner).read_text())
+            except (FileNotFoundError, json.JSONDecodeError):
+                meta = {}
+            total = int(meta.get("train_config", {}).get("epochs", last["epoch"]))
+            recent = [e["seconds"] + e.get("val_seconds", 0.0) for e in epochs[-4:]]
+            per = sum(recent) / len(recent)
+            bests = [e for e in epochs if e.get("best")]
+            best = (
+                f"best val {bests[-1]['val_min_ade']:.3f} / {bests[-1]['val_min_fde']:.3f} "
+                f"at epoch {bests[-1]['epoch']}"
+                if bests
+                else "no better val in the log's tail"
+            )
+            left = (total - last["epoch"]) * per / 3600
+            lines.append(
+                f"{name}: epoch {last['epoch']}/{total}, {best}, "
+                f"{per / 60:.1f} min/epoch, at most {left:.1f} h left"
+            )
+            continue
+        iters = [e for e in events if e.get("event") in ("iter", "resume")]
+        scores = [e for e in events if e.get("event") == "round_val"]
+        rounds = sum(e.get("event") == "round" for e in events)
+        if iters:
+            at = iters[-1]
+            score = f", last val score {scores[-1]['score']:.4f}" if scores else ""
+            lines.append(
+                f"{name}: round K={at['steps']}, iteration {at['iter']}{score} "
+                f"({rounds} rounds done in the log's tail)"
+            )
+        else:
+            lines.append(f"{name}: started, nothing logged yet")
+    return lines
 
 
 # What --park leaves out: a save in progress or superseded (the state that counts is
@@ -678,6 +743,8 @@ def main(argv: list[str] | None = None) -> int:
         for j in all_jobs:
             after = f" after {', '.join(j.after)}" if j.after else ""
             print(f"{state(j):8s} {j.name}{after}")
+        for line in progress(ROOT / "runs"):
+            print(f"  {line}")
         return 0
     if "CDDM_DATA_ROOT" not in os.environ:
         print("set CDDM_DATA_ROOT to the ETH-UCY root", file=sys.stderr)

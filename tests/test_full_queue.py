@@ -421,3 +421,38 @@ def test_live_park_copies_each_running_run_just_after_its_save_and_lets_it_go_on
         for p in procs:
             p.kill()
             p.wait()
+
+
+def test_list_shows_where_each_running_run_is(queue, tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    teacher, chain, idle = runs / "full/eth/teacher", runs / "full/eth/cpd-exact", runs / "full/x"
+    for d in (teacher, chain, idle):
+        d.mkdir(parents=True)
+    epochs = [
+        {"event": "epoch", "epoch": 1, "seconds": 50.0, "val_seconds": 10.0, "best": True,
+         "val_min_ade": 0.3, "val_min_fde": 0.6},
+        {"event": "step", "epoch": 1, "step": 10, "loss": 0.5},
+        {"event": "epoch", "epoch": 2, "seconds": 60.0, "val_seconds": 0.0, "best": False},
+    ]  # fmt: skip
+    (teacher / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in epochs))
+    run_state.save_state(teacher, {}, {"epoch": 2, "train_config": {"epochs": 12}})
+    events = [
+        {"event": "iter", "steps": 64, "iter": 75, "loss": 0.1},
+        {"event": "round_val", "iter": 100, "score": 0.61234},
+        {"event": "round", "round": 1, "steps": 64},
+        {"event": "iter", "steps": 32, "iter": 25, "loss": 0.1},
+    ]
+    (chain / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events) + '{"cut')
+    (idle / "log.jsonl").write_text(json.dumps(epochs[0]) + "\n")
+    assert queue.progress(runs) == []  # nothing trains
+    cut = len(json.dumps(epochs[-1])) + 5  # the tail starts inside the line before: dropped
+    assert queue._tail_events(teacher / "log.jsonl", nbytes=cut) == [epochs[-1]]
+    with run_state.exclusive(teacher), run_state.exclusive(chain), run_state.exclusive(idle):
+        (idle / "log.jsonl").unlink()
+        assert queue.progress(runs) == [
+            "full/eth/cpd-exact: round K=32, iteration 25, last val score 0.6123 "
+            "(1 rounds done in the log's tail)",
+            "full/eth/teacher: epoch 2/12, best val 0.300 / 0.600 at epoch 1, "
+            "1.0 min/epoch, at most 0.2 h left",
+            "full/x: started, nothing logged yet",
+        ]
