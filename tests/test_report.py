@@ -551,3 +551,33 @@ def test_nuscenes_frame_table_compares_with_the_pedestrians_recipe(tmp_path: Pat
     assert "| world | velocity | 0.800 / 1.250 | – | 6 of 6 | 30 min |" in text
     assert "| heading | cv-residual | 0.600 / 1.000 | -25% / -20% | 6 of 6 | 30 min |" in text
     assert text.index("| world | velocity") < text.index("| heading | cv-residual")
+
+
+def test_round_schedule_section_compares_each_cap_with_the_preset(tmp_path: Path) -> None:
+    from tools.report.round_schedule import section
+
+    root = tmp_path / "round_schedule"
+    assert section(root) == []  # nothing run yet
+
+    def score(ade: float, fde: float, k: int) -> dict[str, object]:
+        metric = {"min_ade": {"mean": ade, "std": 0.002}, "min_fde": {"mean": fde, "std": 0.004}}
+        return {"windows_evaluated": 1024, "results": {str(k): metric}}
+
+    for cap, its, k2 in ((4000, (600, 700), (0.30, 0.60)), (800, (800, 500), (0.27, 0.54))):
+        run = root / f"cap{cap}"
+        run.mkdir(parents=True)
+        for n, (k, it) in enumerate(zip((64, 32), its, strict=True), start=1):
+            (run / f"round{n}-k{k}.json").write_text(json.dumps({"iterations": it, "seconds": 60}))
+        (run / "val-k2.json").write_text(json.dumps(score(*k2, 2)))
+        if cap == 800:  # its K=4 score not in yet
+            continue
+        (run / "val-k4.json").write_text(json.dumps(score(0.25, 0.5, 4)))
+    (root / "cap100").mkdir()  # no round finished: not shown
+    rows = [line for line in section(root) if line.startswith("| ") and "iterations |" in line]
+    assert rows == [
+        "| 800 iterations | 800, 500 (2 rounds) | 2 min | not run yet | "
+        "0.270 / 0.540 (± 0.002 / 0.004) | -10.0% (ADE + FDE) |",
+        "| 4,000 iterations | 600, 700 (2 rounds) | 2 min | 0.250 / 0.500 (± 0.002 / 0.004) | "
+        "0.300 / 0.600 (± 0.002 / 0.004) | – |",
+    ]
+    assert any("1024 val windows" in line for line in section(root))

@@ -23,6 +23,7 @@ from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
 from tools.report.nuscenes import nuscenes_section
 from tools.report.paper_numbers import paper_value
+from tools.report.round_schedule import section as round_schedule_section
 from tools.report.sweep import sweep_section
 from tools.report.training_speed import training_speed_section
 
@@ -514,6 +515,7 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += training_speed_section(results_root)
     lines += full_runs_section(results_root)
     lines += sweep_section(results_root)
+    lines += round_schedule_section(results_root / "full" / "round_schedule")
     lines += nuscenes_section(results_root, out.parent)
     out.write_text("\n".join(lines) + "\n")
     return out

@@ -1,0 +1,106 @@
+"""The round learning-rate schedule A/B (``scripts/round_schedule_ab.sh``), on val.
+
+Each variant is one progressive-distillation chain whose rounds decay their rate over
+a cap of iterations (``cap<N>/``: its round reports ``round<n>-k<K>.json`` and its
+students' val scores ``val-k4.json``, ``val-k2.json``, from ``cddm evaluate``).
+
+``python -m tools.report.round_schedule results/full/round_schedule`` prints the table.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+PRESET_CAP = 4000  # the `full` preset's iterations per round: the reference variant
+STEPS = (4, 2)
+
+
+def _cap(path: Path) -> int | None:
+    m = re.fullmatch(r"cap(\d+)", path.name)
+    return int(m.group(1)) if m else None
+
+
+def _round_key(path: Path) -> int:
+    m = re.match(r"round(\d+)-", path.name)
+    return int(m.group(1)) if m else 0
+
+
+def _load(run: Path) -> tuple[list[dict[str, Any]], dict[int, dict[str, Any]]]:
+    rounds = [json.loads(p.read_text()) for p in sorted(run.glob("round*.json"), key=_round_key)]
+    scores = {}
+    for k in STEPS:
+        p = run / f"val-k{k}.json"
+        if p.is_file():
+            scores[k] = json.loads(p.read_text())
+    return rounds, scores
+
+
+def _cell(score: dict[str, Any] | None, k: int) -> tuple[str, float | None]:
+    if score is None:
+        return "not run yet", None
+    res = score["results"][str(k)]
+    ade, fde = res["min_ade"], res["min_fde"]
+    text = f"{ade['mean']:.3f} / {fde['mean']:.3f} (± {ade['std']:.3f} / {fde['std']:.3f})"
+    return text, ade["mean"] + fde["mean"]
+
+
+def section(root: Path) -> list[str]:
+    """The report's section (empty until a variant has finished a round)."""
+    caps = {c: p for p in root.glob("cap*") if (c := _cap(p)) is not None}
+    loaded = {c: _load(caps[c]) for c in sorted(caps)}
+    loaded = {c: v for c, v in loaded.items() if v[0]}
+    if not loaded:
+        return []
+    windows = next(
+        (s["windows_evaluated"] for _, scores in loaded.values() for s in scores.values()), None
+    )
+    lines = [
+        "### Round learning-rate schedule (val)",
+        "",
+        "`scripts/round_schedule_ab.sh`: the same progressive-distillation chain (128 -> 2,",
+        "exact target, the `full` preset's stop rule: a val score every 100 iterations,",
+        "patience 5, 0.25% minimum gain), once per cap on a round's iterations, over which",
+        "the learning rate decays linearly to 0. The preset's cap is 4,000, so its rounds",
+        "stop by val long before their rate has decayed. Distilled: the shipped pedestrian",
+        "model's round-0 student (H=16, `cpu` preset, `--scene all`); scored: its K = 4 and",
+        f"K = 2 students on {windows or '–'} val windows of the five scenes, minADE20 / minFDE20",
+        "over seeds 0-2 (± their spread). Val only; the test split is not read. Machine: AMD",
+        "EPYC, 1 torch thread, beside the two jobs of the training queue.",
+        "",
+        "| rate decays over | iterations per round | training time | val K=4 | val K=2 | "
+        "K=2 vs the preset's |",
+        "|---|---|---|---|---|---|",
+    ]
+    ref = loaded.get(PRESET_CAP)
+    ref_score = _cell(ref[1].get(2), 2)[1] if ref is not None else None
+    for cap, (rounds, scores) in loaded.items():
+        its = ", ".join(str(r["iterations"]) for r in rounds)
+        minutes = sum(r["seconds"] for r in rounds) / 60
+        k4, _ = _cell(scores.get(4), 4)
+        k2, s2 = _cell(scores.get(2), 2)
+        if cap == PRESET_CAP:
+            vs = "–"
+        elif s2 is not None and ref_score is not None:
+            vs = f"{s2 / ref_score - 1:+.1%} (ADE + FDE)"
+        else:
+            vs = "–"
+        lines.append(
+            f"| {cap:,} iterations | {its} ({len(rounds)} rounds) | {minutes:.0f} min | "
+            f"{k4} | {k2} | {vs} |"
+        )
+    return [*lines, ""]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    root = Path(args[0] if args else "results/full/round_schedule")
+    print("\n".join(section(root)) or f"no results under {root}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
