@@ -6,6 +6,9 @@
 # (128 -> 2, the small model its own teacher: cheap, and the round recipe CPD shares)
 # once per cap in ITERS (the rate decays over the cap; the stop rule is the preset's),
 # then scores every variant's K = 4 and K = 2 students on the same WINDOWS val windows.
+# The rule, fixed before any result: the shorter cap replaces the preset's for the chains
+# not yet started when its K = 2 val score (minADE + minFDE, mean of 3 seeds) is at least
+# 1% lower and its K = 4 score not more than 1% higher; otherwise the preset stays.
 # val only: the test split is never read. One torch thread; results in
 # RESULTS/round_schedule/ (each run's round reports, its val scores) and a table:
 #   CDDM_DATA_ROOT=... nohup scripts/round_schedule_ab.sh > runs/round_ab.log 2>&1 &
