@@ -21,7 +21,11 @@ PY="${PY:-.venv/bin/python}"
 RUNS="${RUNS:-runs/full}"
 RESULTS="${RESULTS:-results/full}"
 SCENES="${SCENES:-eth hotel univ zara1 zara2}"
-TEACHER_WINDOWS="${TEACHER_WINDOWS:-256}"
+# the teacher at 128 steps: one sampling seed over 768 test windows, at the cost of the
+# students' three seeds over a third of them; the error of the mean comes from which
+# windows are drawn as much as from the seed, so this estimates the whole split better
+TEACHER_WINDOWS="${TEACHER_WINDOWS:-768}"
+TEACHER_SEEDS="${TEACHER_SEEDS:-0}"
 REGISTRY="${REGISTRY:-registry-benchmark}"
 GOLDEN_DIR="${GOLDEN_DIR:-tests/service/golden/benchmark}"
 : "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
@@ -39,7 +43,8 @@ for scene in $SCENES; do
       --split test "$@" --manifest "$manifest" --run "$name" --out "$out" > /dev/null
   }
   echo "$(date -u +%H:%M:%S) test $scene"
-  ev "$res/baseline-k128.json" "$run/teacher/best" 128 baseline --max-windows "$TEACHER_WINDOWS"
+  ev "$res/baseline-k128.json" "$run/teacher/best" 128 baseline --max-windows "$TEACHER_WINDOWS" \
+    --seeds "$TEACHER_SEEDS"
   ev "$res/ddim.json" "$run/student/best" 4,2 ddim "${students[@]}"
   for pair in "pd-exact pd" "sweep-$target/lam$lam cddm"; do
     read -r dir name <<< "$pair"

@@ -33,7 +33,11 @@ STAGE="${STAGE:-all}"
 PRESET="${PRESET:-full}"             # training and distillation preset
 RUNS="${RUNS:-runs/full}"
 RESULTS="${RESULTS:-results/full}"
-TEACHER_WINDOWS="${TEACHER_WINDOWS:-512}"
+# the teacher at 128 steps: one sampling seed over 1536 test windows, at the cost of the
+# students' three seeds over a third of them; the error of the mean comes from which
+# windows are drawn as much as from the seed, so this estimates the whole split better
+TEACHER_WINDOWS="${TEACHER_WINDOWS:-1536}"
+TEACHER_SEEDS="${TEACHER_SEEDS:-0}"
 # val windows that select the epoch: 512 of the 4,936 (the preset's 128 / 256 move the
 # vehicles' minADE by about +-0.04 m from epoch to epoch by sampling noise alone)
 VAL_WINDOWS="${VAL_WINDOWS:-512}"
@@ -85,7 +89,8 @@ if want test; then
   echo "$choice" > "$res/choice.txt"
   read -r target lam <<< "$choice"
   echo "$(stamp) test nuscenes: chosen on val target $target, lambda $lam"
-  ev "$res/test/baseline-k128.json" "$run/teacher/best" 128 baseline --max-windows "$TEACHER_WINDOWS"
+  ev "$res/test/baseline-k128.json" "$run/teacher/best" 128 baseline --max-windows "$TEACHER_WINDOWS" \
+    --seeds "$TEACHER_SEEDS"
   ev "$res/test/ddim.json" "$run/student/best" 4,2 ddim
   chosen="sweep-$target/lam$lam"
   for pair in "pd-exact pd" "$chosen cddm"; do

@@ -69,6 +69,12 @@ def test_full_test_driver_evaluates_once_and_publishes(
             ("cddm", 2),
         ]
     )
+    # the teacher: one sampling seed (over more windows); the students: three
+    done = results / "eth" / "test"
+    seeds = {
+        n: json.loads((done / f"{n}.json").read_text())["seeds"] for n in ("baseline-k128", "ddim")
+    }
+    assert seeds == {"baseline-k128": [0], "ddim": [0, 1, 2]}
     registry = Registry(reg)
     assert registry.models() == ["eth"]
     assert set(registry.servable("eth")) == {4, 2}

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from cddm.data.ethucy import SCENES
 from cddm.eval.manifest import MANIFEST_NAME, ManifestEntry, append_entries
 from tools.report.index import ResultIndex
 from tools.report.results import write_results
@@ -581,3 +582,41 @@ def test_round_schedule_section_compares_each_cap_with_the_preset(tmp_path: Path
         "0.300 / 0.600 (± 0.002 / 0.004) | – |",
     ]
     assert any("1024 val windows" in line for line in section(root))
+
+
+def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
+    from tools.report.full_test import full_test_section
+
+    def result(ade: float, fde: float, ks: tuple[int, ...], n: int = 100) -> str:
+        res = {str(k): {"min_ade": {"mean": ade}, "min_fde": {"mean": fde}} for k in ks}
+        return json.dumps({"results": res, "windows_evaluated": n, "windows_total": 400})
+
+    lines = full_test_section(tmp_path)
+    assert "No paper-budget model has been evaluated on test yet." in lines
+    assert sum("not measured yet" in line for line in lines) == 6
+    for scene in SCENES:
+        test = tmp_path / "full" / scene / "test"
+        test.mkdir(parents=True)
+        (test / "baseline-k128.json").write_text(result(0.25, 0.44, (128,), n=256))
+        (test / "ddim.json").write_text(result(0.30, 0.55, (4, 2)))
+        for k in (4, 2):
+            (test / f"pd-k{k}.json").write_text(result(0.27, 0.46, (k,)))
+            # CDDM: ahead of DDIM, not of PD on FDE at K=2; K=2 within the ADE goal only
+            fde = 0.45 if k == 4 else 0.50
+            (test / f"cddm-k{k}.json").write_text(result(0.26, fde, (k,)))
+    lines = full_test_section(tmp_path, tmp_path / "docs")
+    text = "\n".join(lines)
+    assert "| eth | ours Baseline | 0.250 / 0.440 | – |" in text
+    assert "| 256 of 400 |" in text and "| average | ours CDDM |" in text
+    assert "- Teacher H=256 at 128 steps <= 0.26 / 0.46, ours 0.250 / 0.440: met." in lines
+    assert "- CDDM H=16 at K=4 <= 0.27 / 0.47, ours 0.260 / 0.450: met." in lines
+    assert "- CDDM H=16 at K=2 <= 0.28 / 0.49, ours 0.260 / 0.500: NOT met." in lines
+    retention = next(line for line in lines if line.startswith("- Retention"))
+    assert retention.endswith("ours 96.2% / 88.0%: NOT met.")
+    ahead = [line for line in lines if "ahead of PD and DDIM" in line]
+    assert (
+        ahead[0].startswith("- CDDM 0.260 / 0.450 ahead of PD and DDIM at K=4")
+        and ": met;" in ahead[0]
+    )
+    assert ": NOT met;" in ahead[1] and "PD 0.270 / 0.460 (-0.010 / +0.040 m)" in ahead[1]
+    assert (tmp_path / "docs" / "full_test_steps.png").is_file()

@@ -19,6 +19,7 @@ from cddm.model.cost import cost_report
 from cddm.training.config import get_preset
 from tools.report.distill import distill_section
 from tools.report.full_runs import full_runs_section
+from tools.report.full_test import full_test_section
 from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
 from tools.report.nuscenes import nuscenes_section
@@ -515,6 +516,7 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += training_speed_section(results_root)
     lines += full_runs_section(results_root)
     lines += sweep_section(results_root)
+    lines += full_test_section(results_root, out.parent)
     lines += round_schedule_section(results_root / "full" / "round_schedule")
     lines += nuscenes_section(results_root, out.parent)
     out.write_text("\n".join(lines) + "\n")

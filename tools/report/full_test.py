@@ -1,0 +1,178 @@
+"""The paper-budget models on the **test** split (issue 11): Table III's layout for the
+five leave-one-out scenes and their average, each of the issue's targets marked met or
+NOT met, and accuracy against steps beside the paper's Figure 4.
+
+Read from ``results/full/<scene>/test/`` as ``scripts/run_full_test.sh`` writes it:
+``baseline-k128.json`` (the H=256 teacher at 128 steps), ``ddim.json`` (the pretrained
+H=16 student at K = 4 and 2), ``pd-k<K>.json`` and ``cddm-k<K>.json`` (every round's
+student of PD and of the configuration chosen on val, each at its own K)."""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+from typing import Any
+
+from cddm.data.ethucy import SCENES
+from tools.report.paper_numbers import PAPER_STEPS, paper_value, steps_axis
+
+METHODS = (("baseline", "Baseline"), ("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
+# the issue's targets, five-scene test averages (minADE20, minFDE20 at most)
+TEACHER_TARGET = (0.26, 0.46)
+CDDM_TARGETS = {4: (0.27, 0.47), 2: (0.28, 0.49)}
+RETENTION_K, RETENTION_TARGET = 2, (0.95, 0.92)  # teacher / CDDM, ADE and FDE at least
+Pair = tuple[float, float]
+
+
+def _result(test: Path, run: str, k: int) -> dict[str, Any] | None:
+    for name in (f"{run}-k{k}.json", f"{run}.json"):
+        path = test / name
+        if path.is_file():
+            res = json.loads(path.read_text())
+            if str(k) in res["results"]:
+                return res
+    return None
+
+
+def _pair(root: Path, scene: str, run: str, k: int) -> Pair | None:
+    """Mean (minADE, minFDE) of one cell; ``scene="avg"``: the five-scene average, when
+    all five have it."""
+    if scene == "avg":
+        cells = [_pair(root, s, run, k) for s in SCENES]
+        if any(c is None for c in cells):
+            return None
+        return (
+            statistics.fmean(c[0] for c in cells if c is not None),
+            statistics.fmean(c[1] for c in cells if c is not None),
+        )
+    res = _result(root / scene / "test", run, k)
+    if res is None:
+        return None
+    r = res["results"][str(k)]
+    return r["min_ade"]["mean"], r["min_fde"]["mean"]
+
+
+def _fmt(v: Pair | None) -> str:
+    return "–" if v is None else f"{v[0]:.3f} / {v[1]:.3f}"
+
+
+def _fmt_paper(v: Pair | None) -> str:  # published to two decimals
+    return "–" if v is None else f"{v[0]:.2f} / {v[1]:.2f}"
+
+
+def _at_most(v: Pair | None, goal: Pair) -> str:
+    head = f"<= {goal[0]:.2f} / {goal[1]:.2f}"
+    if v is None:
+        return f"{head}: not measured yet"
+    ok = v[0] <= goal[0] and v[1] <= goal[1]
+    return f"{head}, ours {_fmt(v)}: {'met' if ok else 'NOT met'}"
+
+
+def _targets(root: Path) -> list[str]:
+    teacher = _pair(root, "avg", "baseline", 128)
+    lines = ["", "Targets (five-scene test averages):", ""]
+    lines.append(f"- Teacher H=256 at 128 steps {_at_most(teacher, TEACHER_TARGET)}.")
+    for k, goal in CDDM_TARGETS.items():
+        lines.append(f"- CDDM H=16 at K={k} {_at_most(_pair(root, 'avg', 'cddm', k), goal)}.")
+    cddm = _pair(root, "avg", "cddm", RETENTION_K)
+    head = (
+        f"- Retention at K={RETENTION_K} (teacher / CDDM) >= {RETENTION_TARGET[0]:.0%} ADE "
+        f"and >= {RETENTION_TARGET[1]:.0%} FDE"
+    )
+    if teacher is None or cddm is None:
+        lines.append(f"{head}: not measured yet.")
+    else:
+        ret = (teacher[0] / cddm[0], teacher[1] / cddm[1])
+        ok = ret[0] >= RETENTION_TARGET[0] and ret[1] >= RETENTION_TARGET[1]
+        lines.append(f"{head}, ours {ret[0]:.1%} / {ret[1]:.1%}: {'met' if ok else 'NOT met'}.")
+    for k in CDDM_TARGETS:
+        c = _pair(root, "avg", "cddm", k)
+        others = {m: _pair(root, "avg", run, k) for run, m in METHODS[1:3]}
+        if c is None or any(o is None for o in others.values()):
+            lines.append(f"- CDDM ahead of PD and DDIM at K={k}: not measured yet.")
+            continue
+        parts, ok = [], True
+        for m, o in others.items():
+            assert o is not None
+            ok &= c[0] < o[0] and c[1] < o[1]
+            parts.append(f"{m} {_fmt(o)} ({c[0] - o[0]:+.3f} / {c[1] - o[1]:+.3f} m)")
+        lines.append(
+            f"- CDDM {_fmt(c)} ahead of PD and DDIM at K={k} (both minADE and minFDE): "
+            f"{'met' if ok else 'NOT met'}; against " + ", ".join(parts) + "."
+        )
+    return lines
+
+
+def _plot(root: Path, png: Path) -> bool:
+    """The five-scene average against K, ours (solid) beside the paper's (dotted)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    drawn = False
+    for i, (ax, name) in enumerate(zip(axes, ("minADE20", "minFDE20"), strict=True)):
+        for (run, method), color in zip(METHODS, ("k", "C0", "C1", "C2"), strict=True):
+            ours = [(k, v[i]) for k in PAPER_STEPS if (v := _pair(root, "avg", run, k))]
+            paper = [(k, v[i]) for k in PAPER_STEPS if (v := paper_value("avg", method, k))]
+            if ours:
+                ax.plot(*zip(*ours, strict=True), "o-", color=color, ms=4, label=f"{method} (ours)")
+                drawn = True
+            if paper:
+                ax.plot(
+                    *zip(*paper, strict=True), ":", color=color, lw=1, label=f"{method} (paper)"
+                )
+        steps_axis(ax, f"{name} (m)", legend_size=6)
+    fig.suptitle("ETH-UCY five-scene test average, paper budget: accuracy against steps")
+    fig.tight_layout()
+    if drawn:
+        png.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return drawn
+
+
+def full_test_section(results_root: Path, docs: Path | None = None) -> list[str]:
+    """The section; with ``docs``, its figure is drawn there once the average exists."""
+    root = results_root / "full"
+    lines = [
+        "",
+        "### Paper-budget models on test (Table III layout)",
+        "",
+        "`scripts/run_full_test.sh`, once, after the val sweep chose CPD's configuration:",
+        "the `full` preset's models of each leave-one-out scene on its held-out test scene.",
+        "Baseline = the H=256 teacher at 128 steps (on a fixed subset of the test windows:",
+        "the count is in the last column); DDIM = the pretrained H=16 student at fewer",
+        "steps; PD and CDDM = every round's H=16 student at its own K. minADE20 / minFDE20",
+        "in metres, mean over the sampling seeds; no rescaling.",
+    ]
+    rows = [
+        "",
+        "| scene | method | " + " | ".join(f"K={k}" for k in PAPER_STEPS) + " | windows |",
+        "|---|---|" + "---|" * len(PAPER_STEPS) + "---|",
+    ]
+    measured = False
+    for scene in (*SCENES, "avg"):
+        label = "average" if scene == "avg" else scene
+        for run, method in METHODS:
+            cells = [_pair(root, scene, run, k) for k in PAPER_STEPS]
+            measured |= any(c is not None for c in cells)
+            windows = "–"
+            if scene != "avg":
+                res = next(
+                    (r for k in PAPER_STEPS if (r := _result(root / scene / "test", run, k))),
+                    None,
+                )
+                if res is not None:
+                    windows = f"{res['windows_evaluated']:,} of {res['windows_total']:,}"
+            ours = " | ".join(_fmt(c) for c in cells)
+            paper = " | ".join(_fmt_paper(paper_value(scene, method, k)) for k in PAPER_STEPS)
+            rows.append(f"| {label} | ours {method} | {ours} | {windows} |")
+            rows.append(f"| {label} | paper {method} | {paper} | |")
+    lines += rows if measured else ["", "No paper-budget model has been evaluated on test yet."]
+    lines += _targets(root)
+    if docs is not None and _plot(root, docs / "full_test_steps.png"):
+        lines += ["", "![Paper budget: accuracy against steps](full_test_steps.png)"]
+    return lines
