@@ -582,6 +582,13 @@ def test_round_schedule_section_compares_each_cap_with_the_preset(tmp_path: Path
         "0.300 / 0.600 (± 0.002 / 0.004) | – |",
     ]
     assert any("1024 val windows" in line for line in section(root))
+    assert "- 800: not complete yet." in section(root)
+    (root / "cap800" / "val-k4.json").write_text(json.dumps(score(0.255, 0.51, 4)))
+    assert "- 800: K=2 -10.0%, K=4 +2.0% against the preset's: not adopted; the preset stays." in (
+        section(root)
+    )
+    (root / "cap800" / "val-k4.json").write_text(json.dumps(score(0.25, 0.505, 4)))
+    assert "- 800: K=2 -10.0%, K=4 +0.7% against the preset's: adopted." in section(root)
 
 
 def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:

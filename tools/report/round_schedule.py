@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from cddm.training.distill import PRESETS
+
 PRESET_CAP = 4000  # the `full` preset's iterations per round: the reference variant
 STEPS = (4, 2)
 
@@ -77,6 +79,7 @@ def section(root: Path) -> list[str]:
     ]
     ref = loaded.get(PRESET_CAP)
     ref_score = _cell(ref[1].get(2), 2)[1] if ref is not None else None
+    verdicts = []
     for cap, (rounds, scores) in loaded.items():
         its = ", ".join(str(r["iterations"]) for r in rounds)
         minutes = sum(r["seconds"] for r in rounds) / 60
@@ -92,7 +95,34 @@ def section(root: Path) -> list[str]:
             f"| {cap:,} iterations | {its} ({len(rounds)} rounds) | {minutes:.0f} min | "
             f"{k4} | {k2} | {vs} |"
         )
-    return [*lines, ""]
+        if cap != PRESET_CAP and ref is not None:
+            verdicts.append(_verdict(cap, scores, ref[1]))
+    rule = (
+        "Rule, fixed before any result: a shorter cap replaces the preset's when its K=2 "
+        "score (minADE + minFDE) is at least 1% lower and its K=4 score at most 1% higher."
+    )
+    cfg = PRESETS["full"]
+    fewest = (cfg.val_every or 0) * (cfg.round_patience + 1)
+    if all(r["iterations"] == fewest for rounds, _ in loaded.values() for r in rounds):
+        verdicts.append(
+            f"- Every round of every variant ran {fewest} iterations, the fewest the stop rule "
+            f"allows (its first score, then {cfg.round_patience} without a "
+            f"{cfg.round_min_delta:.2%} gain): under either schedule, no score after a "
+            f"round's first (at iteration {cfg.val_every}) beat it by that much."
+        )
+    return [*lines, "", rule, *verdicts, ""]
+
+
+def _verdict(cap: int, scores: dict[int, Any], ref: dict[int, Any]) -> str:
+    got = {k: _cell(scores.get(k), k)[1] for k in STEPS}
+    base = {k: _cell(ref.get(k), k)[1] for k in STEPS}
+    if any(v is None for v in (*got.values(), *base.values())):
+        return f"- {cap:,}: not complete yet."
+    rel = {k: got[k] / base[k] - 1 for k in STEPS}  # type: ignore[operator]
+    adopt = rel[2] <= -0.01 and rel[4] <= 0.01
+    return f"- {cap:,}: K=2 {rel[2]:+.1%}, K=4 {rel[4]:+.1%} against the preset's: " + (
+        "adopted." if adopt else "not adopted; the preset stays."
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
