@@ -43,6 +43,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -253,7 +254,7 @@ def progress(runs: Path) -> list[str]:
     best val epoch, minutes per epoch and the most hours left; a distillation run's
     round (its K), iteration and last val score."""
     lines = []
-    for lock in sorted(runs.rglob(".lock")):
+    for lock in sorted(_walk(runs, ".lock")):
         owner = lock.parent
         if owner == runs / "queue" or not _held(lock):
             continue
@@ -282,14 +283,17 @@ def progress(runs: Path) -> list[str]:
                 f"{per / 60:.1f} min/epoch, at most {left:.1f} h left"
             )
             continue
-        iters = [e for e in events if e.get("event") in ("iter", "resume")]
+        # distillation: a chain logs its iterations; a lambda sweep only its val scores
+        # (of every lambda in turn) and its resumes
+        marks = [e for e in events if e.get("event") in ("iter", "resume", "round_val")]
+        steps = [e["steps"] for e in events if e.get("event") in ("iter", "resume", "round")]
         scores = [e for e in events if e.get("event") == "round_val"]
         rounds = sum(e.get("event") == "round" for e in events)
-        if iters:
-            at = iters[-1]
+        if marks:
+            k = f"K={steps[-1]}" if steps else "K unknown"
             score = f", last val score {scores[-1]['score']:.4f}" if scores else ""
             lines.append(
-                f"{name}: round K={at['steps']}, iteration {at['iter']}{score} "
+                f"{name}: round {k}, iteration {marks[-1]['iter']}{score} "
                 f"({rounds} rounds done in the log's tail)"
             )
         else:
@@ -453,11 +457,22 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
     return manifest
 
 
+def _walk(root: Path, name: str) -> list[Path]:
+    """Every file or directory called ``name`` below ``root``. A directory renamed or
+    removed during the walk (a save swapping its state in) is passed over, not an error
+    (``Path.rglob`` raises there)."""
+    return [
+        Path(where, name)
+        for where, dirs, files in os.walk(root)  # listing errors are ignored
+        if name in dirs or name in files
+    ]
+
+
 def _saves(owner: Path) -> dict[Path, tuple[int, int]]:
     """Every complete state file under a run (``state/state.json``, one per distillation
     round in progress) with its inode and mtime: a save swaps a new file in."""
     out = {}
-    for p in owner.rglob("state.json"):
+    for p in _walk(owner, "state.json"):
         if p.parent.name == "state":
             with contextlib.suppress(FileNotFoundError):
                 st = p.stat()
@@ -467,7 +482,7 @@ def _saves(owner: Path) -> dict[Path, tuple[int, int]]:
 
 def _saving(owner: Path) -> bool:
     """Whether a save is under way in ``owner`` (its new state not yet swapped in)."""
-    return any(p.is_dir() for name in ("state.tmp", "state.old") for p in owner.rglob(name))
+    return bool(_walk(owner, "state.tmp") or _walk(owner, "state.old"))
 
 
 def _lock_pid(lock: Path) -> int | None:
@@ -478,15 +493,52 @@ def _lock_pid(lock: Path) -> int | None:
         return None
 
 
-def _signal_run(pid: int, sig: int) -> None:
-    """``sig`` to the process group of the run ``pid`` (its job's wrapper with it), or to
-    ``pid`` alone where that group is this process's own (a run started by hand)."""
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        pgid = os.getpgid(pid)
-        if pgid == os.getpgrp():
-            os.kill(pid, sig)
-        else:
-            os.killpg(pgid, sig)
+def _stopped(pid: int, timeout: float = 5.0) -> bool:
+    """Wait until every thread of ``pid`` has stopped (SIGSTOP is delivered
+    asynchronously); False if that took longer than ``timeout``. A process that is gone
+    counts as stopped."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            states = [
+                (t / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                for t in Path(f"/proc/{pid}/task").iterdir()
+            ]
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            return True
+        if all(st in ("T", "t") for st in states):
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.005)
+
+
+_HELD_SIGNALS = {signal.SIGTERM, signal.SIGINT, signal.SIGHUP}
+
+
+@contextlib.contextmanager
+def _paused(pid: int, grace: float = 120.0) -> Iterator[bool]:
+    """``pid`` stopped (SIGSTOP) for the body and continued (SIGCONT) after it, whatever
+    happens: the signals that would end this process wait until the run goes on again,
+    and a detached watchdog continues it after ``grace`` seconds should this process be
+    killed outright. Yields whether every thread of the run had stopped."""
+    watchdog = subprocess.Popen(
+        ["sh", "-c", f"sleep {grace:g}; kill -CONT {pid}"],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
+    try:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGSTOP)
+        yield _stopped(pid)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGCONT)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        watchdog.kill()
+        watchdog.wait()
 
 
 def _copy_tree(src: Path, dest: Path, leave: frozenset[Path] = frozenset()) -> None:
@@ -501,56 +553,70 @@ def _copy_tree(src: Path, dest: Path, leave: frozenset[Path] = frozenset()) -> N
 
 
 def stage_live(
-    runs: Path, stage: Path, wait: float = 900.0, settle: float = 1.0, poll: float = 0.1
+    runs: Path,
+    stage: Path,
+    wait: float = 900.0,
+    settle: float = 1.0,
+    poll: float = 0.1,
+    overtime: float = 60.0,
 ) -> dict[str, str]:
     """Copy ``runs`` (``full/`` and the queue's done markers) into ``stage`` while the
     runs go on training, for :func:`park` to park from (``--park --live``: the last
     minutes of a session keep computing, and a machine that is kept goes on with no
-    restart). A run that trains (its lock is held) is copied just after its next state
-    save: ``settle`` seconds after the new state is swapped in (its log is flushed by
-    then), its process group is paused (SIGSTOP) while its files are copied, then
-    resumed. A run that saves nothing within ``wait`` seconds is copied when no save is
-    under way, and its log may then run ahead of its state (as after a crash). Returns
-    each run that trained with how it was copied."""
-    busy = {
-        lock.parent: lock
-        for lock in sorted(runs.rglob(".lock"))
-        if lock.parent != runs / "queue" and _held(lock)
-    }
-    if (runs / "full").is_dir():
-        _copy_tree(runs / "full", stage / "full", frozenset(busy))
+    restart). A run under ``full/`` that trains (its lock is held) is copied just after
+    its next state save: ``settle`` seconds after the new state is swapped in (the log
+    is flushed by then; distillation flushes right after its save), the training
+    process is stopped (SIGSTOP; every thread, checked) while its files are copied, then
+    continued. A run that saves nothing within ``wait`` seconds is copied when no save
+    is under way, its log then perhaps ahead of its state (as after a crash); past
+    ``wait + overtime`` it is copied whatever it is doing. Returns each run that trained
+    with how it was copied."""
+    full = runs / "full"
+    busy = {lock.parent: lock for lock in sorted(_walk(full, ".lock")) if _held(lock)}
+    if full.is_dir():
+        _copy_tree(full, stage / "full", frozenset(busy))
     (stage / "queue").mkdir(parents=True, exist_ok=True)
-    for done in sorted((runs / "queue").glob("*.done")):
-        shutil.copy2(done, stage / "queue" / done.name)
+    for marker in sorted((runs / "queue").glob("*.done")):
+        shutil.copy2(marker, stage / "queue" / marker.name)
     seen = {owner: _saves(owner) for owner in busy}
     saved_at: dict[Path, float] = {}
     how: dict[str, str] = {}
     deadline = time.monotonic() + wait
     while busy:
-        now = time.monotonic()
         for owner, lock in list(busy.items()):
-            if not _held(lock):  # it ended: nothing to pause
-                _copy_tree(owner, stage / owner.relative_to(runs))
-                how[owner.relative_to(runs).as_posix()] = "ended before its copy"
+            name, dest = owner.relative_to(runs).as_posix(), stage / owner.relative_to(runs)
+            if not _held(lock):  # it ended: nothing to stop
+                _copy_tree(owner, dest)
+                how[name] = "ended before its copy"
                 del busy[owner]
                 continue
-            pid = _lock_pid(lock)
-            if pid is None:  # the instant between its flock and its pid
-                continue
+            now = time.monotonic()
             if owner not in saved_at and _saves(owner) != seen[owner] and not _saving(owner):
                 saved_at[owner] = now
-            late = now >= deadline
-            if not ((owner in saved_at and now - saved_at[owner] >= settle) or late):
-                continue
-            _signal_run(pid, signal.SIGSTOP)
-            try:
-                if _saving(owner):  # caught in a save: let it finish first
+            if owner in saved_at:
+                if now - saved_at[owner] < settle:
                     continue
-                _copy_tree(owner, stage / owner.relative_to(runs))
-            finally:
-                _signal_run(pid, signal.SIGCONT)
-            after = "after its state save" if owner in saved_at else "without a new save"
-            how[owner.relative_to(runs).as_posix()] = f"copied {after}"
+                what = "copied after its state save"
+            elif now >= deadline:
+                what = "copied without a new save"
+            else:
+                continue
+            forced = now >= deadline + overtime
+            pid = _lock_pid(lock)
+            if pid is None or pid == os.getpid():  # no pid to stop, or this process's own
+                if pid is None and not forced:
+                    continue
+                _copy_tree(owner, dest)
+                how[name] = f"{what}, not stopped ({'no pid' if pid is None else 'this process'})"
+                del busy[owner]
+                continue
+            if _saving(owner) and not forced:  # caught in a save: let it finish first
+                continue
+            with _paused(pid) as stopped:
+                if (not stopped or _saving(owner)) and not forced:
+                    continue
+                _copy_tree(owner, dest)
+            how[name] = what if stopped else f"{what}, not seen to stop"
             del busy[owner]
         if busy:
             time.sleep(poll)
@@ -716,6 +782,8 @@ def main(argv: list[str] | None = None) -> int:
         "--stop", action="store_true", help="stop the queue and its jobs (end of a session)"
     )
     args = ap.parse_args(argv)
+    if args.live and not args.park:
+        ap.error("--live goes with --park")
     if args.stop:
         print(f"stopped {', '.join(stop()) or 'nothing'}")
         return 0

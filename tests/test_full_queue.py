@@ -337,22 +337,33 @@ import json, sys, time
 from pathlib import Path
 import torch
 from cddm.training.state import exclusive, save_state
-out, period, saves = Path(sys.argv[1]), float(sys.argv[2]), sys.argv[3] == "saves"
+out, mode = Path(sys.argv[1]), sys.argv[2]
 with exclusive(out), (out / "log.jsonl").open("a") as log:
-    for epoch in range(1, 100_000):
-        time.sleep(period)
-        if not saves:
-            continue
-        log.write(json.dumps({"event": "epoch", "epoch": epoch}) + "\\n")
-        log.flush()
-        meta = {"epoch": epoch, "learner": {}, "train_config": {"epochs": 100_000}}
-        save_state(out, {"w": torch.full((4,), float(epoch))}, meta)
-        log.write(json.dumps({"event": "step", "epoch": epoch}) + "\\n")  # not flushed yet
+    for n in range(1, 100_000):
+        time.sleep(0.4)
+        if mode == "ends":  # within the wait for the others
+            time.sleep(1.0)
+            break
+        if mode == "pretrain":  # the epoch's line flushed, then the state saved
+            log.write(json.dumps({"event": "epoch", "epoch": n}) + "\\n")
+            log.flush()
+            meta = {"epoch": n, "learner": {}, "train_config": {"epochs": 100_000}}
+            save_state(out, {"w": torch.full((4,), float(n))}, meta)
+            log.write(json.dumps({"event": "step", "epoch": n}) + "\\n")  # not flushed yet
+        elif mode == "distill":  # a round's state saved, its log flushed a little later
+            save_state(out / "round01-k64", {"w": torch.zeros(2)}, {"done": n})
+            time.sleep(0.1)
+            log.write(json.dumps({"event": "saved", "done": n}) + "\\n")
+            log.flush()
 """
 
 
-def _epoch(run: Path) -> int:
-    return int(json.loads((run / "state" / "state.json").read_text())["epoch"])
+def _meta(state: Path) -> dict:
+    return json.loads((state / "state.json").read_text())
+
+
+def _proc_state(pid: int) -> str:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
 
 
 def test_live_park_copies_each_running_run_just_after_its_save_and_lets_it_go_on(
@@ -361,66 +372,94 @@ def test_live_park_copies_each_running_run_just_after_its_save_and_lets_it_go_on
     import subprocess
 
     runs = tmp_path / "runs"
-    saving, silent = runs / "full/eth/teacher", runs / "full/eth/cpd-exact/lam0.5"
-    finished = runs / "full/eth/cpd-exact/lam0"
-    for d in (saving, silent, finished, runs / "queue"):
+    teacher, chain = runs / "full/eth/teacher", runs / "full/eth/cpd-exact"
+    idle, ends = runs / "full/eth/sweep-exact/lam0.5", runs / "full/hotel/teacher"
+    other = runs / "round_schedule/cap800"  # not parked: not waited for
+    finished = runs / "full/eth/sweep-exact/lam0"
+    for d in (teacher, chain, idle, ends, other, finished, runs / "queue"):
         d.mkdir(parents=True)
     (finished / "report.json").write_text("{}")
     (runs / "queue/pretrain-eth.done").write_text("12:00\n")
     (runs / "queue/sweep-eth.log").write_text("log\n")
-    run_state.save_state(silent, {}, {"done": 100})  # a round between two saves
-    cmd = [sys.executable, "-c", _FAKE_RUN]
-    procs = [
-        subprocess.Popen([*cmd, str(saving), "0.4", "saves"], start_new_session=True),
-        subprocess.Popen([*cmd, str(silent), "0.4", "idle"], start_new_session=True),
-    ]
+    run_state.save_state(idle, {}, {"done": 100})  # a round between two saves
+    modes = {teacher: "pretrain", chain: "distill", idle: "idle", ends: "ends", other: "idle"}
+    procs = {
+        d: subprocess.Popen([sys.executable, "-c", _FAKE_RUN, str(d), m], start_new_session=True)
+        for d, m in modes.items()
+    }
     try:
-        for _ in range(3000):  # both train: each holds its lock, one has saved
-            locked = all(queue._lock_pid(d / ".lock") for d in (saving, silent))
-            if locked and (saving / "state/state.json").is_file():
+        for _ in range(3000):  # all hold their locks, the two that save have saved
+            locked = all(queue._lock_pid(d / ".lock") for d in modes)
+            if locked and (teacher / "state").is_dir() and (chain / "round01-k64/state").is_dir():
                 break
             time.sleep(0.01)
         stage = tmp_path / "stage"
         copy, states = queue._copy_tree, {}
 
         def watched(src: Path, dest: Path, leave: frozenset[Path] = frozenset()) -> None:
-            if src == saving:  # the process state (T: stopped) while its files are copied
-                states[src] = Path(f"/proc/{procs[0].pid}/stat").read_text().split()[2]
+            if src in (teacher, chain, idle):  # the process state (T: stopped) during the copy
+                states[src] = _proc_state(procs[src].pid)
             copy(src, dest, leave)
 
         monkeypatch.setattr(queue, "_copy_tree", watched)
-        how = queue.stage_live(runs, stage, wait=3.0, settle=0.05, poll=0.01)
-        assert states == {saving: "T"}
+        how = queue.stage_live(runs, stage, wait=3.0, settle=0.3, poll=0.01)
         assert how == {
             "full/eth/teacher": "copied after its state save",
-            "full/eth/cpd-exact/lam0.5": "copied without a new save",
+            "full/eth/cpd-exact": "copied after its state save",
+            "full/eth/sweep-exact/lam0.5": "copied without a new save",
+            "full/hotel/teacher": "ended before its copy",
         }
-        # the copy is of one instant: the log on disk reaches exactly the state's epoch
+        assert states == {teacher: "T", chain: "T", idle: "T"}
+        # each copy is of one instant: the log on disk reaches exactly its state
         staged = stage / "full/eth/teacher"
         lines = [json.loads(x) for x in (staged / "log.jsonl").read_text().splitlines()]
-        assert lines[-1] == {"event": "epoch", "epoch": _epoch(staged)}
-        assert [x["event"] for x in lines].count("epoch") == _epoch(staged)
-        assert (stage / "full/eth/cpd-exact/lam0/report.json").is_file()
+        epoch = _meta(staged / "state")["epoch"]
+        assert lines[-1] == {"event": "epoch", "epoch": epoch}
+        assert [x["event"] for x in lines].count("epoch") == epoch
+        staged = stage / "full/eth/cpd-exact"  # its log flushed 0.1 s after the save
+        last = json.loads((staged / "log.jsonl").read_text().splitlines()[-1])
+        assert last == {"event": "saved", "done": _meta(staged / "round01-k64/state")["done"]}
+        assert (stage / "full/eth/sweep-exact/lam0/report.json").is_file()
+        assert (stage / "full/eth/sweep-exact/lam0.5/state/state.json").is_file()
         assert (stage / "queue/pretrain-eth.done").is_file()
-        assert not (stage / "queue/sweep-eth.log").exists()
+        assert (
+            not (stage / "queue/sweep-eth.log").exists() and not (stage / "round_schedule").exists()
+        )
         assert not list(stage.rglob(".lock"))
-        # the runs were not left paused: the saving one goes on saving
-        before = _epoch(saving)
+        # none is left stopped, and the saving ones go on saving
+        before = _meta(teacher / "state")["epoch"]
         for _ in range(500):
-            if _epoch(saving) > before:
+            if _meta(teacher / "state")["epoch"] > before:
                 break
             time.sleep(0.01)
-        assert _epoch(saving) > before and all(p.poll() is None for p in procs)
+        assert _meta(teacher / "state")["epoch"] > before
+        alive = [d for d, p in procs.items() if d != ends]
+        assert all(procs[d].poll() is None and _proc_state(procs[d].pid) != "T" for d in alive)
         # and the copy parks while the runs still hold their locks
         with pytest.raises(RuntimeError, match="still running"):
             queue.park(runs, tmp_path / "parked", max_mb=1)
         manifest = queue.park(stage, tmp_path / "parked", max_mb=1)
         assert "runs/full/eth/teacher/state/state.json" in manifest["files"]
-        assert "runs/full/eth/cpd-exact/lam0.5/state/state.json" in manifest["files"]
+        assert "runs/full/eth/cpd-exact/round01-k64/state/state.json" in manifest["files"]
     finally:
-        for p in procs:
+        for p in procs.values():
             p.kill()
             p.wait()
+
+
+def test_a_paused_run_goes_on_when_the_parking_process_is_told_to_end(queue) -> None:
+    import subprocess
+
+    sleeper = subprocess.Popen(["sleep", "30"], start_new_session=True)
+    try:
+        with pytest.raises(KeyboardInterrupt), queue._paused(sleeper.pid) as stopped:
+            assert stopped and _proc_state(sleeper.pid) == "T"
+            os.kill(os.getpid(), signal.SIGINT)  # held while the run is stopped
+            assert _proc_state(sleeper.pid) == "T"
+        assert _proc_state(sleeper.pid) != "T"
+    finally:
+        sleeper.kill()
+        sleeper.wait()
 
 
 def test_list_shows_where_each_running_run_is(queue, tmp_path: Path) -> None:
@@ -444,14 +483,28 @@ def test_list_shows_where_each_running_run_is(queue, tmp_path: Path) -> None:
     ]
     (chain / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events) + '{"cut')
     (idle / "log.jsonl").write_text(json.dumps(epochs[0]) + "\n")
+    sweep = runs / "full/eth/sweep-exact"  # a lambda sweep logs no iterations, only scores
+    sweep.mkdir()
+    events = [
+        {"event": "resume", "steps": 16, "iter": 200},
+        {"event": "round_val", "iter": 300, "score": 0.5},
+    ]
+    (sweep / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
     assert queue.progress(runs) == []  # nothing trains
     cut = len(json.dumps(epochs[-1])) + 5  # the tail starts inside the line before: dropped
     assert queue._tail_events(teacher / "log.jsonl", nbytes=cut) == [epochs[-1]]
-    with run_state.exclusive(teacher), run_state.exclusive(chain), run_state.exclusive(idle):
+    with (
+        run_state.exclusive(teacher),
+        run_state.exclusive(chain),
+        run_state.exclusive(idle),
+        run_state.exclusive(sweep),
+    ):
         (idle / "log.jsonl").unlink()
         assert queue.progress(runs) == [
             "full/eth/cpd-exact: round K=32, iteration 25, last val score 0.6123 "
             "(1 rounds done in the log's tail)",
+            "full/eth/sweep-exact: round K=16, iteration 300, last val score 0.5000 "
+            "(0 rounds done in the log's tail)",
             "full/eth/teacher: epoch 2/12, best val 0.300 / 0.600 at epoch 1, "
             "1.0 min/epoch, at most 0.2 h left",
             "full/x: started, nothing logged yet",
