@@ -568,9 +568,10 @@ def stage_live(
     is flushed by then; distillation flushes right after its save), the training
     process is stopped (SIGSTOP; every thread, checked) while its files are copied, then
     continued. A run that saves nothing within ``wait`` seconds is copied when no save
-    is under way, its log then perhaps ahead of its state (as after a crash); past
-    ``wait + overtime`` it is copied whatever it is doing. Returns each run that trained
-    with how it was copied."""
+    is under way, its log then perhaps ahead of its state (as after a crash), and a
+    checkpoint it was writing at that instant perhaps half written (the runs here save
+    every few minutes, well within ``wait``); past ``wait + overtime`` it is copied
+    whatever it is doing. Returns each run that trained with how it was copied."""
     full = runs / "full"
     busy = {lock.parent: lock for lock in sorted(_walk(full, ".lock")) if _held(lock)}
     if full.is_dir():
