@@ -16,7 +16,7 @@ from cddm.model.cost import cost_report
 from cddm.training.distill import PRESETS
 from tools.report.index import ResultIndex, Summary
 from tools.report.markdown import table_head
-from tools.report.paper_numbers import PAPER_STEPS, paper_value, steps_axis
+from tools.report.paper_numbers import PAPER_STEPS, paper_value, save_figure, steps_axis
 
 METHODS = ("Baseline", "DDIM", "PD", "CDDM")
 RUN_OF = {"PD": "pd-exact", "CDDM": "cpd-exact"}  # Table III's distilled methods: their runs
@@ -320,12 +320,7 @@ def _plot_fig4(idx: ResultIndex, scene: str, png: Path) -> bool:
         steps_axis(ax, f"{name} (m)")
     where = "five-scene average" if scene == "avg" else scene
     fig.suptitle(f"{where}: accuracy against sampling steps (cf. the paper's Figure 4)")
-    fig.tight_layout()
-    if drawn:
-        png.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(png, dpi=110)
-    plt.close(fig)
-    return drawn
+    return save_figure(fig, png, drawn)
 
 
 def _run_seconds(path: Path, train_windows: int | None) -> str:

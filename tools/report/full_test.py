@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from cddm.data.ethucy import SCENES
-from tools.report.paper_numbers import PAPER_STEPS, paper_value, steps_axis
+from tools.report.paper_numbers import PAPER_STEPS, ours_vs_paper_figure, paper_value
 
 METHODS = (("baseline", "Baseline"), ("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
 # the issue's targets, five-scene test averages (minADE20, minFDE20 at most)
@@ -25,7 +25,9 @@ RETENTION_K, RETENTION_TARGET = 2, (0.95, 0.92)  # teacher / CDDM, ADE and FDE a
 Pair = tuple[float, float]
 
 
-def _result(test: Path, run: str, k: int) -> dict[str, Any] | None:
+def stage_result(test: Path, run: str, k: int) -> dict[str, Any] | None:
+    """The result of ``run`` at K in a test stage's directory (``<run>-k<K>.json``, or
+    ``<run>.json`` holding several K), or None: not run yet."""
     for name in (f"{run}-k{k}.json", f"{run}.json"):
         path = test / name
         if path.is_file():
@@ -46,7 +48,7 @@ def _pair(root: Path, scene: str, run: str, k: int) -> Pair | None:
             statistics.fmean(c[0] for c in cells if c is not None),
             statistics.fmean(c[1] for c in cells if c is not None),
         )
-    res = _result(root / scene / "test", run, k)
+    res = stage_result(root / scene / "test", run, k)
     if res is None:
         return None
     r = res["results"][str(k)]
@@ -106,32 +108,15 @@ def _targets(root: Path) -> list[str]:
 
 def _plot(root: Path, png: Path) -> bool:
     """The five-scene average against K, ours (solid) beside the paper's (dotted)."""
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def ours(run: str, k: int) -> Pair | None:
+        return _pair(root, "avg", run, k)
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    drawn = False
-    for i, (ax, name) in enumerate(zip(axes, ("minADE20", "minFDE20"), strict=True)):
-        for (run, method), color in zip(METHODS, ("k", "C0", "C1", "C2"), strict=True):
-            ours = [(k, v[i]) for k in PAPER_STEPS if (v := _pair(root, "avg", run, k))]
-            paper = [(k, v[i]) for k in PAPER_STEPS if (v := paper_value("avg", method, k))]
-            if ours:
-                ax.plot(*zip(*ours, strict=True), "o-", color=color, ms=4, label=f"{method} (ours)")
-                drawn = True
-            if paper:
-                ax.plot(
-                    *zip(*paper, strict=True), ":", color=color, lw=1, label=f"{method} (paper)"
-                )
-        steps_axis(ax, f"{name} (m)", legend_size=6)
-    fig.suptitle("ETH-UCY five-scene test average, paper budget: accuracy against steps")
-    fig.tight_layout()
-    if drawn:
-        png.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(png, dpi=110)
-    plt.close(fig)
-    return drawn
+    def paper(method: str, k: int) -> Pair | None:
+        return paper_value("avg", method, k)
+
+    title = "ETH-UCY five-scene test average, paper budget: accuracy against steps"
+    return ours_vs_paper_figure(png, title, METHODS, ours, paper)
 
 
 def full_test_section(results_root: Path, docs: Path | None = None) -> list[str]:
@@ -162,7 +147,7 @@ def full_test_section(results_root: Path, docs: Path | None = None) -> list[str]
             windows = "–"
             if scene != "avg":
                 res = next(
-                    (r for k in PAPER_STEPS if (r := _result(root / scene / "test", run, k))),
+                    (r for k in PAPER_STEPS if (r := stage_result(root / scene / "test", run, k))),
                     None,
                 )
                 if res is not None:

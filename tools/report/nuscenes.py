@@ -8,7 +8,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tools.report.paper_numbers import PAPER_STEPS, paper_value, steps_axis
+from tools.report.full_test import stage_result
+from tools.report.paper_numbers import ours_vs_paper_figure, paper_value
 
 # the issue's targets (test, best of 20): method, K -> (ADE, FDE) at most
 TARGETS = {("cddm", 2): (0.69, 0.96), ("cddm", 4): (0.59, 0.95), ("baseline", 128): (0.52, 0.84)}
@@ -23,47 +24,25 @@ ROWS = (  # our run name, K, the paper's method
 )
 
 
-def _ours(test: Path, run: str, k: int) -> dict[str, Any] | None:
-    """Our result of ``run`` at K from results/full/nuscenes/test/ (None: not run yet)."""
-    for name in (f"{run}-k{k}.json", f"{run}.json"):
-        path = test / name
-        if path.is_file():
-            res = json.loads(path.read_text())
-            if str(k) in res["results"]:
-                return res
-    return None
-
-
 METHODS = (("baseline", "Baseline"), ("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
 
 
 def _plot(test: Path, png: Path) -> bool:
     """minADE20 / minFDE20 against K, ours (solid) beside the paper's rows (dotted), where
     there is at least one result of ours."""
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def ours(run: str, k: int) -> tuple[float, float] | None:
+        r = stage_result(test, run, k)
+        if r is None:
+            return None
+        m = r["results"][str(k)]
+        return m["min_ade"]["mean"], m["min_fde"]["mean"]
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    drawn = False
-    for i, (ax, metric) in enumerate(zip(axes, ("min_ade", "min_fde"), strict=True)):
-        for (run, method), color in zip(METHODS, ("k", "C0", "C1", "C2"), strict=True):
-            ours = [(k, r["results"][str(k)][metric]["mean"]) for k in PAPER_STEPS
-                    if (r := _ours(test, run, k)) is not None]  # fmt: skip
-            paper = [(k, v[i]) for k in PAPER_STEPS if (v := paper_value("nuscenes", method, k))]
-            if ours:
-                ax.plot(*zip(*ours, strict=True), "o-", color=color, ms=4, label=f"{method} (ours)")
-                drawn = True
-            ax.plot(*zip(*paper, strict=True), ":", color=color, lw=1, label=f"{method} (paper)")
-        steps_axis(ax, f"{'minADE20' if i == 0 else 'minFDE20'} (m)", legend_size=6)
-    fig.suptitle("nuScenes test: accuracy against sampling steps")
-    fig.tight_layout()
-    if drawn:
-        png.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(png, dpi=110)
-    plt.close(fig)
-    return drawn
+    def paper(method: str, k: int) -> tuple[float, float] | None:
+        return paper_value("nuscenes", method, k)
+
+    title = "nuScenes test: accuracy against sampling steps"
+    return ours_vs_paper_figure(png, title, METHODS, ours, paper)
 
 
 def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
@@ -81,7 +60,7 @@ def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
     ]
     for run, k, method in ROWS:
         paper = paper_value("nuscenes", method, k)
-        res = _ours(test, run, k)
+        res = stage_result(test, run, k)
         cell, windows, goal = "not run yet", "–", "–"
         target = TARGETS.get((run, k))
         if res is not None:

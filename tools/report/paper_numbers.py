@@ -7,6 +7,8 @@ CDDM are the H=16 models. Never used for training or selection.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Final
 
 PAPER_STEPS: Final = (128, 64, 32, 16, 8, 4, 2)
@@ -300,3 +302,48 @@ def steps_axis(ax: Any, ylabel: str, legend_size: int = 7) -> None:
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=legend_size)
+
+
+def ours_vs_paper_figure(
+    png: Path,
+    title: str,
+    methods: tuple[tuple[str, str], ...],
+    ours: Callable[[str, int], tuple[float, float] | None],
+    paper: Callable[[str, int], tuple[float, float] | None],
+) -> bool:
+    """minADE20 and minFDE20 against K, one colour per ``(run, method)`` of ``methods``:
+    ours (``ours(run, K)``, solid) beside the paper's (``paper(method, K)``, dotted).
+    Written to ``png`` only where at least one point of ours exists; returns whether."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    drawn = False
+    for i, (ax, name) in enumerate(zip(axes, ("minADE20", "minFDE20"), strict=True)):
+        for (run, method), color in zip(methods, ("k", "C0", "C1", "C2"), strict=True):
+            mine = [(k, v[i]) for k in PAPER_STEPS if (v := ours(run, k)) is not None]
+            theirs = [(k, v[i]) for k in PAPER_STEPS if (v := paper(method, k)) is not None]
+            if mine:
+                ax.plot(*zip(*mine, strict=True), "o-", color=color, ms=4, label=f"{method} (ours)")
+                drawn = True
+            if theirs:
+                label = f"{method} (paper)"
+                ax.plot(*zip(*theirs, strict=True), ":", color=color, lw=1, label=label)
+        steps_axis(ax, f"{name} (m)", legend_size=6)
+    fig.suptitle(title)
+    return save_figure(fig, png, drawn)
+
+
+def save_figure(fig: Any, png: Path, drawn: bool) -> bool:
+    """Lay out ``fig``, write it to ``png`` if anything was ``drawn``, close it; returns
+    ``drawn``."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    if drawn:
+        png.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return drawn

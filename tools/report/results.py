@@ -23,7 +23,7 @@ from tools.report.full_test import full_test_section
 from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
 from tools.report.nuscenes import nuscenes_section
-from tools.report.paper_numbers import paper_value
+from tools.report.paper_numbers import paper_value, save_figure
 from tools.report.round_schedule import section as round_schedule_section
 from tools.report.sweep import sweep_section
 from tools.report.training_speed import training_speed_section
@@ -160,12 +160,7 @@ def _plot_val_curves(root: Path, out_png: Path) -> bool:
         ax.grid(alpha=0.3)
         if ax.lines:
             ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    if drawn:
-        out_png.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return drawn
+    return save_figure(fig, out_png, drawn)
 
 
 def _header(machine: dict[str, Any]) -> list[str]:
