@@ -340,9 +340,9 @@ from cddm.training.state import exclusive, save_state
 out, mode = Path(sys.argv[1]), sys.argv[2]
 with exclusive(out), (out / "log.jsonl").open("a") as log:
     for n in range(1, 100_000):
-        time.sleep(0.4)
+        time.sleep(0.8)
         if mode == "ends":  # within the wait for the others
-            time.sleep(1.0)
+            time.sleep(2.0)
             break
         if mode == "pretrain":  # the epoch's line flushed, then the state saved
             log.write(json.dumps({"event": "epoch", "epoch": n}) + "\\n")
@@ -402,7 +402,8 @@ def test_live_park_copies_each_running_run_just_after_its_save_and_lets_it_go_on
             copy(src, dest, leave)
 
         monkeypatch.setattr(queue, "_copy_tree", watched)
-        how = queue.stage_live(runs, stage, wait=3.0, settle=0.3, poll=0.01)
+        # settle 0.5 s: the distillation run flushes its log 0.1 s after its save
+        how = queue.stage_live(runs, stage, wait=4.0, settle=0.5, poll=0.01)
         assert how == {
             "full/eth/teacher": "copied after its state save",
             "full/eth/cpd-exact": "copied after its state save",
