@@ -23,6 +23,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from cddm.training.distill import is_gain
+
 
 @dataclass(frozen=True)
 class Round:
@@ -62,10 +64,11 @@ def rounds(log: Path) -> list[Round]:
 
 def replay(scores: list[tuple[int, float]], patience: int, min_delta: float) -> Replay:
     """The stop rule of :class:`cddm.training.distill.RoundStop` over logged scores."""
-    anchor, best, stale = None, float("inf"), 0
+    anchor: float | None = None
+    best, stale = float("inf"), 0
     for it, value in scores:
         best = min(best, value)
-        if anchor is None or value < anchor * (1.0 - min_delta):
+        if is_gain(value, anchor, min_delta):
             anchor, stale = value, 0
             continue
         stale += 1

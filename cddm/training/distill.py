@@ -319,6 +319,12 @@ def distill_round(
     return s_learn.ema, (a_learn.ema if a_learn is not None else None), means
 
 
+def is_gain(value: float, anchor: float | None, min_delta: float) -> bool:
+    """Whether a round's val score counts as a gain: below (1 - ``min_delta``) times
+    ``anchor``, the score of the last gain (None: the round's first score)."""
+    return anchor is None or value < anchor * (1.0 - min_delta)
+
+
 class RoundStop:
     """Scores the EMA student every ``cfg.val_every`` iterations and keeps the best EMAs."""
 
@@ -348,7 +354,7 @@ class RoundStop:
             self.best_states = [
                 {k: v.clone() for k, v in lr.ema.state_dict().items()} for lr in self.learners
             ]
-        if self.anchor is None or value < self.anchor * (1.0 - self.cfg.round_min_delta):
+        if is_gain(value, self.anchor, self.cfg.round_min_delta):
             self.anchor, self.stale = value, 0
             return False
         self.stale += 1
