@@ -23,7 +23,8 @@ the running ones: it adopts them. A failed job is not retried unless
 
 A new checkout of main is all that goes from one machine to the next, and ``runs/``
 is not tracked: at the end of a session ``--park`` copies what the runs need to go on
-(every run's state or, once finished, its best checkpoint; done markers) into the
+(every run's state or, once finished, its best checkpoint; done markers; not what no job
+still to run reads, such as a CPD chain's round teachers once its sweep is done) into the
 tracked ``parked/``, and a queue started in a new checkout restores it run by run
 before it starts anything. ``--park --live`` leaves the jobs running: it copies each
 running run just after its next save (every epoch, or every val score), paused for the
@@ -35,6 +36,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import fnmatch
 import json
 import os
 import shutil
@@ -61,6 +63,28 @@ class Job:
     command: list[str]
     env: dict[str, str]
     after: tuple[str, ...] = ()
+    # what no later job reads once this one is done (glob patterns of files under
+    # runs/full): --park leaves them out then. A CPD chain's accelerated teachers (an
+    # H=256 model per round, 22 MB each: about 130 MB a chain) are read only by the
+    # chain itself and its scene's lambda sweep; a shipped chain's only by its ship job.
+    frees: tuple[str, ...] = ()
+
+
+# a benchmark CPD chain's round teachers (scripts/run_val_sweep.sh's chain)
+CHAIN_TEACHERS = "cpd-exact/round*/teacher/*"
+
+
+def shipped(model: str) -> tuple[str, ...]:
+    """What a ship job (scripts/ship_full_registry.sh) frees once done: its chain's round
+    teachers, its staging registry (every round's teacher and student, published by the
+    chain) and the fresh registry it swapped into registry/."""
+    run = {"pedestrian": "all", "vehicle": "nuscenes-trainval"}[model]
+    return (f"{run}/cpd-*/round*/teacher/*", f"registry-{run}-*", f"registry-ship-{model}/*")
+
+
+def freed(all_jobs: list[Job], queue: Path) -> list[str]:
+    """The ``frees`` patterns of every done job (by the done markers in ``queue``)."""
+    return [p for j in all_jobs if (queue / f"{j.name}.done").is_file() for p in j.frees]
 
 
 def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list[Job]:
@@ -78,14 +102,18 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
             # the sweep (the CPD chain, then a student per target x lambda) before PD: it is
             # the longer, so one free slot starts it first
             sweep = ["scripts/run_val_sweep.sh"]
-            out.append(Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",)))
+            chain = (f"{scene}/{CHAIN_TEACHERS}",)
+            out.append(
+                Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",), chain)
+            )
             out.append(Job(f"pd-{scene}", pd, {}, (f"pretrain-{scene}",)))
     # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its own val sweep,
     # so its chain needs nothing of the pedestrians' and can finish a benchmark sooner
     if nuscenes or (nuscenes is None and os.environ.get("CDDM_NUSCENES_ROOT")):
         ns = ["scripts/run_nuscenes_full.sh"]
         out.append(Job("pretrain-nuscenes", ns, {"STAGE": "pretrain"}))
-        out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",)))
+        chain = (f"nuscenes/{CHAIN_TEACHERS}",)
+        out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",), chain))
         out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
         out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
         # the served vehicle model: trained on train + val beside the benchmark's stages
@@ -93,7 +121,7 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         # configuration that test used
         out.append(Job("pretrain-vehicle", ns, {"STAGE": "trainval"}))
         ship_after = ("test-nuscenes", "pretrain-vehicle")
-        out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship_after))
+        out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship_after, shipped("vehicle")))
     # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
@@ -109,7 +137,7 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         # and the shipped pedestrian model rebuilt from `all` with that configuration
         sweeps = tuple(f"sweep-{s}" for s in scenes)
         ship = ["scripts/ship_full_registry.sh"]
-        out.append(Job("ship-all", ship, {}, ("pretrain-all", *sweeps)))
+        out.append(Job("ship-all", ship, {}, ("pretrain-all", *sweeps), shipped("pedestrian")))
     return out
 
 
@@ -332,6 +360,12 @@ def _parked_files(runs: Path) -> list[Path]:
     return out
 
 
+def _matches(rel: Path, patterns: tuple[str, ...] | list[str]) -> bool:
+    """Whether ``rel`` (``full/...``) matches a glob pattern given under ``runs/full``."""
+    under = Path(*rel.parts[1:]).as_posix()
+    return any(fnmatch.fnmatchcase(under, p) for p in patterns)
+
+
 def _sha256(path: Path) -> str:
     from cddm.store.checkpoint import sha256_file  # torch: only when parking
 
@@ -373,7 +407,13 @@ def _finished_record(meta: dict[str, Any]) -> dict[str, Any] | None:
     return None
 
 
-def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dict[str, Any]:
+def park(
+    runs: Path,
+    dest: Path,
+    max_mb: float,
+    compact_mb: float = 20.0,
+    leave_out: tuple[str, ...] | list[str] = (),
+) -> dict[str, Any]:
     """Copy what a new checkout needs from ``runs`` (``runs/full`` and the queue's done
     markers) into ``dest`` (tracked in git: a new checkout of main is all that is carried
     between machines), replacing what ``dest`` held. Returns the manifest written to
@@ -387,7 +427,9 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
     restored run is marked), and the state of a distillation round in progress is
     compacted the same way (``compact_round_state``; the resumed round logs it). A
     finished pretraining run is parked without its state, by ``finished.json``. Refused
-    above ``max_mb`` (git keeps every parked version in its history)."""
+    above ``max_mb`` (git keeps every parked version in its history). ``leave_out``: glob
+    patterns of files under ``runs/full`` that no job still to run reads (:func:`freed`),
+    left out and counted in the manifest; they stay in ``runs``."""
     from cddm.training import snapshot  # torch: only when parking
 
     busy = [lock.parent for lock in sorted(runs.rglob(".lock")) if _held(lock)]
@@ -401,6 +443,8 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
         for f in _parked_files(runs)
         if f.parts[0] == "full" or (f.parts[0] == "queue" and f.suffix == ".done")
     ]
+    unread = [f for f in files if f.parts[0] == "full" and _matches(f, leave_out)]
+    files = [f for f in files if f not in set(unread)]
     snapshots, compacted, records = [], [], {}
     for owner, size in _state_owners(runs, files).items():
         meta = json.loads(run_json(runs / owner).read_text())
@@ -444,6 +488,11 @@ def park(runs: Path, dest: Path, max_mb: float, compact_mb: float = 20.0) -> dic
             "parked": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "snapshots": [f"runs/{o.as_posix()}" for o in snapshots],
             "compacted": [f"runs/{o.as_posix()}" for o in compacted],
+            "left_out": {
+                "patterns": sorted(set(leave_out)),
+                "files": len(unread),
+                "bytes": sum((runs / f).stat().st_size for f in unread),
+            },
             "files": {
                 p.relative_to(tmp).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
                 for p in parked
@@ -788,6 +837,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.stop:
         print(f"stopped {', '.join(stop()) or 'nothing'}")
         return 0
+    # files under runs/full that no job still to run reads (their jobs are done)
+    unread = freed(jobs(tuple(s for s in args.scenes.split(",") if s)), QUEUE)
     if args.park and args.live:
         # SIGTERM ends this through its finally blocks: no run is left paused
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
@@ -795,12 +846,16 @@ def main(argv: list[str] | None = None) -> int:
             stage = Path(tmp) / "runs"
             for name, how in stage_live(ROOT / "runs", stage, args.wait).items():
                 print(f"{name}: {how}", flush=True)
-            manifest = park(stage, PARKED, args.max_mb)
+            manifest = park(stage, PARKED, args.max_mb, leave_out=unread)
     elif args.park:
-        manifest = park(ROOT / "runs", PARKED, args.max_mb)
+        manifest = park(ROOT / "runs", PARKED, args.max_mb, leave_out=unread)
     if args.park:
         total = sum(f["bytes"] for f in manifest["files"].values())
         print(f"parked {len(manifest['files'])} files, {total / 1e6:.1f} MB, in parked/")
+        if manifest["left_out"]["files"]:
+            out = manifest["left_out"]
+            mb = out["bytes"] / 1e6
+            print(f"left out {out['files']} files ({mb:.1f} MB) that no job still to run reads")
         return 0
     if args.collect:
         for path in collect(RUNS, RESULTS):

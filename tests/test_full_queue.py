@@ -289,6 +289,65 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
     assert not (tmp_path / "parked.tmp").exists()
 
 
+def test_park_leaves_out_what_no_job_still_to_run_reads(queue, tmp_path: Path) -> None:
+    """A CPD chain's round teachers (22 MB each at H=256) go into parked/ while its
+    scene's sweep may still read them, and are left out once that sweep is done."""
+    runs, parked = tmp_path / "runs", tmp_path / "parked"
+    files = {
+        "full/eth/cpd-exact/round01-k64/teacher/weights.safetensors": b"t" * 10,
+        "full/eth/cpd-exact/round01-k64/student/weights.safetensors": b"s",
+        "full/eth/cpd-exact/round01-k64/report.json": b"{}",
+        "full/eth/sweep-exact/lam0.5/round01-k64/student/weights.safetensors": b"l",
+        "full/eth/pd-exact/round01-k64/student/weights.safetensors": b"p",
+        "full/hotel/cpd-exact/round01-k64/teacher/weights.safetensors": b"h",
+        "full/all/cpd-exact-lam0.5/round01-k64/teacher/weights.safetensors": b"a",
+        "full/registry-all-exact-lam0.5/pedestrian/r01-teacher-k64/weights.safetensors": b"r",
+        "queue/pretrain-eth.done": b"",
+    }
+    for name, data in files.items():
+        (runs / name).parent.mkdir(parents=True, exist_ok=True)
+        (runs / name).write_bytes(data)
+    everything = {f"runs/{n}" for n in files}
+    pipeline = queue.jobs(nuscenes=True)
+    assert queue.freed(pipeline, runs / "queue") == []
+    manifest = queue.park(runs, parked, max_mb=1, leave_out=queue.freed(pipeline, runs / "queue"))
+    assert set(manifest["files"]) == everything
+    assert manifest["left_out"] == {"patterns": [], "files": 0, "bytes": 0}
+    # eth's sweep done: its chain's teachers are read by nothing still to run
+    (runs / "queue/sweep-eth.done").write_bytes(b"")
+    unread = queue.freed(pipeline, runs / "queue")
+    manifest = queue.park(runs, parked, max_mb=1, leave_out=unread)
+    teacher = "runs/full/eth/cpd-exact/round01-k64/teacher/weights.safetensors"
+    assert set(manifest["files"]) == everything - {teacher} | {"runs/queue/sweep-eth.done"}
+    assert manifest["left_out"]["files"] == 1 and manifest["left_out"]["bytes"] == 10
+    assert not (parked / teacher).exists() and (runs / teacher.removeprefix("runs/")).exists()
+    # the shipped model's chain and staging registry once its ship job is done
+    (runs / "queue/ship-all.done").write_bytes(b"")
+    manifest = queue.park(runs, parked, max_mb=1, leave_out=queue.freed(pipeline, runs / "queue"))
+    gone = {teacher} | {f"runs/{n}" for n in files if n.startswith(("full/all/", "full/registry"))}
+    assert len(gone) == 3
+    assert set(manifest["files"]) == everything - gone | {
+        "runs/queue/sweep-eth.done",
+        "runs/queue/ship-all.done",
+    }
+    # every sweep and ship job frees something, and nothing a later stage reads
+    frees = {j.name: j.frees for j in pipeline if j.frees}
+    assert set(frees) == {f"sweep-{s}" for s in (*queue.SCENES, "nuscenes")} | {
+        "ship-all",
+        "ship-vehicle",
+    }
+    read_later = [
+        "eth/teacher/best/weights.safetensors",
+        "eth/student/best/weights.safetensors",
+        "eth/cpd-exact/round01-k64/student/weights.safetensors",
+        "eth/cpd-exact/round01-k64/report.json",
+        "eth/sweep-paper/lam0/round06-k2/student/card.json",
+        "nuscenes-trainval/teacher/best/weights.safetensors",
+    ]
+    for rel in read_later:
+        assert not queue._matches(Path("full", rel), [p for ps in frees.values() for p in ps])
+
+
 def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) -> None:
     import torch
 
