@@ -205,6 +205,12 @@ def _tree(root: Path) -> dict[str, bytes]:
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
 
 
+def _write_tree(root: Path, files: dict[str, bytes]) -> None:
+    for name, data in files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_bytes(data)
+
+
 def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
     queue, tmp_path: Path
 ) -> None:
@@ -234,9 +240,7 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
         "runs/queue/sweep-eth.pid": b"123\n",
         "runs/ns.log": b"x\n",
     }
-    for name, data in files.items():
-        (here / name).parent.mkdir(parents=True, exist_ok=True)
-        (here / name).write_bytes(data)
+    _write_tree(here, files)
     # refused while a run trains into its directory
     busy = pytest.raises(RuntimeError, match="still running: full/eth/cpd-exact")
     with run_state.exclusive(here / "runs/full/eth/cpd-exact"), busy:
@@ -304,9 +308,7 @@ def test_park_leaves_out_what_no_job_still_to_run_reads(queue, tmp_path: Path) -
         "full/registry-all-exact-lam0.5/pedestrian/r01-teacher-k64/weights.safetensors": b"r",
         "queue/pretrain-eth.done": b"",
     }
-    for name, data in files.items():
-        (runs / name).parent.mkdir(parents=True, exist_ok=True)
-        (runs / name).write_bytes(data)
+    _write_tree(runs, files)
     everything = {f"runs/{n}" for n in files}
     pipeline = queue.jobs(nuscenes=True)
     assert queue.freed(pipeline, runs / "queue") == []
