@@ -75,6 +75,8 @@ rm -rf "${DEST:?}/$MODEL.old" "$fresh"
 "$CDDM" registry list --root "$DEST"
 [ -z "$GOLDEN" ] || "$PY" -m tools.golden --registry "$DEST" --model "$MODEL" \
   --request "$REQUEST" --out "$GOLDEN"
+# the README's examples show the shipped models' answers: rerun them on the new one
+[ "$DEST" != registry ] || "$PY" -m tools.readme_examples --registry "$DEST"
 mkdir -p "$RESULTS/$name"
 cp "$run/cpd-$target-lam$lam/summary.json" "$RESULTS/$name/cpd-train.json"
 echo "$target $lam" > "$RESULTS/$name/choice.txt"

@@ -14,78 +14,32 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import socket
-import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import httpx
+
+from tools.serving import served
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_REQUEST = ROOT / "tests" / "service" / "golden" / "request.json"
 KEPT = ("model", "version", "steps", "num_samples", "dt", "horizon", "predictions")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def record(
-    registry: Path, model: str, request: dict[str, Any], steps: list[int], timeout_s: float = 90
-) -> dict[str, Any]:
+def record(registry: Path, model: str, request: dict[str, Any], steps: list[int]) -> dict[str, Any]:
     """The answers of ``model`` in ``registry`` to ``request`` at each K in ``steps``."""
-    http = _free_port()
-    env = {
-        **os.environ,
-        "CDDM_REGISTRY": str(registry),
-        "CDDM_DEFAULT_MODEL": model,
-        "CDDM_SAMPLER": "torch",
-        "CDDM_TORCH_THREADS": "1",
-        "CDDM_HOST": "127.0.0.1",
-        "CDDM_HTTP_PORT": str(http),
-        "CDDM_GRPC_PORT": str(_free_port()),
-    }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.main"],
-        env=env,
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    url = f"http://127.0.0.1:{http}"
-    try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None or time.monotonic() - t0 > timeout_s:
-                raise RuntimeError(f"the service did not become ready serving {registry}")
-            time.sleep(0.05)
+    with served(registry, {"CDDM_DEFAULT_MODEL": model, "CDDM_SAMPLER": "torch"}) as srv:
         out = {}
         for k in steps:
             r = httpx.post(
-                f"{url}/v1/predict", json={**request, "model": model, "steps": k}, timeout=60
+                f"{srv.url}/v1/predict", json={**request, "model": model, "steps": k}, timeout=60
             )
             if r.status_code != 200:
                 raise RuntimeError(f"{model} at K={k}: HTTP {r.status_code}: {r.text}")
             answer = r.json()
             out[str(k)] = {key: answer[key] for key in KEPT}
         return out
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 def main(argv: list[str] | None = None) -> int:

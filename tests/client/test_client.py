@@ -41,23 +41,23 @@ from cddm.client import (
     Unavailable,
     _proto,
 )
+from tools.readme_examples import NUMBER, shown
 
 ROOT = Path(__file__).resolve().parents[2]
 KEY = "client-test-key-0123456789"
 
 # The README's seeded examples (the shipped registry): REST, K = 2, N = 3, seed 7, target
-# p1 with p2 beside it: the first two points of each sample ...
+# p1 with p2 beside it ...
 README_SCENE = {
     "p1": [[0.0, 0.0], [0.5, 0.02], [1.0, 0.03], [1.5, 0.05]],
     "p2": [[2.0, 1.0], [2.4, 1.0], [2.8, 1.1], [3.2, 1.1]],
 }
-README_REST = [
-    [[2.046429, 0.05567187], [2.5974832, 0.042908497]],
-    [[1.9989046, 0.057033964], [2.4753873, 0.07522459]],
-    [[2.0325735, 0.056891892], [2.5536346, 0.060605336]],
-]
-# ... and gRPC, K = 4, N = 20, seed 7, p1 alone: the first six values, rounded
-README_GRPC = [1.97, 0.05, 2.47, 0.01, 2.94, -0.01]
+# the first two points of each sample, as the README's `client` example prints them ...
+_out = shown("client")  # its shape line, then the [3, 2, 2] array, ending in "]]]"
+_rest = _out[1 : next(i for i, line in enumerate(_out) if line.endswith("]]]")) + 1]
+README_REST = np.array([float(v) for v in NUMBER.findall(" ".join(_rest))]).reshape(3, 2, 2)
+# ... and gRPC, K = 4, N = 20, seed 7, p1 alone: the first six values, rounded (`grpc`)
+README_GRPC = json.loads(shown("grpc")[1])
 # the golden tests' tolerance: another CPU may differ in the last float32 digits
 ATOL_M = 1e-4
 

@@ -1,0 +1,77 @@
+"""A ``python -m service.main`` on free local ports, for tools that ask it real questions
+(:mod:`tools.golden`, :mod:`tools.readme_examples`)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass(frozen=True)
+class Served:
+    http: int
+    grpc: int
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.http}"
+
+
+@contextlib.contextmanager
+def served(
+    registry: Path, env: dict[str, str] | None = None, timeout_s: float = 90
+) -> Iterator[Served]:
+    """The service with its default settings but ``registry``, one torch thread, local
+    ports and ``env``; yields once ``/readyz`` is 200, stops it on the way out."""
+    ports = Served(free_port(), free_port())
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.main"],
+        env={
+            **os.environ,
+            "CDDM_REGISTRY": str(registry),
+            "CDDM_TORCH_THREADS": "1",
+            "CDDM_HOST": "127.0.0.1",
+            "CDDM_HTTP_PORT": str(ports.http),
+            "CDDM_GRPC_PORT": str(ports.grpc),
+            **(env or {}),
+        },
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        t0 = time.monotonic()
+        while True:
+            try:
+                if httpx.get(f"{ports.url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if proc.poll() is not None or time.monotonic() - t0 > timeout_s:
+                raise RuntimeError(f"the service did not become ready serving {registry}")
+            time.sleep(0.05)
+        yield ports
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
