@@ -12,6 +12,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -22,6 +23,21 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def wait_ready(url: str, proc: subprocess.Popen[Any], timeout_s: float) -> bool:
+    """Whether the service at ``url`` (run by ``proc``) answers /readyz with 200 within
+    ``timeout_s``; False as soon as its process ends."""
+    t0 = time.monotonic()
+    while True:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return True
+        except httpx.TransportError:
+            pass
+        if proc.poll() is not None or time.monotonic() - t0 > timeout_s:
+            return False
+        time.sleep(0.05)
 
 
 @dataclass(frozen=True)
@@ -58,16 +74,8 @@ def served(
         text=True,
     )
     try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(f"{ports.url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None or time.monotonic() - t0 > timeout_s:
-                raise RuntimeError(f"the service did not become ready serving {registry}")
-            time.sleep(0.05)
+        if not wait_ready(ports.url, proc, timeout_s):
+            raise RuntimeError(f"the service did not become ready serving {registry}")
         yield ports
     finally:
         proc.terminate()

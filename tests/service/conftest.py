@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ from cddm.training.config import model_config
 from service.main import Running, serve
 from service.settings import Settings
 from tests.conftest import TINY
+from tools.serving import free_port, wait_ready
 
 
 @pytest.fixture(scope="session")
@@ -83,7 +83,6 @@ class LiveService:
         return await self.started
 
     def wait_ready(self, timeout: float = 30.0) -> None:
-        import time
 
         t0 = time.monotonic()
         while not self.running.plane.ready:
@@ -104,18 +103,10 @@ def live(tiny_registry: Path) -> Iterator[LiveService]:
     svc.stop()
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def start_process(env: dict[str, str], *, ready: bool = True) -> tuple[subprocess.Popen, str]:
     """``python -m service.main`` in a process of its own on free ports, with ``env``
     (CDDM_* settings) over this environment; waits for /readyz unless ``ready`` is
     False. Returns the process (output piped) and its REST base URL."""
-    import httpx
-
     http = free_port()
     full = {
         **os.environ,
@@ -132,15 +123,7 @@ def start_process(env: dict[str, str], *, ready: bool = True) -> tuple[subproces
         stderr=subprocess.STDOUT,
     )
     url = f"http://127.0.0.1:{http}"
-    t0 = time.monotonic()
-    while ready:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        if time.monotonic() - t0 > 60 or proc.poll() is not None:
-            proc.kill()
-            raise AssertionError("service never became ready")
-        time.sleep(0.05)
+    if ready and not wait_ready(url, proc, 60):
+        proc.kill()
+        raise AssertionError("service never became ready")
     return proc, url
