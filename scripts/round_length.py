@@ -1,0 +1,153 @@
+"""Does a distillation round still improve after its first few hundred iterations?
+
+The `full` preset ends a round after 5 val scores (every 100 iterations, on the round's
+256-window selection subset) without a 0.25% gain. Those scores move by about 0.5-1%
+from check to check with no trend once a round has run ~200 iterations (the nuScenes
+CPD chain's first rounds), so a round may run on because one score dipped by chance.
+This runs one progressive-distillation round (the teacher's K -> K/2, the student
+started from the teacher: the round recipe CPD shares, at a fraction of its cost) for
+``--iterations`` with no stop, keeps the EMA student at every check, and scores each
+twice: on the selection subset (what the stop rule sees) and on ``--windows`` other val
+windows with ``--seeds`` sampling seeds (an estimate of the student's real quality).
+If the second stays flat after some iteration, the iterations after it buy nothing.
+val only; the test split is never read. One torch thread:
+
+    CDDM_DATA_ROOT=... OMP_NUM_THREADS=1 python scripts/round_length.py \\
+        --teacher runs/round_schedule/cap4000/round05-k4/student \\
+        --out results/full/round_length/pd-k2.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cddm.eval.evaluate import evaluate_windows, val_subset
+from cddm.eval.machine import describe
+from cddm.model.trajectory import TrajectoryModel
+from cddm.store import checkpoint
+from cddm.training.data import load_training_data
+from cddm.training.distill import PRESETS, distill_round, frozen_copy, trainable_copy
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    ap.add_argument("--teacher", type=Path, required=True, help="a checkpoint; PD from it")
+    ap.add_argument("--dataset", default="eth_ucy")
+    ap.add_argument("--scene", default="all")
+    ap.add_argument("--preset", default="full")
+    ap.add_argument("--iterations", type=int, default=1200)
+    ap.add_argument("--windows", type=int, default=1024, help="val windows of the estimate")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    env = "CDDM_NUSCENES_ROOT" if args.dataset == "nuscenes" else "CDDM_DATA_ROOT"
+    data = load_training_data(Path(os.environ[env]), args.scene, args.dataset)
+    teacher, card = checkpoint.load_checkpoint(args.teacher)
+    k = card.steps // 2
+    base = PRESETS[args.preset]
+    every = base.val_every or 100
+    # no stop before --iterations: no score after the first is a gain (min_delta 0.999),
+    # and the patience runs out exactly there; the rate decays over the preset's cap, as
+    # in a chain
+    cfg = replace(
+        base,
+        method="pd",
+        lam=0.0,
+        target="exact",
+        val_every=every,
+        round_patience=args.iterations // every - 1,
+        round_min_delta=0.999,
+    )
+    torch.manual_seed(cfg.seed)
+    val = data.val
+    select = val_subset(val, cfg.val_windows, cfg.seed + 1)  # the chain's selection subset
+    rest = np.setdiff1d(np.arange(len(val)), select)
+    other = np.sort(
+        np.random.default_rng(12345).choice(rest, min(args.windows, len(rest)), replace=False)
+    )
+    kept: list[tuple[int, dict[str, torch.Tensor], float]] = []
+
+    def score(model: TrajectoryModel) -> float:
+        res = evaluate_windows(
+            model,
+            val,
+            select,
+            num_samples=cfg.val_samples,
+            steps=k,
+            seed=cfg.seed,
+            precision="fp32",
+        )
+        value = res["min_ade"] + res["min_fde"]
+        state = {n: t.detach().clone() for n, t in model.state_dict().items()}
+        kept.append(((len(kept) + 1) * every, state, value))
+        print(f"iteration {(len(kept)) * every}: selection score {value:.4f}", flush=True)
+        return value
+
+    t0 = time.perf_counter()
+    distill_round(
+        cfg,
+        teacher=frozen_copy(teacher),
+        student=trainable_copy(teacher, "standard"),
+        accelerate=None,
+        student_steps=k,
+        train_set=data.train,
+        gen=torch.Generator().manual_seed(cfg.seed),
+        score=score,
+    )
+    train_s = time.perf_counter() - t0
+    model = trainable_copy(teacher, "standard").eval()  # the EMA student's form
+    rows = []
+    for it, state, sel in kept:
+        model.load_state_dict(state)
+        runs = [
+            evaluate_windows(
+                model, val, other, num_samples=cfg.val_samples, steps=k, seed=s, precision="fp32"
+            )
+            for s in range(args.seeds)
+        ]
+        per_seed = [r["min_ade"] + r["min_fde"] for r in runs]
+        rows.append(
+            {
+                "iteration": it,
+                "selection_score": sel,
+                "estimate_score": float(np.mean(per_seed)),
+                "estimate_sd": float(np.std(per_seed)),
+                "min_ade": float(np.mean([r["min_ade"] for r in runs])),
+                "min_fde": float(np.mean([r["min_fde"] for r in runs])),
+            }
+        )
+        print(f"iteration {it}: estimate {rows[-1]['estimate_score']:.4f}", flush=True)
+    result = {
+        "teacher": str(args.teacher),
+        "dataset": args.dataset,
+        "scene": args.scene,
+        "steps": k,
+        "preset": args.preset,
+        "iterations": args.iterations,
+        "every": every,
+        "selection_windows": len(select),
+        "estimate_windows": len(other),
+        "seeds": args.seeds,
+        "train_seconds": train_s,
+        "wall_seconds": time.perf_counter() - t0,
+        "threads": torch.get_num_threads(),
+        "machine": describe(),
+        "rows": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
