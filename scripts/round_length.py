@@ -4,8 +4,9 @@ The `full` preset ends a round after 5 val scores (every 100 iterations, on the 
 256-window selection subset) without a 0.25% gain. Those scores move by about 0.5-1%
 from check to check with no trend once a round has run ~200 iterations (the nuScenes
 CPD chain's first rounds), so a round may run on because one score dipped by chance.
-This runs one progressive-distillation round (the teacher's K -> K/2, the student
-started from the teacher: the round recipe CPD shares, at a fraction of its cost) for
+This runs one round (the teacher's K -> K/2): progressive distillation (the student
+started from the teacher: the round recipe CPD shares, at a fraction of its cost) or,
+with ``--method cpd --student``, a CPD round with its co-distilled teacher, for
 ``--iterations`` with no stop, keeps the EMA student at every check, and scores each
 twice: on the selection subset (what the stop rule sees) and on ``--windows`` other val
 windows with ``--seeds`` sampling seeds (an estimate of the student's real quality).
@@ -40,11 +41,17 @@ from cddm.training.distill import PRESETS, distill_round, frozen_copy, trainable
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
-    ap.add_argument("--teacher", type=Path, required=True, help="a checkpoint; PD from it")
+    ap.add_argument("--teacher", type=Path, required=True, help="a checkpoint (K steps)")
+    ap.add_argument("--method", choices=("pd", "cpd"), default="pd")
+    ap.add_argument(
+        "--student", type=Path, help="cpd: the small model (PD starts from the teacher)"
+    )
+    ap.add_argument("--lam", type=float, default=None, help="cpd: lambda (default 0.5)")
     ap.add_argument("--dataset", default="eth_ucy")
     ap.add_argument("--scene", default="all")
     ap.add_argument("--preset", default="full")
     ap.add_argument("--iterations", type=int, default=1200)
+    ap.add_argument("--every", type=int, help="iterations between checks (the preset's)")
     ap.add_argument("--windows", type=int, default=1024, help="val windows of the estimate")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--out", type=Path, required=True)
@@ -54,16 +61,23 @@ def main(argv: list[str] | None = None) -> int:
     teacher, card = checkpoint.load_checkpoint(args.teacher)
     k = card.steps // 2
     base = PRESETS[args.preset]
-    every = base.val_every or 100
+    every = args.every or base.val_every or 100
+    if args.iterations % every or args.iterations < 2 * every:
+        ap.error("--iterations must be a multiple of the checks' spacing, two of them at least")
     # no stop before --iterations: no score after the first is a gain (min_delta 0.999),
     # and the patience runs out exactly there; the rate decays over the preset's cap, as
     # in a chain
+    if (args.method == "cpd") != (args.student is not None):
+        ap.error("--student goes with --method cpd (and cpd needs it)")
+    student = checkpoint.load_checkpoint(args.student)[0] if args.student else teacher
+    lam = 0.0 if args.method == "pd" else (0.5 if args.lam is None else args.lam)
     cfg = replace(
         base,
-        method="pd",
-        lam=0.0,
+        method=args.method,
+        lam=lam,
         target="exact",
         val_every=every,
+        iterations=max(base.iterations, args.iterations),
         round_patience=args.iterations // every - 1,
         round_min_delta=0.999,
     )
@@ -96,15 +110,16 @@ def main(argv: list[str] | None = None) -> int:
     distill_round(
         cfg,
         teacher=frozen_copy(teacher),
-        student=trainable_copy(teacher, "standard"),
-        accelerate=None,
+        student=trainable_copy(student, "standard"),
+        # cpd: the teacher's copy co-distilled beside the student, as in a chain's round
+        accelerate=trainable_copy(teacher, "standard") if args.method == "cpd" else None,
         student_steps=k,
         train_set=data.train,
         gen=torch.Generator().manual_seed(cfg.seed),
         score=score,
     )
     train_s = time.perf_counter() - t0
-    model = trainable_copy(teacher, "standard").eval()  # the EMA student's form
+    model = trainable_copy(student, "standard").eval()  # the EMA student's form
     rows = []
     for it, state, sel in kept:
         model.load_state_dict(state)
@@ -128,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"iteration {it}: estimate {rows[-1]['estimate_score']:.4f}", flush=True)
     result = {
         "teacher": str(args.teacher),
+        "student": str(args.student or args.teacher),
+        "method": args.method,
+        "lam": lam,
         "dataset": args.dataset,
         "scene": args.scene,
         "steps": k,

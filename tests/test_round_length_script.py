@@ -1,0 +1,55 @@
+"""scripts/round_length.py: one round past its stop rule, every check's student scored
+on the selection subset and on other val windows (smoke preset, synthetic data)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+from cddm.cli import main as cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def round_length():
+    spec = importlib.util.spec_from_file_location("round_length", ROOT / "scripts/round_length.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["round_length"] = mod
+    spec.loader.exec_module(mod)
+    yield mod
+    del sys.modules["round_length"]
+
+
+@pytest.mark.parametrize("method", ["pd", "cpd"])
+def test_every_check_is_kept_and_scored_twice(
+    round_length, method: str, tmp_path: Path, synthetic_root: Path, monkeypatch
+) -> None:
+    runs = tmp_path / "runs"
+    pretrain = ["pretrain", "--scene", "eth", "--preset", "smoke", "--no-progress"]
+    assert cli([*pretrain, "--data-root", str(synthetic_root), "--out", str(runs)]) == 0
+    monkeypatch.setenv("CDDM_DATA_ROOT", str(synthetic_root))
+    args = ["--scene", "eth", "--preset", "smoke", "--iterations", "6", "--every", "2"]
+    args += ["--windows", "8", "--seeds", "2", "--out", str(tmp_path / "out.json")]
+    if method == "pd":
+        args += ["--teacher", str(runs / "student" / "best")]
+    else:
+        args += ["--method", "cpd", "--teacher", str(runs / "teacher" / "best")]
+        args += ["--student", str(runs / "student" / "best")]
+    assert round_length.main(args) == 0
+    got = json.loads((tmp_path / "out.json").read_text())
+    assert got["method"] == method and got["lam"] == (0.5 if method == "cpd" else 0.0)
+    assert [r["iteration"] for r in got["rows"]] == [2, 4, 6]  # not stopped by the rule
+    for row in got["rows"]:
+        assert all(math.isfinite(row[k]) for k in ("selection_score", "estimate_score"))
+        assert row["estimate_sd"] >= 0
+    # the students differ from check to check (each check's own EMA was kept)
+    assert len({r["estimate_score"] for r in got["rows"]}) > 1
+    with pytest.raises(SystemExit):
+        round_length.main([*args[:-4], "--iterations", "5", "--every", "2"])
