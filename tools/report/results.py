@@ -24,6 +24,7 @@ from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
 from tools.report.nuscenes import nuscenes_section
 from tools.report.paper_numbers import paper_value, save_figure
+from tools.report.round_length import section as round_length_section
 from tools.report.round_schedule import section as round_schedule_section
 from tools.report.sweep import sweep_section
 from tools.report.training_speed import training_speed_section
@@ -513,6 +514,7 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += sweep_section(results_root)
     lines += full_test_section(results_root, out.parent)
     lines += round_schedule_section(results_root / "full" / "round_schedule")
+    lines += round_length_section(results_root / "full" / "round_length")
     lines += nuscenes_section(results_root, out.parent)
     out.write_text("\n".join(lines) + "\n")
     return out

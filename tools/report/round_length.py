@@ -1,0 +1,102 @@
+"""Round length on val (``scripts/round_length.py``): does a round still improve late?
+
+Each result file is one distillation round run past its stop rule, its EMA student
+scored at every check on the round's selection subset (what the stop rule sees) and on
+other val windows over several seeds (the estimate). The stop rule of the `full` preset
+is replayed on the selection scores (:func:`tools.round_stop.replay`) with its patience
+and shorter ones, and each kept student's estimate is read off.
+
+``python -m tools.report.round_length results/full/round_length`` prints the section.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from cddm.training.distill import PRESETS
+from tools.round_stop import replay
+
+PATIENCES = (2, 3)  # set beside the preset's own
+
+
+def kept_row(rows: list[dict[str, Any]], patience: int, min_delta: float) -> tuple[int, dict]:
+    """Where the stop rule with ``patience`` ends the round, and the check it keeps."""
+    rep = replay([(r["iteration"], r["selection_score"]) for r in rows], patience, min_delta)
+    upto = [r for r in rows if r["iteration"] <= rep.stop]
+    return rep.stop, min(upto, key=lambda r: r["selection_score"])
+
+
+def _label(res: dict[str, Any]) -> str:
+    model = Path(res["teacher"]).parts
+    where = "/".join(model[-3:-1]) if len(model) >= 3 else res["teacher"]
+    return (
+        f"{res.get('method', 'pd').upper()} {2 * res['steps']} -> {res['steps']} "
+        f"({res['dataset']}, {where})"
+    )
+
+
+def section(root: Path) -> list[str]:
+    files = sorted(root.glob("*.json"))
+    if not files:
+        return []
+    full = PRESETS["full"]
+    patience, delta = full.round_patience, full.round_min_delta
+    first = json.loads(files[0].read_text())
+    lines = [
+        "### Round length (val)",
+        "",
+        "`python scripts/round_length.py --teacher CKPT [--method cpd --student CKPT]`: one",
+        "distillation round run for "
+        f"{first['iterations']:,} iterations whatever its stop rule says (the `full` preset's",
+        "rate schedule), its EMA student kept at every check (every "
+        f"{first['every']} iterations) and scored twice:",
+        f"on the round's {first['selection_windows']}-window selection subset, what the stop "
+        "rule sees, and on",
+        f"{first['estimate_windows']:,} other val windows over {first['seeds']} seeds, an "
+        "estimate of the student's quality",
+        "(minADE20 + minFDE20, m). The preset's stop rule (patience "
+        f"{patience}, {delta:.2%} minimum gain) and",
+        "shorter patiences are replayed on the selection scores; each kept student's estimate",
+        "is read off. Val only. Machine: AMD EPYC, 1 torch thread, beside the training queue.",
+        "",
+        "| round | estimate at 100 / 300 / 600 / last | best estimate (iteration) | "
+        + " | ".join(f"patience {p}: stops, keeps" for p in (*PATIENCES, patience))
+        + f" | patience {PATIENCES[-1]} vs {patience} | wall time |",
+        "|---|---|---|" + "---|" * (len(PATIENCES) + 1) + "---|---|",
+    ]
+    for f in files:
+        res = json.loads(f.read_text())
+        rows = res["rows"]
+        at = {r["iteration"]: r["estimate_score"] for r in rows}
+        marks = [at.get(i) for i in (100, 300, 600)] + [rows[-1]["estimate_score"]]
+        series = " / ".join("–" if v is None else f"{v:.4f}" for v in marks)
+        best = min(rows, key=lambda r: r["estimate_score"])
+        cells, kept = [], {}
+        for p in (*PATIENCES, patience):
+            stop, row = kept_row(rows, p, delta)
+            kept[p] = row["estimate_score"]
+            cells.append(f"{stop}, {row['estimate_score']:.4f} (± {row['estimate_sd']:.4f})")
+        diff = kept[PATIENCES[-1]] / kept[patience] - 1
+        lines.append(
+            f"| {_label(res)} | {series} | {best['estimate_score']:.4f} ({best['iteration']}) | "
+            + " | ".join(cells)
+            + f" | {diff:+.2%} | {res['wall_seconds'] / 60:.0f} min |"
+        )
+    lines += [
+        "",
+        "Estimates are means over the seeds (± their spread); a kept student's estimate",
+        "that differs from another's by less than that spread is not a measured difference.",
+        "",
+    ]
+    return lines
+
+
+if __name__ == "__main__":
+    print(
+        "\n".join(
+            section(Path(sys.argv[1]) if len(sys.argv) > 1 else Path("results/full/round_length"))
+        )
+    )
