@@ -11,6 +11,12 @@ with ``--method cpd --student``, a CPD round with its co-distilled teacher, for
 twice: on the selection subset (what the stop rule sees) and on ``--windows`` other val
 windows with ``--seeds`` sampling seeds (an estimate of the student's real quality).
 If the second stays flat after some iteration, the iterations after it buy nothing.
+
+The rule, fixed before the CPD round's result: the `full` preset's round patience goes
+from 5 to 3 for the chains not started yet if, in every round run here (the last and a
+middle PD round of the pedestrians' chain, the second CPD round of the nuScenes chain),
+the estimate of the student that patience 3 keeps is no more than 0.5% (or one seed
+spread, if larger) above the one patience 5 keeps; otherwise it stays at 5.
 val only; the test split is never read. One torch thread:
 
     CDDM_DATA_ROOT=... OMP_NUM_THREADS=1 python scripts/round_length.py \\
