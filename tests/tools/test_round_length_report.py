@@ -50,7 +50,11 @@ def test_the_section_sets_the_kept_estimates_side_by_side(tmp_path: Path) -> Non
     }
     (tmp_path / "a.json").write_text(json.dumps(res))
     lines = section(tmp_path)
-    row = next(line for line in lines if line.startswith("| CPD 64 -> 32"))
+    row = next(
+        line
+        for line in lines
+        if line.startswith("| CPD 64 -> 32, nuscenes: `runs/full/x/cpd-exact/round01-k64` |")
+    )
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[1] == "0.9000 / 0.8980 / 0.9000 / 0.9000"
     assert cells[2] == "0.8970 (400)"

@@ -30,12 +30,10 @@ def kept_row(rows: list[dict[str, Any]], patience: int, min_delta: float) -> tup
 
 
 def _label(res: dict[str, Any]) -> str:
-    model = Path(res["teacher"]).parts
-    where = "/".join(model[-3:-1]) if len(model) >= 3 else res["teacher"]
-    return (
-        f"{res.get('method', 'pd').upper()} {2 * res['steps']} -> {res['steps']} "
-        f"({res['dataset']}, {where})"
-    )
+    """The round: method, steps, data and the round directory its models come from."""
+    where = Path(res["teacher"]).parent.as_posix()  # the round directory
+    method = res.get("method", "pd").upper()  # files from before --method were PD
+    return f"{method} {2 * res['steps']} -> {res['steps']}, {res['dataset']}: `{where}`"
 
 
 def section(root: Path) -> list[str]:
@@ -60,7 +58,10 @@ def section(root: Path) -> list[str]:
         "(minADE20 + minFDE20, m). The preset's stop rule (patience "
         f"{patience}, {delta:.2%} minimum gain) and",
         "shorter patiences are replayed on the selection scores; each kept student's estimate",
-        "is read off. Val only. Machine: AMD EPYC, 1 torch thread, beside the training queue.",
+        "is read off. Each round starts from the models of the round directory named:",
+        "`runs/round_schedule/cap4000/` is the PD chain of the schedule A/B above (the shipped",
+        "pedestrian model, `cpu` preset), `runs/full/nuscenes/cpd-exact/` the nuScenes CPD",
+        "chain. Val only. Machine: AMD EPYC, 1 torch thread, beside the training queue.",
         "",
         "| round | estimate at 100 / 300 / 600 / last | best estimate (iteration) | "
         + " | ".join(f"patience {p}: stops, keeps" for p in (*PATIENCES, patience))
