@@ -183,7 +183,11 @@ def test_sigterm_under_load_loses_no_accepted_request(tiny_registry: Path) -> No
     try:
         for t in threads:
             t.start()
-        time.sleep(1.0)
+        # under load: SIGTERM once the clients have had answers (not after a fixed time:
+        # on a busy machine a second held as few as 6)
+        t0 = time.monotonic()
+        while outcomes.count("200") <= 10 and time.monotonic() - t0 < 60:
+            time.sleep(0.05)
         t_term = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
