@@ -837,8 +837,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.stop:
         print(f"stopped {', '.join(stop()) or 'nothing'}")
         return 0
+    all_jobs = jobs(tuple(s for s in args.scenes.split(",") if s))
     # files under runs/full that no job still to run reads (their jobs are done)
-    unread = freed(jobs(tuple(s for s in args.scenes.split(",") if s)), QUEUE)
+    unread = freed(all_jobs, QUEUE) if args.park else []
     if args.park and args.live:
         # SIGTERM ends this through its finally blocks: no run is left paused
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
@@ -861,7 +862,6 @@ def main(argv: list[str] | None = None) -> int:
         for path in collect(RUNS, RESULTS):
             print(f"copied {path.relative_to(ROOT)}")
         return 0
-    all_jobs = jobs(tuple(s for s in args.scenes.split(",") if s))
     QUEUE.mkdir(parents=True, exist_ok=True)
     if args.list:
         for j in all_jobs:
