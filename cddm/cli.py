@@ -240,6 +240,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
         "iterations": args.iterations,
         "final_steps": args.final_steps,
         "seed": args.seed,
+        "round_patience": args.round_patience,
+        "round_min_delta": args.round_min_delta,
     }
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     cfg = apply_ablation(cfg, args.ablation, t_card.steps)
@@ -280,6 +282,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         device=args.device,
         teachers_from=Path(args.teachers_from) if args.teachers_from else None,
+        keep_stop_rule=_keeps_stop_rule(args),
     )
     summary = {"config": cfg.to_dict(), "rounds": reports, "teachers_from": args.teachers_from}
     (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -289,6 +292,11 @@ def cmd_distill(args: argparse.Namespace) -> int:
         )
     )
     return 0
+
+
+def _keeps_stop_rule(args: argparse.Namespace) -> bool:
+    """A resumed run keeps its recorded stop rule unless this command sets one."""
+    return args.round_patience is None and args.round_min_delta is None
 
 
 def _distill_lambdas(
@@ -313,6 +321,7 @@ def _distill_lambdas(
         out=Path(args.out),
         provenance=provenance,
         device=args.device,
+        keep_stop_rule=_keeps_stop_rule(args),
     )
     for lam, reps in reports.items():
         summary = {"config": {**cfg.to_dict(), "lam": lam}, "rounds": reps}
@@ -513,6 +522,19 @@ def _add_distill(sub: Any) -> None:
     )
     p.add_argument("--iterations", type=int, default=None, help="iterations per round")
     p.add_argument("--final-steps", type=int, default=None)
+    p.add_argument(
+        "--round-patience",
+        type=int,
+        default=None,
+        help="end a round after this many val scores without a gain (the preset's by default; "
+        "a resumed run keeps the rule it started with unless this or --round-min-delta is given)",
+    )
+    p.add_argument(
+        "--round-min-delta",
+        type=float,
+        default=None,
+        help="the relative val gain that counts as one (the preset's by default)",
+    )
     p.add_argument(
         "--ablation",
         default="none",

@@ -158,6 +158,11 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset,
         "iterations": args.iterations,
         "every": every,
+        # the preset's stop rule, which the report replays beside shorter patiences
+        "stop_rule": {
+            "round_patience": base.round_patience,
+            "round_min_delta": base.round_min_delta,
+        },
         "selection_windows": len(select),
         "estimate_windows": len(other),
         "seeds": args.seeds,

@@ -34,6 +34,7 @@ for it in $ITERS; do
   echo "$(stamp) pd, rate decayed over $it iterations"
   "$CDDM" distill --scene "$SCENE" --preset "$PRESET" --no-progress --teacher "$TEACHER" \
     --method pd --lam 0 --target exact --iterations "$it" --out "$run" > /dev/null
+  cp "$run/config.json" "$res/config.json"  # what it ran with: the report reads its stop rule
   for rep in "$run"/round*/report.json; do
     cp "$rep" "$res/$(basename "$(dirname "$rep")").json"
   done

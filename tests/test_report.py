@@ -9,6 +9,7 @@ import pytest
 
 from cddm.data.ethucy import SCENES
 from cddm.eval.manifest import MANIFEST_NAME, ManifestEntry, append_entries
+from cddm.training.distill import DistillConfig
 from tools.report.index import ResultIndex
 from tools.report.results import write_results
 
@@ -567,6 +568,8 @@ def test_round_schedule_section_compares_each_cap_with_the_preset(tmp_path: Path
     for cap, its, k2 in ((4000, (600, 700), (0.30, 0.60)), (800, (800, 500), (0.27, 0.54))):
         run = root / f"cap{cap}"
         run.mkdir(parents=True)
+        ran = DistillConfig(iterations=cap, val_every=100, round_patience=4, round_min_delta=0.01)
+        (run / "config.json").write_text(json.dumps({"distill_config": ran.to_dict()}))
         for n, (k, it) in enumerate(zip((64, 32), its, strict=True), start=1):
             (run / f"round{n}-k{k}.json").write_text(json.dumps({"iterations": it, "seconds": 60}))
         (run / "val-k2.json").write_text(json.dumps(score(*k2, 2)))
@@ -582,6 +585,8 @@ def test_round_schedule_section_compares_each_cap_with_the_preset(tmp_path: Path
         "0.300 / 0.600 (± 0.002 / 0.004) | – |",
     ]
     assert any("1024 val windows" in line for line in section(root))
+    # the stop rule the runs' records say, not the preset's of today
+    assert any("every 100 iterations, patience 4, 1.00% minimum gain" in x for x in section(root))
     assert "- 800: not complete yet." in section(root)
     (root / "cap800" / "val-k4.json").write_text(json.dumps(score(0.255, 0.51, 4)))
     assert "- 800: K=2 -10.0%, K=4 +2.0% against the preset's: not adopted; the preset stays." in (

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from cddm.cli import main as cli
+from cddm.training.distill import PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,6 +47,11 @@ def test_every_check_is_kept_and_scored_twice(
     got = json.loads((tmp_path / "out.json").read_text())
     assert got["method"] == method and got["lam"] == (0.5 if method == "cpd" else 0.0)
     assert [r["iteration"] for r in got["rows"]] == [2, 4, 6]  # not stopped by the rule
+    smoke = PRESETS["smoke"]  # the rule it replays is the preset's, not the one it ran
+    assert got["stop_rule"] == {
+        "round_patience": smoke.round_patience,
+        "round_min_delta": smoke.round_min_delta,
+    }
     for row in got["rows"]:
         assert all(math.isfinite(row[k]) for k in ("selection_score", "estimate_score"))
         assert row["estimate_sd"] >= 0

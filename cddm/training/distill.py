@@ -581,12 +581,22 @@ def _check_inputs(
     return student
 
 
-def _check_record(out: Path, wanted: dict[str, Any]) -> None:
-    """Refuse to continue a run directory that holds another configuration."""
+def check_record(
+    out: Path, wanted: dict[str, Any], *, keep_stop_rule: bool = True
+) -> dict[str, Any]:
+    """Refuse to continue a run directory that holds another configuration.
+
+    Returns the stop rule (``STOP_RULE``'s settings) the run goes on with. A resumed
+    run keeps the rule it started with (``keep_stop_rule``): a preset whose rule
+    changed between sessions does not change a chain mid-way, and its rounds stay
+    comparable. With ``keep_stop_rule=False`` (an explicit ``--round-patience`` or
+    ``--round-min-delta``) the new rule is taken. Either way a difference is logged.
+    """
     record = out / "config.json"
+    given = {k: wanted["distill_config"][k] for k in STOP_RULE}
     if not record.is_file():
         record.write_text(json.dumps(wanted, indent=2) + "\n")
-        return
+        return given
     had = json.loads(record.read_text())
     # a record written before a setting existed has that setting's default
     with contextlib.suppress(TypeError, ValueError, KeyError):
@@ -595,17 +605,21 @@ def _check_record(out: Path, wanted: dict[str, Any]) -> None:
         raise ValueError(
             f"{out} holds a run with another configuration ({record}); use a new --out directory"
         )
-    if had != wanted:  # only when a round ends changed: what was trained stays valid
-        changes = {
-            k: [had["distill_config"].get(k), wanted["distill_config"][k]] for k in STOP_RULE
-        }
-        with (out / "log.jsonl").open("a") as log:
-            log.write(json.dumps({"event": "stop_rule_changed", "from_to": changes}) + "\n")
-        record.write_text(json.dumps(wanted, indent=2) + "\n")
+    kept = {k: had["distill_config"][k] for k in STOP_RULE}
+    if kept == given:
+        return given
+    changes = {k: [kept[k], given[k]] for k in STOP_RULE}
+    event = "stop_rule_kept" if keep_stop_rule else "stop_rule_changed"
+    with (out / "log.jsonl").open("a") as log:
+        log.write(json.dumps({"event": event, "from_to": changes}) + "\n")
+    if keep_stop_rule:
+        return kept
+    record.write_text(json.dumps(wanted, indent=2) + "\n")  # what was trained stays valid
+    return given
 
 
-# The settings that only decide when a round ends: a resumed run may change them (the
-# rounds trained so far are what they are; the change is logged and recorded).
+# The settings that only decide when a round ends: a resumed run keeps those it started
+# with unless told otherwise (:func:`check_record`); the rounds trained are what they are.
 STOP_RULE = ("round_patience", "round_min_delta")
 
 
@@ -774,6 +788,7 @@ def distill(
     progress: bool = True,
     teachers_from: Path | None = None,
     device: str = "cpu",
+    keep_stop_rule: bool = True,
 ) -> list[dict[str, Any]]:
     """Run every round from the teacher's steps / 2 down to ``cfg.final_steps``.
 
@@ -781,6 +796,7 @@ def distill(
     supervise the rounds instead of co-distilling new ones (same chain, only
     the student trains; for lambda sweeps and target variants on a budget).
     ``device``: where the models train ("cpu", "cuda"); checkpoints are saved from the CPU.
+    ``keep_stop_rule``: a resumed run keeps the stop rule it started with (:func:`check_record`).
     """
     out.mkdir(parents=True, exist_ok=True)
     with exclusive(out):  # before anything is written: a refused run changes nothing
@@ -792,14 +808,12 @@ def distill(
         schedule_k = round_schedule(teacher_steps, cfg.final_steps)
         student = _check_inputs(cfg, teacher, student)
         _check_clash(out, schedule_k, registry, model_name)  # first: a refused run writes nothing
-        _check_record(
-            out,
-            {
-                "distill_config": cfg.to_dict(),
-                "teacher": teacher_card.weights_sha256,
-                "teachers_from": str(teachers_from) if teachers_from else None,
-            },
-        )
+        record = {
+            "distill_config": cfg.to_dict(),
+            "teacher": teacher_card.weights_sha256,
+            "teachers_from": str(teachers_from) if teachers_from else None,
+        }
+        cfg = replace(cfg, **check_record(out, record, keep_stop_rule=keep_stop_rule))
         template = card_template(cfg, origin, teacher_steps, device, teacher)
         conv = "paper" if cfg.target == "paper" else "standard"
         chain = _Chain(

@@ -36,6 +36,7 @@ from cddm.training.distill import (
     Provenance,
     RoundStop,
     card_template,
+    check_record,
     clear_round_state,
     frozen_copy,
     frozen_encode,
@@ -173,16 +174,54 @@ def distill_lambdas(
     out: Path,
     provenance: Provenance | None = None,
     device: str = "cpu",
+    keep_stop_rule: bool = True,
 ) -> dict[float, list[dict[str, Any]]]:
     """Distil one student per lambda through every round of ``teachers_from``'s chain.
 
-    Rounds finished earlier (every lambda's ``report.json``) are skipped.
+    Rounds finished earlier (every lambda's ``report.json``) are skipped; a resumed
+    sweep refuses another configuration and keeps the stop rule it started with
+    (``keep_stop_rule``, :func:`cddm.training.distill.check_record`).
     Returns each lambda's round reports.
     """
     if not lams or len(set(lams)) != len(lams) or not all(0.0 <= lam <= 1.0 for lam in lams):
         raise ValueError(f"lambdas must be distinct values in [0, 1], got {lams}")
     if cfg.method != "cpd":
         raise ValueError("a lambda sweep distils the small model with CPD's targets")
+    out.mkdir(parents=True, exist_ok=True)
+    with exclusive(out):
+        record = {
+            "distill_config": cfg.to_dict(),  # its lam unused: each student has one of lams
+            "lams": lams,
+            "teacher": teacher_card.weights_sha256,
+            "teachers_from": str(teachers_from),
+        }
+        cfg = replace(cfg, **check_record(out, record, keep_stop_rule=keep_stop_rule))
+        return _sweep(
+            cfg,
+            lams,
+            teacher_card,
+            student,
+            teachers_from,
+            train_set,
+            val_set,
+            out,
+            provenance,
+            device,
+        )
+
+
+def _sweep(
+    cfg: DistillConfig,
+    lams: list[float],
+    teacher_card: Card,
+    student: TrajectoryModel,
+    teachers_from: Path,
+    train_set: WindowSet,
+    val_set: WindowSet,
+    out: Path,
+    provenance: Provenance | None,
+    device: str,
+) -> dict[float, list[dict[str, Any]]]:
     torch.manual_seed(cfg.seed)
     origin = provenance or Provenance()
     cfgs = {lam: replace(cfg, lam=lam) for lam in lams}
@@ -193,8 +232,7 @@ def distill_lambdas(
     select_idx = val_subset(val_set, cfg.val_windows, cfg.seed + 1)
     parent = {lam: origin.student_parent for lam in lams}
     reports: dict[float, list[dict[str, Any]]] = {lam: [] for lam in lams}
-    out.mkdir(parents=True, exist_ok=True)
-    with exclusive(out), (out / "log.jsonl").open("a") as log:
+    with (out / "log.jsonl").open("a") as log:
         for n, k in enumerate(round_schedule(teacher_card.steps, cfg.final_steps), start=1):
             dirs = {lam: round_dir(lam_dir(out, lam), n, k) for lam in lams}
             if all((d / "report.json").is_file() for d in dirs.values()):  # resume after it

@@ -61,3 +61,10 @@ def test_the_section_sets_the_kept_estimates_side_by_side(tmp_path: Path) -> Non
     assert cells[3:6] == ["300, 0.9000 (± 0.0010)", "400, 0.9000 (± 0.0010)",
                           "1000, 0.9050 (± 0.0010)"]  # fmt: skip
     assert cells[6] == "-0.55%"  # patience 3 keeps the better student here
+    # a file that records the rule it ran with (patience 3): that one, shown once
+    (tmp_path / "a.json").write_text(
+        json.dumps({**res, "stop_rule": {"round_patience": 3, "round_min_delta": 0.0025}})
+    )
+    header = next(line for line in section(tmp_path) if line.startswith("| round |"))
+    assert header.count("patience 3: stops") == 1 and "patience 2 vs 3" in header
+    assert any("(patience 3, 0.25% minimum gain)" in line for line in section(tmp_path))

@@ -503,12 +503,18 @@ def test_resume_republishes_and_refuses_changed_config(
     assert "r02-student-k2" in reg.versions("ped") and reg.verify() == []
     with pytest.raises(ValueError, match="another configuration"):
         distill(replace(cfg, lam=0.1), out=tmp_path / "run", model_name="ped", **kw)
-    # when a round ends may change on resume: logged, and the record says the new rule
+    # a preset's changed stop rule does not change a resumed run: kept, logged
     looser = replace(cfg, round_patience=7, round_min_delta=0.01)
     distill(looser, out=tmp_path / "run", model_name="ped", **kw)
+    record = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert record["distill_config"]["round_patience"] == 3
+    # told to (an explicit --round-patience): taken, logged, and the record says the new rule
+    distill(looser, out=tmp_path / "run", model_name="ped", keep_stop_rule=False, **kw)
     events = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
-    (changed,) = [e for e in events if e["event"] == "stop_rule_changed"]
-    assert changed["from_to"] == {"round_patience": [3, 7], "round_min_delta": [0.0, 0.01]}
+    ((kept, changed),) = [[e for e in events if e["event"].startswith("stop_rule_")]]
+    expected = {"round_patience": [3, 7], "round_min_delta": [0.0, 0.01]}
+    assert kept == {"event": "stop_rule_kept", "from_to": expected}
+    assert changed == {"event": "stop_rule_changed", "from_to": expected}
     record = json.loads((tmp_path / "run" / "config.json").read_text())
     assert record["distill_config"]["round_min_delta"] == 0.01
     with pytest.raises(ValueError, match="already has"):
@@ -628,3 +634,39 @@ def test_an_interrupted_lambda_sweep_round_resumes_bit_for_bit(
             assert torch.equal(x, y), (lam, name)
         m_ref[lam].pop("seconds"), m_res[lam].pop("seconds")
     assert m_res == m_ref
+
+
+def test_a_resumed_round_keeps_the_stop_rule_it_started_with(tmp_path: Path) -> None:
+    """check_record: what a resumed run goes on with, and what it refuses."""
+    from cddm.training.distill import check_record
+
+    cfg = DistillConfig(round_patience=5, round_min_delta=0.0025)
+    record = {"distill_config": cfg.to_dict(), "teacher": "t"}
+    assert check_record(tmp_path, record) == {"round_patience": 5, "round_min_delta": 0.0025}
+    later = {"distill_config": replace(cfg, round_patience=3).to_dict(), "teacher": "t"}
+    assert check_record(tmp_path, later)["round_patience"] == 5
+    assert check_record(tmp_path, later, keep_stop_rule=False)["round_patience"] == 3
+    assert check_record(tmp_path, later)["round_patience"] == 3  # the record now says 3
+    with pytest.raises(ValueError, match="another configuration"):
+        check_record(tmp_path, {**later, "teacher": "u"})
+
+
+def test_cli_a_resumed_lambda_sweep_keeps_its_stop_rule_unless_told(
+    tmp_path: Path, pretrained, synthetic_root
+) -> None:
+    t_dir, s_dir = pretrained
+    common = _cli_distill(t_dir, s_dir, synthetic_root)
+    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    sweep = [*common, "--out", str(tmp_path / "sw"), "--teachers-from", str(tmp_path / "a")]
+    assert main([*sweep, "--lams", "0,0.5"]) == 0
+    record = tmp_path / "sw" / "config.json"
+    start = json.loads(record.read_text())["distill_config"]["round_patience"]
+    assert main([*sweep, "--lams", "0,0.5"]) == 0  # resumed: nothing to change
+    assert main([*sweep, "--lams", "0,0.5", "--round-patience", str(start + 4)]) == 0
+    assert json.loads(record.read_text())["distill_config"]["round_patience"] == start + 4
+    log = [json.loads(x) for x in (tmp_path / "sw" / "log.jsonl").read_text().splitlines()]
+    assert [e["from_to"] for e in log if e["event"] == "stop_rule_changed"] == [
+        {"round_patience": [start, start + 4], "round_min_delta": [0.0, 0.0]}
+    ]
+    # another set of lambdas is another sweep: refused with a clear error, exit code 2
+    assert main([*sweep, "--lams", "0,0.25"]) == 2

@@ -16,10 +16,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cddm.training.distill import PRESETS
 from tools.round_stop import replay
 
-PATIENCES = (2, 3)  # set beside the preset's own
+PATIENCES = (2, 3)  # set beside the one the rounds ran with
 
 
 def kept_row(rows: list[dict[str, Any]], patience: int, min_delta: float) -> tuple[int, dict]:
@@ -36,13 +35,23 @@ def _label(res: dict[str, Any]) -> str:
     return f"{method} {2 * res['steps']} -> {res['steps']}, {res['dataset']}: `{where}`"
 
 
+# Files written before they recorded it ran under the `full` preset's rule of then.
+RULE_BEFORE_THE_FIELD = {"round_patience": 5, "round_min_delta": 0.0025}
+
+
+def ran_with(res: dict[str, Any]) -> tuple[int, float]:
+    """The stop rule (patience, minimum gain) the round's preset had when it ran."""
+    rule = res.get("stop_rule", RULE_BEFORE_THE_FIELD)
+    return int(rule["round_patience"]), float(rule["round_min_delta"])
+
+
 def section(root: Path) -> list[str]:
     files = sorted(root.glob("*.json"))
     if not files:
         return []
-    full = PRESETS["full"]
-    patience, delta = full.round_patience, full.round_min_delta
     first = json.loads(files[0].read_text())
+    patience, delta = ran_with(first)
+    shown = (*(p for p in PATIENCES if p != patience), patience)
     lines = [
         "### Round length (val)",
         "",
@@ -55,7 +64,7 @@ def section(root: Path) -> list[str]:
         "rule sees, and on",
         f"{first['estimate_windows']:,} other val windows over {first['seeds']} seeds, an "
         "estimate of the student's quality",
-        "(minADE20 + minFDE20, m). The preset's stop rule (patience "
+        "(minADE20 + minFDE20, m). The stop rule the rounds ran with (patience "
         f"{patience}, {delta:.2%} minimum gain) and",
         "shorter patiences are replayed on the selection scores; each kept student's estimate",
         "is read off. Each round starts from the models of the round directory named:",
@@ -64,9 +73,9 @@ def section(root: Path) -> list[str]:
         "chain. Val only. Machine: AMD EPYC, 1 torch thread, beside the training queue.",
         "",
         "| round | estimate at 100 / 300 / 600 / last | best estimate (iteration) | "
-        + " | ".join(f"patience {p}: stops, keeps" for p in (*PATIENCES, patience))
-        + f" | patience {PATIENCES[-1]} vs {patience} | wall time |",
-        "|---|---|---|" + "---|" * (len(PATIENCES) + 1) + "---|---|",
+        + " | ".join(f"patience {p}: stops, keeps" for p in shown)
+        + f" | patience {shown[-2]} vs {patience} | wall time |",
+        "|---|---|---|" + "---|" * len(shown) + "---|---|",
     ]
     for f in files:
         res = json.loads(f.read_text())
@@ -76,11 +85,11 @@ def section(root: Path) -> list[str]:
         series = " / ".join("–" if v is None else f"{v:.4f}" for v in marks)
         best = min(rows, key=lambda r: r["estimate_score"])
         cells, kept = [], {}
-        for p in (*PATIENCES, patience):
-            stop, row = kept_row(rows, p, delta)
+        for p in shown:
+            stop, row = kept_row(rows, p, ran_with(res)[1])
             kept[p] = row["estimate_score"]
             cells.append(f"{stop}, {row['estimate_score']:.4f} (± {row['estimate_sd']:.4f})")
-        diff = kept[PATIENCES[-1]] / kept[patience] - 1
+        diff = kept[shown[-2]] / kept[patience] - 1
         lines.append(
             f"| {_label(res)} | {series} | {best['estimate_score']:.4f} ({best['iteration']}) | "
             + " | ".join(cells)

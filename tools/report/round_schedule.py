@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cddm.training.distill import PRESETS
+from cddm.training.distill import DistillConfig
 
 PRESET_CAP = 4000  # the `full` preset's iterations per round: the reference variant
 STEPS = (4, 2)
@@ -41,6 +41,15 @@ def _load(run: Path) -> tuple[list[dict[str, Any]], dict[int, dict[str, Any]]]:
     return rounds, scores
 
 
+def ran_with(run: Path) -> DistillConfig:
+    """The distillation configuration the variant ran with (its ``config.json``, the
+    run directory's record); an older results directory without one: refused."""
+    record = run / "config.json"
+    if not record.is_file():
+        raise FileNotFoundError(f"{record}: copy the run's config.json beside its round reports")
+    return DistillConfig(**json.loads(record.read_text())["distill_config"])
+
+
 def _cell(score: dict[str, Any] | None, k: int) -> tuple[str, float | None]:
     if score is None:
         return "not run yet", None
@@ -57,6 +66,13 @@ def section(root: Path) -> list[str]:
     loaded = {c: v for c, v in loaded.items() if v[0]}
     if not loaded:
         return []
+    cfg = ran_with(caps[min(loaded)])
+    rule_text = (
+        f"a val score every {cfg.val_every} iterations, patience {cfg.round_patience}, "
+        f"{cfg.round_min_delta:.2%} minimum gain"
+        if cfg.val_every is not None
+        else "none, every round its full cap"
+    )
     windows = next(
         (s["windows_evaluated"] for _, scores in loaded.values() for s in scores.values()), None
     )
@@ -64,8 +80,8 @@ def section(root: Path) -> list[str]:
         "### Round learning-rate schedule (val)",
         "",
         "`scripts/round_schedule_ab.sh`: the same progressive-distillation chain (128 -> 2,",
-        "exact target, the `full` preset's stop rule: a val score every 100 iterations,",
-        "patience 5, 0.25% minimum gain), once per cap on a round's iterations, over which",
+        f"exact target, the `full` preset's stop rule when it ran: {rule_text}),",
+        "once per cap on a round's iterations, over which",
         "the learning rate decays linearly to 0. The preset's cap is 4,000, so its rounds",
         "stop by val long before their rate has decayed. Distilled: the shipped pedestrian",
         "model's round-0 student (H=16, `cpu` preset, `--scene all`); scored: its K = 4 and",
@@ -101,9 +117,10 @@ def section(root: Path) -> list[str]:
         "Rule, fixed before any result: a shorter cap replaces the preset's when its K=2 "
         "score (minADE + minFDE) is at least 1% lower and its K=4 score at most 1% higher."
     )
-    cfg = PRESETS["full"]
     fewest = (cfg.val_every or 0) * (cfg.round_patience + 1)
-    if all(r["iterations"] == fewest for rounds, _ in loaded.values() for r in rounds):
+    if cfg.val_every is not None and all(
+        r["iterations"] == fewest for rounds, _ in loaded.values() for r in rounds
+    ):
         verdicts.append(
             f"- Every round of every variant ran {fewest} iterations, the fewest the stop rule "
             f"allows (its first score, then {cfg.round_patience} without a "
