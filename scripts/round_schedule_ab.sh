@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Does a distillation round want its learning rate decayed over the length it really
-# runs? The `full` preset ends a round by val (patience 5 scores, 0.25% minimum gain)
+# runs? The `full` preset ends a round by val (when this ran: patience 5 scores, 0.25% gain)
 # but decays the rate over its 4,000-iteration cap, so a round that stops at ~600 trains
 # near the peak rate throughout. This runs the same progressive distillation chain
 # (128 -> 2, the small model its own teacher: cheap, and the round recipe CPD shares)

@@ -869,10 +869,15 @@ PRESETS: dict[str, DistillConfig] = {
     # A score counts as better when it is 0.25% below the last better one: without that,
     # eth's first CPD round went on past 1,100 iterations (~5 s each here) on gains of
     # 0.01-0.02% a check, where the rounds were planned at ~600 (above).
+    # Patience 3 (it was 5): in rounds run 1,200 iterations past any stop
+    # (scripts/round_length.py, docs/results.md "Round length"), patience 3 kept the
+    # student patience 5 kept in all three (PD 4 -> 2 and 16 -> 8, CPD 64 -> 32 on
+    # nuScenes), by the rule stated before the CPD result; it saves 2 of a round's 6
+    # checks. Runs started under patience 5 keep it when resumed (check_record).
     "full": DistillConfig(
         iterations=4000,
         val_every=100,
-        round_patience=5,
+        round_patience=3,
         round_min_delta=0.0025,
         val_windows=256,
         eval_precision="auto",
@@ -880,7 +885,7 @@ PRESETS: dict[str, DistillConfig] = {
     "gpu": DistillConfig(
         iterations=4000,
         val_every=100,
-        round_patience=5,
+        round_patience=3,  # as "full"
         round_min_delta=0.0025,
         val_windows=512,
         precision="auto",
