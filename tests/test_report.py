@@ -115,7 +115,7 @@ def test_report_val_section_and_budget(tmp_path: Path) -> None:
     (d / "spread.json").write_text(json.dumps(sp))
     text = write_results(tmp_path / "results", tmp_path / "docs" / "results.md").read_text()
     assert "| PD H=16 | 2 | 0.500 / 1.000 | 1.500 | 0.750 |" in text
-    assert "- K=2, lambda 0.25, 0.5: spread 0.750, 0.500 (falls with lambda); minFDE" in text
+    assert "- CDDM, K=2, lambda 0.25, 0.5: spread 0.750, 0.500 (falls with lambda); minFDE" in text
     # CDDM is best on val (0.2 < 0.25 < 0.3) and worst on test (0.6 > 0.55 > 0.5).
     assert "- val, K=4: CDDM ahead of both PD and DDIM on ADE and FDE: eth yes." in text
     assert "- test, K=2: CDDM ahead of both PD and DDIM on ADE and FDE: eth no." in text

@@ -144,12 +144,32 @@ def _spread_section(idx: ResultIndex) -> list[str]:
     sp = _load(idx.cpu / "eth" / "distill" / "spread.json")
     if sp is None:
         return []
+    title = f"### Sample spread ({sp['scene']} {sp['split']}, `python scripts/sample_spread.py`)"
+    return ["", *spread_lines(sp, title, "The `cpu` preset's checkpoints")]
+
+
+def full_spread_section(results_root: Path) -> list[str]:
+    """The same diagnostic on the `full` preset's runs, one table per scene and split."""
+    lines: list[str] = []
+    for path in sorted((results_root / "full").glob("*/spread-*.json")):
+        sp = json.loads(path.read_text())
+        cmd = f"python scripts/sample_spread.py --layout full --scene {sp['scene']}"
+        title = f"### Sample spread ({sp['scene']} {sp['split']}, `{cmd}`)"
+        where = (
+            f"The `full` preset's runs of `runs/full/{sp['scene']}` (the lambda rows are the "
+            "val sweep's students, the chain row the co-distilled chain's own)"
+        )
+        lines += ["", *spread_lines(sp, title, where)]
+    return lines
+
+
+def spread_lines(sp: dict[str, Any], title: str, where: str) -> list[str]:
+    """A spread file's table and, per K and lambda series, whether the spread falls."""
     lines = [
+        title,
         "",
-        f"### Sample spread ({sp['scene']} {sp['split']}, `python scripts/sample_spread.py`)",
-        "",
-        f"The `cpu` preset's checkpoints; one seed, {sp['windows_evaluated']} of "
-        f"{sp['windows_total']} windows, N = {sp['num_samples']}; "
+        f"{where}; one seed, {sp['windows_evaluated']:,} of "
+        f"{sp['windows_total']:,} windows, N = {sp['num_samples']}; "
         f"{sum(r.get('seconds', 0.0) for r in sp['rows']) / 60:.1f} min of sampling in all "
         "(under load from other runs). Mean ADE is over all samples (not the best); the "
         "endpoint spread is the RMS distance of the sampled endpoints from their mean. "
@@ -165,27 +185,31 @@ def _spread_section(idx: ResultIndex) -> list[str]:
             f"{r['mean_ade']:.3f} | {r['endpoint_spread']:.3f} |"
         )
     lines.append("")
+    series = sorted(
+        {r["label"].split(" lambda=")[0] for r in sp["rows"] if " lambda=" in r["label"]}
+    )
     for k in sorted({r["steps"] for r in sp["rows"]}, reverse=True):
-        lam = sorted(
-            (float(r["label"].split("=")[1]), r)
-            for r in sp["rows"]
-            if r["steps"] == k and r["label"].startswith("CDDM lambda=")
-        )
-        if len(lam) < 2:
-            continue
-        spread = [r["endpoint_spread"] for _, r in lam]
-        fde = [r["min_fde"] for _, r in lam]
-        narrows = all(b < a for a, b in pairwise(spread))
-        worse = all(b > a for a, b in pairwise(fde))
-        lines.append(
-            f"- K={k}, lambda "
-            + ", ".join(f"{v:g}" for v, _ in lam)
-            + ": spread "
-            + ", ".join(f"{v:.3f}" for v in spread)
-            + f" ({'falls with lambda' if narrows else 'not monotone'}); minFDE "
-            + ", ".join(f"{v:.3f}" for v in fde)
-            + f" ({'rises with lambda' if worse else 'not monotone'})."
-        )
+        for name in series:
+            lam = sorted(
+                (float(r["label"].split("=")[1]), r)
+                for r in sp["rows"]
+                if r["steps"] == k and r["label"].startswith(f"{name} lambda=")
+            )
+            if len(lam) < 2:
+                continue
+            spread = [r["endpoint_spread"] for _, r in lam]
+            fde = [r["min_fde"] for _, r in lam]
+            narrows = all(b < a for a, b in pairwise(spread))
+            worse = all(b > a for a, b in pairwise(fde))
+            lines.append(
+                f"- {name}, K={k}, lambda "
+                + ", ".join(f"{v:g}" for v, _ in lam)
+                + ": spread "
+                + ", ".join(f"{v:.3f}" for v in spread)
+                + f" ({'falls with lambda' if narrows else 'not monotone'}); minFDE "
+                + ", ".join(f"{v:.3f}" for v in fde)
+                + f" ({'rises with lambda' if worse else 'not monotone'})."
+            )
     return lines
 
 
