@@ -66,7 +66,8 @@ class Job:
     # what no later job reads once this one is done (glob patterns of files under
     # runs/full): --park leaves them out then. A CPD chain's accelerated teachers (an
     # H=256 model per round, 22 MB each: about 130 MB a chain) are read only by the
-    # chain itself and its scene's lambda sweep; a shipped chain's only by its ship job.
+    # chain itself, its scene's lambda sweep and the spread diagnostic after them; a
+    # shipped chain's only by its ship job.
     frees: tuple[str, ...] = ()
 
 
@@ -87,6 +88,18 @@ def freed(all_jobs: list[Job], queue: Path) -> list[str]:
     return [p for j in all_jobs if (queue / f"{j.name}.done").is_file() for p in j.frees]
 
 
+def spread_job(scene: str) -> Job:
+    """The sample-spread diagnostic on val (``scripts/sample_spread.py``) once a scene's
+    PD chain and CPD sweep are done: 256 windows, the H=256 teacher at 128 steps its
+    cost (about 20 minutes on one thread for the vehicles). It is the last reader of the
+    CPD chain's round teachers (its H=256 rows at K = 4 and 2): they are freed after it,
+    so it comes right after its scene's jobs."""
+    cmd = [".venv/bin/python", "scripts/sample_spread.py", "--layout", "full", "--scene", scene]
+    after = (f"sweep-{scene}", f"pd-{scene}")
+    frees = (f"{scene}/{CHAIN_TEACHERS}",)
+    return Job(f"spread-{scene}", [*cmd, "--max-windows", "256"], {}, after, frees)
+
+
 def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list[Job]:
     """The pipeline in priority order: the vehicles', ETH's, then scene by scene;
     ``nuscenes``: the vehicles' chain too (None: where CDDM_NUSCENES_ROOT is set)."""
@@ -102,20 +115,18 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
             # the sweep (the CPD chain, then a student per target x lambda) before PD: it is
             # the longer, so one free slot starts it first
             sweep = ["scripts/run_val_sweep.sh"]
-            chain = (f"{scene}/{CHAIN_TEACHERS}",)
-            out.append(
-                Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",), chain)
-            )
+            out.append(Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",)))
             out.append(Job(f"pd-{scene}", pd, {}, (f"pretrain-{scene}",)))
+            out.append(spread_job(scene))
     # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its own val sweep,
     # so its chain needs nothing of the pedestrians' and can finish a benchmark sooner
     if nuscenes or (nuscenes is None and os.environ.get("CDDM_NUSCENES_ROOT")):
         ns = ["scripts/run_nuscenes_full.sh"]
         out.append(Job("pretrain-nuscenes", ns, {"STAGE": "pretrain"}))
-        chain = (f"nuscenes/{CHAIN_TEACHERS}",)
-        out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",), chain))
+        out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",)))
         out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
         out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
+        out.append(spread_job("nuscenes"))
         # the served vehicle model: trained on train + val beside the benchmark's stages
         # (a teacher's hours off the chain's critical path), then distilled with the
         # configuration that test used
@@ -126,7 +137,8 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
     # sweep, so the order among them does not move the pedestrians' end.
-    order = {f"{k}-nuscenes": 0 for k in ("pretrain", "pd", "sweep", "test")}
+    order = {f"{k}-nuscenes": 0 for k in ("pretrain", "pd", "sweep", "test", "spread")}
+    order["spread-eth"] = 1
     order["pretrain-vehicle"] = order["ship-vehicle"] = 0
     order.update({"pretrain-eth": 1, "pd-eth": 1, "sweep-eth": 1, "pretrain-all": 2})
     out.sort(key=lambda j: order.get(j.name, 4))

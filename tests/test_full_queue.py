@@ -72,7 +72,7 @@ def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
     jobs = queue.jobs(nuscenes=False)
     names = [j.name for j in jobs]
     # a scene's longest job first where one slot is free: the sweep before PD
-    assert names[:4] == ["pretrain-eth", "sweep-eth", "pd-eth", "pretrain-all"]
+    assert names[:5] == ["pretrain-eth", "sweep-eth", "pd-eth", "spread-eth", "pretrain-all"]
     for scene in queue.SCENES:
         assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
     assert all(set(j.after) <= set(names) for j in jobs)
@@ -171,6 +171,12 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert by_name["pretrain-vehicle"].after == ()
     assert by_name["pretrain-vehicle"].env == {"STAGE": "trainval"}
     assert names.index("pd-nuscenes") < names.index("pretrain-vehicle")
+    # the spread diagnostic once its scene's chains are done, right after them (it frees
+    # the chain's round teachers)
+    for scene in (*queue.SCENES, "nuscenes"):
+        assert set(by_name[f"spread-{scene}"].after) == {f"pd-{scene}", f"sweep-{scene}"}
+        between = 1 if scene == "nuscenes" else 0  # test-nuscenes
+        assert names.index(f"spread-{scene}") == names.index(f"pd-{scene}") + 1 + between
     assert names.index("ship-vehicle") < names.index("pretrain-hotel")
 
 
@@ -295,7 +301,8 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
 
 def test_park_leaves_out_what_no_job_still_to_run_reads(queue, tmp_path: Path) -> None:
     """A CPD chain's round teachers (22 MB each at H=256) go into parked/ while its
-    scene's sweep may still read them, and are left out once that sweep is done."""
+    scene's sweep or spread diagnostic may still read them, and are left out once the
+    spread diagnostic (the last of them) is done."""
     runs, parked = tmp_path / "runs", tmp_path / "parked"
     files = {
         "full/eth/cpd-exact/round01-k64/teacher/weights.safetensors": b"t" * 10,
@@ -315,12 +322,16 @@ def test_park_leaves_out_what_no_job_still_to_run_reads(queue, tmp_path: Path) -
     manifest = queue.park(runs, parked, max_mb=1, leave_out=queue.freed(pipeline, runs / "queue"))
     assert set(manifest["files"]) == everything
     assert manifest["left_out"] == {"patterns": [], "files": 0, "bytes": 0}
-    # eth's sweep done: its chain's teachers are read by nothing still to run
+    # eth's sweep done: its spread diagnostic still reads them
     (runs / "queue/sweep-eth.done").write_bytes(b"")
+    assert queue.freed(pipeline, runs / "queue") == []
+    # and that done: its chain's teachers are read by nothing still to run
+    (runs / "queue/spread-eth.done").write_bytes(b"")
     unread = queue.freed(pipeline, runs / "queue")
     manifest = queue.park(runs, parked, max_mb=1, leave_out=unread)
     teacher = "runs/full/eth/cpd-exact/round01-k64/teacher/weights.safetensors"
-    assert set(manifest["files"]) == everything - {teacher} | {"runs/queue/sweep-eth.done"}
+    done = {"runs/queue/sweep-eth.done", "runs/queue/spread-eth.done"}
+    assert set(manifest["files"]) == everything - {teacher} | done
     assert manifest["left_out"]["files"] == 1 and manifest["left_out"]["bytes"] == 10
     assert not (parked / teacher).exists() and (runs / teacher.removeprefix("runs/")).exists()
     # the shipped model's chain and staging registry once its ship job is done
@@ -328,13 +339,10 @@ def test_park_leaves_out_what_no_job_still_to_run_reads(queue, tmp_path: Path) -
     manifest = queue.park(runs, parked, max_mb=1, leave_out=queue.freed(pipeline, runs / "queue"))
     gone = {teacher} | {f"runs/{n}" for n in files if n.startswith(("full/all/", "full/registry"))}
     assert len(gone) == 3
-    assert set(manifest["files"]) == everything - gone | {
-        "runs/queue/sweep-eth.done",
-        "runs/queue/ship-all.done",
-    }
-    # every sweep and ship job frees something, and nothing a later stage reads
+    assert set(manifest["files"]) == everything - gone | done | {"runs/queue/ship-all.done"}
+    # every spread and ship job frees something, and nothing a later stage reads
     frees = {j.name: j.frees for j in pipeline if j.frees}
-    assert set(frees) == {f"sweep-{s}" for s in (*queue.SCENES, "nuscenes")} | {
+    assert set(frees) == {f"spread-{s}" for s in (*queue.SCENES, "nuscenes")} | {
         "ship-all",
         "ship-vehicle",
     }
