@@ -1,6 +1,7 @@
 """Replay a distillation chain's stop rule with a shorter patience, from its log.
 
 ``python -m tools.round_stop runs/full/nuscenes/cpd-exact/log.jsonl --patience 2,3,4``
+``python -m tools.round_stop runs/full/nuscenes/sweep-paper/log.jsonl --lam 0.25``
 
 Each round of a chain (``cddm distill``: CPD or PD) logs its val score every
 ``val_every`` iterations (``round_val``) and ends after ``round_patience`` scores
@@ -12,7 +13,8 @@ What it cannot say: a longer patience (the log ends where the round did), or how
 next rounds would have gone from the other weights (each round is replayed on its own
 log). The kept score is the minimum of noisy scores, so the longer patience's is biased
 low: the replay errs on the side of the longer rounds. A lambda sweep's log interleaves
-the scores of its lambdas without naming them and is refused.
+the scores of its lambdas, each line naming its lambda (``--lam`` picks one); a sweep
+log written before its lines named them is refused.
 """
 
 from __future__ import annotations
@@ -38,10 +40,10 @@ class Replay:
     kept: float  # the lowest score up to there
 
 
-def rounds(log: Path) -> list[Round]:
+def rounds(log: Path, lam: float | None = None) -> list[Round]:
     """The finished rounds of a chain's log, each with its val scores (a score logged
     twice for one iteration, as after a resume from an earlier save, counts once: the
-    later)."""
+    later); of a lambda sweep's log, those of ``lam``."""
     out: list[Round] = []
     scores: dict[int, float] = {}
     last, resumed = 0, False
@@ -52,6 +54,10 @@ def rounds(log: Path) -> list[Round]:
         if e.get("event") == "resume":
             resumed = True
         elif e.get("event") == "round_val":
+            if "lam" in e and lam is None:
+                raise ValueError(f"{log}: a lambda sweep's log: pick a lambda (--lam)")
+            if lam is not None and e.get("lam") != lam:
+                continue
             if e["iter"] <= last and not resumed:  # only a resume goes back
                 raise ValueError(f"{log}: scores out of order (a lambda sweep's log?)")
             scores[e["iter"]] = e["score"]
@@ -77,10 +83,10 @@ def replay(scores: list[tuple[int, float]], patience: int, min_delta: float) -> 
     return Replay(scores[-1][0] if scores else 0, best)
 
 
-def table(log: Path, patiences: list[int], min_delta: float) -> list[str]:
-    found = rounds(log)
+def table(log: Path, patiences: list[int], min_delta: float, lam: float | None = None) -> list[str]:
+    found = rounds(log, lam)
     lines = [
-        f"{log}: {len(found)} rounds",
+        f"{log}{'' if lam is None else f' (lambda {lam:g})'}: {len(found)} rounds",
         "| K | ran | kept | " + " | ".join(f"patience {p}" for p in patiences) + " |",
         "|---|---|---|" + "---|" * len(patiences),
     ]
@@ -112,11 +118,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("logs", nargs="+", type=Path, help="a chain's log.jsonl")
     ap.add_argument("--patience", default="2,3,4", help="comma-separated (default 2,3,4)")
     ap.add_argument("--min-delta", type=float, default=0.0025, help="the full preset's 0.0025")
+    ap.add_argument("--lam", type=float, default=None, help="a lambda sweep's log: this lambda")
     args = ap.parse_args(argv)
     patiences = [int(p) for p in args.patience.split(",") if p]
     for log in args.logs:
         try:
-            print("\n".join(table(log, patiences, args.min_delta)), end="\n\n")
+            print("\n".join(table(log, patiences, args.min_delta, args.lam)), end="\n\n")
         except ValueError as err:
             print(err, file=sys.stderr)
             return 2

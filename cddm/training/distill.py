@@ -333,8 +333,10 @@ class RoundStop:
         cfg: DistillConfig,
         score: Callable[[TrajectoryModel], float] | None,
         *learners: Learner[TrajectoryModel] | None,
+        tag: dict[str, Any] | None = None,
     ) -> None:
         self.cfg, self.score = cfg, score
+        self.tag = tag or {}  # written into each score's log line (a sweep's lambda)
         self.learners = [lr for lr in learners if lr is not None]
         self.best: float | None = None  # the lowest score: its EMA weights are kept
         self.anchor: float | None = None  # the score of the last improvement by min_delta
@@ -348,7 +350,8 @@ class RoundStop:
             return False
         value = self.score(self.learners[0].ema)
         if log is not None:
-            log.write(json.dumps({"event": "round_val", "iter": done, "score": value}) + "\n")
+            event = {"event": "round_val", "iter": done, "score": value, **self.tag}
+            log.write(json.dumps(event) + "\n")
         if self.best is None or value < self.best:
             self.best = value
             self.best_states = [

@@ -76,7 +76,9 @@ def _round(
     any_cfg = next(iter(cfgs.values()))
     device = next(teacher.parameters()).device
     learners = {lam: make_learner(m, cfgs[lam]) for lam, m in students.items()}
-    stops = {lam: RoundStop(cfgs[lam], scores[lam], learners[lam]) for lam in students}
+    stops = {
+        lam: RoundStop(cfgs[lam], scores[lam], learners[lam], tag={"lam": lam}) for lam in students
+    }
     sums = {lam: 0.0 for lam in students}
     done = {lam: 0 for lam in students}
     active = set(students)

@@ -58,3 +58,22 @@ def test_a_sweep_log_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[st
     log = _log(tmp_path / "log.jsonl", [*events, {"event": "round", "steps": 4}])
     assert main([str(log)]) == 2
     assert "lambda sweep" in capsys.readouterr().err
+
+
+def test_a_lambda_of_a_sweep_log_is_replayed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scores = {0.0: (0.9, 0.8, 0.85), 0.5: (0.7, 0.71, 0.72)}
+    events = [
+        {"event": "round_val", "iter": 100 * (i + 1), "score": s[i], "lam": lam}
+        for i in range(3)
+        for lam, s in scores.items()
+    ]
+    log = _log(tmp_path / "log.jsonl", [*events, {"event": "round", "round": 1, "steps": 4}])
+    assert main([str(log)]) == 2  # which lambda? a clear error
+    assert "--lam" in capsys.readouterr().err
+    assert rounds(log, 0.5)[0].scores == [(100, 0.7), (200, 0.71), (300, 0.72)]
+    assert rounds(log, 0.0)[0].scores == [(100, 0.9), (200, 0.8), (300, 0.85)]
+    assert main([str(log), "--lam", "0.5", "--patience", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "(lambda 0.5): 1 rounds" in out and "stops at 200, keeps 0.7000" in out

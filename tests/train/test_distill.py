@@ -624,6 +624,7 @@ def test_an_interrupted_lambda_sweep_round_resumes_bit_for_bit(
         run(tmp_path / "round")
     on_disk = [json.loads(line) for line in str(calls["disk"]).splitlines()]
     assert [r["iter"] for r in on_disk if r["event"] == "round_val"] == [2, 2]  # both lambdas
+    assert [r["lam"] for r in on_disk if r["event"] == "round_val"] == [0.0, 0.5]  # named
     calls.update(n=0, fail_at=-1)
     res, m_res = run(tmp_path / "round")
     assert calls["n"] == 6  # two lambdas scored at 4, 6 and 8: it went on from iteration 2
