@@ -254,17 +254,25 @@ def run(all_jobs: list[Job], slots: int, threads: int, poll: float) -> int:
 
 
 def collect(runs: Path, results: Path) -> list[Path]:
-    """Copy every pretraining log (``runs/<scene>/<role>/log.jsonl``) that changed to
-    ``results/<scene>/<role>_log.jsonl``, where the report's progress table reads it (a
-    finished stage copies its own; this is for the ones still running). Returns the
-    copies made."""
-    copied = []
+    """Copy what changed of what the report reads while runs go on: every pretraining log
+    (``runs/<scene>/<role>/log.jsonl`` to ``results/<scene>/<role>_log.jsonl``, the
+    progress table; a finished stage copies its own) and every finished distillation
+    round's report (``runs/<scene>/<run>/round<n>-k<K>/report.json``, a lambda sweep's
+    ``<run>/lam<l>/...`` too, to ``results/<scene>/rounds/<run>/round<n>-k<K>.json``: the
+    distillation-fit section). Returns the copies made."""
+    pairs = []
     for log in sorted(runs.glob("*/*/log.jsonl")):
         role = log.parent.name
-        if role not in ("teacher", "student"):
-            continue
-        dest = results / log.parent.parent.name / f"{role}_log.jsonl"
-        text = log.read_bytes()
+        if role in ("teacher", "student"):
+            pairs.append((log, results / log.parent.parent.name / f"{role}_log.jsonl"))
+    for pattern in ("*/*/round*/report.json", "*/*/lam*/round*/report.json"):
+        for rep in sorted(runs.glob(pattern)):
+            rel = rep.parent.relative_to(runs)  # <scene>/<run>[/lam<l>]/round<n>-k<K>
+            dest = results / rel.parts[0] / "rounds" / Path(*rel.parts[1:-1]) / f"{rel.name}.json"
+            pairs.append((rep, dest))
+    copied = []
+    for src, dest in pairs:
+        text = src.read_bytes()
         if dest.is_file() and dest.read_bytes() == text:
             continue
         dest.parent.mkdir(parents=True, exist_ok=True)

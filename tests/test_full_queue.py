@@ -188,12 +188,12 @@ def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:
     assert "ship-all" not in {j.name for j in queue.jobs(("eth",), nuscenes=False)}
 
 
-def test_collect_copies_changed_pretraining_logs_only(queue, tmp_path: Path) -> None:
+def test_collect_copies_changed_pretraining_logs_and_round_reports(queue, tmp_path: Path) -> None:
     runs, results = tmp_path / "runs", tmp_path / "results"
     for scene, role, text in (
         ("eth", "teacher", "a\n"),
         ("nuscenes", "student", "b\n"),
-        ("eth", "pd-exact", "c\n"),  # a distillation run: its stage copies its results
+        ("eth", "pd-exact", "c\n"),  # a distillation run's log: its stage keeps its results
     ):
         (runs / scene / role).mkdir(parents=True)
         (runs / scene / role / "log.jsonl").write_text(text)
@@ -204,6 +204,20 @@ def test_collect_copies_changed_pretraining_logs_only(queue, tmp_path: Path) -> 
     assert not (results / "eth" / "pd-exact_log.jsonl").exists()
     (runs / "eth" / "teacher" / "log.jsonl").write_text("a\nmore\n")
     assert queue.collect(runs, results) == [results / "eth" / "teacher_log.jsonl"]
+    assert queue.collect(runs, results) == []
+    # finished rounds' reports, a chain's and a sweep lambda's; a round in progress has none
+    for rel in ("eth/pd-exact/round01-k64", "eth/sweep-exact/lam0.5/round02-k32"):
+        (runs / rel).mkdir(parents=True)
+        (runs / rel / "report.json").write_text(f'{{"run": "{rel}"}}')
+    (runs / "eth/pd-exact/round02-k32").mkdir()
+    rounds = results / "eth" / "rounds"
+    assert queue.collect(runs, results) == [
+        rounds / "pd-exact" / "round01-k64.json",
+        rounds / "sweep-exact" / "lam0.5" / "round02-k32.json",
+    ]
+    assert json.loads((rounds / "pd-exact" / "round01-k64.json").read_text()) == {
+        "run": "eth/pd-exact/round01-k64"
+    }
     assert queue.collect(runs, results) == []
 
 
