@@ -4,30 +4,21 @@ tracks and not on turning ones; the script writes both splits of a nuScenes root
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cddm.data import nuscenes
 from tests.nuscenes_synthetic import write_root
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "cv_baseline.py"
-
-
-def _module():
-    spec = importlib.util.spec_from_file_location("cv_baseline", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+from tests.scripts import load_script
 
 
-def test_constant_velocity_is_exact_only_on_straight_tracks(tmp_path: Path) -> None:
-    cv = _module()
+def test_constant_velocity_is_exact_only_on_straight_tracks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cv = load_script("cv_baseline", monkeypatch)
     root = write_root(tmp_path / "ns")
     ws = nuscenes.load_windows(root, "val", samples_only=True)
     step = ws.hist[:, -1] - ws.hist[:, -2]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -14,21 +13,17 @@ from pathlib import Path
 import pytest
 
 from cddm.training import state as run_state
+from tests.scripts import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture
 def queue(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
-    spec = importlib.util.spec_from_file_location("full_queue", ROOT / "scripts" / "full_queue.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["full_queue"] = mod
-    spec.loader.exec_module(mod)
+    mod = load_script("full_queue", monkeypatch)
     monkeypatch.setattr(mod, "QUEUE", tmp_path / "queue")
     (tmp_path / "queue").mkdir()
-    yield mod
-    del sys.modules["full_queue"]
+    return mod
 
 
 def _sh(queue, name: str, script: str, after: tuple[str, ...] = ()):

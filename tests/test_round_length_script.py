@@ -3,29 +3,22 @@ on the selection subset and on other val windows (smoke preset, synthetic data).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
 
 from cddm.cli import main as cli
 from cddm.training.distill import PRESETS
+from tests.scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def round_length():
-    spec = importlib.util.spec_from_file_location("round_length", ROOT / "scripts/round_length.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["round_length"] = mod
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["round_length"]
+@pytest.fixture
+def round_length(monkeypatch: pytest.MonkeyPatch):
+    return load_script("round_length", monkeypatch)
 
 
 @pytest.mark.parametrize("method", ["pd", "cpd"])

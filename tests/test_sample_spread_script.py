@@ -4,31 +4,22 @@ table and lambda lines built from the file."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
 
 from cddm.cli import main as cli
+from tests.scripts import load_script
 from tools.report.distill import full_spread_section
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
-def sample_spread():
-    spec = importlib.util.spec_from_file_location(
-        "sample_spread", ROOT / "scripts/sample_spread.py"
-    )
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["sample_spread"] = mod
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["sample_spread"]
+def sample_spread(monkeypatch: pytest.MonkeyPatch):
+    return load_script("sample_spread", monkeypatch)
 
 
 def test_full_layout_scores_what_exists_on_val(

@@ -190,7 +190,7 @@ def distill_lambdas(
     if cfg.method != "cpd":
         raise ValueError("a lambda sweep distils the small model with CPD's targets")
     out.mkdir(parents=True, exist_ok=True)
-    with exclusive(out):
+    with exclusive(out), (out / "log.jsonl").open("a") as log:
         record = {
             "distill_config": cfg.to_dict(),  # its lam unused: each student has one of lams
             "lams": lams,
@@ -198,43 +198,16 @@ def distill_lambdas(
             "teachers_from": str(teachers_from),
         }
         cfg = replace(cfg, **check_record(out, record, keep_stop_rule=keep_stop_rule))
-        return _sweep(
-            cfg,
-            lams,
-            teacher_card,
-            student,
-            teachers_from,
-            train_set,
-            val_set,
-            out,
-            provenance,
-            device,
-        )
-
-
-def _sweep(
-    cfg: DistillConfig,
-    lams: list[float],
-    teacher_card: Card,
-    student: TrajectoryModel,
-    teachers_from: Path,
-    train_set: WindowSet,
-    val_set: WindowSet,
-    out: Path,
-    provenance: Provenance | None,
-    device: str,
-) -> dict[float, list[dict[str, Any]]]:
-    torch.manual_seed(cfg.seed)
-    origin = provenance or Provenance()
-    cfgs = {lam: replace(cfg, lam=lam) for lam in lams}
-    conv = "paper" if cfg.target == "paper" else "standard"
-    students = {lam: trainable_copy(student, conv).to(device) for lam in lams}
-    gen = torch.Generator().manual_seed(cfg.seed)
-    val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
-    select_idx = val_subset(val_set, cfg.val_windows, cfg.seed + 1)
-    parent = {lam: origin.student_parent for lam in lams}
-    reports: dict[float, list[dict[str, Any]]] = {lam: [] for lam in lams}
-    with (out / "log.jsonl").open("a") as log:
+        torch.manual_seed(cfg.seed)
+        origin = provenance or Provenance()
+        cfgs = {lam: replace(cfg, lam=lam) for lam in lams}
+        conv = "paper" if cfg.target == "paper" else "standard"
+        students = {lam: trainable_copy(student, conv).to(device) for lam in lams}
+        gen = torch.Generator().manual_seed(cfg.seed)
+        val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
+        select_idx = val_subset(val_set, cfg.val_windows, cfg.seed + 1)
+        parent = {lam: origin.student_parent for lam in lams}
+        reports: dict[float, list[dict[str, Any]]] = {lam: [] for lam in lams}
         for n, k in enumerate(round_schedule(teacher_card.steps, cfg.final_steps), start=1):
             dirs = {lam: round_dir(lam_dir(out, lam), n, k) for lam in lams}
             if all((d / "report.json").is_file() for d in dirs.values()):  # resume after it

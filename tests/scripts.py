@@ -1,0 +1,25 @@
+"""Importing a file of ``scripts/`` (not a package) as a module, for tests of its functions."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def load_script(name: str, monkeypatch: pytest.MonkeyPatch) -> ModuleType:
+    """``scripts/<name>.py`` as the module ``name``; ``sys.modules`` is restored after the
+    test (the scripts import their neighbours, so ``scripts/`` joins the path meanwhile)."""
+    path = SCRIPTS / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None, path
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+    monkeypatch.setitem(sys.modules, name, module)
+    spec.loader.exec_module(module)  # the scripts run only under __main__
+    return module
