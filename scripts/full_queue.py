@@ -258,18 +258,25 @@ def collect(runs: Path, results: Path) -> list[Path]:
     (``runs/<scene>/<role>/log.jsonl`` to ``results/<scene>/<role>_log.jsonl``, the
     progress table; a finished stage copies its own) and every finished distillation
     round's report (``runs/<scene>/<run>/round<n>-k<K>/report.json``, a lambda sweep's
-    ``<run>/lam<l>/...`` too, to ``results/<scene>/rounds/<run>/round<n>-k<K>.json``: the
-    distillation-fit section). Returns the copies made."""
+    ``<run>/lam<l>/...`` too, to ``results/<scene>/rounds/<run>/round<n>-k<K>.json``, and
+    the run's ``config.json`` beside them: the distillation-fit section). Returns the
+    copies made."""
     pairs = []
     for log in sorted(runs.glob("*/*/log.jsonl")):
         role = log.parent.name
         if role in ("teacher", "student"):
             pairs.append((log, results / log.parent.parent.name / f"{role}_log.jsonl"))
+    chains = set()
     for pattern in ("*/*/round*/report.json", "*/*/lam*/round*/report.json"):
         for rep in sorted(runs.glob(pattern)):
             rel = rep.parent.relative_to(runs)  # <scene>/<run>[/lam<l>]/round<n>-k<K>
             dest = results / rel.parts[0] / "rounds" / Path(*rel.parts[1:-1]) / f"{rel.name}.json"
             pairs.append((rep, dest))
+            chains.add(Path(*rel.parts[:2]))
+    for chain in sorted(chains):  # what each ran with (a sweep's: for all its lambdas)
+        if (runs / chain / "config.json").is_file():
+            dest = results / chain.parts[0] / "rounds" / chain.parts[1] / "config.json"
+            pairs.append((runs / chain / "config.json", dest))
     copied = []
     for src, dest in pairs:
         text = src.read_bytes()

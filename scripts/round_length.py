@@ -1,9 +1,10 @@
 """Does a distillation round still improve after its first few hundred iterations?
 
-The `full` preset ends a round after 5 val scores (every 100 iterations, on the round's
-256-window selection subset) without a 0.25% gain. Those scores move by about 0.5-1%
-from check to check with no trend once a round has run ~200 iterations (the nuScenes
-CPD chain's first rounds), so a round may run on because one score dipped by chance.
+The `full` preset ended a round after 5 val scores (every 100 iterations, on the round's
+256-window selection subset) without a 0.25% gain (3 since this script's results). Those
+scores move by about 0.5-1% from check to check with no trend once a round has run ~200
+iterations (the nuScenes CPD chain's first rounds), so a round may run on because one
+score dipped by chance.
 This runs one round (the teacher's K -> K/2): progressive distillation (the student
 started from the teacher: the round recipe CPD shares, at a fraction of its cost) or,
 with ``--method cpd --student``, a CPD round with its co-distilled teacher, for

@@ -205,10 +205,13 @@ def test_collect_copies_changed_pretraining_logs_and_round_reports(queue, tmp_pa
         (runs / rel).mkdir(parents=True)
         (runs / rel / "report.json").write_text(f'{{"run": "{rel}"}}')
     (runs / "eth/pd-exact/round02-k32").mkdir()
+    (runs / "eth/sweep-exact/config.json").write_text('{"distill_config": {}}')
+    (runs / "eth/teacher/config.json").write_text("{}")  # not a distillation run's
     rounds = results / "eth" / "rounds"
     assert queue.collect(runs, results) == [
         rounds / "pd-exact" / "round01-k64.json",
         rounds / "sweep-exact" / "lam0.5" / "round02-k32.json",
+        rounds / "sweep-exact" / "config.json",
     ]
     assert json.loads((rounds / "pd-exact" / "round01-k64.json").read_text()) == {
         "run": "eth/pd-exact/round01-k64"

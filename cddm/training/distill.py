@@ -866,9 +866,10 @@ PRESETS: dict[str, DistillConfig] = {
     "paper": DistillConfig(iterations=4000),
     # Rounds as long as val keeps improving (scored every 100 iterations, up to 4,000).
     # The learning rate still decays linearly over the 4,000: a round that stops after
-    # ~600 trains at ~85-100% of the peak rate, its EMA (and the pick of its best score)
-    # doing the averaging that a full decay would; whether a decay matched to the round's
-    # real length does better is for the val sweep to show.
+    # 400-1,400 iterations (400 at the fewest, patience 3 below) trains at ~65-100% of the
+    # peak rate, its EMA (and the pick of its best score) doing the averaging that a full
+    # decay would; a decay over the rounds' real length did no better on val
+    # (scripts/round_schedule_ab.sh, docs/results.md "Round learning-rate schedule").
     # A score counts as better when it is 0.25% below the last better one: without that,
     # eth's first CPD round went on past 1,100 iterations (~5 s each here) on gains of
     # 0.01-0.02% a check, where the rounds were planned at ~600 (above).

@@ -23,7 +23,10 @@ def test_the_fit_table_sets_the_chains_side_by_side(tmp_path: Path) -> None:
         _report(rounds / "cpd-exact" / f"round{n:02d}-k{k}.json", k, cpd, 0.6)
     _report(rounds / "sweep-exact" / "lam0" / "round01-k4.json", 4, {"student": 0.03}, 0.55)
     (rounds / "pd-exact" / "notes.json").write_text("{}")  # not a round report: ignored
+    record = {"distill_config": {"lam": 0.25}}
+    (rounds / "cpd-exact" / "config.json").write_text(json.dumps(record))
     lines = section(tmp_path)
+    assert any("| CPD (lambda 0.25) val |" in x for x in lines)  # what the chain ran with
     rows = [x for x in lines if x.startswith("| 4 |") or x.startswith("| 2 |")]
     assert rows == [
         "| 4 | 0.0100 | 0.0500 | 0.0020 | 0.0300 | 0.500 / 1.000 | 0.600 / 1.200 | 0.550 / 1.100 |",

@@ -419,17 +419,30 @@ def _headline(idx: ResultIndex, have: list[str]) -> list[str]:
     cost = cost_report([256, 16])["models"]
     enc = cost["16"]["encoder_params"]
     dec256, dec16 = cost["256"]["decoder_params"], cost["16"]["decoder_params"]
-    lines = ["", "### Headline", ""]
+    lines = [
+        "",
+        "### Headline",
+        "",
+        "(The paper's abstract states 96.2% / 95.5% for its 4-step CDDM; its Table III gives",
+        "the ratios set beside ours below.)",
+        "",
+    ]
     for s in have + (["avg"] if len(have) == len(SCENES) else []):
         b = _pair(idx, s, "Baseline", 128)
         for k in (4, 2):
             v = _pair(idx, s, "CDDM", k)
             if b is None or v is None:
                 continue
+            pb, pv = paper_value(s, "Baseline", 128), paper_value(s, "CDDM", k)
+            theirs = (
+                f"the paper's table, the same ratio: {pb[0] / pv[0]:.1%} / {pb[1] / pv[1]:.1%}"
+                if pb is not None and pv is not None
+                else "the paper has no such cell"
+            )
             lines.append(
                 f"- {s}, CDDM H=16 K={k}: {v[0]:.3f} / {v[1]:.3f} m, i.e. accuracy "
                 f"{b[0] / v[0]:.1%} (ADE) / {b[1] / v[1]:.1%} (FDE) of our H=256 "
-                f"128-step baseline ({b[0]:.3f} / {b[1]:.3f}); paper: 96.2% / 95.5%."
+                f"128-step baseline ({b[0]:.3f} / {b[1]:.3f}); {theirs}."
             )
     lines += _verdict(idx, have)
     lines += _target_check(idx)

@@ -55,6 +55,14 @@ def _cell(value: float | None) -> str:
     return "–" if value is None else f"{value:.4f}"
 
 
+def _lam(run: Path) -> str:
+    """The run's lambda, from the configuration copied beside its reports."""
+    record = run / "config.json"
+    if not record.is_file():
+        return "lambda ?"
+    return f"lambda {json.loads(record.read_text())['distill_config']['lam']:g}"
+
+
 def scene_lines(scene: str, rounds: Path) -> list[str]:
     """One scene's table (empty when neither chain has a finished round)."""
     runs = {name: _rounds(rounds / rel) for name, rel in RUNS.items()}
@@ -66,7 +74,8 @@ def scene_lines(scene: str, rounds: Path) -> list[str]:
         "minFDE20 of the round's student)",
         "",
         "| K | PD: student vs itself | CPD: student vs H=256 | CPD: H=256 vs itself | "
-        "lambda 0: student vs H=256 | PD val | CPD (lambda 0.5) val | lambda 0 val |",
+        f"lambda 0: student vs H=256 | PD val | CPD ({_lam(rounds / RUNS['cpd'])}) val | "
+        "lambda 0 val |",
         "|---|---|---|---|---|---|---|---|",
     ]
     ratios = []
@@ -96,6 +105,8 @@ def section(results_root: Path) -> list[str]:
     body = [line for s in scenes for line in scene_lines(s, results_root / "full" / s / "rounds")]
     if not body:
         return []
+    machine = results_root / "full" / "machine.json"
+    where = json.loads(machine.read_text()) if machine.is_file() else {}
     return [
         "### Distillation fit (val)",
         "",
@@ -103,10 +114,10 @@ def section(results_root: Path) -> list[str]:
         "them to `results/full/<scene>/rounds/`). With the exact target every chain regresses",
         "the same quantity, so the losses compare: PD's student against its own previous round,",
         "the CPD chain's student against the co-distilled H=256 teacher's two half-steps (its",
-        "total also holds the data term, lambda 0.5), that teacher against its own previous",
-        "round, and the exact-target sweep's lambda = 0 student against the same H=256 teachers.",
-        "Val: the round's student on the chain's selection subset (the same windows for every",
-        "chain of a scene). Machine: AMD EPYC, one torch thread per run beside another.",
+        "total also holds the data term), that teacher against its own previous round, and the",
+        "exact-target sweep's lambda = 0 student against the same H=256 teachers. Val: the",
+        "round's student on the chain's selection subset (the same windows for every chain of",
+        f"a scene). Machine: {where.get('cpu', 'not recorded')}, {where.get('cores', '?')} cores.",
         "",
         *body,
     ]
