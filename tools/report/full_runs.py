@@ -66,13 +66,15 @@ def full_runs_section(results_root: Path) -> list[str]:
         return []
     machine = root / "machine.json"
     where = json.loads(machine.read_text()) if machine.is_file() else {}
+    teacher = get_preset("full").teacher
     return [
         "",
         "## Paper-budget runs (`full` preset, issue 11)",
         "",
-        "`SCENE=<s> scripts/run_full_cpu.sh` (90 epochs over every training window, early",
-        "stopping after 20 epochs without a better val score), two scenes at a time with one",
-        "torch thread each; val = minADE20 / minFDE20 at K=8 on the fixed val subset (selection",
+        f"`SCENE=<s> scripts/run_full_cpu.sh` ({teacher.epochs} epochs over every training "
+        f"window, early stopping after {teacher.patience} epochs without a better val score),",
+        "two scenes at a time with one torch thread each; val = minADE20 / minFDE20 at "
+        f"K={teacher.val_steps} on the fixed val subset (selection",
         "only; test numbers come when a model is done). Minutes per epoch include the val",
         f"metric. Machine: {where.get('cpu', 'not recorded')}, {where.get('cores', '?')} cores.",
         "",
