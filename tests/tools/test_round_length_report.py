@@ -67,4 +67,9 @@ def test_the_section_sets_the_kept_estimates_side_by_side(tmp_path: Path) -> Non
     )
     header = next(line for line in section(tmp_path) if line.startswith("| round |"))
     assert header.count("patience 3: stops") == 1 and "patience 2 vs 3" in header
-    assert any("(patience 3, 0.25% minimum gain)" in line for line in section(tmp_path))
+    assert "Rounds whose preset had patience 3, 0.25% minimum gain:" in section(tmp_path)
+    # beside a file from before the field (patience 5 then): a table for each rule
+    (tmp_path / "b.json").write_text(json.dumps(res))
+    lines = section(tmp_path)
+    headers = [line for line in lines if line.startswith("| round |")]
+    assert len(headers) == 2 and "patience 3 vs 5" in headers[0] and "2 vs 3" in headers[1]

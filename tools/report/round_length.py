@@ -49,36 +49,53 @@ def section(root: Path) -> list[str]:
     files = sorted(root.glob("*.json"))
     if not files:
         return []
-    first = json.loads(files[0].read_text())
-    patience, delta = ran_with(first)
-    shown = (*(p for p in PATIENCES if p != patience), patience)
+    loaded = [json.loads(f.read_text()) for f in files]
+    first = loaded[0]
+    where = first.get("machine", {}).get("cpu", "not recorded")
     lines = [
         "### Round length (val)",
         "",
         "`python scripts/round_length.py --teacher CKPT [--method cpd --student CKPT]`: one",
         "distillation round run for "
-        f"{first['iterations']:,} iterations whatever its stop rule says (the `full` preset's",
-        "rate schedule), its EMA student kept at every check (every "
+        f"{first['iterations']:,} iterations whatever its stop rule says (the "
+        f"`{first.get('preset', 'full')}`",
+        "preset's rate schedule), its EMA student kept at every check (every "
         f"{first['every']} iterations) and scored twice:",
         f"on the round's {first['selection_windows']}-window selection subset, what the stop "
         "rule sees, and on",
         f"{first['estimate_windows']:,} other val windows over {first['seeds']} seeds, an "
         "estimate of the student's quality",
-        "(minADE20 + minFDE20, m). The stop rule the rounds ran with (patience "
-        f"{patience}, {delta:.2%} minimum gain) and",
-        "shorter patiences are replayed on the selection scores; each kept student's estimate",
-        "is read off. Each round starts from the models of the round directory named:",
+        "(minADE20 + minFDE20, m). The stop rule the rounds ran with and shorter patiences",
+        "are replayed on the selection scores; each kept student's estimate is read off.",
+        "Each round starts from the models of the round directory named:",
         "`runs/round_schedule/cap4000/` is the PD chain of the schedule A/B above (the shipped",
         "pedestrian model, `cpu` preset), `runs/full/nuscenes/cpd-exact/` the nuScenes CPD",
-        "chain. Val only. Machine: AMD EPYC, 1 torch thread, beside the training queue.",
+        f"chain. Val only. Machine: {where}, {first.get('threads', '?')} torch thread each, beside",
+        "the training queue.",
+    ]
+    for rule in sorted({ran_with(r) for r in loaded}, reverse=True):
+        lines += ["", *_table([r for r in loaded if ran_with(r) == rule], *rule)]
+    lines += [
+        "",
+        "Estimates are means over the seeds (± their spread); a kept student's estimate",
+        "that differs from another's by less than that spread is not a measured difference.",
+        "",
+    ]
+    return lines
+
+
+def _table(loaded: list[dict[str, Any]], patience: int, delta: float) -> list[str]:
+    """The rounds that ran under one stop rule: each patience's stop and kept estimate."""
+    shown = (*(p for p in PATIENCES if p != patience), patience)
+    lines = [
+        f"Rounds whose preset had patience {patience}, {delta:.2%} minimum gain:",
         "",
         "| round | estimate at 100 / 300 / 600 / last | best estimate (iteration) | "
         + " | ".join(f"patience {p}: stops, keeps" for p in shown)
         + f" | patience {shown[-2]} vs {patience} | wall time |",
         "|---|---|---|" + "---|" * len(shown) + "---|---|",
     ]
-    for f in files:
-        res = json.loads(f.read_text())
+    for res in loaded:
         rows = res["rows"]
         at = {r["iteration"]: r["estimate_score"] for r in rows}
         marks = [at.get(i) for i in (100, 300, 600)] + [rows[-1]["estimate_score"]]
@@ -86,7 +103,7 @@ def section(root: Path) -> list[str]:
         best = min(rows, key=lambda r: r["estimate_score"])
         cells, kept = [], {}
         for p in shown:
-            stop, row = kept_row(rows, p, ran_with(res)[1])
+            stop, row = kept_row(rows, p, delta)
             kept[p] = row["estimate_score"]
             cells.append(f"{stop}, {row['estimate_score']:.4f} (± {row['estimate_sd']:.4f})")
         diff = kept[shown[-2]] / kept[patience] - 1
@@ -95,12 +112,6 @@ def section(root: Path) -> list[str]:
             + " | ".join(cells)
             + f" | {diff:+.2%} | {res['wall_seconds'] / 60:.0f} min |"
         )
-    lines += [
-        "",
-        "Estimates are means over the seeds (± their spread); a kept student's estimate",
-        "that differs from another's by less than that spread is not a measured difference.",
-        "",
-    ]
     return lines
 
 
