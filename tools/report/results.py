@@ -165,7 +165,7 @@ def _plot_val_curves(root: Path, out_png: Path) -> bool:
     return save_figure(fig, out_png, drawn)
 
 
-def _header(machine: dict[str, Any], gpu_runs: bool) -> list[str]:
+def _header(machine: dict[str, Any]) -> list[str]:
     """Title, machine and the evaluation protocol."""
     return [
         "# Results",
@@ -177,12 +177,8 @@ def _header(machine: dict[str, Any], gpu_runs: bool) -> list[str]:
         "",
         f"Machine of the `cpu` preset's tables: {machine.get('cpu', '?')}, "
         f"{machine.get('cores', '?')} cores, torch {machine.get('torch', '?')}, "
-        f"{machine.get('threads', '?')} threads; each later section states its own. "
-        + (
-            "Some sections hold GPU runs (`results/gpu/`)."
-            if gpu_runs
-            else "No GPU run exists: every number below is from a CPU."
-        ),
+        f"{machine.get('threads', '?')} threads; each later section states its own, and a "
+        "number is from a CPU unless its section names a GPU.",
         "",
         "Protocol: leave-one-out ETH-UCY; train on the scene's train split, checkpoint chosen",
         "on its val split (val minADE20+minFDE20, DDIM at the preset's val steps), test split",
@@ -502,7 +498,7 @@ def write_results(results_root: Path, out: Path) -> Path:
     cpu = results_root / "cpu"
     out.parent.mkdir(parents=True, exist_ok=True)  # the figures go beside it
     idx = ResultIndex.open(cpu)
-    lines = _header(_load(cpu / "machine.json") or {}, (results_root / "gpu").is_dir())
+    lines = _header(_load(cpu / "machine.json") or {})
     lines += _pretrained_table(idx)
     lines += _pretrained_average(idx)
     lines += _baseline_target(idx)
