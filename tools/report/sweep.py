@@ -129,6 +129,14 @@ def sweep_section(results_root: Path) -> list[str]:
     veh = _table(idx, ("nuscenes",), "### Vehicles: nuScenes val (its own sweep)")
     if not ped and not veh:
         return []
+    windows = sorted(
+        {
+            e.windows_evaluated
+            for e in idx.entries
+            if e.split == "val" and e.run.startswith("sweep-")
+        }
+    )
+    counted = " or ".join(f"{w:,}" for w in windows) or "–"
     return [
         "",
         "## CPD's target and lambda chosen on val (`full` preset)",
@@ -136,7 +144,7 @@ def sweep_section(results_root: Path) -> list[str]:
         "`scripts/run_val_sweep.sh` (nuScenes: `STAGE=sweep scripts/run_nuscenes_full.sh`): the",
         "co-distilled CPD chain (exact target, lambda 0.5), then one student per target x lambda",
         "on that chain's teachers, each round at K = 4 and 2 evaluated on val (minADE20 /",
-        "minFDE20, m, 512 val windows). The rule, fixed before any result: the lowest val",
+        f"minFDE20, m, {counted} val windows). The rule, fixed before any result: the lowest val",
         f"minFDE20 at K = {CHOICE_STEPS} averaged over the scenes; a tie within 1 mm goes to the",
         "lower minADE20, then the smaller lambda. The test split plays no part.",
         *ped,
