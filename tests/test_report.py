@@ -338,6 +338,7 @@ def test_the_sweep_section_shows_every_configuration_and_the_choice(tmp_path: Pa
     assert "| exact | 0.25 | 2 | 0.202 / 0.400 |" in text
     assert "| paper | 0.75 | 2 | " in text and text.count(" – |") == 4  # zara2, average: K=4, 2
     assert "not yet (7 of 8" in text and "Vehicles" not in text
+    assert "minFDE20, m, 10 val windows)" in text  # as the results say
     res = _eval([4, 2], 0.2)
     name = run_name("paper", 0.75)
     _put(full, f"zara2/{name}.json", res, name, split="val")
