@@ -633,3 +633,17 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     )
     assert ": NOT met;" in ahead[1] and "PD 0.270 / 0.460 (-0.010 / +0.040 m)" in ahead[1]
     assert (tmp_path / "docs" / "full_test_steps.png").is_file()
+
+
+def test_every_heading_of_the_page_follows_a_blank_line() -> None:
+    from tools.report.results import spaced
+
+    assert spaced(["# A", "text", "### B", "", "## C", "x"]) == [
+        "# A",
+        "text",
+        "",
+        "### B",
+        "",
+        "## C",
+        "x",
+    ]

@@ -522,5 +522,16 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += round_schedule_section(results_root / "full" / "round_schedule")
     lines += round_length_section(results_root / "full" / "round_length")
     lines += nuscenes_section(results_root, out.parent)
-    out.write_text("\n".join(lines) + "\n")
+    out.write_text("\n".join(spaced(lines)) + "\n")
+    return out
+
+
+def spaced(lines: list[str]) -> list[str]:
+    """The page's lines with a blank line before every heading (sections are joined as
+    they come, and some do not start with one)."""
+    out: list[str] = []
+    for line in lines:
+        if line.startswith("#") and out and out[-1] != "":
+            out.append("")
+        out.append(line)
     return out
