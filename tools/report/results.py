@@ -530,8 +530,11 @@ def spaced(lines: list[str]) -> list[str]:
     """The page's lines with a blank line before every heading (sections are joined as
     they come, and some do not start with one)."""
     out: list[str] = []
+    fenced = False  # inside a code block a "#" is not a heading
     for line in lines:
-        if line.startswith("#") and out and out[-1] != "":
+        if line.startswith("```"):
+            fenced = not fenced
+        if not fenced and line.startswith("#") and out and out[-1] != "":
             out.append("")
         out.append(line)
     return out
