@@ -284,7 +284,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
         teachers_from=Path(args.teachers_from) if args.teachers_from else None,
         keep_stop_rule=_keeps_stop_rule(args),
     )
-    summary = {"config": cfg.to_dict(), "rounds": reports, "teachers_from": args.teachers_from}
+    ran = _ran_with(Path(args.out))  # a resumed run's kept stop rule, not this command's
+    summary = {"config": ran, "rounds": reports, "teachers_from": args.teachers_from}
     (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(
         json.dumps(
@@ -292,6 +293,11 @@ def cmd_distill(args: argparse.Namespace) -> int:
         )
     )
     return 0
+
+
+def _ran_with(out: Path) -> dict[str, Any]:
+    """The distillation configuration a run directory's record holds (what it ran with)."""
+    return dict(json.loads((out / "config.json").read_text())["distill_config"])
 
 
 def _keeps_stop_rule(args: argparse.Namespace) -> bool:
@@ -323,8 +329,9 @@ def _distill_lambdas(
         device=args.device,
         keep_stop_rule=_keeps_stop_rule(args),
     )
+    ran = _ran_with(Path(args.out))
     for lam, reps in reports.items():
-        summary = {"config": {**cfg.to_dict(), "lam": lam}, "rounds": reps}
+        summary = {"config": {**ran, "lam": lam}, "rounds": reps}
         path = Path(args.out) / f"lam{lam:g}" / "summary.json"
         path.write_text(json.dumps(summary, indent=2) + "\n")
     brief = {

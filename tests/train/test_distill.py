@@ -665,6 +665,18 @@ def test_cli_a_resumed_lambda_sweep_keeps_its_stop_rule_unless_told(
     assert main([*sweep, "--lams", "0,0.5"]) == 0  # resumed: nothing to change
     assert main([*sweep, "--lams", "0,0.5", "--round-patience", str(start + 4)]) == 0
     assert json.loads(record.read_text())["distill_config"]["round_patience"] == start + 4
+    summary = json.loads((tmp_path / "sw" / "lam0.5" / "summary.json").read_text())
+    assert summary["config"]["round_patience"] == start + 4 and summary["config"]["lam"] == 0.5
+    # the chain resumed under another preset patience keeps its own, and says so
+    chain = [*common, "--out", str(tmp_path / "a")]
+    with pytest.MonkeyPatch.context() as mp:
+        from cddm.training import distill as distill_module
+
+        smoke = distill_module.PRESETS["smoke"]
+        mp.setitem(distill_module.PRESETS, "smoke", replace(smoke, round_patience=start + 9))
+        assert main(chain) == 0
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["config"]["round_patience"] == start
     log = [json.loads(x) for x in (tmp_path / "sw" / "log.jsonl").read_text().splitlines()]
     assert [e["from_to"] for e in log if e["event"] == "stop_rule_changed"] == [
         {"round_patience": [start, start + 4], "round_min_delta": [0.0, 0.0]}
