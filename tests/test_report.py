@@ -648,3 +648,4 @@ def test_every_heading_of_the_page_follows_a_blank_line() -> None:
         "x",
     ]
     assert spaced(["```console", "$ a", "# a comment", "```"])[2] == "# a comment"
+    assert spaced(["a", "", "", "", "b"]) == ["a", "", "b"]

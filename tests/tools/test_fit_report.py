@@ -33,3 +33,5 @@ def test_the_fit_table_sets_the_chains_side_by_side(tmp_path: Path) -> None:
         "| 2 | 0.0200 | 0.1000 | 0.0020 | – | 0.500 / 1.000 | 0.600 / 1.200 | – |",
     ]
     assert lines[lines.index(rows[-1]) + 2].endswith(": K=4 5.0x, K=2 5.0x.")
+    # lambda 0 (0.55 / 1.10) against PD (0.5 / 1.0) where both have the round
+    assert lines[lines.index(rows[-1]) + 3].endswith("this subset): K=4 +10.0%.")

@@ -78,24 +78,34 @@ def scene_lines(scene: str, rounds: Path) -> list[str]:
         "lambda 0 val |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    ratios = []
+    ratios, versus = [], []
     for k in ks:
         pd, cpd, lam0 = (runs[n].get(k) for n in ("pd", "cpd", "lam0"))
         fit_pd, fit_cpd = _loss(pd, "student"), _loss(cpd, "student_teacher")
         fit_lam0 = _loss(lam0, "student")
         if fit_pd and fit_cpd:
             ratios.append((k, fit_cpd / fit_pd))
+        if pd is not None and lam0 is not None:
+            a, b = (sum(r["student_val"][m] for m in ("min_ade", "min_fde")) for r in (lam0, pd))
+            versus.append((k, a / b - 1))
         lines.append(
             f"| {k} | {_cell(fit_pd)} | {_cell(fit_cpd)} | {_cell(_loss(cpd, 'accelerate'))} | "
             f"{_cell(fit_lam0)} | {_val(pd)} | {_val(cpd)} | {_val(lam0)} |"
         )
+    if ratios or versus:
+        lines.append("")
     if ratios:
-        lines += [
-            "",
+        lines.append(
             "- The CPD student's fit loss against the H=256 teacher, over PD's against itself: "
             + ", ".join(f"K={k} {r:.1f}x" for k, r in ratios)
-            + ".",
-        ]
+            + "."
+        )
+    if versus:
+        lines.append(
+            "- Val, the lambda 0 student against PD's (minADE + minFDE, this subset): "
+            + ", ".join(f"K={k} {d:+.1%}" for k, d in versus)
+            + "."
+        )
     return [*lines, ""]
 
 

@@ -527,8 +527,8 @@ def write_results(results_root: Path, out: Path) -> Path:
 
 
 def spaced(lines: list[str]) -> list[str]:
-    """The page's lines with a blank line before every heading (sections are joined as
-    they come, and some do not start with one)."""
+    """The page's lines with a blank line before every heading and no runs of blank lines
+    (sections are joined as they come, and some do not start or end with one)."""
     out: list[str] = []
     fenced = False  # inside a code block a "#" is not a heading
     for line in lines:
@@ -536,5 +536,7 @@ def spaced(lines: list[str]) -> list[str]:
             fenced = not fenced
         if not fenced and line.startswith("#") and out and out[-1] != "":
             out.append("")
+        if not fenced and line == "" and out and out[-1] == "":
+            continue  # one blank line between blocks is enough
         out.append(line)
     return out
