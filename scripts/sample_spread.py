@@ -49,9 +49,10 @@ Candidate = tuple[str, int, Path | None, str]
 SWEEP_LAMS = (0.0, 0.25, 0.5, 0.75)  # scripts/run_val_sweep.sh's
 
 
-def candidates(scene: str) -> list[Candidate]:
-    """(label, K, checkpoint, precision) of every model compared: the `cpu` layout."""
-    pre, runs = ROOT / "runs/cpu" / scene, ROOT / "runs/distill" / scene
+def candidates(root: Path, scene: str) -> list[Candidate]:
+    """(label, K, checkpoint, precision) of every model compared: the `cpu` layout
+    (``root/cpu/<scene>`` pretrained, ``root/distill/<scene>`` distilled)."""
+    pre, runs = root / "cpu" / scene, root / "distill" / scene
     out: list[tuple[str, int, Path | None, str]] = [
         ("Baseline H=256", 128, pre / "teacher/best", "bf16"),
         ("DDIM H=16", 128, pre / "student/best", "fp32"),
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     ws = load_eval_windows(Path(os.environ[env]), dataset, args.scene, split)
     idx = window_subset(ws, args.max_windows)
     if args.layout == "cpu":
-        models = candidates(args.scene)
+        models = candidates(args.runs, args.scene)
         out = args.results / "cpu" / args.scene / "distill" / "spread.json"
     else:
         models = full_candidates(args.runs / "full" / args.scene)
