@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 from dataclasses import replace
 from importlib.metadata import entry_points
@@ -22,6 +23,7 @@ if TYPE_CHECKING:
     from cddm.training.data import TrainingData
 
 COMMAND_PLUGINS = "cddm.commands"
+PROGRESS_SUFFIX = ".partial"  # `cddm evaluate --out X` saves its progress in X.partial/
 """Entry-point group of subcommands other packages add (``service`` adds ``serve``), so
 that this library never imports the service built on it."""
 
@@ -188,6 +190,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     file = None if manifest is None else manifest_relative(manifest, Path(args.out))
     torch.set_num_threads(args.threads) if args.threads else None
     dataset = str((card.data or {}).get("dataset", "eth_ucy"))  # what the model was made for
+    # a long evaluation into --out saves its progress beside it, and a rerun continues
+    progress = None if args.out is None else Path(args.out + PROGRESS_SUFFIX)
     # nuScenes has one benchmark: the official samples of --split
     scene = "nuscenes" if dataset == "nuscenes" else _scene(dataset, args.scene)
     res = evaluate_checkpoint(
@@ -201,11 +205,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         max_windows=args.max_windows,
         precision=args.precision,
         device=args.device,
+        progress_dir=progress,
     )
     text = json.dumps(res, indent=2) + "\n"
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text)
+    if progress is not None:
+        shutil.rmtree(progress, ignore_errors=True)  # the result is written
     if manifest is not None and file is not None:
         method = entry_method(card.method, card.ablation)
         entries = entries_for_result(res, run=args.run, method=method, role=card.role, file=file)
@@ -487,7 +494,12 @@ def _add_evaluate(sub: Any) -> None:
     )
     p.add_argument("--device", default="cpu", help="where to sample: cpu (default) or cuda")
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--out", default=None, help="write the JSON here too")
+    p.add_argument(
+        "--out",
+        default=None,
+        help=f"write the JSON here too; progress is saved batch by batch in OUT{PROGRESS_SUFFIX}/"
+        " and a rerun with the same settings continues from it (removed once OUT is written)",
+    )
     p.add_argument(
         "--manifest",
         default=None,

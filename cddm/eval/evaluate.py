@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
@@ -21,6 +22,7 @@ from cddm.data import nuscenes
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet, load_windows
 from cddm.eval.metrics import best_of_n
+from cddm.eval.progress import Partial, Progress, fingerprint
 from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
 
@@ -81,14 +83,27 @@ def evaluate_windows(
     seed: int,
     batch_size: int = 256,
     precision: str = "fp32",
+    resume: Partial | None = None,
+    on_batch: Callable[[Partial], None] | None = None,
 ) -> dict[str, float]:
     """Mean best-of-N errors (metres) of ``model`` on windows ``idx`` (no rotation),
-    on the device the model is on (noise drawn on the CPU: the same on every device)."""
+    on the device the model is on (noise drawn on the CPU: the same on every device).
+
+    ``resume`` continues from the batches a stopped evaluation did (the same numbers
+    as an uninterrupted one); ``on_batch`` gets the progress after every batch."""
     model.eval()
     device = next(model.parameters()).device
     gen = torch.Generator().manual_seed(seed)
     ade, fde, joint = [], [], []
-    for start in range(0, len(idx), batch_size):
+    first, seconds = 0, 0.0
+    if resume is not None:
+        first, seconds = resume.windows, resume.seconds
+        if first != len(idx) and first % batch_size:
+            raise ValueError(f"progress of {first} windows is not whole batches of {batch_size}")
+        gen.set_state(resume.generator)
+        ade, fde, joint = [resume.min_ade], [resume.min_fde], [resume.joint_fde]
+    for start in range(first, len(idx), batch_size):
+        t0 = time.perf_counter()
         batch = collate(
             ws,
             idx[start : start + batch_size],
@@ -100,9 +115,13 @@ def evaluate_windows(
         with autocast(precision, device):
             pred = model.sample(batch, num_samples=num_samples, steps=steps, generator=gen)
         res = best_of_n(pred, batch.fut_pos)
-        ade.append(res.min_ade)
-        fde.append(res.min_fde)
-        joint.append(res.joint_fde)
+        ade.append(res.min_ade.cpu())
+        fde.append(res.min_fde.cpu())
+        joint.append(res.joint_fde.cpu())
+        seconds += time.perf_counter() - t0
+        if on_batch is not None:
+            done = (torch.cat(ade), torch.cat(fde), torch.cat(joint))
+            on_batch(Partial(*done, generator=gen.get_state(), seconds=seconds))
     return {
         "min_ade": float(torch.cat(ade).mean()),
         "min_fde": float(torch.cat(fde).mean()),
@@ -141,6 +160,18 @@ def load_eval_windows(root: Path, dataset: str, scene: str, split: str) -> Windo
     return load_windows(root, scene, split, full_only=True)
 
 
+class _Saver:
+    """Saves each batch's progress of one (K, seed) and keeps its sampling time."""
+
+    def __init__(self, progress: Progress | None, k: int, seed: int, seconds: float) -> None:
+        self.progress, self.k, self.seed, self.seconds = progress, k, seed, seconds
+
+    def __call__(self, part: Partial) -> None:
+        self.seconds = part.seconds
+        if self.progress is not None:
+            self.progress.save(self.k, self.seed, part)
+
+
 def evaluate_checkpoint(
     ckpt: Path,
     *,
@@ -154,19 +185,42 @@ def evaluate_checkpoint(
     precision: str = "fp32",
     batch_size: int = 256,
     device: str = "cpu",
+    progress_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Evaluate one checkpoint; returns a JSON-ready dict."""
+    """Evaluate one checkpoint; returns a JSON-ready dict.
+
+    With ``progress_dir``, every batch's progress is saved there and a rerun continues
+    from it (see :mod:`cddm.eval.progress`); the caller removes it once done."""
     model, card = checkpoint.load_checkpoint(ckpt)
     model.to(device)
     dataset = str((card.data or {}).get("dataset", "eth_ucy"))
     ws = load_eval_windows(data_root, dataset, scene, split)
     idx = window_subset(ws, max_windows)
+    progress = None
+    if progress_dir is not None:
+        settings = fingerprint(
+            weights_sha256=card.weights_sha256,
+            dataset=dataset,
+            scene=scene,
+            split=split,
+            idx=idx,
+            num_samples=num_samples,
+            batch_size=batch_size,
+            precision=precision,
+            device=device,
+        )
+        progress = Progress(progress_dir, settings)
     results: dict[str, Any] = {}
+    resumed: list[dict[str, int]] = []
     t0 = time.perf_counter()
     for k in steps:
         per_seed: dict[str, list[float]] = {m: [] for m in METRICS}
-        tk = time.perf_counter()
+        seconds = 0.0
         for seed in seeds:
+            start = None if progress is None else progress.load(k, seed)
+            saver = _Saver(progress, k, seed, 0.0 if start is None else start.seconds)
+            if start is not None:
+                resumed.append({"k": k, "seed": seed, "windows": start.windows})
             res = evaluate_windows(
                 model,
                 ws,
@@ -176,11 +230,14 @@ def evaluate_checkpoint(
                 seed=seed,
                 batch_size=batch_size,
                 precision=precision,
+                resume=start,
+                on_batch=saver,
             )
+            seconds += saver.seconds
             for m in METRICS:
                 per_seed[m].append(res[m])
         results[str(k)] = {m: summarise(v) for m, v in per_seed.items()}
-        results[str(k)]["seconds"] = time.perf_counter() - tk
+        results[str(k)]["seconds"] = seconds  # sampling time, summed over restarts
     return {
         "checkpoint": {
             "path": str(ckpt),
@@ -202,5 +259,6 @@ def evaluate_checkpoint(
         "windows_evaluated": len(idx),
         "subset": "all" if len(idx) == len(ws) else f"first {len(idx)} of a seed-0 permutation",
         "results": results,
-        "seconds": time.perf_counter() - t0,
+        "seconds": time.perf_counter() - t0,  # this process's wall time
+        "resumed": resumed,  # the (K, seed) continued from saved progress, and from where
     }

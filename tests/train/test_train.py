@@ -14,6 +14,7 @@ import torch
 from cddm.cli import main
 from cddm.data.features import collate
 from cddm.eval.evaluate import evaluate_checkpoint
+from cddm.eval.progress import Progress
 from cddm.store import checkpoint
 from cddm.store.card import Card
 from cddm.training import state as run_state
@@ -200,6 +201,57 @@ def test_evaluate_checkpoint_reports_seeds_and_windows(
         tmp_path / "ck", data_root=synthetic_root, scene="eth", steps=[2], seeds=[0], num_samples=20
     )
     assert r20["results"]["2"]["min_ade"]["mean"] < r1["results"]["2"]["min_ade"]["mean"]
+
+
+def test_a_stopped_evaluation_resumes_to_the_same_numbers(
+    tmp_path: Path, tiny_model, synthetic_root, monkeypatch
+) -> None:
+    checkpoint.save_checkpoint(
+        tmp_path / "ck", tiny_model, Card(role="teacher", steps=8, method="pretrain")
+    )
+    args = dict(data_root=synthetic_root, scene="eth", steps=[2, 1], seeds=[0, 1], num_samples=3)
+    args |= dict(max_windows=14, batch_size=4)  # 4 batches per (K, seed)
+    whole = evaluate_checkpoint(tmp_path / "ck", **args)
+    assert whole["resumed"] == []
+    saves, real_save = [], Progress.save
+
+    def dies_on_the_sixth_save(self, k, seed, part) -> None:
+        saves.append((k, seed, part.windows))
+        if len(saves) == 6:
+            raise KeyboardInterrupt  # the process is killed mid-way through K=2, seed 1
+        real_save(self, k, seed, part)
+
+    where = tmp_path / "progress"
+    monkeypatch.setattr(Progress, "save", dies_on_the_sixth_save)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate_checkpoint(tmp_path / "ck", progress_dir=where, **args)
+    assert saves[-1] == (2, 1, 8)
+    monkeypatch.setattr(Progress, "save", real_save)
+    again = evaluate_checkpoint(tmp_path / "ck", progress_dir=where, **args)
+    # seed 0 of K=2 was done: nothing of it is sampled again; seed 1 goes on after 1 batch
+    resumed = [{"k": 2, "seed": 0, "windows": 14}, {"k": 2, "seed": 1, "windows": 4}]
+    assert again["resumed"] == resumed
+    for k in ("2", "1"):
+        for m in ("min_ade", "min_fde", "joint_fde"):
+            assert again["results"][k][m]["per_seed"] == whole["results"][k][m]["per_seed"]
+    # progress made under other settings is refused, naming the setting
+    with pytest.raises(ValueError, match="num_samples=3"):
+        evaluate_checkpoint(tmp_path / "ck", progress_dir=where, **(args | {"num_samples": 5}))
+    # through the CLI: the progress lies beside --out until the result is written
+    out = tmp_path / "res.json"
+    ev = ["evaluate", "--checkpoint", str(tmp_path / "ck"), "--data-root", str(synthetic_root)]
+    ev += ["--scene", "eth", "--steps", "2,1", "--seeds", "0", "--num-samples", "3"]
+    ev += ["--max-windows", "14", "--out", str(out)]
+    monkeypatch.setattr(Progress, "save", dies_on_the_sixth_save)
+    saves.clear()
+    saves.extend([None] * 4)  # one batch per K: K=2 is saved, the process dies in K=1
+    with pytest.raises(KeyboardInterrupt):
+        main(ev)
+    assert (tmp_path / "res.json.partial").is_dir() and not out.exists()
+    monkeypatch.setattr(Progress, "save", real_save)
+    assert main(ev) == 0
+    assert json.loads(out.read_text())["resumed"] == [{"k": 2, "seed": 0, "windows": 14}]
+    assert not (tmp_path / "res.json.partial").exists()
 
 
 def test_cli_reports_a_missing_data_root(tmp_path: Path, capsys) -> None:
