@@ -3,8 +3,10 @@
 For each step count K and each sampling seed, every window is sampled N times
 with K-step DDIM; minADE_N / minFDE_N (community convention: minimum over
 samples taken separately) and the joint FDE (FDE of the min-ADE sample) are
-averaged over windows, then mean and spread are reported over seeds. No
-dataset-specific rescaling; the model is in eval mode (dropout off).
+averaged over windows, then mean and spread are reported over seeds, beside
+``window_se``: the standard error of a seed's mean over the windows evaluated (its
+mean over seeds), which more seeds do not shrink. No dataset-specific rescaling;
+the model is in eval mode (dropout off).
 """
 
 from __future__ import annotations
@@ -163,11 +165,13 @@ def load_eval_windows(root: Path, dataset: str, scene: str, split: str) -> Windo
 class _Saver:
     """Saves each batch's progress of one (K, seed) and keeps its sampling time."""
 
-    def __init__(self, progress: Progress | None, k: int, seed: int, seconds: float) -> None:
-        self.progress, self.k, self.seed, self.seconds = progress, k, seed, seconds
+    def __init__(self, progress: Progress | None, k: int, seed: int, start: Partial | None) -> None:
+        self.progress, self.k, self.seed = progress, k, seed
+        self.last = start  # after the last batch: every window's errors
+        self.seconds = 0.0 if start is None else start.seconds
 
     def __call__(self, part: Partial) -> None:
-        self.seconds = part.seconds
+        self.last, self.seconds = part, part.seconds
         if self.progress is not None:
             self.progress.save(self.k, self.seed, part)
 
@@ -215,10 +219,11 @@ def evaluate_checkpoint(
     t0 = time.perf_counter()
     for k in steps:
         per_seed: dict[str, list[float]] = {m: [] for m in METRICS}
+        window_se: dict[str, list[float]] = {m: [] for m in METRICS}
         seconds = 0.0
         for seed in seeds:
             start = None if progress is None else progress.load(k, seed)
-            saver = _Saver(progress, k, seed, 0.0 if start is None else start.seconds)
+            saver = _Saver(progress, k, seed, start)
             if start is not None:
                 resumed.append({"k": k, "seed": seed, "windows": start.windows})
             res = evaluate_windows(
@@ -236,7 +241,13 @@ def evaluate_checkpoint(
             seconds += saver.seconds
             for m in METRICS:
                 per_seed[m].append(res[m])
+                if saver.last is not None and saver.last.windows > 1:
+                    errors = getattr(saver.last, m)
+                    window_se[m].append(float(errors.std() / errors.numel() ** 0.5))
         results[str(k)] = {m: summarise(v) for m, v in per_seed.items()}
+        for m, se in window_se.items():  # which windows were drawn: more seeds do not shrink it
+            if se:
+                results[str(k)][m]["window_se"] = statistics.fmean(se)
         results[str(k)]["seconds"] = seconds  # sampling time, summed over restarts
     return {
         "checkpoint": {

@@ -192,6 +192,8 @@ def test_evaluate_checkpoint_reports_seeds_and_windows(
     ade = res["results"]["2"]["min_ade"]
     assert len(ade["per_seed"]) == 3 and ade["std"] > 0
     assert ade["mean"] == pytest.approx(sum(ade["per_seed"]) / 3)
+    # the standard error over the windows: positive, below the mean error itself
+    assert 0 < ade["window_se"] < ade["mean"]
     # More samples can only lower the best-of-N error (same seed, nested draws are not
     # guaranteed, so compare N=1 against N=20 on average).
     r1 = evaluate_checkpoint(
@@ -234,6 +236,7 @@ def test_a_stopped_evaluation_resumes_to_the_same_numbers(
     for k in ("2", "1"):
         for m in ("min_ade", "min_fde", "joint_fde"):
             assert again["results"][k][m]["per_seed"] == whole["results"][k][m]["per_seed"]
+            assert again["results"][k][m]["window_se"] == whole["results"][k][m]["window_se"]
     # progress made under other settings is refused, naming the setting
     with pytest.raises(ValueError, match="num_samples=3"):
         evaluate_checkpoint(tmp_path / "ck", progress_dir=where, **(args | {"num_samples": 5}))
