@@ -500,13 +500,16 @@ def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path
     test = results / "full" / "nuscenes" / "test"
     test.mkdir(parents=True)
     # CDDM at K=2 inside the paper's row, at K=4 outside it; the teacher at 128 inside
-    (test / "cddm-k2.json").write_text(json.dumps(_eval([2], 0.3)))  # 0.302 / 0.6
+    k2 = _eval([2], 0.3)  # 0.302 / 0.6
+    for m, se in (("min_ade", 0.0123), ("min_fde", 0.0234)):
+        k2["results"]["2"][m]["window_se"] = se
+    (test / "cddm-k2.json").write_text(json.dumps(k2))
     (test / "cddm-k4.json").write_text(json.dumps(_eval([4], 0.58)))  # 0.584 / 1.16
     (test / "baseline-k128.json").write_text(json.dumps(_eval([128], 0.2)))  # 0.328 / 0.4
     text = write_results(results, out).read_text()
     assert (
-        "| CDDM (H=16) | 2 | 0.69 / 0.96 | 0.302 / 0.600 | 10 of 364 | <= 0.69 / 0.96: met |"
-        in text
+        "| CDDM (H=16) | 2 | 0.69 / 0.96 | 0.302 / 0.600 (± 0.012 / 0.023) | 10 of 364 | 3 | "
+        "0.0 min | <= 0.69 / 0.96: met |" in text
     )
     assert "| CDDM (H=16) | 4 | 0.59 / 0.95 | 0.584 / 1.160 |" in text and "NOT met" in text
     assert "| Baseline (H=256) | 128 | 0.47 / 0.76 | 0.328 / 0.400 |" in text

@@ -53,21 +53,28 @@ def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
         "",
         "`scripts/run_nuscenes_full.sh` (the `full` preset on this CPU; queued by "
         "`scripts/full_queue.py`). minADE20 / minFDE20 in metres on the official test "
-        "samples.",
+        "samples, mean over the sampling seeds; ± the standard error over the windows "
+        "evaluated (what drawing other windows would move; more seeds do not shrink it). "
+        "Sampling time: one torch thread, beside the queue's other job. Machine: AMD EPYC, "
+        "2 cores.",
         "",
-        "| method | K | paper | ours | windows | goal |",
-        "|---|---|---|---|---|---|",
+        "| method | K | paper | ours | windows | seeds | sampling time | goal |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for run, k, method in ROWS:
         paper = paper_value("nuscenes", method, k)
         res = stage_result(test, run, k)
-        cell, windows, goal = "not run yet", "–", "–"
+        cell, windows, seeds, wall, goal = "not run yet", "–", "–", "–", "–"
         target = TARGETS.get((run, k))
         if res is not None:
             r = res["results"][str(k)]
             ade, fde = r["min_ade"]["mean"], r["min_fde"]["mean"]
             cell = f"{ade:.3f} / {fde:.3f}"
+            if "window_se" in r["min_ade"]:
+                cell += f" (± {r['min_ade']['window_se']:.3f} / {r['min_fde']['window_se']:.3f})"
             windows = f"{res['windows_evaluated']:,} of {res['windows_total']:,}"
+            seeds = str(len(r["min_ade"]["per_seed"]))
+            wall = f"{r['seconds'] / 60:.1f} min"
             if target:
                 ok = ade <= target[0] and fde <= target[1]
                 goal = f"<= {target[0]:.2f} / {target[1]:.2f}: {'met' if ok else 'NOT met'}"
@@ -75,13 +82,14 @@ def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
             goal = f"<= {target[0]:.2f} / {target[1]:.2f}: not measured yet"
         p = f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "–"
         size = 256 if run == "baseline" else 16
-        lines.append(f"| {method} (H={size}) | {k} | {p} | {cell} | {windows} | {goal} |")
+        row = f"| {method} (H={size}) | {k} | {p} | {cell} | {windows} | {seeds} | {wall} |"
+        lines.append(f"{row} {goal} |")
     cv_path = results_root / "cv_baseline.json"
     if cv_path.is_file():  # scripts/cv_baseline.py: a floor every model must beat
         cv = json.loads(cv_path.read_text())["nuscenes"]["test"]
         lines.append(
             f"| Constant velocity (no parameters, one future) | – | – | "
-            f"{cv['ade']:.3f} / {cv['fde']:.3f} | {cv['windows']:,} | – |"
+            f"{cv['ade']:.3f} / {cv['fde']:.3f} | {cv['windows']:,} | – | – | – |"
         )
     if docs is not None and _plot(test, docs / "nuscenes_steps.png"):
         lines += ["", "![nuScenes accuracy against steps](nuscenes_steps.png)"]
