@@ -603,8 +603,11 @@ def test_round_schedule_section_compares_each_cap_with_the_preset(tmp_path: Path
 def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     from tools.report.full_test import full_test_section
 
-    def result(ade: float, fde: float, ks: tuple[int, ...], n: int = 100) -> str:
+    def result(ade: float, fde: float, ks: tuple[int, ...], n: int = 100, se: bool = False) -> str:
         res = {str(k): {"min_ade": {"mean": ade}, "min_fde": {"mean": fde}} for k in ks}
+        if se:  # the teacher's: the average's is sqrt(5 x 0.01^2) / 5 = 0.0045 (FDE 0.0089)
+            for r in res.values():
+                r["min_ade"]["window_se"], r["min_fde"]["window_se"] = 0.01, 0.02
         return json.dumps({"results": res, "windows_evaluated": n, "windows_total": 400})
 
     lines = full_test_section(tmp_path)
@@ -613,7 +616,7 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     for scene in SCENES:
         test = tmp_path / "full" / scene / "test"
         test.mkdir(parents=True)
-        (test / "baseline-k128.json").write_text(result(0.25, 0.44, (128,), n=256))
+        (test / "baseline-k128.json").write_text(result(0.25, 0.44, (128,), n=256, se=True))
         (test / "ddim.json").write_text(result(0.30, 0.55, (4, 2)))
         for k in (4, 2):
             (test / f"pd-k{k}.json").write_text(result(0.27, 0.46, (k,)))
@@ -624,7 +627,8 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     text = "\n".join(lines)
     assert "| eth | ours Baseline | 0.250 / 0.440 | – |" in text
     assert "| 256 of 400 |" in text and "| average | ours CDDM |" in text
-    assert "- Teacher H=256 at 128 steps <= 0.26 / 0.46, ours 0.250 / 0.440: met." in lines
+    teacher = "- Teacher H=256 at 128 steps <= 0.26 / 0.46, ours 0.250 / 0.440"
+    assert f"{teacher} (± 0.004 / 0.009 over the windows): met." in lines
     assert "- CDDM H=16 at K=4 <= 0.27 / 0.47, ours 0.260 / 0.450: met." in lines
     assert "- CDDM H=16 at K=2 <= 0.28 / 0.49, ours 0.260 / 0.500: NOT met." in lines
     retention = next(line for line in lines if line.startswith("- Retention"))

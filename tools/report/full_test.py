@@ -55,6 +55,24 @@ def _pair(root: Path, scene: str, run: str, k: int) -> Pair | None:
     return r["min_ade"]["mean"], r["min_fde"]["mean"]
 
 
+def _window_se(root: Path, scene: str, run: str, k: int) -> Pair | None:
+    """The standard error over the windows of :func:`_pair`'s cell (the average's: of a
+    mean of five independent scenes), where every result records it."""
+    if scene == "avg":
+        cells = [_window_se(root, s, run, k) for s in SCENES]
+        if any(c is None for c in cells):
+            return None
+        return (
+            sum(c[0] ** 2 for c in cells if c is not None) ** 0.5 / len(cells),
+            sum(c[1] ** 2 for c in cells if c is not None) ** 0.5 / len(cells),
+        )
+    res = stage_result(root / scene / "test", run, k)
+    if res is None or "window_se" not in res["results"][str(k)]["min_ade"]:
+        return None
+    r = res["results"][str(k)]
+    return r["min_ade"]["window_se"], r["min_fde"]["window_se"]
+
+
 def _fmt(v: Pair | None) -> str:
     return "–" if v is None else f"{v[0]:.3f} / {v[1]:.3f}"
 
@@ -63,20 +81,23 @@ def _fmt_paper(v: Pair | None) -> str:  # published to two decimals
     return "–" if v is None else f"{v[0]:.2f} / {v[1]:.2f}"
 
 
-def _at_most(v: Pair | None, goal: Pair) -> str:
+def _at_most(v: Pair | None, goal: Pair, se: Pair | None = None) -> str:
     head = f"<= {goal[0]:.2f} / {goal[1]:.2f}"
     if v is None:
         return f"{head}: not measured yet"
     ok = v[0] <= goal[0] and v[1] <= goal[1]
-    return f"{head}, ours {_fmt(v)}: {'met' if ok else 'NOT met'}"
+    spread = "" if se is None else f" (± {se[0]:.3f} / {se[1]:.3f} over the windows)"
+    return f"{head}, ours {_fmt(v)}{spread}: {'met' if ok else 'NOT met'}"
 
 
 def _targets(root: Path) -> list[str]:
     teacher = _pair(root, "avg", "baseline", 128)
     lines = ["", "Targets (five-scene test averages):", ""]
-    lines.append(f"- Teacher H=256 at 128 steps {_at_most(teacher, TEACHER_TARGET)}.")
+    se = _window_se(root, "avg", "baseline", 128)
+    lines.append(f"- Teacher H=256 at 128 steps {_at_most(teacher, TEACHER_TARGET, se)}.")
     for k, goal in CDDM_TARGETS.items():
-        lines.append(f"- CDDM H=16 at K={k} {_at_most(_pair(root, 'avg', 'cddm', k), goal)}.")
+        got, se = _pair(root, "avg", "cddm", k), _window_se(root, "avg", "cddm", k)
+        lines.append(f"- CDDM H=16 at K={k} {_at_most(got, goal, se)}.")
     cddm = _pair(root, "avg", "cddm", RETENTION_K)
     head = (
         f"- Retention at K={RETENTION_K} (teacher / CDDM) >= {RETENTION_TARGET[0]:.0%} ADE "
