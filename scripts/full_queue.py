@@ -129,9 +129,10 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         out.append(spread_job("nuscenes"))
         # the served vehicle model: trained on train + val beside the benchmark's stages
         # (a teacher's hours off the chain's critical path), then distilled with the
-        # configuration that test used
+        # configuration chosen on val, once the sweep is done: it needs nothing of the
+        # test stage (hours of the H=256 teacher at 128 steps), so it does not wait for it
         out.append(Job("pretrain-vehicle", ns, {"STAGE": "trainval"}))
-        ship_after = ("test-nuscenes", "pretrain-vehicle")
+        ship_after = ("sweep-nuscenes", "pretrain-vehicle")
         out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship_after, shipped("vehicle")))
     # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and

@@ -19,8 +19,9 @@
 #             same recipe and selection); it needs nothing of the benchmark's stages, so
 #             the queue runs it beside them
 #   ship      the served model (`vehicle` in SHIP_DEST, registry/ by default): trainval
-#             (skipped where done), then CPD with the configuration chosen on val in
-#             `test`, every round's student swapped in by scripts/ship_full_registry.sh
+#             (skipped where done), then CPD with the configuration chosen on val (the
+#             same rule over the same sweep as `test`; it does not wait for `test`), every
+#             round's student swapped in by scripts/ship_full_registry.sh
 #             (which re-records the pinned answers of registry/vehicle)
 # One torch thread by default (two runs share the two cores). Finished parts are skipped.
 #   CDDM_NUSCENES_ROOT=... STAGE=pretrain nohup scripts/run_nuscenes_full.sh > runs/ns.log 2>&1 &
@@ -122,7 +123,7 @@ if want trainval || [ "$STAGE" = ship ]; then  # done already: skipped by `cddm 
 fi
 if want ship; then
   DATASET=nuscenes SCENE=trainval RUN="$serve" MODEL=vehicle DEST="${SHIP_DEST:-registry}" \
-    CHOICE="${CHOICE:-$(cat "$res/choice.txt")}" PRESET="$PRESET" RUNS="$RUNS" \
+    CHOICE="${CHOICE:-}" PRESET="$PRESET" RUNS="$RUNS" \
     RESULTS="$RESULTS" CDDM="$CDDM" PY="$PY" THREADS="$THREADS" scripts/ship_full_registry.sh
 fi
 echo "$(stamp) done ($STAGE)"

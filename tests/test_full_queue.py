@@ -161,7 +161,7 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert all(j.env.get("STAGE") for j in jobs if j.name in ns)
     # the served vehicle model uses the configuration the benchmark's test stage used
     # and is trained on train + val beside the benchmark, right after its stages
-    assert set(by_name["ship-vehicle"].after) == {"test-nuscenes", "pretrain-vehicle"}
+    assert set(by_name["ship-vehicle"].after) == {"sweep-nuscenes", "pretrain-vehicle"}
     assert by_name["ship-vehicle"].env == {"STAGE": "ship"}
     assert by_name["pretrain-vehicle"].after == ()
     assert by_name["pretrain-vehicle"].env == {"STAGE": "trainval"}
