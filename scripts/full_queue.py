@@ -126,7 +126,6 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",)))
         out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
         out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
-        out.append(spread_job("nuscenes"))
         # the served vehicle model: trained on train + val beside the benchmark's stages
         # (a teacher's hours off the chain's critical path), then distilled with the
         # configuration chosen on val, once the sweep is done: it needs nothing of the
@@ -134,6 +133,9 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         out.append(Job("pretrain-vehicle", ns, {"STAGE": "trainval"}))
         ship_after = ("sweep-nuscenes", "pretrain-vehicle")
         out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship_after, shipped("vehicle")))
+        # the diagnostic after the served model: a slot freed by the benchmark's stages
+        # goes to the vehicle model first (the last missing piece)
+        out.append(spread_job("nuscenes"))
     # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's

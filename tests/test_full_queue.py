@@ -167,11 +167,11 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert by_name["pretrain-vehicle"].env == {"STAGE": "trainval"}
     assert names.index("pd-nuscenes") < names.index("pretrain-vehicle")
     # the spread diagnostic once its scene's chains are done, right after them (it frees
-    # the chain's round teachers)
+    # the chain's round teachers); the vehicles': after their served model's jobs
     for scene in (*queue.SCENES, "nuscenes"):
         assert set(by_name[f"spread-{scene}"].after) == {f"pd-{scene}", f"sweep-{scene}"}
-        between = 1 if scene == "nuscenes" else 0  # test-nuscenes
-        assert names.index(f"spread-{scene}") == names.index(f"pd-{scene}") + 1 + between
+        before = "ship-vehicle" if scene == "nuscenes" else f"pd-{scene}"
+        assert names.index(f"spread-{scene}") == names.index(before) + 1
     assert names.index("ship-vehicle") < names.index("pretrain-hotel")
 
 
