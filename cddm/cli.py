@@ -176,6 +176,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         entry_method,
         manifest_relative,
     )
+    from cddm.eval.paired import windows_path
     from cddm.store.checkpoint import read_card
 
     if (args.manifest is None) != (args.run is None):
@@ -206,6 +207,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         precision=args.precision,
         device=args.device,
         progress_dir=progress,
+        windows_out=None if args.out is None else windows_path(Path(args.out)),
     )
     text = json.dumps(res, indent=2) + "\n"
     if args.out:
@@ -497,8 +499,10 @@ def _add_evaluate(sub: Any) -> None:
     p.add_argument(
         "--out",
         default=None,
-        help=f"write the JSON here too; progress is saved batch by batch in OUT{PROGRESS_SUFFIX}/"
-        " and a rerun with the same settings continues from it (removed once OUT is written)",
+        help=f"write the JSON here too, and the per-window errors beside it (X.json: "
+        f"X.windows.safetensors, for paired comparisons); progress is saved batch by batch in "
+        f"OUT{PROGRESS_SUFFIX}/ and a rerun with the same settings continues from it (removed "
+        "once OUT is written)",
     )
     p.add_argument(
         "--manifest",

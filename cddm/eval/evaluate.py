@@ -24,6 +24,7 @@ from cddm.data import nuscenes
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet, load_windows
 from cddm.eval.metrics import best_of_n
+from cddm.eval.paired import PAIRED_METRICS, save_window_errors
 from cddm.eval.progress import Partial, Progress, fingerprint
 from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
@@ -190,11 +191,14 @@ def evaluate_checkpoint(
     batch_size: int = 256,
     device: str = "cpu",
     progress_dir: Path | None = None,
+    windows_out: Path | None = None,
 ) -> dict[str, Any]:
     """Evaluate one checkpoint; returns a JSON-ready dict.
 
     With ``progress_dir``, every batch's progress is saved there and a rerun continues
-    from it (see :mod:`cddm.eval.progress`); the caller removes it once done."""
+    from it (see :mod:`cddm.eval.progress`); the caller removes it once done. With
+    ``windows_out``, the per-window errors are written there for paired comparisons
+    (:mod:`cddm.eval.paired`)."""
     model, card = checkpoint.load_checkpoint(ckpt)
     model.to(device)
     dataset = str((card.data or {}).get("dataset", "eth_ucy"))
@@ -216,6 +220,7 @@ def evaluate_checkpoint(
         progress = Progress(progress_dir, settings)
     results: dict[str, Any] = {}
     resumed: list[dict[str, int]] = []
+    per_window: dict[tuple[int, int], dict[str, torch.Tensor]] = {}
     t0 = time.perf_counter()
     for k in steps:
         per_seed: dict[str, list[float]] = {m: [] for m in METRICS}
@@ -239,6 +244,8 @@ def evaluate_checkpoint(
                 on_batch=saver,
             )
             seconds += saver.seconds
+            if saver.last is not None:
+                per_window[(k, seed)] = {m: getattr(saver.last, m) for m in PAIRED_METRICS}
             for m in METRICS:
                 per_seed[m].append(res[m])
                 if saver.last is not None and saver.last.windows > 1:
@@ -249,6 +256,8 @@ def evaluate_checkpoint(
             if se:
                 results[str(k)][m]["window_se"] = statistics.fmean(se)
         results[str(k)]["seconds"] = seconds  # sampling time, summed over restarts
+    if windows_out is not None:
+        save_window_errors(windows_out, idx, per_window)
     return {
         "checkpoint": {
             "path": str(ckpt),

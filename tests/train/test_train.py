@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import shutil
@@ -14,6 +15,7 @@ import torch
 from cddm.cli import main
 from cddm.data.features import collate
 from cddm.eval.evaluate import evaluate_checkpoint
+from cddm.eval.paired import load_window_errors, paired_difference, windows_path
 from cddm.eval.progress import Progress
 from cddm.store import checkpoint
 from cddm.store.card import Card
@@ -255,6 +257,40 @@ def test_a_stopped_evaluation_resumes_to_the_same_numbers(
     assert main(ev) == 0
     assert json.loads(out.read_text())["resumed"] == [{"k": 2, "seed": 0, "windows": 14}]
     assert not (tmp_path / "res.json.partial").exists()
+    assert load_window_errors(tmp_path / "res.windows.safetensors").seeds(1) == [0]
+
+
+def test_paired_differences_of_two_evaluations_on_the_same_windows(
+    tmp_path: Path, tiny_model, synthetic_root
+) -> None:
+    other = copy.deepcopy(tiny_model)
+    with torch.no_grad():
+        for q in other.denoiser.parameters():
+            q.mul_(0.9)
+    for name, m in (("a", tiny_model), ("b", other)):
+        checkpoint.save_checkpoint(tmp_path / name, m, Card(role="student", steps=2, method="pd"))
+    args = dict(data_root=synthetic_root, scene="eth", steps=[2], seeds=[0, 1], num_samples=3)
+    res = {}
+    for name in ("a", "b"):
+        out = tmp_path / f"{name}.json"
+        res[name] = evaluate_checkpoint(tmp_path / name, windows_out=windows_path(out), **args)
+    a, b = (load_window_errors(tmp_path / f"{n}.windows.safetensors") for n in ("a", "b"))
+    assert a.seeds(2) == [0, 1] and len(a.windows) == res["a"]["windows_evaluated"]
+    for m in ("min_ade", "min_fde"):
+        d = paired_difference(a, 2, b, 2, m)
+        means = [res[n]["results"]["2"][m]["mean"] for n in ("a", "b")]
+        assert d.difference == pytest.approx(means[0] - means[1], abs=1e-6)
+        assert d.se > 0 and d.windows == len(a.windows) and d.seeds == 2
+        assert paired_difference(a, 2, a, 2, m).difference == 0
+    # only evaluations of the same windows are paired
+    evaluate_checkpoint(
+        tmp_path / "b", windows_out=tmp_path / "few.windows.safetensors", max_windows=5, **args
+    )
+    few = load_window_errors(tmp_path / "few.windows.safetensors")
+    with pytest.raises(ValueError, match="same windows"):
+        paired_difference(a, 2, few, 2, "min_ade")
+    with pytest.raises(ValueError, match="no sampling seed"):
+        paired_difference(a, 2, b, 4, "min_ade")
 
 
 def test_cli_reports_a_missing_data_root(tmp_path: Path, capsys) -> None:
