@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from cddm.data.ethucy import SCENES
 from cddm.eval.manifest import MANIFEST_NAME, ManifestEntry, append_entries
+from cddm.eval.paired import save_window_errors
 from cddm.training.distill import DistillConfig
 from tools.report.index import ResultIndex
 from tools.report.results import write_results
@@ -504,6 +507,12 @@ def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path
     for m, se in (("min_ade", 0.0123), ("min_fde", 0.0234)):
         k2["results"]["2"][m]["window_se"] = se
     (test / "cddm-k2.json").write_text(json.dumps(k2))
+    # per-window errors of CDDM and PD at K=2 on the same 4 windows: a paired difference
+    (test / "pd-k2.json").write_text(json.dumps(_eval([2], 0.35)))
+    for run, first in (("cddm", 1.0), ("pd", 1.5)):
+        ade = torch.tensor([first, 2.0, 3.0, 4.0])
+        errors = {(2, 0): {"min_ade": ade, "min_fde": 2 * ade}}
+        save_window_errors(test / f"{run}-k2.windows.safetensors", np.arange(4), errors)
     (test / "cddm-k4.json").write_text(json.dumps(_eval([4], 0.58)))  # 0.584 / 1.16
     (test / "baseline-k128.json").write_text(json.dumps(_eval([128], 0.2)))  # 0.328 / 0.4
     text = write_results(results, out).read_text()
@@ -514,6 +523,9 @@ def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path
     assert "| CDDM (H=16) | 4 | 0.59 / 0.95 | 0.584 / 1.160 |" in text and "NOT met" in text
     assert "| Baseline (H=256) | 128 | 0.47 / 0.76 | 0.328 / 0.400 |" in text
     assert "| PD (H=16) | 4 | 0.62 / 1.09 | not run yet |" in text
+    # differences -0.5, 0, 0, 0 (FDE twice that): mean -0.125, standard error 0.25 / 2
+    assert "- K=2, CDDM - PD: -0.125 ± 0.125 / -0.250 ± 0.250 m." in text
+    assert "CDDM - DDIM" not in text  # no per-window errors of DDIM
     assert (out.parent / "nuscenes_steps.png").stat().st_size > 0
     assert "Constant velocity" not in text
     cv = {"nuscenes": {s: {"ade": 1.5, "fde": 3.25, "windows": 5466} for s in ("val", "test")}}
@@ -623,6 +635,10 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
             # CDDM: ahead of DDIM, not of PD on FDE at K=2; K=2 within the ADE goal only
             fde = 0.45 if k == 4 else 0.50
             (test / f"cddm-k{k}.json").write_text(result(0.26, fde, (k,)))
+        for run, first in (("cddm", 1.0), ("pd", 1.5)):  # per scene: -0.25 +- 0.25 at K=2
+            ade = torch.tensor([first, 2.0])
+            errors = {(2, 0): {"min_ade": ade, "min_fde": 2 * ade}}
+            save_window_errors(test / f"{run}-k2.windows.safetensors", np.arange(2), errors)
     lines = full_test_section(tmp_path, tmp_path / "docs")
     text = "\n".join(lines)
     assert "| eth | ours Baseline | 0.250 / 0.440 | – |" in text
@@ -639,6 +655,9 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
         and ": met;" in ahead[0]
     )
     assert ": NOT met;" in ahead[1] and "PD 0.270 / 0.460 (-0.010 / +0.040 m)" in ahead[1]
+    # the five scenes' paired differences: mean -0.25, standard error sqrt(5 x 0.25^2) / 5
+    assert ahead[1].endswith("standard error): PD -0.250 ± 0.112 / -0.500 ± 0.224 m.")
+    assert "paired" not in ahead[0]  # none kept at K=4
     assert (tmp_path / "docs" / "full_test_steps.png").is_file()
 
 

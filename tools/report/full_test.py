@@ -15,6 +15,13 @@ from pathlib import Path
 from typing import Any
 
 from cddm.data.ethucy import SCENES
+from cddm.eval.paired import (
+    Paired,
+    WindowErrors,
+    load_window_errors,
+    paired_difference,
+    windows_path,
+)
 from tools.report.paper_numbers import PAPER_STEPS, ours_vs_paper_figure, paper_value
 
 METHODS = (("baseline", "Baseline"), ("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
@@ -35,6 +42,46 @@ def stage_result(test: Path, run: str, k: int) -> dict[str, Any] | None:
             if str(k) in res["results"]:
                 return res
     return None
+
+
+def stage_windows(test: Path, run: str, k: int) -> WindowErrors | None:
+    """The per-window errors beside :func:`stage_result`'s file, where they were kept."""
+    for name in (f"{run}-k{k}.json", f"{run}.json"):
+        path = windows_path(test / name)
+        if (test / name).is_file() and path.is_file():
+            errors = load_window_errors(path)
+            if errors.seeds(k):
+                return errors
+    return None
+
+
+def paired(test: Path, run: str, other: str, k: int) -> tuple[Paired, Paired] | None:
+    """``run`` minus ``other`` at K, minADE and minFDE, paired over the same windows and
+    seeds (None where either kept no per-window errors)."""
+    a, b = stage_windows(test, run, k), stage_windows(test, other, k)
+    if a is None or b is None:
+        return None
+    return paired_difference(a, k, b, k, "min_ade"), paired_difference(a, k, b, k, "min_fde")
+
+
+def paired_text(d: tuple[Paired, Paired]) -> str:
+    """``-0.012 ± 0.004 / +0.020 ± 0.009 m`` (a difference and its standard error)."""
+    return " / ".join(f"{p.difference:+.3f} ± {p.se:.3f}" for p in d) + " m"
+
+
+def _paired_avg(root: Path, run: str, other: str, k: int) -> tuple[Paired, Paired] | None:
+    """:func:`paired` averaged over the five scenes (its standard error: of a mean of
+    five independent differences), where every scene kept per-window errors."""
+    per_scene = [paired(root / s / "test", run, other, k) for s in SCENES]
+    if any(d is None for d in per_scene):
+        return None
+    out = []
+    for i in range(2):
+        ds = [d[i] for d in per_scene if d is not None]
+        diff = statistics.fmean(p.difference for p in ds)
+        se = sum(p.se**2 for p in ds) ** 0.5 / len(ds)
+        out.append(Paired(diff, se, sum(p.windows for p in ds), min(p.seeds for p in ds)))
+    return out[0], out[1]
 
 
 def _pair(root: Path, scene: str, run: str, k: int) -> Pair | None:
@@ -120,9 +167,15 @@ def _targets(root: Path) -> list[str]:
             assert o is not None
             ok &= c[0] < o[0] and c[1] < o[1]
             parts.append(f"{m} {_fmt(o)} ({c[0] - o[0]:+.3f} / {c[1] - o[1]:+.3f} m)")
+        diffs = [(m, _paired_avg(root, "cddm", run, k)) for run, m in METHODS[1:3]]
+        known = [f"{m} {paired_text(d)}" for m, d in diffs if d is not None]
+        tail = ""
+        if known:
+            tail = "; paired over the same windows and seeds (five-scene mean difference ± "
+            tail += "its standard error): " + ", ".join(known)
         lines.append(
             f"- CDDM {_fmt(c)} ahead of PD and DDIM at K={k} (both minADE and minFDE): "
-            f"{'met' if ok else 'NOT met'}; against " + ", ".join(parts) + "."
+            f"{'met' if ok else 'NOT met'}; against " + ", ".join(parts) + tail + "."
         )
     return lines
 

@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tools.report.full_test import stage_result
+from tools.report.full_test import paired, paired_text, stage_result
 from tools.report.paper_numbers import ours_vs_paper_figure, paper_value
 
 # the targets (test, best of 20): method, K -> (ADE, FDE) at most
@@ -91,6 +91,21 @@ def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
             f"| Constant velocity (no parameters, one future) | – | – | "
             f"{cv['ade']:.3f} / {cv['fde']:.3f} | {cv['windows']:,} | – | – | – |"
         )
+    diffs = []
+    for k in (4, 2):
+        for other, name in (("pd", "PD"), ("ddim", "DDIM")):
+            d = paired(test, "cddm", other, k)
+            if d is not None:
+                diffs.append(f"- K={k}, CDDM - {name}: {paired_text(d)}.")
+    if diffs:
+        lines += [
+            "",
+            "CDDM against the other H=16 students, paired (the same windows and sampling "
+            "seeds; each window's difference averaged over the seeds), minADE20 / minFDE20 "
+            "difference ± its standard error over the windows (negative: CDDM is better):",
+            "",
+            *diffs,
+        ]
     if docs is not None and _plot(test, docs / "nuscenes_steps.png"):
         lines += ["", "![nuScenes accuracy against steps](nuscenes_steps.png)"]
     return lines
