@@ -17,10 +17,12 @@ entries (``scripts/run_val_sweep.sh``).
 
 from __future__ import annotations
 
+import json
 import statistics
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from cddm.data.ethucy import SCENES
 from tools.report.index import ResultIndex
@@ -122,11 +124,63 @@ def _table(idx: ResultIndex, scenes: tuple[str, ...], title: str) -> list[str]:
     return lines
 
 
+def _model_label(name: str) -> str:
+    if name in ("pd", "ddim"):
+        return {"pd": "PD (the exact target, lambda 0, self-distilled)", "ddim": "DDIM"}[name]
+    target, lam = name.removeprefix("sweep-").split("-lam")
+    return f"CDDM {target}, lambda {lam}"
+
+
+def _own_se(results_root: Path, scene: str, ref: dict[str, Any]) -> str:
+    """The chosen configuration's own K=2 mean's standard error over the windows."""
+    path = results_root / "full" / scene / "sweep" / f"{ref['run']}-k{CHOICE_STEPS}.json"
+    if not path.is_file():
+        return ""
+    m = json.loads(path.read_text())["results"][str(CHOICE_STEPS)]
+    if "window_se" not in m["min_fde"]:
+        return ""
+    return (
+        f" Beside it, the standard error of that configuration's own K={CHOICE_STEPS} mean over "
+        f"the windows: {m['min_ade']['window_se']:.3f} / {m['min_fde']['window_se']:.3f} m."
+    )
+
+
+def paired_table(results_root: Path, scene: str) -> list[str]:
+    """``scripts/paired_val.py``'s differences against the chosen configuration."""
+    path = results_root / "full" / scene / "paired-val.json"
+    if not path.is_file():
+        return []
+    r = json.loads(path.read_text())
+    ref = r["reference"]
+    rows = r["rows"]
+    lines = [
+        "",
+        f"Paired on val (`python scripts/paired_val.py --scene {scene}`, "
+        f"{r['wall_s'] / 60:.0f} min, one torch thread beside the queue): each model minus the "
+        f"chosen configuration (CDDM {ref['target']}, lambda {ref['lam']:g}) on the same "
+        f"{rows[0]['windows']:,} val windows and {rows[0]['seeds']} sampling seeds, each "
+        "window's difference averaged over the seeds; ± its standard error over the windows. "
+        f"Positive: the chosen configuration is better.{_own_se(results_root, scene, ref)}",
+        "",
+        "| model | K | minADE20 difference | minFDE20 difference |",
+        "|---|---|---|---|",
+    ]
+    for row in sorted(rows, key=lambda x: (-x["k"], x["model"] in ("pd", "ddim"))):
+        a, f = row["min_ade"], row["min_fde"]
+        lines.append(
+            f"| {_model_label(row['model'])} | {row['k']} | {a['difference']:+.3f} ± "
+            f"{a['se']:.3f} | {f['difference']:+.3f} ± {f['se']:.3f} |"
+        )
+    return lines
+
+
 def sweep_section(results_root: Path) -> list[str]:
     """The val sweep of CPD's target and lambda (issue 11; nuScenes' own, issue 14)."""
     idx = ResultIndex.open(results_root / "full")
     ped = _table(idx, SCENES, "### Pedestrians: val, five leave-one-out scenes")
     veh = _table(idx, ("nuscenes",), "### Vehicles: nuScenes val (its own sweep)")
+    if veh:
+        veh += paired_table(results_root, "nuscenes")
     if not ped and not veh:
         return []
     windows = sorted(
