@@ -100,6 +100,13 @@ def spread_job(scene: str) -> Job:
     return Job(f"spread-{scene}", [*cmd, "--max-windows", "256"], {}, after, frees)
 
 
+def paired_job(scene: str) -> Job:
+    """``scripts/paired_val.py`` once a scene's PD chain and CPD sweep are done: the sweep's
+    configurations, PD and DDIM against the val choice, paired (minutes on one thread)."""
+    cmd = [".venv/bin/python", "scripts/paired_val.py", "--scene", scene]
+    return Job(f"paired-{scene}", cmd, {}, (f"sweep-{scene}", f"pd-{scene}"))
+
+
 def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list[Job]:
     """The pipeline in priority order: the vehicles', ETH's, then scene by scene;
     ``nuscenes``: the vehicles' chain too (None: where CDDM_NUSCENES_ROOT is set)."""
@@ -118,6 +125,7 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
             out.append(Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",)))
             out.append(Job(f"pd-{scene}", pd, {}, (f"pretrain-{scene}",)))
             out.append(spread_job(scene))
+            out.append(paired_job(scene))
     # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its own val sweep,
     # so its chain needs nothing of the pedestrians' and can finish a benchmark sooner
     if nuscenes or (nuscenes is None and os.environ.get("CDDM_NUSCENES_ROOT")):
@@ -136,12 +144,13 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         # the diagnostic after the served model: a slot freed by the benchmark's stages
         # goes to the vehicle model first (the issue's last missing piece)
         out.append(spread_job("nuscenes"))
+        out.append(paired_job("nuscenes"))
     # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
     # sweep, so the order among them does not move the pedestrians' end.
-    order = {f"{k}-nuscenes": 0 for k in ("pretrain", "pd", "sweep", "test", "spread")}
-    order["spread-eth"] = 1
+    order = {f"{k}-nuscenes": 0 for k in ("pretrain", "pd", "sweep", "test", "spread", "paired")}
+    order["spread-eth"] = order["paired-eth"] = 1
     order["pretrain-vehicle"] = order["ship-vehicle"] = 0
     order.update({"pretrain-eth": 1, "pd-eth": 1, "sweep-eth": 1, "pretrain-all": 2})
     out.sort(key=lambda j: order.get(j.name, 4))

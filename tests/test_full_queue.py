@@ -67,7 +67,9 @@ def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
     jobs = queue.jobs(nuscenes=False)
     names = [j.name for j in jobs]
     # a scene's longest job first where one slot is free: the sweep before PD
-    assert names[:5] == ["pretrain-eth", "sweep-eth", "pd-eth", "spread-eth", "pretrain-all"]
+    assert names[:6] == [
+        "pretrain-eth", "sweep-eth", "pd-eth", "spread-eth", "paired-eth", "pretrain-all"
+    ]  # fmt: skip
     for scene in queue.SCENES:
         assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
     assert all(set(j.after) <= set(names) for j in jobs)
@@ -172,6 +174,9 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
         assert set(by_name[f"spread-{scene}"].after) == {f"pd-{scene}", f"sweep-{scene}"}
         before = "ship-vehicle" if scene == "nuscenes" else f"pd-{scene}"
         assert names.index(f"spread-{scene}") == names.index(before) + 1
+        # and the paired differences on val, right after it
+        assert set(by_name[f"paired-{scene}"].after) == {f"pd-{scene}", f"sweep-{scene}"}
+        assert names.index(f"paired-{scene}") == names.index(f"spread-{scene}") + 1
     assert names.index("ship-vehicle") < names.index("pretrain-hotel")
 
 

@@ -155,8 +155,9 @@ def paired_table(results_root: Path, scene: str) -> list[str]:
     rows = r["rows"]
     lines = [
         "",
-        f"Paired on val (`python scripts/paired_val.py --scene {scene}`, "
-        f"{r['wall_s'] / 60:.0f} min, one torch thread beside the queue): each model minus the "
+        f"Paired on val (`python scripts/paired_val.py --scene {scene}`; its last run "
+        f"{r['wall_s'] / 60:.1f} min on one torch thread beside the queue, evaluations it finds "
+        "are reused): each model minus the "
         f"chosen configuration (CDDM {ref['target']}, lambda {ref['lam']:g}) on the same "
         f"{rows[0]['windows']:,} val windows and {rows[0]['seeds']} sampling seeds, each "
         "window's difference averaged over the seeds; ± its standard error over the windows. "
