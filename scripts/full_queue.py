@@ -141,6 +141,9 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         out.append(Job("pretrain-vehicle", ns, {"STAGE": "trainval"}))
         ship_after = ("sweep-nuscenes", "pretrain-vehicle")
         out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship_after, shipped("vehicle")))
+        # the teacher on the whole test split (hours), after the served model's jobs
+        whole = Job("teacher-all-nuscenes", ns, {"STAGE": "teacher-all"}, ("test-nuscenes",))
+        out.append(whole)
         # the diagnostic after the served model: a slot freed by the benchmark's stages
         # goes to the vehicle model first (the issue's last missing piece)
         out.append(spread_job("nuscenes"))
@@ -149,7 +152,8 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
     # sweep, so the order among them does not move the pedestrians' end.
-    order = {f"{k}-nuscenes": 0 for k in ("pretrain", "pd", "sweep", "test", "spread", "paired")}
+    ns_jobs = ("pretrain", "pd", "sweep", "test", "teacher-all", "spread", "paired")
+    order = {f"{k}-nuscenes": 0 for k in ns_jobs}
     order["spread-eth"] = order["paired-eth"] = 1
     order["pretrain-vehicle"] = order["ship-vehicle"] = 0
     order.update({"pretrain-eth": 1, "pd-eth": 1, "sweep-eth": 1, "pretrain-all": 2})

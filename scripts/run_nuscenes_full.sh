@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # nuScenes vehicles at the paper's budget on this CPU (issue 14), in resumable stages
-# (STAGE=pretrain | pd | sweep | test | trainval | ship, or all in order), the ETH-UCY recipe on the second
+# (STAGE=pretrain | pd | sweep | test | trainval | ship, or all in order; teacher-all), the ETH-UCY recipe on the second
 # benchmark (the paper's setting: 8 observed + 6 future steps at 2 Hz):
 #   pretrain  H=256 teacher, then H=16 student on its frozen encoder (`full` preset),
 #             trained on train, selected on val's official samples
@@ -15,6 +15,7 @@
 #             them), the DDIM student at K = 4 and 2, every PD and CDDM round at its K;
 #             then registry-benchmark/nuscenes gets the chosen student of every round,
 #             and its seeded answers are recorded (GOLDEN_DIR/nuscenes.json)
+#   teacher-all  the teacher at 128 steps on every test sample (not in `all`)
 #   trainval  the served model's teacher and student on train + val (`--scene trainval`,
 #             same recipe and selection); it needs nothing of the benchmark's stages, so
 #             the queue runs it beside them
@@ -109,6 +110,14 @@ if want test; then
   mkdir -p "$GOLDEN_DIR"
   "$PY" -m tools.golden --registry "$REGISTRY" --model nuscenes \
     --request tests/service/golden/request_vehicle.json --out "$GOLDEN_DIR/nuscenes.json"
+fi
+if [ "$STAGE" = teacher-all ]; then  # not part of `all`: hours on one thread (resumable)
+  # the teacher at 128 steps on every official test sample, the benchmark's whole split
+  # (`test` scored it on TEACHER_WINDOWS of them, before evaluations could resume)
+  out="$res/test/baseline-all-k128.json"
+  echo "$(stamp) teacher nuscenes, 128 steps, every test sample"
+  [ -f "$out" ] || "$CDDM" evaluate --checkpoint "$run/teacher/best" --steps 128 --split test \
+    --seeds "$TEACHER_SEEDS" --manifest "$manifest" --run baseline-all --out "$out" > /dev/null
 fi
 serve="$RUNS/nuscenes-trainval"
 if want trainval || [ "$STAGE" = ship ]; then  # done already: skipped by `cddm train`

@@ -172,12 +172,15 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     # the chain's round teachers); the vehicles': after their served model's jobs
     for scene in (*queue.SCENES, "nuscenes"):
         assert set(by_name[f"spread-{scene}"].after) == {f"pd-{scene}", f"sweep-{scene}"}
-        before = "ship-vehicle" if scene == "nuscenes" else f"pd-{scene}"
+        before = "teacher-all-nuscenes" if scene == "nuscenes" else f"pd-{scene}"
         assert names.index(f"spread-{scene}") == names.index(before) + 1
         # and the paired differences on val, right after it
         assert set(by_name[f"paired-{scene}"].after) == {f"pd-{scene}", f"sweep-{scene}"}
         assert names.index(f"paired-{scene}") == names.index(f"spread-{scene}") + 1
     assert names.index("ship-vehicle") < names.index("pretrain-hotel")
+    # the teacher on the whole test split: after the test stage, behind the served model
+    assert by_name["teacher-all-nuscenes"].after == ("test-nuscenes",)
+    assert names.index("ship-vehicle") < names.index("teacher-all-nuscenes")
 
 
 def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:

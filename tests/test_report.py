@@ -522,6 +522,11 @@ def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path
     )
     assert "| CDDM (H=16) | 4 | 0.59 / 0.95 | 0.584 / 1.160 |" in text and "NOT met" in text
     assert "| Baseline (H=256) | 128 | 0.47 / 0.76 | 0.328 / 0.400 |" in text
+    # the teacher on the whole split, once it exists, instead of the test stage's subset
+    (test / "baseline-all-k128.json").write_text(json.dumps(_eval([128], 0.1, windows=364)))
+    whole = write_results(results, out).read_text()
+    assert "| Baseline (H=256) | 128 | 0.47 / 0.76 | 0.228 / 0.200 | 364 of 364 |" in whole
+    (test / "baseline-all-k128.json").unlink()
     assert "| PD (H=16) | 4 | 0.62 / 1.09 | not run yet |" in text
     # differences -0.5, 0, 0, 0 (FDE twice that): mean -0.125, standard error 0.25 / 2
     assert "- K=2, CDDM - PD: -0.125 ± 0.125 / -0.250 ± 0.250 m." in text

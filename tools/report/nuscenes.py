@@ -27,12 +27,22 @@ ROWS = (  # our run name, K, the paper's method
 METHODS = (("baseline", "Baseline"), ("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
 
 
+def _result(test: Path, run: str, k: int) -> dict[str, Any] | None:
+    """One row's result; the teacher's on the whole split where it exists (the test
+    stage's own is on a subset of the windows)."""
+    if run == "baseline":
+        whole = stage_result(test, "baseline-all", k)
+        if whole is not None:
+            return whole
+    return stage_result(test, run, k)
+
+
 def _plot(test: Path, png: Path) -> bool:
     """minADE20 / minFDE20 against K, ours (solid) beside the paper's rows (dotted), where
     there is at least one result of ours."""
 
     def ours(run: str, k: int) -> tuple[float, float] | None:
-        r = stage_result(test, run, k)
+        r = _result(test, run, k)
         if r is None:
             return None
         m = r["results"][str(k)]
@@ -63,7 +73,7 @@ def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
     ]
     for run, k, method in ROWS:
         paper = paper_value("nuscenes", method, k)
-        res = stage_result(test, run, k)
+        res = _result(test, run, k)
         cell, windows, seeds, wall, goal = "not run yet", "–", "–", "–", "–"
         target = TARGETS.get((run, k))
         if res is not None:
