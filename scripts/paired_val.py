@@ -67,6 +67,9 @@ def _evaluate(
         windows_out=windows,
     )
     if out is not None:
+        path = Path(res["checkpoint"]["path"]).resolve()  # no path of this machine in results
+        if path.is_relative_to(ROOT):
+            res["checkpoint"]["path"] = str(path.relative_to(ROOT))
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=2) + "\n")
     return res

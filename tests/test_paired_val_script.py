@@ -59,7 +59,8 @@ def test_paired_val_against_the_chosen_configuration(
     # at K=2 the rule's choice has the lower val minFDE20 of the two: other - chosen >= 0
     k2 = next(r for r in got["rows"] if r["k"] == 2 and r["model"] == other)
     assert k2["min_fde"]["difference"] >= -1e-6
-    assert (results / "full" / "eth" / "val" / "pd-k2.json").is_file()
+    pd_val = json.loads((results / "full" / "eth" / "val" / "pd-k2.json").read_text())
+    assert pd_val["split"] == "val" and pd_val["windows_evaluated"] == 12
     lines = paired_table(results, "eth")
     assert (
         sum(x.startswith("| PD ") for x in lines) == 2 and sum("| DDIM |" in x for x in lines) == 2
