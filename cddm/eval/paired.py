@@ -12,14 +12,13 @@ errors, averaged over seeds, has its own, smaller, standard error. ``cddm evalua
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import safe_open
-from safetensors.torch import save_file
+
+from cddm.eval.progress import read_tensors, write_tensors
 
 PAIRED_METRICS = ("min_ade", "min_fde")
 _SUFFIX = ".windows.safetensors"
@@ -46,12 +45,7 @@ def save_window_errors(
             if e.numel() != len(idx):
                 raise ValueError(f"K={k} seed {seed}: {e.numel()} errors for {len(idx)} windows")
             tensors[_key(k, seed, m)] = e
-    pairs = sorted(errors)
-    meta = {"k_seed": [list(p) for p in pairs]}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"meta": json.dumps(meta)})
-    tmp.replace(path)
+    write_tensors(path, tensors, {"k_seed": [list(p) for p in sorted(errors)]})
 
 
 @dataclass(frozen=True)
@@ -64,15 +58,10 @@ class WindowErrors:
 
 
 def load_window_errors(path: Path) -> WindowErrors:
-    with safe_open(str(path), framework="pt") as f:
-        meta = json.loads((f.metadata() or {}).get("meta", "{}"))
-        windows = f.get_tensor("windows").numpy()
-        errors = {
-            (k, seed, m): f.get_tensor(_key(k, seed, m))
-            for k, seed in meta["k_seed"]
-            for m in PAIRED_METRICS
-        }
-    return WindowErrors(windows, errors)
+    tensors, meta = read_tensors(path)
+    pairs = [(k, seed, m) for k, seed in meta["k_seed"] for m in PAIRED_METRICS]
+    errors = {(k, seed, m): tensors[_key(k, seed, m)] for k, seed, m in pairs}
+    return WindowErrors(tensors["windows"].numpy(), errors)
 
 
 @dataclass(frozen=True)

@@ -69,6 +69,22 @@ def fingerprint(
     }
 
 
+def write_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    """``tensors`` and the JSON ``meta`` in one safetensors file, written whole to a
+    temporary name and renamed over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), {"meta": json.dumps(meta)})
+    os.replace(tmp, path)
+
+
+def read_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """What :func:`write_tensors` wrote."""
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads((f.metadata() or {}).get("meta", "{}"))
+        return {name: f.get_tensor(name) for name in f.keys()}, meta  # noqa: SIM118
+
+
 class Progress:
     """The progress files of one evaluation, in ``directory`` (made on first save)."""
 
@@ -85,9 +101,7 @@ class Progress:
         path = self._path(k, seed)
         if not path.is_file():
             return None
-        with safe_open(str(path), framework="pt") as f:
-            meta = json.loads((f.metadata() or {}).get("meta", "{}"))
-            tensors = {name: f.get_tensor(name) for name in f.keys()}  # noqa: SIM118
+        tensors, meta = read_tensors(path)
         saved = meta.get("settings", {})
         for key, value in self.settings.items():
             if saved.get(key) != value:
@@ -104,15 +118,11 @@ class Progress:
         )
 
     def save(self, k: int, seed: int, part: Partial) -> None:
-        self.directory.mkdir(parents=True, exist_ok=True)
-        path = self._path(k, seed)
-        tmp = path.with_name(path.name + ".tmp")
         meta = {"settings": self.settings, "k": k, "seed": seed, "seconds": part.seconds}
         tensors = {
-            "min_ade": part.min_ade.contiguous(),
-            "min_fde": part.min_fde.contiguous(),
-            "joint_fde": part.joint_fde.contiguous(),
-            "generator": part.generator.contiguous(),
+            "min_ade": part.min_ade,
+            "min_fde": part.min_fde,
+            "joint_fde": part.joint_fde,
+            "generator": part.generator,
         }
-        save_file(tensors, str(tmp), metadata={"meta": json.dumps(meta)})
-        os.replace(tmp, path)
+        write_tensors(self._path(k, seed), tensors, meta)
