@@ -178,6 +178,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     )
     from cddm.eval.paired import windows_path
     from cddm.store.checkpoint import read_card
+    from cddm.store.durable import write_text_atomic
 
     if (args.manifest is None) != (args.run is None):
         raise ValueError("--manifest and --run go together (the entry needs the run's name)")
@@ -210,15 +211,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         windows_out=None if args.out is None else windows_path(Path(args.out)),
     )
     text = json.dumps(res, indent=2) + "\n"
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
-    if progress is not None:
-        shutil.rmtree(progress, ignore_errors=True)  # the result is written
+    # In this order, so that a kill at any point leaves a state a rerun completes: the
+    # manifest entries first (a rerun's equal entries are not written again), then the
+    # result whole or not at all (scripts take an existing --out as done), and only then
+    # the progress that the result supersedes.
     if manifest is not None and file is not None:
         method = entry_method(card.method, card.ablation)
         entries = entries_for_result(res, run=args.run, method=method, role=card.role, file=file)
         append_entries(manifest, entries)
+    if args.out:
+        write_text_atomic(Path(args.out), text)
+    if progress is not None:
+        shutil.rmtree(progress, ignore_errors=True)  # the result is written
     print(text)
     return 0
 

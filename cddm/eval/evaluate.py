@@ -25,7 +25,7 @@ from cddm.data.features import collate
 from cddm.data.windows import WindowSet, load_windows
 from cddm.eval.metrics import best_of_n
 from cddm.eval.paired import PAIRED_METRICS, save_window_errors
-from cddm.eval.progress import Partial, Progress, fingerprint
+from cddm.eval.progress import Partial, Progress, card_digest, fingerprint, windows_digest
 from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
 
@@ -206,18 +206,25 @@ def evaluate_checkpoint(
     idx = window_subset(ws, max_windows)
     progress = None
     if progress_dir is not None:
+        data = [ws.hist[idx], ws.hist_mask[idx], ws.fut[idx]]
+        for w in idx:  # each window's neighbours, in order
+            lo, hi = int(ws.nbr_offsets[w]), int(ws.nbr_offsets[w + 1])
+            data.extend((ws.nbr_hist[lo:hi], ws.nbr_mask[lo:hi]))
         settings = fingerprint(
             weights_sha256=card.weights_sha256,
+            card_sha256=card_digest(card.to_dict()),
+            data_sha256=windows_digest(data),
             dataset=dataset,
             scene=scene,
             split=split,
             idx=idx,
             num_samples=num_samples,
             batch_size=batch_size,
-            precision=precision,
+            precision=resolve_precision(precision, device),
             device=device,
         )
         progress = Progress(progress_dir, settings)
+        progress.check(steps, seeds)  # all of it now, not when its (K, seed) comes up
     results: dict[str, Any] = {}
     resumed: list[dict[str, int]] = []
     per_window: dict[tuple[int, int], dict[str, torch.Tensor]] = {}

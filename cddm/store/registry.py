@@ -27,6 +27,8 @@ from cddm.model.cost import count_flops
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card
+from cddm.store.durable import fsync_dir as _fsync_dir
+from cddm.store.durable import fsync_file as _fsync_file
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 TMP_PREFIX = ".tmp-"
@@ -41,19 +43,6 @@ def _check_name(kind: str, name: str) -> None:
         raise RegistryError(
             f"invalid {kind} name {name!r}: use letters, digits, '.', '_' or '-' (max 128)"
         )
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
-    with path.open("rb+") as fh:
-        os.fsync(fh.fileno())
 
 
 @dataclass(frozen=True)
