@@ -24,7 +24,9 @@ ARGS = dict(scene="eth", steps=[2], seeds=[0], num_samples=3, max_windows=12, ba
 
 @pytest.fixture
 def ck(tmp_path: Path, tiny_model) -> Path:
-    checkpoint.save_checkpoint(tmp_path / "ck", tiny_model, Card(role="teacher", steps=8, method="pretrain"))
+    checkpoint.save_checkpoint(
+        tmp_path / "ck", tiny_model, Card(role="teacher", steps=8, method="pretrain")
+    )
     return tmp_path / "ck"
 
 
@@ -78,7 +80,9 @@ def test_progress_is_checked_before_the_first_batch(
     sampled = []
     real = evaluate_mod.evaluate_windows
     monkeypatch.setattr(
-        evaluate_mod, "evaluate_windows", lambda *a, **kw: sampled.append(kw["steps"]) or real(*a, **kw)
+        evaluate_mod,
+        "evaluate_windows",
+        lambda *a, **kw: sampled.append(kw["steps"]) or real(*a, **kw),
     )
     # K=4 runs first and has no progress; K=2's progress was made with N=3, not 5: the
     # refusal comes before K=4 is sampled, not after
@@ -88,7 +92,9 @@ def test_progress_is_checked_before_the_first_batch(
     assert sampled == []
     # progress of a (K, seed) this evaluation does not run would be lost: refused
     with pytest.raises(ValueError, match="another step count or seed"):
-        evaluate_checkpoint(ck, data_root=synthetic_root, progress_dir=where, **(ARGS | {"steps": [4]}))
+        evaluate_checkpoint(
+            ck, data_root=synthetic_root, progress_dir=where, **(ARGS | {"steps": [4]})
+        )
     assert sampled == []
 
 
@@ -137,7 +143,9 @@ def test_the_fingerprint_holds_the_precision_as_resolved(
     # "auto" where bf16 is native is bf16: refused
     monkeypatch.setattr(evaluate_mod, "native_bf16", lambda device="cpu": True)
     with pytest.raises(ValueError, match="precision='fp32'"):
-        evaluate_checkpoint(ck, data_root=synthetic_root, progress_dir=where, precision="auto", **ARGS)
+        evaluate_checkpoint(
+            ck, data_root=synthetic_root, progress_dir=where, precision="auto", **ARGS
+        )
 
 
 def test_cli_writes_manifest_then_result_then_drops_progress(
@@ -169,4 +177,3 @@ def test_cli_writes_manifest_then_result_then_drops_progress(
     assert manifest.read_text().splitlines() == entries  # the rerun's equal entries: not again
     assert not (out.parent / "r.json.partial").exists()
     assert not [p for p in out.parent.iterdir() if p.suffix == ".tmp"]
-
