@@ -36,7 +36,7 @@ def temporary_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
 
 
-def replace_synced(write: Callable[[Path], None], path: Path) -> None:
+def replace_synced(write: Callable[[Path], object], path: Path) -> None:
     """``write(tmp)`` to a temporary name beside ``path``, then fsync it, rename it over
     ``path`` and fsync the directory; the temporary file is removed if anything fails."""
     path.parent.mkdir(parents=True, exist_ok=True)
