@@ -144,16 +144,20 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         # the teacher on the whole test split (hours), after the served model's jobs
         whole = Job("teacher-all-nuscenes", ns, {"STAGE": "teacher-all"}, ("test-nuscenes",))
         out.append(whole)
-        # the diagnostic after the served model: a slot freed by the benchmark's stages
-        # goes to the vehicle model first (the issue's last missing piece)
+        # DDIM at the PD chain's other K, for the steps figure (minutes)
+        out.append(Job("ddim-steps-nuscenes", ns, {"STAGE": "ddim-steps"}, ("pd-nuscenes",)))
+        # the val diagnostics last (below ETH's pretraining): the spread job frees the CPD
+        # chain's round teachers (about 130 MB of parked/), and the park that drops them
+        # should not be the one that also carries a served model and a new snapshot
         out.append(spread_job("nuscenes"))
         out.append(paired_job("nuscenes"))
     # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
     # sweep, so the order among them does not move the pedestrians' end.
-    ns_jobs = ("pretrain", "pd", "sweep", "test", "teacher-all", "spread", "paired")
-    order = {f"{k}-nuscenes": 0 for k in ns_jobs}
+    ns_jobs = ("pretrain", "pd", "sweep", "test", "teacher-all", "ddim-steps")
+    order: dict[str, float] = {f"{k}-nuscenes": 0 for k in ns_jobs}
+    order["spread-nuscenes"] = order["paired-nuscenes"] = 1.5  # after ETH's chain starts
     order["spread-eth"] = order["paired-eth"] = 1
     order["pretrain-vehicle"] = order["ship-vehicle"] = 0
     order.update({"pretrain-eth": 1, "pd-eth": 1, "sweep-eth": 1, "pretrain-all": 2})
@@ -450,12 +454,27 @@ def _finished_record(meta: dict[str, Any]) -> dict[str, Any] | None:
     return None
 
 
+def park_change(old: dict[str, Any] | None, new: dict[str, Any]) -> dict[str, int]:
+    """What replacing the parked manifest ``old`` (None: nothing parked) with ``new``
+    changes in the tracked tree, in bytes: files added or changed (their new contents)
+    and files removed (their old contents). A submission's diffs are limited, and a
+    removed file counts as much as an added one."""
+    before = (old or {}).get("files", {})
+    after = new["files"]
+    written = sum(
+        f["bytes"] for n, f in after.items() if before.get(n, {}).get("sha256") != f["sha256"]
+    )
+    removed = sum(f["bytes"] for n, f in before.items() if n not in after)
+    return {"written": written, "removed": removed}
+
+
 def park(
     runs: Path,
     dest: Path,
     max_mb: float,
     compact_mb: float = 20.0,
     leave_out: tuple[str, ...] | list[str] = (),
+    max_change_mb: float | None = None,
 ) -> dict[str, Any]:
     """Copy what a new checkout needs from ``runs`` (``runs/full`` and the queue's done
     markers) into ``dest`` (tracked in git: a new checkout of main is all that is carried
@@ -472,7 +491,11 @@ def park(
     finished pretraining run is parked without its state, by ``finished.json``. Refused
     above ``max_mb`` (git keeps every parked version in its history). ``leave_out``: glob
     patterns of files under ``runs/full`` that no job still to run reads (:func:`freed`),
-    left out and counted in the manifest; they stay in ``runs``."""
+    left out and counted in the manifest; they stay in ``runs``. ``max_change_mb``:
+    refused where the files written and removed in ``dest`` (:func:`park_change`, against
+    what ``dest`` holds now) add up to more (a session's submitted diffs are capped, and
+    a park that drops a chain's teachers and adds a snapshot can pass the cap alone);
+    the change is recorded in the manifest as ``change``."""
     from cddm.training import snapshot  # torch: only when parking
 
     busy = [lock.parent for lock in sorted(runs.rglob(".lock")) if _held(lock)]
@@ -541,6 +564,19 @@ def park(
                 for p in parked
             },
         }
+        previous = None
+        if (dest / "MANIFEST.json").is_file():
+            previous = json.loads((dest / "MANIFEST.json").read_text())
+        change = park_change(previous, manifest)
+        moved = (change["written"] + change["removed"]) / 1e6
+        if max_change_mb is not None and moved > max_change_mb:
+            raise ValueError(
+                f"the park would write {change['written'] / 1e6:.0f} MB and remove "
+                f"{change['removed'] / 1e6:.0f} MB of parked/, {moved:.0f} MB in all, above "
+                f"--max-change-mb {max_change_mb:g}: park before the job that frees or "
+                "adds that much finishes, or raise the cap knowing the submission's limit"
+            )
+        manifest["change"] = change
         (tmp / "MANIFEST.json").write_text(json.dumps(manifest, indent=1) + "\n")
         shutil.rmtree(dest, ignore_errors=True)
         tmp.rename(dest)
@@ -870,6 +906,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--max-mb", type=float, default=250.0, help="--park refuses above this (default 250)"
     )
+    ap.add_argument(
+        "--max-change-mb",
+        type=float,
+        default=120.0,
+        help="--park refuses where it would write and remove more of parked/ than this "
+        "(default 120; a session's submitted diffs are capped, removals count too)",
+    )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument(
         "--stop", action="store_true", help="stop the queue and its jobs (end of a session)"
@@ -890,12 +933,21 @@ def main(argv: list[str] | None = None) -> int:
             stage = Path(tmp) / "runs"
             for name, how in stage_live(ROOT / "runs", stage, args.wait).items():
                 print(f"{name}: {how}", flush=True)
-            manifest = park(stage, PARKED, args.max_mb, leave_out=unread)
+            manifest = park(
+                stage, PARKED, args.max_mb, leave_out=unread, max_change_mb=args.max_change_mb
+            )
     elif args.park:
-        manifest = park(ROOT / "runs", PARKED, args.max_mb, leave_out=unread)
+        manifest = park(
+            ROOT / "runs", PARKED, args.max_mb, leave_out=unread, max_change_mb=args.max_change_mb
+        )
     if args.park:
         total = sum(f["bytes"] for f in manifest["files"].values())
         print(f"parked {len(manifest['files'])} files, {total / 1e6:.1f} MB, in parked/")
+        change = manifest["change"]
+        print(
+            f"changed in parked/: {change['written'] / 1e6:.1f} MB written, "
+            f"{change['removed'] / 1e6:.1f} MB removed"
+        )
         if manifest["left_out"]["files"]:
             out = manifest["left_out"]
             mb = out["bytes"] / 1e6

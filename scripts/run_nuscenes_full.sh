@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # nuScenes vehicles at the paper's budget on this CPU (issue 14), in resumable stages
-# (STAGE=pretrain | pd | sweep | test | trainval | ship, or all in order; teacher-all), the ETH-UCY recipe on the second
+# (STAGE=pretrain | pd | sweep | test | trainval | ship, or all in order; teacher-all and
+# ddim-steps on their own), the ETH-UCY recipe on the second
 # benchmark (the paper's setting: 8 observed + 6 future steps at 2 Hz):
 #   pretrain  H=256 teacher, then H=16 student on its frozen encoder (`full` preset),
 #             trained on train, selected on val's official samples
@@ -16,6 +17,9 @@
 #             then registry-benchmark/nuscenes gets the chosen student of every round,
 #             and its seeded answers are recorded (GOLDEN_DIR/nuscenes.json)
 #   teacher-all  the teacher at 128 steps on every test sample (not in `all`)
+#   ddim-steps   the DDIM student (the pretrained H=16 model, no distillation) on test at
+#             every other K of the PD chain's rounds (`test` runs K = 4 and 2), so the
+#             steps figure has DDIM's whole curve beside PD's and CDDM's (not in `all`)
 #   trainval  the served model's teacher and student on train + val (`--scene trainval`,
 #             same recipe and selection); it needs nothing of the benchmark's stages, so
 #             the queue runs it beside them
@@ -118,6 +122,21 @@ if [ "$STAGE" = teacher-all ]; then  # not part of `all`: hours on one thread (r
   echo "$(stamp) teacher nuscenes, 128 steps, every test sample"
   [ -f "$out" ] || "$CDDM" evaluate --checkpoint "$run/teacher/best" --steps 128 --split test \
     --seeds "$TEACHER_SEEDS" --manifest "$manifest" --run baseline-all --out "$out" > /dev/null
+fi
+if [ "$STAGE" = ddim-steps ]; then  # not part of `all`: the figure's other DDIM points
+  # the K of the PD chain's rounds (the smoke chain's differ from the full one's), less
+  # those that `test` scored in ddim.json
+  have=$("$PY" -c 'import json,sys; print(" ".join(json.load(open(sys.argv[1]))["results"]))' \
+    "$res/test/ddim.json" 2>/dev/null || true)
+  rounds=$("$PY" -m tools.rounds "$run/pd-exact" --role student)
+  while IFS=$'\t' read -r k _; do
+    [ -n "$k" ] || continue
+    case " $have " in *" $k "*) continue ;; esac
+    out="$res/test/ddim-k$k.json"
+    echo "$(stamp) ddim nuscenes K=$k"
+    [ -f "$out" ] || "$CDDM" evaluate --checkpoint "$run/student/best" --steps "$k" --split test \
+      --manifest "$manifest" --run ddim --out "$out" > /dev/null
+  done <<< "$rounds"
 fi
 serve="$RUNS/nuscenes-trainval"
 if want trainval || [ "$STAGE" = ship ]; then  # done already: skipped by `cddm train`

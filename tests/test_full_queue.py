@@ -169,10 +169,11 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert by_name["pretrain-vehicle"].env == {"STAGE": "trainval"}
     assert names.index("pd-nuscenes") < names.index("pretrain-vehicle")
     # the spread diagnostic once its scene's chains are done, right after them (it frees
-    # the chain's round teachers); the vehicles': after their served model's jobs
+    # the chain's round teachers); the vehicles': behind ETH's chain, so the park that
+    # drops their chain's teachers is not the one carrying the served model
     for scene in (*queue.SCENES, "nuscenes"):
         assert set(by_name[f"spread-{scene}"].after) == {f"pd-{scene}", f"sweep-{scene}"}
-        before = "teacher-all-nuscenes" if scene == "nuscenes" else f"pd-{scene}"
+        before = "paired-eth" if scene == "nuscenes" else f"pd-{scene}"
         assert names.index(f"spread-{scene}") == names.index(before) + 1
         # and the paired differences on val, right after it
         assert set(by_name[f"paired-{scene}"].after) == {f"pd-{scene}", f"sweep-{scene}"}
@@ -181,6 +182,11 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     # the teacher on the whole test split: after the test stage, behind the served model
     assert by_name["teacher-all-nuscenes"].after == ("test-nuscenes",)
     assert names.index("ship-vehicle") < names.index("teacher-all-nuscenes")
+    # DDIM's other step counts for the figure: once the PD chain says which K
+    assert by_name["ddim-steps-nuscenes"].after == ("pd-nuscenes",)
+    assert by_name["ddim-steps-nuscenes"].env == {"STAGE": "ddim-steps"}
+    assert names.index("teacher-all-nuscenes") < names.index("ddim-steps-nuscenes")
+    assert names.index("ddim-steps-nuscenes") < names.index("pretrain-eth")
 
 
 def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:
@@ -599,3 +605,34 @@ def test_list_shows_where_each_running_run_is(queue, tmp_path: Path) -> None:
             "1.0 min/epoch, at most 0.2 h left",
             "full/x: started, nothing logged yet",
         ]
+
+
+def test_park_counts_what_it_writes_and_removes_and_refuses_above_the_cap(
+    queue, tmp_path: Path
+) -> None:
+    """A submission's diffs are capped and a removed file counts as much as an added one,
+    so a park says what it changes in parked/ and refuses above --max-change-mb."""
+    runs, parked = tmp_path / "runs", tmp_path / "parked"
+    files = {
+        "full/eth/cpd-exact/round01-k64/teacher/weights.safetensors": b"t" * 600_000,
+        "full/eth/student/best/weights.safetensors": b"s" * 1000,
+    }
+    _write_tree(runs, files)
+    first = queue.park(runs, parked, max_mb=10, max_change_mb=1)
+    assert first["change"] == {"written": 601_000, "removed": 0}
+    # the same runs again: nothing changes
+    assert queue.park(runs, parked, max_mb=10, max_change_mb=0)["change"] == {
+        "written": 0,
+        "removed": 0,
+    }
+    # the chain's teacher freed and the student changed: 600 kB removed, 1 kB written
+    (runs / "full/eth/student/best/weights.safetensors").write_bytes(b"S" * 1000)
+    (runs / "queue").mkdir(parents=True, exist_ok=True)
+    (runs / "queue/spread-eth.done").write_bytes(b"")
+    unread = queue.freed(queue.jobs(nuscenes=False), runs / "queue")
+    before = (parked / "MANIFEST.json").read_text()
+    with pytest.raises(ValueError, match="remove 1 MB.*--max-change-mb 0.5"):
+        queue.park(runs, parked, max_mb=10, leave_out=unread, max_change_mb=0.5)
+    assert (parked / "MANIFEST.json").read_text() == before  # refused: parked/ untouched
+    again = queue.park(runs, parked, max_mb=10, leave_out=unread, max_change_mb=1)
+    assert again["change"] == {"written": 1000, "removed": 600_000}

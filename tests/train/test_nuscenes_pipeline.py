@@ -183,3 +183,26 @@ def test_the_vehicle_driver_runs_every_stage_and_chooses_on_its_own_val(
         assert card.data["scene"] == "trainval" and card.data["train_split"] == "train+val"
     assert (results / "nuscenes-trainval" / "choice.txt").read_text().split() == [target, lam]
     assert json.loads((tmp_path / "golden" / "vehicle.json").read_text())
+    # ddim-steps: DDIM at the PD chain's other K; here the chain's K (4, 2) are the test
+    # stage's own, so nothing is sampled until one of those is missing
+    test_dir = results / "nuscenes" / "test"
+
+    def ddim_steps() -> None:
+        res = subprocess.run(
+            ["bash", "scripts/run_nuscenes_full.sh"],
+            cwd=repo,
+            env={**env, "STAGE": "ddim-steps"},
+            capture_output=True,
+            text=True,
+        )
+        assert res.returncode == 0, res.stdout + res.stderr
+
+    ddim_steps()
+    assert not list(test_dir.glob("ddim-k*.json"))
+    ddim = json.loads((test_dir / "ddim.json").read_text())
+    del ddim["results"]["2"]
+    (test_dir / "ddim.json").write_text(json.dumps(ddim))
+    ddim_steps()
+    assert sorted(p.name for p in test_dir.glob("ddim-k*.json")) == ["ddim-k2.json"]
+    again = json.loads((test_dir / "ddim-k2.json").read_text())
+    assert again["checkpoint"]["role"] == "student" and list(again["results"]) == ["2"]
