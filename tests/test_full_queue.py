@@ -631,7 +631,7 @@ def test_park_counts_what_it_writes_and_removes_and_refuses_above_the_cap(
     (runs / "queue/spread-eth.done").write_bytes(b"")
     unread = queue.freed(queue.jobs(nuscenes=False), runs / "queue")
     before = (parked / "MANIFEST.json").read_text()
-    with pytest.raises(ValueError, match="remove 1 MB.*--max-change-mb 0.5"):
+    with pytest.raises(ValueError, match=r"remove 1 MB.*--max-change-mb 0\.5"):
         queue.park(runs, parked, max_mb=10, leave_out=unread, max_change_mb=0.5)
     assert (parked / "MANIFEST.json").read_text() == before  # refused: parked/ untouched
     again = queue.park(runs, parked, max_mb=10, leave_out=unread, max_change_mb=1)
