@@ -82,17 +82,41 @@ def _scalars(
         isinstance(req.seed, bool) or not isinstance(req.seed, int) or not 0 <= req.seed <= MAX_SEED
     ):
         raise invalid("seed", f"seed must be an integer in 0..2^64-1, got {shown(req.seed)}")
-    _check_dt(req.dt, name, loaded, store)
+    _check_dt(req.dt, name, loaded, store, settings.default_model)
     return name, loaded, steps, n
 
 
-def _check_dt(dt: Any, name: str, loaded: LoadedModel, store: ModelStore) -> None:
+def _check_dt(
+    dt: Any, name: str, loaded: LoadedModel, store: ModelStore, default_name: str | None
+) -> None:
     """A client that says how far apart its history points are must match the model's
     rate: 8 points of pedestrians at 0.4 s are not 8 points of vehicles at 0.5 s, and
-    nothing in the positions tells them apart."""
-    if dt is None:
-        return
+    nothing in the positions tells them apart. A request that says nothing is taken at
+    the default model's rate, so one that names a model of another rate without ``dt``
+    is refused (a pedestrian client's history sent to the vehicle model, say): where
+    several rates are served, the rate must be said to reach the others."""
     want = float(loaded.summary.dt)
+    if dt is None:
+        default = store.models.get(default_name) if default_name else None
+        if name == default_name or (
+            default is not None and math.isclose(default.summary.dt, want, rel_tol=1e-5)
+        ):
+            return
+        if default is None and all(
+            math.isclose(lm.summary.dt, want, rel_tol=1e-5) for lm in store.models.values()
+        ):
+            return  # no default served, and every served model has this rate
+        base = (
+            f"the rate of the default model {shown(default_name)} ({default.summary.dt:g} s)"
+            if default is not None
+            else "no one rate (the models served differ)"
+        )
+        raise invalid(
+            "dt",
+            f"model {shown(name)} takes histories spaced {want:g} s ({1 / want:g} Hz); a "
+            f"request without dt is taken at {base}: send dt={want:g} with histories "
+            "at this model's rate",
+        )
     if isinstance(dt, bool) or not isinstance(dt, int | float) or not math.isfinite(dt) or dt <= 0:
         raise invalid("dt", f"dt must be a positive number of seconds, got {shown(dt)}")
     if math.isclose(float(dt), want, rel_tol=1e-5):

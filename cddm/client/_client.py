@@ -254,7 +254,8 @@ class Client(_Base):
         ``seed``: the same seed gives the same samples on either protocol; ``dt``: the
         histories' spacing in seconds, checked by the server against the model's (a
         vehicle model at 0.5 s refuses pedestrian histories at 0.4 s rather than misread
-        them); None: not checked.
+        them); None: the default model's rate is assumed, so a model of another rate
+        refuses the request naming ``dt``.
 
         Returns id -> float32 ``[N, horizon, 2]`` future positions, in the histories'
         frame. Raises a :class:`~cddm.client.errors.CddmError` subclass.

@@ -1,6 +1,7 @@
 """A pedestrian and a vehicle model served side by side: each answers by its own card
 (dt, history, horizon, neighbour radius), and a history declared at another rate than
-the model's is refused naming ``dt`` (REST, gRPC and the client)."""
+the model's is refused naming ``dt`` (REST, gRPC and the client), as is one that names
+the vehicle model without saying its rate (taken at the default model's)."""
 
 from __future__ import annotations
 
@@ -71,7 +72,9 @@ def test_each_model_answers_by_its_card(rest: httpx.Client) -> None:
     assert got["horizon"] == 6 and got["dt"] == pytest.approx(0.5)
     samples = np.array(got["predictions"][0]["samples"])
     assert samples.shape == (4, 6, 2)
-    ped = rest.post("/v1/predict", json={"model": "ped", "agents": [car], "num_samples": 4})
+    ped = rest.post(
+        "/v1/predict", json={"model": "ped", "agents": [car], "num_samples": 4, "dt": 0.4}
+    )
     assert np.array(ped.json()["predictions"][0]["samples"]).shape == (4, 12, 2)
 
 
@@ -80,8 +83,8 @@ def test_the_neighbour_radius_is_the_models(rest: httpx.Client) -> None:
     (3 m): it changes the seeded answer of the one and not of the other."""
     ego = {"id": "ego", "history": lane(0, 0, 8.0, 0.5)}
     far = {"id": "far", "history": lane(0, 20, 8.0, 0.5)}
-    for model, changes in (("veh", True), ("ped", False)):
-        req = {"model": model, "num_samples": 3, "seed": 5, "targets": ["ego"]}
+    for model, changes, dt in (("veh", True, 0.5), ("ped", False, 0.4)):
+        req = {"model": model, "num_samples": 3, "seed": 5, "targets": ["ego"], "dt": dt}
         alone = rest.post("/v1/predict", json={**req, "agents": [ego]}).json()
         beside = rest.post("/v1/predict", json={**req, "agents": [ego, far]}).json()
         same = alone["predictions"] == beside["predictions"]
@@ -120,3 +123,43 @@ def test_a_history_of_another_rate_is_refused_naming_dt(
             assert exc.value.field == "dt"
             out = client.predict({"p": walker["history"]}, model="veh", dt=0.5, num_samples=2)
             assert out["p"].shape == (2, 6, 2)
+
+
+def test_a_history_without_dt_is_taken_at_the_default_models_rate(
+    live: LiveService, rest: httpx.Client
+) -> None:
+    """Pedestrian and vehicle histories are both 8 points: without ``dt`` nothing tells a
+    pedestrian client's history (0.4 s apart) from a vehicle's, so a request without it
+    is taken at the default model's rate (``ped`` here) and one that names ``veh``
+    without it is refused, naming ``dt`` and the rate to say."""
+    walker = {"id": "p", "history": lane(0, 0, 1.2, 0.4)}
+    ok = rest.post("/v1/predict", json={"agents": [walker], "num_samples": 2})
+    assert ok.status_code == 200 and ok.json()["model"] == "ped"
+    assert rest.post("/v1/predict", json={"model": "ped", "agents": [walker]}).status_code == 200
+    r = rest.post("/v1/predict", json={"model": "veh", "agents": [walker]})
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["field"] == "dt"
+    assert "spaced 0.5 s" in err["message"] and "send dt=0.5" in err["message"]
+    assert "'ped'" in err["message"] and "0.4 s" in err["message"]
+    with grpc.insecure_channel(f"127.0.0.1:{live.running.grpc_port}") as ch:
+        stub = pb2_grpc.TrajectoryPredictorStub(ch)
+        hist = [v for p in walker["history"] for v in p]
+        req = pb2.PredictRequest(model="veh", agents=[pb2.Agent(id="p", history=hist)])
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Predict(req, timeout=10)
+        assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert dict(info.value.trailing_metadata())["field"] == "dt"
+    url = f"http://127.0.0.1:{live.running.http_port}"
+    for target in ({"url": url}, {"grpc": f"127.0.0.1:{live.running.grpc_port}"}):
+        with Client(**target) as client:
+            with pytest.raises(InvalidArgument) as exc:
+                client.predict({"p": walker["history"]}, model="veh")
+            assert exc.value.field == "dt"
+    # the V2 (KServe) protocol, through the same validation
+    flat = [v for p in walker["history"] for v in p]
+    tensor = {"name": "history", "datatype": "FP32", "shape": [1, 8, 2], "data": flat}
+    v2 = rest.post("/v2/models/veh/infer", json={"inputs": [tensor]})
+    assert v2.status_code == 400 and "dt" in v2.json()["error"], v2.text
+    said = {"inputs": [tensor], "parameters": {"dt": 0.5, "num_samples": 2}}
+    assert rest.post("/v2/models/veh/infer", json=said).status_code == 200
