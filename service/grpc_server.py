@@ -150,6 +150,7 @@ class Predictor(pb2_grpc.TrajectoryPredictorServicer):  # type: ignore[misc,name
                     parameters=s.parameters,
                     metrics_json=json.dumps(s.metrics, sort_keys=True),
                     sampler=s.sampler,
+                    data_terms=s.data_terms,
                 )
                 for s in self.plane.models()
             ]

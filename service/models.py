@@ -14,6 +14,7 @@ from typing import Any
 
 import torch
 
+from cddm.data.terms import data_terms
 from cddm.model.cost import example_batch
 from cddm.model.fused import make_plan
 from cddm.model.inference import InferencePlan
@@ -214,6 +215,7 @@ class ModelStore:
                 parameters=parameters,
                 metrics=_card_metrics(cards[default]),
                 sampler="+".join(sorted(kinds)),
+                data_terms=data_terms((cards[default].data or {}).get("dataset")),
             ),
             by_steps=by_steps,
         )

@@ -400,6 +400,7 @@ def _add_models(app: FastAPI, plane: DataPlane) -> None:
                     "parameters": s.parameters,
                     "metrics": s.metrics,
                     "sampler": s.sampler,
+                    "data_terms": s.data_terms,
                     "state": _state(plane, s.name),
                     "refused": [
                         {"version": v, "reason": why}

@@ -103,3 +103,4 @@ class ModelSummary:
     parameters: int
     metrics: dict[str, Any] = field(default_factory=dict)
     sampler: str = "torch"  # which sampler serves it: fused (native) or torch
+    data_terms: str = ""  # the training data's terms (cddm.data.terms), from the card

@@ -57,6 +57,7 @@ class ModelInfo:
     metrics: dict[str, Any] = field(default_factory=dict)
     sampler: str = ""
     state: str | None = None
+    data_terms: str = ""  # the training data's terms (nuScenes: non-commercial)
 
 
 @dataclass(frozen=True)
@@ -371,6 +372,7 @@ def models_from_json(body: Any) -> list[ModelInfo]:
                 metrics=dict(m.get("metrics") or {}),
                 sampler=str(m.get("sampler", "")),
                 state=m.get("state"),
+                data_terms=str(m.get("data_terms", "")),
             )
             for m in body["models"]
         ]
@@ -397,6 +399,7 @@ def models_from_proto(res: Any) -> list[ModelInfo]:
                 parameters=int(m.parameters),
                 metrics=metrics,
                 sampler=m.sampler,
+                data_terms=m.data_terms,
             )
         )
     return out

@@ -63,6 +63,7 @@ MESSAGES: dict[str, list[tuple[str, int, int, str, bool]]] = {
         ("parameters", 8, _ONE, "uint64", False),
         ("metrics_json", 9, _ONE, "string", False),
         ("sampler", 10, _ONE, "string", False),
+        ("data_terms", 11, _ONE, "string", False),
     ],
     "ListModelsResponse": [("models", 1, _MANY, "ModelInfo", False)],
 }

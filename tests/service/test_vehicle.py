@@ -40,7 +40,9 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveService]:
     for name, data in (("ped", {}), ("veh", VEHICLE)):
         torch.manual_seed(1)
         model = TrajectoryModel(model_config(TINY, data)).eval()
-        reg.publish(name, "r01-student-k2", model, Card(role="student", steps=2, method="cpd"))
+        dataset = {"dataset": "nuscenes"} if name == "veh" else {}
+        card = Card(role="student", steps=2, method="cpd", data=dataset)
+        reg.publish(name, "r01-student-k2", model, card)
     svc = LiveService(settings_for(root))
     svc.wait_ready()
     yield svc
@@ -61,6 +63,20 @@ def test_both_models_listed_with_their_own_contract(rest: httpx.Client) -> None:
     models = {m["name"]: m for m in rest.get("/v1/models").json()["models"]}
     assert (models["ped"]["dt"], models["ped"]["horizon"]) == (pytest.approx(0.4), 12)
     assert (models["veh"]["dt"], models["veh"]["horizon"]) == (pytest.approx(0.5), 6)
+    # the terms each model's weights carry from its training data, from its card
+    assert "CC BY-NC-SA 4.0" in models["veh"]["data_terms"]
+    assert "non-commercial" in models["veh"]["data_terms"]
+    assert (
+        "ETH" in models["ped"]["data_terms"] and "non-commercial" not in models["ped"]["data_terms"]
+    )
+
+
+def test_the_data_terms_reach_grpc_and_the_client(live: LiveService) -> None:
+    url = f"http://127.0.0.1:{live.running.http_port}"
+    for target in ({"url": url}, {"grpc": f"127.0.0.1:{live.running.grpc_port}"}):
+        with Client(**target) as client:
+            terms = {m.name: m.data_terms for m in client.models()}
+        assert "CC BY-NC-SA 4.0" in terms["veh"] and "ETH" in terms["ped"], target
 
 
 def test_each_model_answers_by_its_card(rest: httpx.Client) -> None:
