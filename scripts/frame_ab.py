@@ -12,9 +12,9 @@ One variant per call, so two can run side by side (one torch thread each):
 
 Both runs: the `full` preset's H=256 teacher (seed 0, same batches drawn), a short
 schedule (``--epochs`` x ``--windows-per-epoch``), the best epoch by the preset's val
-subset; then minADE20 / minFDE20 at K = 8 on a larger fixed val subset, drawn apart
-from the selection subset (``--eval-windows``, the same windows for every run). Test
-is never read.
+subset; then minADE20 / minFDE20 at K = 8 on a larger fixed val subset, another seeded
+draw than the selection subset (``--eval-windows``, the same windows for every run; the
+two draws may share windows, both of val). Test is never read.
 """
 
 from __future__ import annotations

@@ -57,11 +57,11 @@ def test_reads_columns_sorted_with_types_and_flags(tmp_path: Path) -> None:
     ("line", "message"),
     [
         ("1.0 2.0 Car", "expected 18 columns, got 3"),
-        (_row(0, 1, 1.0, 2.0, kind="Bicycle"), "column 3 (type) is 'Bicycle'"),
+        (_row(0, 1, 1.0, 2.0, kind="Bicycle"), "column 2 (type, numbered from 0) is 'Bicycle'"),
         (_row(0, 1, 1.0, 2.0).replace("1.000 1.0 2.000", "abc 1.0 2.000"), "not a number"),
         (_row(0, 1, 1.0, 2.0).replace("1.000 1.0 2.000", "nan 1.0 2.000"), "non-finite"),
         ("0.5" + _row(0, 1, 1.0, 2.0)[3:], "frame index 0.5"),
-        (_row(0, 1, 1.0, 2.0)[:-3] + "0.5", "prediction-sample flag) is 0.5"),
+        (_row(0, 1, 1.0, 2.0)[:-3] + "0.5", "prediction-sample flag, numbered from 0) is 0.5"),
     ],
 )
 def test_malformed_rows_name_file_and_line(tmp_path: Path, line: str, message: str) -> None:
@@ -100,7 +100,7 @@ def test_benchmark_windows_are_the_flagged_samples_with_8_plus_6_frames(tmp_path
     assert np.allclose(ws.hist[0, -1], [35.0, 10.0]) and np.allclose(ws.fut[0, 0], [40.0, 10.0])
     # the tracks run 10 m apart sideways and 10 m apart along x (they start 2 frames
     # apart at 5 m per frame): neighbours 14.1 m away, the outer track 28.3 m from
-    # track 1, within the 30 m radius
+    # track 1, within the 40 m vehicle radius
     assert ws.nbr_counts.tolist() == [2, 2, 2]
     near = ns.build_scene_windows([scene], samples_only=True, radius=15.0)
     assert near.nbr_counts.tolist() == [1, 2, 1]
