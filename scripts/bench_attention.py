@@ -1,18 +1,23 @@
 """Benchmark the denoiser's attention path on this CPU (reports, asserts nothing).
 
 Shows (1) the plain softmax over rows of 12 vs 16 elements, the slow path this
-torch build has for short rows, and (2) ``nn.TransformerEncoderLayer`` vs our
-SDPA-based ``EncoderLayer`` (keys padded to 16 with a mask) on the real
-12-step sequence, at the student
-(H=16) and baseline (H=256) widths. Usage: python scripts/bench_attention.py
+torch build has for short rows, (2) ``nn.TransformerEncoderLayer`` vs our
+SDPA-based ``EncoderLayer`` on the real 12-step sequence, at the student
+(H=16) and baseline (H=256) widths, and (3) attention over keys padded to 16 with a
+mask against the keys as they are, by head width and sequence (6: nuScenes, 12:
+ETH-UCY), in sampling and in a training step's forward and backward: what
+``cddm.model.layers.PAD_MAX_HEAD_DIM`` is set from. The variants run interleaved,
+median of the repetitions. Usage: python scripts/bench_attention.py
 """
 
 from __future__ import annotations
 
+import statistics
 import time
 from collections.abc import Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from cddm.model.layers import EncoderLayer
@@ -49,6 +54,47 @@ def main() -> None:
         t_ref = bench(lambda m=ref, x=x: m(x), reps)
         t_ours = bench(lambda m=ours, x=x: m(x), reps)
         print(f"| {hidden} | {rows} | {t_ref:.3f} | {t_ours:.3f} |")
+    print(
+        "\n| head dim | P | sequences | pass | keys padded to 16 ms | keys as they are ms | ratio |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for dh, p, b, train in [
+        (8, 6, 1280, False),
+        (8, 12, 1280, False),
+        (128, 6, 1280, False),
+        (128, 12, 1280, False),
+        (128, 6, 256, True),
+        (128, 12, 256, True),
+    ]:
+        padded, plain = padded_vs_plain(dh, p, b, train)
+        what = "train fwd+bwd" if train else "sampling"
+        print(f"| {dh} | {p} | {b} | {what} | {padded:.2f} | {plain:.2f} | {padded / plain:.2f}x |")
+
+
+def padded_vs_plain(dh: int, p: int, b: int, train: bool, reps: int = 9) -> tuple[float, float]:
+    """Median milliseconds of 4-head attention over [b, 4, p, dh] with keys padded to 16
+    (masked) and as they are, interleaved."""
+    q, k, v = (torch.randn(b, 4, p, dh, requires_grad=train) for _ in range(3))
+    mask = torch.arange(16)[None, :] < p
+
+    def padded() -> torch.Tensor:
+        kk, vv = F.pad(k, (0, 0, 0, 16 - p)), F.pad(v, (0, 0, 0, 16 - p))
+        return F.scaled_dot_product_attention(q, kk, vv, attn_mask=mask)
+
+    def plain() -> torch.Tensor:
+        return F.scaled_dot_product_attention(q, k, v)
+
+    times: dict[str, list[float]] = {"padded": [], "plain": []}
+    for _ in range(reps):
+        for name, fn in (("padded", padded), ("plain", plain)):
+            t0 = time.perf_counter()
+            if train:
+                fn().sum().backward()
+            else:
+                with torch.no_grad():
+                    fn()
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times["padded"]), statistics.median(times["plain"])
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@ plan removes ops rather than FLOPs:
   layers in one matmul; the time part depends only on the step (all rows
   share t) and is precomputed per step count. A step then costs one add and
   one sigmoid for all gates and shifts instead of eight linears;
-* keys and values are padded to ``MIN_KEYS`` (the torch CPU softmax is slow
+* keys and values are padded to ``MIN_KEYS`` for narrow heads (``PAD_MAX_HEAD_DIM``: the
+  students; the torch CPU softmax is slow
   on rows shorter than 16) against one additive key mask built with the plan
   (padding the whole sequence once instead costs a third more FLOPs in every
   linear and is slower at 64 agents);
@@ -36,7 +37,13 @@ from torch import Tensor
 
 from cddm.data.features import Batch, Placement, integrate_velocity
 from cddm.diffusion import sampler, schedule
-from cddm.model.layers import MIN_KEYS, ConcatSquashLinear, EncoderLayer, sinusoidal_time_embedding
+from cddm.model.layers import (
+    MIN_KEYS,
+    PAD_MAX_HEAD_DIM,
+    ConcatSquashLinear,
+    EncoderLayer,
+    sinusoidal_time_embedding,
+)
 from cddm.model.trajectory import TrajectoryModel
 
 
@@ -108,7 +115,8 @@ class InferencePlan:
         self._splits = widths
         self._lin = [(_frozen(lin.layer.weight), _frozen(lin.layer.bias)) for lin in layers]
         p = self.horizon
-        self._pad = max(0, MIN_KEYS - p)
+        head_dim = 2 * den.config.hidden // den.config.heads
+        self._pad = max(0, MIN_KEYS - p) if head_dim <= PAD_MAX_HEAD_DIM else 0
         pos = den.get_buffer("positions")
         self._positions = _frozen(pos)  # [P, 2H]
         keys = p + self._pad

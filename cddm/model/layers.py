@@ -13,6 +13,10 @@ from torch import Tensor, nn
 from cddm.model.dropout import Dropout
 
 MIN_KEYS: Final = 16  # shortest attention row that avoids the slow CPU softmax path
+# Keys are padded to MIN_KEYS only for heads this narrow (the H=16 students' 8): at the
+# H=256 teacher's 128 the padding's copies and the wider kernel cost 2-4x the unpadded
+# attention (inference and training; scripts/bench_attention.py).
+PAD_MAX_HEAD_DIM: Final = 32
 
 
 class ConcatSquashLinear(nn.Module):
@@ -68,7 +72,10 @@ class EncoderLayer(nn.Module):
     softmax over rows shorter than 16 (our 12 future steps) is several times
     slower than over 16. We pad keys and values to ``MIN_KEYS`` with a key mask,
     which gives the same result (tested) and is ~1.6x faster at serving batch
-    sizes; ``scripts/bench_attention.py`` measures it.
+    sizes for the students' narrow heads; for heads wider than ``PAD_MAX_HEAD_DIM``
+    (the H=256 teacher's 128) torch's attention over the 6 or 12 keys as they are is
+    2-4x faster than over the padded 16, so they are not padded.
+    ``scripts/bench_attention.py`` measures both.
     """
 
     def __init__(self, d_model: int, nhead: int, d_ff: int, dropout: float) -> None:
@@ -89,7 +96,7 @@ class EncoderLayer(nn.Module):
         h = self.nhead
         q, k, v = self.qkv(x).view(b, p, 3, h, d // h).permute(2, 0, 3, 1, 4)
         mask = None
-        if p < MIN_KEYS:
+        if p < MIN_KEYS and d // h <= PAD_MAX_HEAD_DIM:
             k = F.pad(k, (0, 0, 0, MIN_KEYS - p))
             v = F.pad(v, (0, 0, 0, MIN_KEYS - p))
             mask = torch.arange(MIN_KEYS, device=x.device)[None, :] < p

@@ -37,7 +37,10 @@ def test_count_equals_the_hand_count(hidden: int) -> None:
     for neighbours in (1, 5):
         flops = count_flops(model, neighbours)
         assert flops["encoder"] == encoder_by_hand(neighbours)
-        assert flops["denoiser_step"] == denoiser_step_by_hand(hidden)
+        # the students' 8-wide heads attend over keys padded to 16; the teacher's
+        # 128-wide heads over the 12 as they are (cddm.model.layers.PAD_MAX_HEAD_DIM)
+        keys = 16 if hidden == 16 else 12
+        assert flops["denoiser_step"] == denoiser_step_by_hand(hidden, keys=keys)
     # five neighbours: ~2.9 MFLOP, 94% of it in the LSTMs the plain counter misses
     assert encoder_by_hand(5) == 2_908_160
 
