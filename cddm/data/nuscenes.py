@@ -144,7 +144,9 @@ def _parse_line(
         raise DataError(f"{where}: expected {_N_COLUMNS} columns, got {len(parts)}")
     kind_name = parts[2]
     if kind_name not in TYPES:
-        raise DataError(f"{where}: column 2 (type, numbered from 0) is {kind_name!r}, expected one of {TYPES}")
+        raise DataError(
+            f"{where}: column 2 (type, numbered from 0) is {kind_name!r}, expected one of {TYPES}"
+        )
     try:
         values = [float(p) for i, p in enumerate(parts) if i != 2]
     except ValueError:
@@ -158,7 +160,10 @@ def _parse_line(
     if not track.is_integer():
         raise DataError(f"{where}: track id {parts[1]} is not an integer")
     if flag not in (0.0, 1.0):
-        raise DataError(f"{where}: column 17 (prediction-sample flag, numbered from 0) is {parts[17]}, not 0 or 1")
+        raise DataError(
+            f"{where}: column 17 (prediction-sample flag, numbered from 0) is {parts[17]}, "
+            "not 0 or 1"
+        )
     return int(frame), int(track), TYPES.index(kind_name), x, y, yaw, flag == 1.0
 
 
