@@ -4,6 +4,9 @@
 # (selected on their val splits), then CPD-distilled 128 -> 2 steps; every
 # round's student is exported. A serving model: it has seen parts of every
 # scene, so it never enters the benchmark tables. Resumable.
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -29,3 +32,5 @@ done
 "$CDDM" registry verify --root registry
 "$CDDM" registry list --root registry
 echo "$(stamp) done"
+exit
+}

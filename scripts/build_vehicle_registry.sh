@@ -6,6 +6,9 @@
 # select, which is no held-out choice: a serving model, never in the benchmark tables),
 # then CPD-distilled 128 -> 2 steps; every round's student is exported. Resumable.
 #   CDDM_NUSCENES_ROOT=... nohup scripts/build_vehicle_registry.sh > runs/vehicle.log 2>&1 &
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -41,3 +44,5 @@ for role in teacher student; do
   cp "$run/$role/log.jsonl" "results/cpu/vehicle/${role}_log.jsonl"
 done
 echo "$(stamp) done"
+exit
+}

@@ -9,6 +9,9 @@
 #   KIND=trunk    cddm.model.trunk's layers (CDDM_TRUNK, with the native masks): an H=16
 #                 student on TEACHER's frozen encoder, `full` preset, 6 epochs
 #   CDDM_DATA_ROOT=... KIND=trunk nohup scripts/check_impl.sh > runs/check_trunk.log 2>&1 &
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -41,3 +44,5 @@ for seed in 0 1; do
   done
 done
 echo "$(date -u +%H:%M:%S) done"
+exit
+}

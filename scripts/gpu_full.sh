@@ -15,6 +15,9 @@
 # still training then is stopped, what it has finished is copied, and an unfinished
 # model leaves a snapshot ($OUT/<scene>/snapshot/<role>) that a later session restores
 # with `python -m cddm.training.snapshot restore` to continue it.
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -86,3 +89,5 @@ for s in $SCENES; do
   cp "$RUNS/$s.log" "$OUT/$s.log"
 done
 echo "$(stamp) done"
+exit
+}

@@ -13,6 +13,9 @@
 # RESULTS/round_schedule/ (each run's round reports, its val scores) and a table:
 #   CDDM_DATA_ROOT=... nohup scripts/round_schedule_ab.sh > runs/round_ab.log 2>&1 &
 #   python -m tools.report.round_schedule results/full/round_schedule
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -47,3 +50,5 @@ for it in $ITERS; do
   done
 done
 echo "$(stamp) done"
+exit
+}

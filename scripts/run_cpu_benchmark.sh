@@ -7,6 +7,9 @@
 # Results: results/cpu/{scene}/{teacher,student}{.json,_train.json,_card.json,_log.jsonl},
 # every evaluation recorded in results/cpu/manifest.jsonl (run "pretrain");
 # then `python -m tools.report` regenerates docs/results.md.
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -51,3 +54,5 @@ for scene in $SCENES; do
   fi
 done
 echo "$(stamp) done"
+exit
+}

@@ -12,6 +12,9 @@
 # report reads; a round's checkpoint and K come from its report and card
 # (python -m tools.rounds), not from its directory name.
 #   SCENE=eth nohup scripts/run_distill_cpu.sh > runs/distill_eth.log 2>&1 &
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -120,3 +123,5 @@ if [ "$EXTRAS" = 1 ]; then
   done
 fi
 echo "$(stamp) done $scene"
+exit
+}

@@ -7,6 +7,9 @@
 #   SCENE=eth nohup scripts/run_full_cpu.sh > runs/full_eth.log 2>&1 &
 # Results: results/full/{scene}/{teacher,student}_{train.json,log.jsonl,card.json}
 # (what shared the machine is in each summary: threads and load average).
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -31,3 +34,5 @@ echo "$(stamp) student $scene"
   --encoder-from "$run/teacher/best" --no-progress
 keep student
 echo "$(stamp) done $scene"
+exit
+}

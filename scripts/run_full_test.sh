@@ -14,6 +14,9 @@
 # seeded answers are recorded for tests/service/test_golden.py (GOLDEN_DIR/<scene>.json).
 # Resumable: finished evaluations are skipped, published versions kept.
 #   nohup scripts/run_full_test.sh > runs/full_test.log 2>&1 &
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -63,3 +66,5 @@ for scene in $SCENES; do
   "$PY" -m tools.golden --registry "$REGISTRY" --model "$scene" --out "$GOLDEN_DIR/$scene.json"
 done
 echo "$(date -u +%H:%M:%S) done"
+exit
+}

@@ -30,6 +30,9 @@
 #             (which re-records the pinned answers of registry/vehicle)
 # One torch thread by default (two runs share the two cores). Finished parts are skipped.
 #   CDDM_NUSCENES_ROOT=... STAGE=pretrain nohup scripts/run_nuscenes_full.sh > runs/ns.log 2>&1 &
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -155,3 +158,5 @@ if want ship; then
     RESULTS="$RESULTS" CDDM="$CDDM" PY="$PY" THREADS="$THREADS" scripts/ship_full_registry.sh
 fi
 echo "$(stamp) done ($STAGE)"
+exit
+}

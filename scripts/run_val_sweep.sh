@@ -9,6 +9,9 @@
 # The scene `nuscenes` is the vehicles' own sweep (issue 14): trained on its train/,
 # evaluated on its val/ official samples (CDDM_NUSCENES_ROOT).
 #   SCENES="eth hotel" nohup scripts/run_val_sweep.sh > runs/val_sweep.log 2>&1 &
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -51,3 +54,5 @@ for scene in $SCENES; do
   done
 done
 echo "$(stamp) done"
+exit
+}

@@ -13,6 +13,9 @@
 # The vehicles' served model goes the same way (scripts/run_nuscenes_full.sh STAGE=ship):
 # DATASET=nuscenes SCENE=trainval RUN=<its models> MODEL=vehicle CHOICE=<nuScenes' own>.
 #   CDDM_DATA_ROOT=... nohup scripts/ship_full_registry.sh > runs/ship.log 2>&1 &
+# The body is one brace group, read whole before it runs: a long job's bash instance
+# is not derailed by this file being edited under it (bash reads a script as it goes).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CDDM="${CDDM:-.venv/bin/cddm}"
@@ -81,3 +84,5 @@ mkdir -p "$RESULTS/$name"
 cp "$run/cpd-$target-lam$lam/summary.json" "$RESULTS/$name/cpd-train.json"
 echo "$target $lam" > "$RESULTS/$name/choice.txt"
 echo "$(stamp) done"
+exit
+}
