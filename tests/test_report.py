@@ -532,6 +532,10 @@ def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path
     assert "- K=2, CDDM - PD: -0.125 ± 0.125 / -0.250 ± 0.250 m." in text
     assert "CDDM - DDIM" not in text  # no per-window errors of DDIM
     assert (out.parent / "nuscenes_steps.png").stat().st_size > 0
+    # every K of every student in one table, with the teacher's retention (its error
+    # over the student's): the teacher 0.328 / 0.4 against CDDM K=2's 0.302 / 0.6
+    assert "| 2 | – | 0.352 / 0.700 (93% / 57%) | 0.302 / 0.600 (109% / 67%) |" in text
+    assert "| 4 | – | – | 0.584 / 1.160 (56% / 34%) |" in text and "\n| 8 | " not in text
     assert "Constant velocity" not in text
     cv = {"nuscenes": {s: {"ade": 1.5, "fde": 3.25, "windows": 5466} for s in ("val", "test")}}
     (results / "cv_baseline.json").write_text(json.dumps(cv))

@@ -116,8 +116,57 @@ def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
             "",
             *diffs,
         ]
+    lines += _steps_table(test)
     if docs is not None and _plot(test, docs / "nuscenes_steps.png"):
         lines += ["", "![nuScenes accuracy against steps](nuscenes_steps.png)"]
+    return lines
+
+
+STEP_RUNS = (("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
+
+
+def _steps_table(test: Path) -> list[str]:
+    """Every H=16 student at every K evaluated (DDIM: the pretrained student at K steps;
+    PD and CDDM: each round's), with the retention of the teacher's accuracy at 128
+    steps (teacher's error / student's, so 100% is the teacher's accuracy)."""
+    steps = [k for k in (64, 32, 16, 8, 4, 2) if any(_result(test, r, k) for r, _ in STEP_RUNS)]
+    if not steps:
+        return []
+    teacher = _result(test, "baseline", 128)
+    base = None
+    if teacher is not None:
+        t = teacher["results"]["128"]
+        base = (t["min_ade"]["mean"], t["min_fde"]["mean"], teacher["windows_evaluated"])
+    lines = [
+        "",
+        "#### Accuracy against sampling steps (test)",
+        "",
+        "minADE20 / minFDE20 in metres of the H=16 students at every step count run "
+        "(DDIM: the pretrained student sampled in K steps; PD and CDDM: the round "
+        "distilled to K), 3 seeds over every official test sample",
+    ]
+    if base is not None:
+        lines[-1] += (
+            f"; in brackets the retention of the H=256 teacher's accuracy at 128 steps "
+            f"({base[0]:.3f} / {base[1]:.3f} on {base[2]:,} windows): its error over the "
+            "student's, minADE / minFDE (the paper's abstract: about 96%)"
+        )
+    lines[-1] += "."
+    lines += ["", "| K | DDIM | PD | CDDM |", "|---|---|---|---|"]
+    for k in steps:
+        cells = []
+        for run, _ in STEP_RUNS:
+            res = _result(test, run, k)
+            if res is None:
+                cells.append("–")
+                continue
+            r = res["results"][str(k)]
+            ade, fde = r["min_ade"]["mean"], r["min_fde"]["mean"]
+            cell = f"{ade:.3f} / {fde:.3f}"
+            if base is not None:
+                cell += f" ({base[0] / ade:.0%} / {base[1] / fde:.0%})"
+            cells.append(cell)
+        lines.append(f"| {k} | {' | '.join(cells)} |")
     return lines
 
 
