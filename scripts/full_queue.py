@@ -145,7 +145,9 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         whole = Job("teacher-all-nuscenes", ns, {"STAGE": "teacher-all"}, ("test-nuscenes",))
         out.append(whole)
         # DDIM at the PD chain's other K, for the steps figure (minutes)
-        out.append(Job("ddim-steps-nuscenes", ns, {"STAGE": "ddim-steps"}, ("pd-nuscenes",)))
+        # (after the test stage too: the K it scores in ddim.json are not sampled again)
+        ddim_after = ("pd-nuscenes", "test-nuscenes")
+        out.append(Job("ddim-steps-nuscenes", ns, {"STAGE": "ddim-steps"}, ddim_after))
         # the val diagnostics last (below ETH's pretraining): the spread job frees the CPD
         # chain's round teachers (about 130 MB of parked/), and the park that drops them
         # should not be the one that also carries a served model and a new snapshot
@@ -911,7 +913,8 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=120.0,
         help="--park refuses where it would write and remove more of parked/ than this "
-        "(default 120; a session's submitted diffs are capped, removals count too)",
+        "(default 120; a session's submitted diffs are capped, removals count too; it "
+        "measures this park against the parked/ on disk, so parks within one session add up)",
     )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument(

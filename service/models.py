@@ -76,6 +76,10 @@ class ModelStore:
         self.models: dict[str, LoadedModel] = {}
         self.status: dict[str, ModelStatus] = {}
         self.refused: dict[str, dict[str, str]] = {}  # model -> version -> why
+        # model -> its histories' spacing (s) from its cards, whether or not it loaded: a
+        # request without dt is taken at the default model's rate even while that model
+        # is down (service.validation)
+        self.rates: dict[str, float] = {}
         self.loaded = False  # a load pass (load_all) has finished
         self._lock = threading.Lock()
 
@@ -93,6 +97,7 @@ class ModelStore:
         when loading or warming up fails.
         """
         self._set(name, ModelState.LOADING)
+        self._record_rate(name)
         try:
             loaded = self._load(name)
             if loaded is not None:
@@ -171,6 +176,7 @@ class ModelStore:
                 self.models = {k: v for k, v in self.models.items() if k not in gone}
                 self.status = {k: v for k, v in self.status.items() if k not in gone}
                 self.refused = {k: v for k, v in self.refused.items() if k not in gone}
+                self.rates = {k: v for k, v in self.rates.items() if k not in gone}
         for name in sorted(gone):
             log.info("model %s left the registry: no longer served", name)
             changes[name] = "removed"
@@ -219,6 +225,26 @@ class ModelStore:
             ),
             by_steps=by_steps,
         )
+
+    def _record_rate(self, name: str) -> None:
+        """Remember ``name``'s dt from its newest card (a registry that cannot be read
+        leaves it unknown; loading then reports why)."""
+        try:
+            card = self.registry.card(name, self.registry.versions(name)[-1])
+            dt = float(card.config.dt) if card.config is not None else None
+        except Exception:
+            return
+        if dt is not None:
+            with self._lock:
+                self.rates = {**self.rates, name: dt}
+
+    def rate(self, name: str | None) -> float | None:
+        """``name``'s histories' spacing in seconds: the served model's, else its card's
+        (a model that failed to load), else None."""
+        if name is None:
+            return None
+        loaded = self.models.get(name)
+        return float(loaded.summary.dt) if loaded is not None else self.rates.get(name)
 
     # -- state -------------------------------------------------------------
     def state(self, name: str) -> ModelState | None:

@@ -53,7 +53,8 @@ class PredictJSON(BaseModel):
         default=None,
         gt=0,
         description="seconds between history points; when given it must be the model's dt "
-        "(refused otherwise: histories are not resampled)",
+        "(refused otherwise: histories are not resampled); when not given the default "
+        "model's is assumed, so a model of another rate refuses the request",
     )
 
 

@@ -97,19 +97,22 @@ def _check_dt(
     several rates are served, the rate must be said to reach the others."""
     want = float(loaded.summary.dt)
     if dt is None:
-        default = store.models.get(default_name) if default_name else None
-        if name == default_name or (
-            default is not None and math.isclose(default.summary.dt, want, rel_tol=1e-5)
-        ):
+        if name == default_name:
             return
-        if default is None and all(
-            math.isclose(lm.summary.dt, want, rel_tol=1e-5) for lm in store.models.values()
+        # the default model's rate from its card, even while it is down: whether this
+        # request is refused must not depend on the default model's health
+        base_dt = store.rate(default_name)
+        if base_dt is not None and math.isclose(base_dt, want, rel_tol=1e-5):
+            return
+        if base_dt is None and all(
+            math.isclose(r, want, rel_tol=1e-5)
+            for r in (*store.rates.values(), *(m.summary.dt for m in store.models.values()))
         ):
-            return  # no default served, and every served model has this rate
+            return  # no default model in the registry, and all of it has this rate
         base = (
-            f"the rate of the default model {shown(default_name)} ({default.summary.dt:g} s)"
-            if default is not None
-            else "no one rate (the models served differ)"
+            f"the rate of the default model {shown(default_name)} ({base_dt:g} s)"
+            if base_dt is not None
+            else "no one rate (the registry's models differ)"
         )
         raise invalid(
             "dt",

@@ -43,19 +43,28 @@ def _stopped_after_one_batch(ck: Path, where: Path, root: Path, monkeypatch) -> 
     monkeypatch.setattr(Progress, "save", real)
 
 
-def test_write_tensors_leaves_the_old_file_whole_when_the_write_fails(tmp_path: Path) -> None:
+def test_write_tensors_leaves_the_old_file_whole_when_the_write_fails(
+    tmp_path: Path, monkeypatch
+) -> None:
     path = tmp_path / "p.safetensors"
     write_tensors(path, {"a": torch.arange(3.0)}, {"n": 1})
 
     class Boom(Exception):
         pass
 
-    class Bad:  # not a tensor: save_file fails mid-way, after the temporary file is opened
-        def contiguous(self):
-            raise Boom
+    written = []
 
+    def dies_mid_write(tensors, filename, metadata=None) -> None:  # as a full disk would
+        Path(filename).write_bytes(b"half a file")
+        written.append(Path(filename))
+        raise Boom
+
+    import cddm.eval.progress as progress
+
+    monkeypatch.setattr(progress, "save_file", dies_mid_write)
     with pytest.raises(Boom):
-        write_tensors(path, {"a": Bad()}, {"n": 2})  # type: ignore[dict-item]
+        write_tensors(path, {"a": torch.arange(4.0)}, {"n": 2})
+    assert written and written[0] != path  # it wrote to a temporary name, not over path
     tensors, meta = read_tensors(path)
     assert meta == {"n": 1} and tensors["a"].tolist() == [0.0, 1.0, 2.0]
     assert [p.name for p in tmp_path.iterdir()] == ["p.safetensors"]  # no temporary left

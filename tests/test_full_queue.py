@@ -183,7 +183,7 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert by_name["teacher-all-nuscenes"].after == ("test-nuscenes",)
     assert names.index("ship-vehicle") < names.index("teacher-all-nuscenes")
     # DDIM's other step counts for the figure: once the PD chain says which K
-    assert by_name["ddim-steps-nuscenes"].after == ("pd-nuscenes",)
+    assert by_name["ddim-steps-nuscenes"].after == ("pd-nuscenes", "test-nuscenes")
     assert by_name["ddim-steps-nuscenes"].env == {"STAGE": "ddim-steps"}
     assert names.index("teacher-all-nuscenes") < names.index("ddim-steps-nuscenes")
     assert names.index("ddim-steps-nuscenes") < names.index("pretrain-eth")

@@ -684,3 +684,23 @@ def test_every_heading_of_the_page_follows_a_blank_line() -> None:
     ]
     assert spaced(["```console", "$ a", "# a comment", "```"])[2] == "# a comment"
     assert spaced(["a", "", "", "", "b"]) == ["a", "", "b"]
+
+
+def test_an_entry_whose_result_is_still_in_progress_is_left_out(tmp_path: Path, capsys) -> None:
+    """`cddm evaluate --out X` appends its manifest entries before it writes X: killed in
+    between, X is missing and its progress is in X.partial/. The report leaves that entry
+    out (saying so) until the rerun writes X; an entry whose file is simply missing is
+    still an error."""
+    from cddm.eval.manifest import ManifestError
+
+    cpu = tmp_path / "cpu"
+    _put(cpu, "eth/ddim.json", _eval([2], 0.3), "ddim")
+    _put(cpu, "eth/cddm.json", _eval([2], 0.2), "cddm")
+    (cpu / "eth/cddm.json").unlink()
+    (cpu / "eth/cddm.json.partial").mkdir()
+    index = ResultIndex.open(cpu)
+    assert {e.run for e in index.entries} == {"ddim"}
+    assert "eth/cddm.json is not written yet" in capsys.readouterr().err
+    (cpu / "eth/cddm.json.partial").rmdir()
+    with pytest.raises(ManifestError, match=r"eth/cddm\.json, which is missing"):
+        ResultIndex.open(cpu)

@@ -144,6 +144,7 @@ def make_request(scene: list[dict[str, Any]], spec: RequestSpec) -> dict[str, An
         body["steps"] = spec.steps
     if spec.model is not None:
         body["model"] = spec.model
+    body["dt"] = spec.dt  # the generated histories' spacing: the server checks it
     return body
 
 
@@ -301,6 +302,7 @@ class GrpcTransport(Transport):
                 for a in body["agents"]
             ],
             targets=body.get("targets") or [],
+            dt=body.get("dt"),
         )
 
     async def send(self, prepared: Any) -> str:
@@ -827,6 +829,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-samples", type=int, default=20, help="futures per target")
     p.add_argument("--steps", type=int, default=2, help="sampling steps (0: model default)")
     p.add_argument("--model", help="model name (default: the server's)")
+    p.add_argument(
+        "--dt",
+        type=float,
+        default=0.4,
+        help="seconds between the generated history points, sent as the request's dt "
+        "(default 0.4, the pedestrian model's; 0.5 for the vehicle model)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of schedules and scenes")
     p.add_argument("--max-p99-ms", type=float, help="knee bound on p99 (default 10x first p50)")
     p.add_argument("--timeout", type=float, default=10.0, help="client timeout per request (s)")
@@ -876,6 +885,7 @@ def _spec_of(
             num_samples=args.num_samples,
             steps=args.steps or None,
             model=args.model,
+            dt=args.dt,
         )
         if url is not None:
             _check_url(url)

@@ -5,6 +5,8 @@
 # checkpoint written. torch's global generator (dropout) is seeded at the
 # start of each command, so equal code gives equal bytes.
 #   tools/parity.sh 40e6d40 HEAD
+# The body is one brace group, read whole before it runs (see scripts/*.sh).
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 a="${1:?usage: tools/parity.sh REV_A REV_B}"; b="${2:?usage: tools/parity.sh REV_A REV_B}"
@@ -29,3 +31,5 @@ if diff "$work/a.txt" "$work/b.txt"; then
 else
   echo "DIFFERENT checkpoints between $a and $b"; exit 1
 fi
+exit
+}

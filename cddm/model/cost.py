@@ -10,7 +10,8 @@ so it would silently leave them out: the fused LSTM (``aten.mkldnn_rnn_layer``,
 which is most of the encoder's arithmetic) and the CPU flash attention
 (``aten._scaled_dot_product_flash_attention_for_cpu``). :data:`EXTRA_FORMULAS`
 counts them and their backward kernels from their operands' shapes (attention
-as it runs: over the keys padded to ``MIN_KEYS``); ``tests/model/test_cost.py``
+as it runs: over the keys padded to ``MIN_KEYS`` for the students' narrow heads, over
+the keys as they are for the teacher's); ``tests/model/test_cost.py``
 checks the totals against a count by hand.
 """
 

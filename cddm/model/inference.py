@@ -160,7 +160,8 @@ class InferencePlan:
         if self._pad:
             k = F.pad(k, (0, 0, 0, self._pad))
             v = F.pad(v, (0, 0, 0, self._pad))
-        att = F.scaled_dot_product_attention(q, k, v, attn_mask=self._key_mask)
+        mask = self._key_mask if self._pad else None  # nothing to mask: keys as they are
+        att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         att = F.linear(att.transpose(1, 2).reshape(b, p, d), a.out_w, a.out_b)
         x = F.layer_norm(x + att, (d,), a.norm1[0], a.norm1[1], a.eps1)
         ff = F.linear(F.relu(F.linear(x, a.ff1_w, a.ff1_b)), a.ff2_w, a.ff2_b)

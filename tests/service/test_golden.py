@@ -143,6 +143,7 @@ def test_grpc_answer_is_pinned(
         steps=int(steps),
         num_samples=request["num_samples"],
         seed=request["seed"],
+        dt=request.get("dt"),
     )
     with grpc.insecure_channel(f"127.0.0.1:{svc.running.grpc_port}") as ch:
         res = pb2_grpc.TrajectoryPredictorStub(ch).Predict(req, timeout=30)

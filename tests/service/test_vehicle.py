@@ -5,7 +5,9 @@ the vehicle model without saying its rate (taken at the default model's)."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import grpc
 import httpx
@@ -179,3 +181,34 @@ def test_a_history_without_dt_is_taken_at_the_default_models_rate(
     assert v2.status_code == 400 and "dt" in v2.json()["error"], v2.text
     said = {"inputs": [tensor], "parameters": {"dt": 0.5, "num_samples": 2}}
     assert rest.post("/v2/models/veh/infer", json=said).status_code == 200
+
+
+def test_the_default_models_rate_holds_while_it_is_down(tmp_path: Path) -> None:
+    """The pedestrian default fails to load (its weights damaged): a vehicle request
+    without dt is still refused, by the rate on the default's card, not accepted because
+    the only model served is a vehicle model."""
+    reg = Registry(tmp_path)
+    for name, data in (("ped", {}), ("veh", VEHICLE)):
+        torch.manual_seed(1)
+        model = TrajectoryModel(model_config(TINY, data)).eval()
+        reg.publish(name, "r01-student-k2", model, Card(role="student", steps=2, method="cpd"))
+    weights = tmp_path / "ped" / "r01-student-k2" / "weights.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-8] + b"\0" * 8)
+    svc = LiveService(settings_for(tmp_path))
+    try:
+        t0 = time.monotonic()
+        while not svc.running.plane.store.loaded:  # never ready: the default failed
+            assert time.monotonic() - t0 < 30, "the load pass did not end"
+            time.sleep(0.02)
+        url = f"http://127.0.0.1:{svc.running.http_port}"
+        with httpx.Client(base_url=url, timeout=30) as rest:
+            store = svc.running.plane.store
+            assert store.state("ped").value == "failed" and set(store.models) == {"veh"}
+            car = {"id": "car", "history": lane(0, 0, 10.0, 0.5)}
+            r = rest.post("/v1/predict", json={"model": "veh", "agents": [car]})
+            assert r.status_code == 422 and r.json()["error"]["field"] == "dt", r.text
+            assert "'ped' (0.4 s)" in r.json()["error"]["message"]
+            ok = rest.post("/v1/predict", json={"model": "veh", "agents": [car], "dt": 0.5})
+            assert ok.status_code == 200, ok.text
+    finally:
+        svc.stop()

@@ -151,8 +151,10 @@ def test_request_targets_the_first_agents() -> None:
         "num_samples": 7,
         "steps": 4,
         "model": "ped",
+        "dt": 0.4,  # the scenes' spacing, stated: a model of another rate refuses them
     }
     assert "steps" not in lt.make_request(scene, replace(spec, steps=None, model=None))
+    assert lt.make_request(scene, replace(spec, dt=0.5))["dt"] == 0.5
     with pytest.raises(ValueError):
         lt.RequestSpec(agents=2, targets=3)
 

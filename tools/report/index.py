@@ -8,6 +8,7 @@ A results tree without a manifest has no evaluation results yet.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -33,12 +34,23 @@ class ResultIndex:
         """Read ``cpu/manifest.jsonl`` (none: no results); every entry's file must exist."""
         path = cpu / MANIFEST_NAME
         entries = read_manifest(path) if path.is_file() else []
+        kept = []
         for e in entries:
             if not (cpu / e.file).is_file():
+                if (cpu / f"{e.file}.partial").is_dir():
+                    # `cddm evaluate --out` records its entries, then writes the result:
+                    # killed in between, the rerun that continues its progress writes it
+                    print(
+                        f"warning: {path}: {e.file} is not written yet (its progress is in "
+                        f"{e.file}.partial/: rerun that evaluation); its entry is left out",
+                        file=sys.stderr,
+                    )
+                    continue
                 raise ManifestError(
                     f"{path}: the entry for {e.key} names {e.file}, which is missing"
                 )
-        return cls(cpu, entries)
+            kept.append(e)
+        return cls(cpu, kept)
 
     def entry(
         self,
