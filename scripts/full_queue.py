@@ -141,13 +141,13 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         out.append(Job("pretrain-vehicle", ns, {"STAGE": "trainval"}))
         ship_after = ("sweep-nuscenes", "pretrain-vehicle")
         out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship_after, shipped("vehicle")))
+        # DDIM at the PD chain's other K, for the steps figure (minutes, so before the
+        # hours below; after the test stage: the K it scores in ddim.json are not redone)
+        ddim_after = ("pd-nuscenes", "test-nuscenes")
+        out.append(Job("ddim-steps-nuscenes", ns, {"STAGE": "ddim-steps"}, ddim_after))
         # the teacher on the whole test split (hours), after the served model's jobs
         whole = Job("teacher-all-nuscenes", ns, {"STAGE": "teacher-all"}, ("test-nuscenes",))
         out.append(whole)
-        # DDIM at the PD chain's other K, for the steps figure (minutes)
-        # (after the test stage too: the K it scores in ddim.json are not sampled again)
-        ddim_after = ("pd-nuscenes", "test-nuscenes")
-        out.append(Job("ddim-steps-nuscenes", ns, {"STAGE": "ddim-steps"}, ddim_after))
         # the val diagnostics last (below ETH's pretraining): the spread job frees the CPD
         # chain's round teachers (about 130 MB of parked/), and the park that drops them
         # should not be the one that also carries a served model and a new snapshot

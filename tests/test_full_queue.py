@@ -185,8 +185,9 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     # DDIM's other step counts for the figure: once the PD chain says which K
     assert by_name["ddim-steps-nuscenes"].after == ("pd-nuscenes", "test-nuscenes")
     assert by_name["ddim-steps-nuscenes"].env == {"STAGE": "ddim-steps"}
-    assert names.index("teacher-all-nuscenes") < names.index("ddim-steps-nuscenes")
-    assert names.index("ddim-steps-nuscenes") < names.index("pretrain-eth")
+    assert names.index("ship-vehicle") < names.index("ddim-steps-nuscenes")
+    assert names.index("ddim-steps-nuscenes") < names.index("teacher-all-nuscenes")
+    assert names.index("teacher-all-nuscenes") < names.index("pretrain-eth")
 
 
 def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:
