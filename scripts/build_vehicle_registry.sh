@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
-# Adds the shipped vehicle model to the default registry (registry/vehicle, students
-# only), as scripts/build_default_registry.sh does for pedestrians: an H=256 teacher and
+# The quick `cpu`-preset path to a vehicle model (the shipped registry/vehicle is the
+# paper-budget one: scripts/run_nuscenes_full.sh STAGE=ship). It adds to registry/vehicle
+# only the versions it lacks, so where the shipped model is there it changes nothing;
+# on a checkout without one it builds, as scripts/build_default_registry.sh does for
+# pedestrians (students only): an H=256 teacher and
 # H=16 student pretrained with the `cpu` preset on nuScenes train + val (`--scene
 # trainval`: every vehicle window with a complete future; val's official samples still
 # select, which is no held-out choice: a serving model, never in the benchmark tables),
