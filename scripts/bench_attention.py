@@ -69,6 +69,38 @@ def main() -> None:
         padded, plain = padded_vs_plain(dh, p, b, train)
         what = "train fwd+bwd" if train else "sampling"
         print(f"| {dh} | {p} | {b} | {what} | {padded:.2f} | {plain:.2f} | {padded / plain:.2f}x |")
+    print("\n| H=256 denoiser sampling step | P | keys padded to 16 ms | as they are ms | ratio |")
+    print("|---|---|---|---|---|")
+    for horizon in (6, 12):
+        padded, plain = denoiser_step(horizon)
+        ratio = padded / plain
+        print(
+            f"| 64 windows x 20 samples | {horizon} | {padded:.0f} | {plain:.0f} | {ratio:.2f}x |"
+        )
+
+
+def denoiser_step(horizon: int, reps: int = 4) -> tuple[float, float]:
+    """Median milliseconds of one H=256 denoiser call (64 windows x 20 samples) with the
+    keys padded for every head width and with the adopted rule, interleaved."""
+    from cddm.model import layers
+    from cddm.model.denoiser import Denoiser, DenoiserConfig
+
+    den = Denoiser(DenoiserConfig(hidden=256, horizon=horizon)).eval()
+    y, t, f = torch.randn(64, 20, horizon, 2), torch.full((64,), 0.5), torch.randn(64, 256)
+    adopted = layers.PAD_MAX_HEAD_DIM
+    times: dict[int, list[float]] = {1 << 30: [], adopted: []}
+    try:
+        with torch.no_grad():
+            den(y, t, f)
+            for _ in range(reps):
+                for limit, out in times.items():
+                    layers.PAD_MAX_HEAD_DIM = limit
+                    t0 = time.perf_counter()
+                    den(y, t, f)
+                    out.append((time.perf_counter() - t0) * 1e3)
+    finally:
+        layers.PAD_MAX_HEAD_DIM = adopted
+    return statistics.median(times[1 << 30]), statistics.median(times[adopted])
 
 
 def padded_vs_plain(dh: int, p: int, b: int, train: bool, reps: int = 9) -> tuple[float, float]:
