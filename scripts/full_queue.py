@@ -83,6 +83,14 @@ def shipped(model: str) -> tuple[str, ...]:
     return (f"{run}/cpd-*/round*/teacher/*", f"registry-{run}-*", f"registry-ship-{model}/*")
 
 
+def park_leave_out(scenes: tuple[str, ...], queue: Path) -> list[str]:
+    """What ``--park`` leaves out: the ``frees`` of every done job of the whole pipeline,
+    the vehicles' included whether or not CDDM_NUSCENES_ROOT is set in the parking shell
+    (what a done job frees does not depend on it; without this a park from a plain shell
+    carried a shipped chain's 140 MB of round teachers and staging registry)."""
+    return freed(jobs(scenes, nuscenes=True), queue)
+
+
 def freed(all_jobs: list[Job], queue: Path) -> list[str]:
     """The ``frees`` patterns of every done job (by the done markers in ``queue``)."""
     return [p for j in all_jobs if (queue / f"{j.name}.done").is_file() for p in j.frees]
@@ -928,7 +936,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     all_jobs = jobs(tuple(s for s in args.scenes.split(",") if s))
     # files under runs/full that no job still to run reads (their jobs are done)
-    unread = freed(all_jobs, QUEUE) if args.park else []
+    scenes = tuple(s for s in args.scenes.split(",") if s)
+    unread = park_leave_out(scenes, QUEUE) if args.park else []
     if args.park and args.live:
         # SIGTERM ends this through its finally blocks: no run is left paused
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))

@@ -637,3 +637,17 @@ def test_park_counts_what_it_writes_and_removes_and_refuses_above_the_cap(
     assert (parked / "MANIFEST.json").read_text() == before  # refused: parked/ untouched
     again = queue.park(runs, parked, max_mb=10, leave_out=unread, max_change_mb=1)
     assert again["change"] == {"written": 1000, "removed": 600_000}
+
+
+def test_park_leaves_out_the_vehicles_frees_without_their_data_root(
+    queue, tmp_path: Path, monkeypatch
+) -> None:
+    """A park from a shell without CDDM_NUSCENES_ROOT (whose queue would list no vehicle
+    jobs) still leaves out what the done ship-vehicle job frees."""
+    monkeypatch.delenv("CDDM_NUSCENES_ROOT", raising=False)
+    done = tmp_path / "markers"
+    done.mkdir()
+    (done / "ship-vehicle.done").write_text("")
+    assert "ship-vehicle" not in {j.name for j in queue.jobs()}
+    assert queue.freed(queue.jobs(), done) == []
+    assert set(queue.park_leave_out(queue.SCENES, done)) == set(queue.shipped("vehicle"))
