@@ -105,8 +105,7 @@ def _check_dt(
         if base_dt is not None and math.isclose(base_dt, want, rel_tol=1e-5):
             return
         if base_dt is None and all(
-            math.isclose(r, want, rel_tol=1e-5)
-            for r in (*store.rates.values(), *(m.summary.dt for m in store.models.values()))
+            math.isclose(r, want, rel_tol=1e-5) for r in store.rates.values()
         ):
             return  # no default model in the registry, and all of it has this rate
         base = (

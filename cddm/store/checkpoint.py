@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import torch
@@ -17,6 +16,7 @@ from safetensors.torch import load_file, save_file
 from cddm import __version__
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store.card import Card, CardError
+from cddm.store.durable import write_text_atomic
 
 WEIGHTS = "weights.safetensors"
 CARD = "card.json"
@@ -35,13 +35,6 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def _fsync_write(path: Path, text: str) -> None:
-    with path.open("w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
 def save_checkpoint(directory: Path, model: TrajectoryModel, card: Card) -> Card:
     """Write weights + card into ``directory`` (created). Returns the completed card
     (model config, hidden size, parameter counts, package version, weights sha256)."""
@@ -58,7 +51,7 @@ def save_checkpoint(directory: Path, model: TrajectoryModel, card: Card) -> Card
         package_version=__version__,
         weights_sha256=sha256_file(directory / WEIGHTS),
     )
-    _fsync_write(directory / CARD, full.to_json())
+    write_text_atomic(directory / CARD, full.to_json())
     write_manifest(directory)
     return full
 
@@ -66,7 +59,7 @@ def save_checkpoint(directory: Path, model: TrajectoryModel, card: Card) -> Card
 def write_manifest(directory: Path) -> dict[str, str]:
     """Hash the card and the weights of ``directory`` into its manifest."""
     files = {name: sha256_file(directory / name) for name in (CARD, WEIGHTS)}
-    _fsync_write(directory / MANIFEST, json.dumps({"sha256": files}, indent=2, sort_keys=True))
+    write_text_atomic(directory / MANIFEST, json.dumps({"sha256": files}, indent=2, sort_keys=True))
     return files
 
 
