@@ -545,6 +545,50 @@ def test_nuscenes_section_puts_ours_beside_the_paper_with_targets(tmp_path: Path
     )
 
 
+def test_nuscenes_teacher_gap_pairs_the_teacher_with_the_students(tmp_path: Path) -> None:
+    from tools.report.nuscenes import _teacher_gap
+
+    results = tmp_path / "results"
+    test = results / "full" / "nuscenes" / "test"
+    test.mkdir(parents=True)
+    assert _teacher_gap(results) == []  # no teacher on the whole split yet
+    windows = np.arange(4)
+    teacher = torch.tensor([1.0, 2.0, 3.0, 4.0])  # mean 2.5
+    res = _eval([128], 0.6, windows=4)  # 0.728 / 1.2: above the target 0.52 / 0.84
+    (test / "baseline-all-k128.json").write_text(json.dumps(res))
+    errors = {(128, 0): {"min_ade": teacher, "min_fde": 2 * teacher}}
+    save_window_errors(test / "baseline-all-k128.windows.safetensors", windows, errors)
+    # DDIM K=64: 0.1 worse than the teacher on every window at seed 0 (seed 1 unshared)
+    (test / "ddim-k64.json").write_text(json.dumps(_eval([64], 0.7, windows=4)))
+    ddim = {(64, s): {"min_ade": teacher + 0.1 * (s + 1), "min_fde": 2 * teacher} for s in (0, 1)}
+    save_window_errors(test / "ddim-k64.windows.safetensors", windows, ddim)
+    # CDDM K=2 on other windows: not paired
+    (test / "cddm-k2.json").write_text(json.dumps(_eval([2], 0.7, windows=3)))
+    cddm = {(2, 0): {"min_ade": teacher[:3], "min_fde": teacher[:3]}}
+    save_window_errors(test / "cddm-k2.windows.safetensors", np.arange(3), cddm)
+    log = [
+        {"event": "epoch", "epoch": e, "val_min_ade": 0.6 - 0.01 * e, "val_min_fde": 1.0}
+        for e in range(1, 10)
+    ]
+    root = results / "full" / "nuscenes"
+    (root / "teacher_log.jsonl").write_text("\n".join(json.dumps(e) for e in log))
+    student = [{"event": "epoch", "epoch": 3, "val_min_ade": 0.55, "val_min_fde": 0.9}]
+    (root / "student_log.jsonl").write_text(json.dumps(student[0]))
+    text = "\n".join(_teacher_gap(results))
+    # -0.1 on every window (standard error 0), against the student's 2.6 at seed 0
+    assert "16x narrower): -0.100 ± 0.000 / +0.000 ± 0.000 m (-3.8% of its minADE)." in text
+    assert "CDDM student" not in text
+    assert "all 4 test windows and the teacher's sampling seed (0)" in text
+    assert "teacher's best is 0.510 / 1.000 (epoch 9)" in text
+    assert "student's 0.550 / 0.900 (epoch 3)" in text
+    assert "first 6 epochs was 0.540 / 1.000" in text and "moved it by -0.030 / +0.000 m" in text
+    assert "buys at most 3.8% minADE" in text and "left NOT met" in text
+    # a teacher that meets its target gets no explanation of a miss
+    res["results"]["128"]["min_ade"]["mean"] = res["results"]["128"]["min_fde"]["mean"] = 0.5
+    (test / "baseline-all-k128.json").write_text(json.dumps(res))
+    assert "NOT met" not in "\n".join(_teacher_gap(results))
+
+
 def test_nuscenes_frame_table_compares_with_the_pedestrians_recipe(tmp_path: Path) -> None:
     """scripts/frame_ab.py's runs: each variant's val score and its change against the
     world frame / velocity target; none: no table."""

@@ -41,7 +41,9 @@ def save_window_errors(
     tensors = {"windows": torch.from_numpy(np.ascontiguousarray(idx, np.int64))}
     for (k, seed), per_metric in errors.items():
         for m in PAIRED_METRICS:
-            e = per_metric[m].detach().to(torch.float32).contiguous()
+            # a copy: safetensors refuses tensors that share storage (two metrics that are
+            # views of one array, or the same tensor twice)
+            e = per_metric[m].detach().to(torch.float32, copy=True).contiguous()
             if e.numel() != len(idx):
                 raise ValueError(f"K={k} seed {seed}: {e.numel()} errors for {len(idx)} windows")
             tensors[_key(k, seed, m)] = e

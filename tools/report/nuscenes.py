@@ -8,7 +8,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tools.report.full_test import paired, paired_text, stage_result
+import numpy as np
+
+from cddm.eval.paired import paired_difference
+from tools.report.full_test import paired, paired_text, stage_result, stage_windows
 from tools.report.paper_numbers import ours_vs_paper_figure, paper_value
 
 # the issue's targets (test, best of 20): method, K -> (ADE, FDE) at most
@@ -117,8 +120,109 @@ def _results_table(results_root: Path, docs: Path | None = None) -> list[str]:
             *diffs,
         ]
     lines += _steps_table(test)
+    lines += _teacher_gap(results_root)
     if docs is not None and _plot(test, docs / "nuscenes_steps.png"):
         lines += ["", "![nuScenes accuracy against steps](nuscenes_steps.png)"]
+    return lines
+
+
+# the teacher against the H=16 models on the same windows: (run, K, what it is)
+GAP_RUNS = (
+    (
+        "ddim",
+        64,
+        "the pretrained H=16 student at 64 DDIM steps (the same encoder, data, "
+        "recipe and epochs; only the denoiser is 16x narrower)",
+    ),
+    ("cddm", 2, "the CDDM student at K=2 (distilled from this teacher)"),
+)
+
+
+def _best_val(log: Path, last_epoch: int | None = None) -> tuple[int, float, float] | None:
+    """The best (epoch, val minADE, val minFDE) of a training log by ADE + FDE (the
+    selection rule of :mod:`tools.report.full_runs`), up to ``last_epoch``."""
+    if not log.is_file():
+        return None
+    epochs = {}
+    for line in log.read_text().splitlines():
+        e = json.loads(line) if line.strip() else {}
+        if e.get("event") == "epoch" and "val_min_ade" in e:
+            epochs[e["epoch"]] = e  # a repeated epoch: the later record counts
+    scored = [e for n, e in epochs.items() if last_epoch is None or n <= last_epoch]
+    if not scored:
+        return None
+    best = min(scored, key=lambda e: e["val_min_ade"] + e["val_min_fde"])
+    return best["epoch"], best["val_min_ade"], best["val_min_fde"]
+
+
+def _teacher_gap(results_root: Path) -> list[str]:
+    """What the H=256 teacher buys over the H=16 models: paired on the whole test split
+    (where the teacher's per-window errors exist) and on val from the training logs; and,
+    where its target is not met, why."""
+    test = results_root / "full" / "nuscenes" / "test"
+    teacher = stage_windows(test, "baseline-all", 128)
+    if teacher is None:
+        return []
+    rows, gains = [], []
+    for run, k, what in GAP_RUNS:
+        other = stage_windows(test, run, k)
+        if other is None or not np.array_equal(other.windows, teacher.windows):
+            continue
+        ade, fde = (paired_difference(teacher, 128, other, k, m) for m in ("min_ade", "min_fde"))
+        seeds = sorted(set(teacher.seeds(128)) & set(other.seeds(k)))
+        own = float(np.mean([other.errors[(k, sd, "min_ade")].mean() for sd in seeds]))
+        gains.append(-ade.difference / own)
+        rel = f"{ade.difference / own:+.1%} of its minADE"
+        rows.append(f"- against {what}: {paired_text((ade, fde))} ({rel});")
+    if not rows:
+        return []
+    rows[-1] = rows[-1][:-1] + "."
+    seeds = teacher.seeds(128)
+    lines = [
+        "",
+        "#### What the teacher buys (test and val)",
+        "",
+        f"The H=256 teacher at 128 steps minus an H=16 model, paired over all "
+        f"{len(teacher.windows):,} test windows and the teacher's sampling seed"
+        f"{'s' if len(seeds) > 1 else ''} ({', '.join(map(str, seeds))}), minADE20 / "
+        "minFDE20 ± the standard error over the windows (negative: the teacher is better):",
+        "",
+        *rows,
+    ]
+    root = results_root / "full" / "nuscenes"
+    t_log = root / "teacher_log.jsonl"
+    t, s = _best_val(t_log), _best_val(root / "student_log.jsonl")
+    if t is not None and s is not None:
+        last = max(json.loads(x)["epoch"] for x in t_log.read_text().splitlines() if x.strip())
+        early = _best_val(t_log, (2 * last) // 3)
+        lines += [
+            "",
+            "On val (the preset's selection subset at K=8, `results/full/nuscenes/"
+            f"*_log.jsonl`) the teacher's best is {t[1]:.3f} / {t[2]:.3f} (epoch {t[0]}) and "
+            f"the H=16 student's {s[1]:.3f} / {s[2]:.3f} (epoch {s[0]}).",
+        ]
+        if early is not None:
+            lines[-1] += (
+                f" The teacher's best over its first {(2 * last) // 3} epochs was "
+                f"{early[1]:.3f} / {early[2]:.3f}: the last third of its {last} epochs, with "
+                "the learning rate decaying to 0, moved it by "
+                f"{t[1] - early[1]:+.3f} / {t[2] - early[2]:+.3f} m."
+            )
+    res = _result(test, "baseline", 128)
+    target = TARGETS[("baseline", 128)]
+    if res is not None and max(gains) < 0.05:
+        r = res["results"]["128"]
+        if r["min_ade"]["mean"] > target[0] or r["min_fde"]["mean"] > target[1]:
+            lines += [
+                "",
+                f"The teacher's 16x wider denoiser buys at most {max(gains):.1%} minADE "
+                "here: what these models lack is information, not denoiser capacity. The "
+                "labels hold positions, yaw and type only (the rasterised maps of nuScenes "
+                "are not in this data, its `SOURCE.md`); the paper's context C may encode a "
+                "high-definition map (its eq. (1)) and its nuScenes encoder is not described "
+                "further. A map encoder is outside what this data allows, so the teacher's "
+                f"target ({target[0]:.2f} / {target[1]:.2f}) is left NOT met.",
+            ]
     return lines
 
 
