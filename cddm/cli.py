@@ -90,6 +90,7 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
     cfg = get_preset(args.preset).for_role(role)
     cfg = cfg.override(
         epochs=args.epochs,
+        hidden=getattr(args, "hidden", None),  # `cddm train` only
         seed=args.seed,
         val_windows=args.val_windows,
         val_every=args.val_every,
@@ -463,6 +464,13 @@ def _add_training(sub: Any) -> None:
     p = sub.add_parser("train", help="pretrain one model (teacher or student)")
     _training_args(p)
     p.add_argument("--role", choices=("teacher", "student"), required=True)
+    p.add_argument(
+        "--hidden",
+        type=_positive_int,
+        default=None,
+        help="override the preset's denoiser width H for this role (the paper's Table IV "
+        "distils students of H = 256, 64 and 16); the card records it",
+    )
     p.add_argument(
         "--encoder-from",
         default=None,
