@@ -96,7 +96,7 @@ def freed(all_jobs: list[Job], queue: Path) -> list[str]:
     return [p for j in all_jobs if (queue / f"{j.name}.done").is_file() for p in j.frees]
 
 
-def spread_job(scene: str) -> Job:
+def spread_job(scene: str, frees_teachers: bool = True) -> Job:
     """The sample-spread diagnostic on val (``scripts/sample_spread.py``) once a scene's
     PD chain and CPD sweep are done: 256 windows, the H=256 teacher at 128 steps its
     cost (about 20 minutes on one thread for the vehicles). It is the last reader of the
@@ -104,8 +104,42 @@ def spread_job(scene: str) -> Job:
     so it comes right after its scene's jobs."""
     cmd = [".venv/bin/python", "scripts/sample_spread.py", "--layout", "full", "--scene", scene]
     after = (f"sweep-{scene}", f"pd-{scene}")
-    frees = (f"{scene}/{CHAIN_TEACHERS}",)
+    frees = (f"{scene}/{CHAIN_TEACHERS}",) if frees_teachers else ()
     return Job(f"spread-{scene}", [*cmd, "--max-windows", "256"], {}, after, frees)
+
+
+# the scene of the paper's Tables IV-VI (scripts/run_full_extras.sh), and the widths of
+# its other students (Table IV; the teacher's own width is the other row)
+EXTRAS_SCENE = "eth"
+EXTRAS_HIDDENS = (64,)
+
+
+def extras_jobs(scenes: tuple[str, ...]) -> list[Job]:
+    """Tables IV-VI on ETH: the students of other widths pretrained as soon as ETH's
+    teacher is (they need nothing else), then best-of-N, the ablations and the
+    width chains once the five-scene choice is made (every sweep done). The extras read
+    the CPD chain's round teachers (the 8-step one, and every one through
+    --teachers-from), so on ETH they, not the spread diagnostic, free them; and the width
+    chains' round students (as wide as the teacher: about 20 MB each) once scored."""
+    s = EXTRAS_SCENE
+    run = f"runs/full/{s}"
+    out = []
+    for h in EXTRAS_HIDDENS:
+        cmd = [
+            ".venv/bin/cddm", "train", "--scene", s, "--role", "student", "--preset", "full",
+            "--hidden", str(h), "--encoder-from", f"{run}/teacher/best",
+            "--out", f"{run}/student-h{h}", "--no-progress",
+        ]  # fmt: skip
+        out.append(Job(f"pretrain-{s}-h{h}", cmd, {}, (f"pretrain-{s}",)))
+    after = (
+        *(f"pretrain-{s}-h{h}" for h in EXTRAS_HIDDENS),
+        f"spread-{s}",
+        *(f"sweep-{x}" for x in scenes),
+    )
+    frees = (f"{s}/{CHAIN_TEACHERS}", f"{s}/cpd-h*/round*/student/*")
+    env = {"SCENE": s, "HIDDENS": " ".join(map(str, EXTRAS_HIDDENS))}
+    out.append(Job(f"extras-{s}", ["scripts/run_full_extras.sh"], env, after, frees))
+    return out
 
 
 def paired_job(scene: str) -> Job:
@@ -132,7 +166,8 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
             sweep = ["scripts/run_val_sweep.sh"]
             out.append(Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",)))
             out.append(Job(f"pd-{scene}", pd, {}, (f"pretrain-{scene}",)))
-            out.append(spread_job(scene))
+            extras = scene == EXTRAS_SCENE and tuple(scenes) == SCENES
+            out.append(spread_job(scene, frees_teachers=not extras))
             out.append(paired_job(scene))
     # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its own val sweep,
     # so its chain needs nothing of the pedestrians' and can finish a benchmark sooner
@@ -180,6 +215,12 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         sweeps = tuple(f"sweep-{s}" for s in scenes)
         ship = ["scripts/ship_full_registry.sh"]
         out.append(Job("ship-all", ship, {}, ("pretrain-all", *sweeps), shipped("pedestrian")))
+        # Tables IV-VI on ETH: its other widths' pretraining beside ETH's chain, the rest
+        # once the choice is made, after the test job (they read what it chose)
+        *pretrain_widths, extras = extras_jobs(tuple(scenes))
+        at = next(i for i, j in enumerate(out) if j.name == "pretrain-all")
+        out[at:at] = pretrain_widths  # after ETH's chain (and its diagnostics)
+        out.append(extras)
     return out
 
 

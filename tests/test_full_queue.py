@@ -67,8 +67,9 @@ def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
     jobs = queue.jobs(nuscenes=False)
     names = [j.name for j in jobs]
     # a scene's longest job first where one slot is free: the sweep before PD
-    assert names[:6] == [
-        "pretrain-eth", "sweep-eth", "pd-eth", "spread-eth", "paired-eth", "pretrain-all"
+    assert names[:7] == [
+        "pretrain-eth", "sweep-eth", "pd-eth", "spread-eth", "paired-eth", "pretrain-eth-h64",
+        "pretrain-all",
     ]  # fmt: skip
     for scene in queue.SCENES:
         assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
@@ -188,6 +189,31 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert names.index("ship-vehicle") < names.index("ddim-steps-nuscenes")
     assert names.index("ddim-steps-nuscenes") < names.index("teacher-all-nuscenes")
     assert names.index("teacher-all-nuscenes") < names.index("pretrain-eth")
+
+
+def test_tables_iv_to_vi_wait_for_the_choice_and_free_the_eth_chain(queue) -> None:
+    jobs = {j.name: j for j in queue.jobs(nuscenes=False)}
+    names = list(jobs)
+    extras = jobs["extras-eth"]
+    assert extras.command == ["scripts/run_full_extras.sh"]
+    assert extras.env == {"SCENE": "eth", "HIDDENS": "64"}
+    sweeps = {f"sweep-{s}" for s in queue.SCENES}  # the five-scene choice
+    assert set(extras.after) == {"pretrain-eth-h64", "spread-eth", *sweeps}
+    assert names.index("extras-eth") > names.index("test")
+    # the other width's student: as soon as ETH's teacher is done, beside ETH's chain
+    h64 = jobs["pretrain-eth-h64"]
+    assert h64.after == ("pretrain-eth",)
+    assert h64.command[:2] == [".venv/bin/cddm", "train"]
+    assert h64.command[h64.command.index("--hidden") + 1] == "64"
+    assert h64.command[h64.command.index("--out") + 1] == "runs/full/eth/student-h64"
+    assert names.index("pretrain-eth-h64") < names.index("pretrain-all")
+    # its chain's teachers: freed by the extras, not by the spread diagnostic
+    assert jobs["spread-eth"].frees == ()
+    assert "eth/cpd-exact/round*/teacher/*" in extras.frees
+    assert jobs["spread-hotel"].frees == ("hotel/cpd-exact/round*/teacher/*",)
+    # one scene alone: no five-scene choice, so no extras, and the spread frees as usual
+    alone = {j.name: j for j in queue.jobs(("eth",), nuscenes=False)}
+    assert "extras-eth" not in alone and alone["spread-eth"].frees
 
 
 def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:
@@ -352,12 +378,15 @@ def test_park_leaves_out_what_no_job_still_to_run_reads(queue, tmp_path: Path) -
     # eth's sweep done: its spread diagnostic still reads them
     (runs / "queue/sweep-eth.done").write_bytes(b"")
     assert queue.freed(pipeline, runs / "queue") == []
-    # and that done: its chain's teachers are read by nothing still to run
+    # and that done: on ETH the extras (Tables IV-VI) still read them
     (runs / "queue/spread-eth.done").write_bytes(b"")
+    assert queue.freed(pipeline, runs / "queue") == []
+    # and those done: its chain's teachers are read by nothing still to run
+    (runs / "queue/extras-eth.done").write_bytes(b"")
     unread = queue.freed(pipeline, runs / "queue")
     manifest = queue.park(runs, parked, max_mb=1, leave_out=unread)
     teacher = "runs/full/eth/cpd-exact/round01-k64/teacher/weights.safetensors"
-    done = {"runs/queue/sweep-eth.done", "runs/queue/spread-eth.done"}
+    done = {f"runs/queue/{j}-eth.done" for j in ("sweep", "spread", "extras")}
     assert set(manifest["files"]) == everything - {teacher} | done
     assert manifest["left_out"]["files"] == 1 and manifest["left_out"]["bytes"] == 10
     assert not (parked / teacher).exists() and (runs / teacher.removeprefix("runs/")).exists()
@@ -369,9 +398,10 @@ def test_park_leaves_out_what_no_job_still_to_run_reads(queue, tmp_path: Path) -
     assert set(manifest["files"]) == everything - gone | done | {"runs/queue/ship-all.done"}
     # every spread and ship job frees something, and nothing a later stage reads
     frees = {j.name: j.frees for j in pipeline if j.frees}
-    assert set(frees) == {f"spread-{s}" for s in (*queue.SCENES, "nuscenes")} | {
+    assert set(frees) == {f"spread-{s}" for s in (*queue.SCENES, "nuscenes") if s != "eth"} | {
         "ship-all",
         "ship-vehicle",
+        "extras-eth",
     }
     read_later = [
         "eth/teacher/best/weights.safetensors",
@@ -379,6 +409,8 @@ def test_park_leaves_out_what_no_job_still_to_run_reads(queue, tmp_path: Path) -
         "eth/cpd-exact/round01-k64/student/weights.safetensors",
         "eth/cpd-exact/round01-k64/report.json",
         "eth/sweep-paper/lam0/round06-k2/student/card.json",
+        "eth/student-h64/best/weights.safetensors",
+        "eth/abl-no-init/round01-k4/student/weights.safetensors",
         "nuscenes-trainval/teacher/best/weights.safetensors",
     ]
     for rel in read_later:
@@ -629,7 +661,7 @@ def test_park_counts_what_it_writes_and_removes_and_refuses_above_the_cap(
     # the chain's teacher freed and the student changed: 600 kB removed, 1 kB written
     (runs / "full/eth/student/best/weights.safetensors").write_bytes(b"S" * 1000)
     (runs / "queue").mkdir(parents=True, exist_ok=True)
-    (runs / "queue/spread-eth.done").write_bytes(b"")
+    (runs / "queue/extras-eth.done").write_bytes(b"")
     unread = queue.freed(queue.jobs(nuscenes=False), runs / "queue")
     before = (parked / "MANIFEST.json").read_text()
     with pytest.raises(ValueError, match=r"remove 1 MB.*--max-change-mb 0\.5"):

@@ -748,3 +748,33 @@ def test_an_entry_whose_result_is_still_in_progress_is_left_out(tmp_path: Path, 
     (cpu / "eth/cddm.json.partial").rmdir()
     with pytest.raises(ManifestError, match=r"eth/cddm\.json, which is missing"):
         ResultIndex.open(cpu)
+
+
+def test_full_extras_tables_iv_to_vi(tmp_path: Path) -> None:
+    from tools.report.full_extras import full_extras_section
+
+    results = tmp_path / "results"
+    assert full_extras_section(results) == []  # nothing run on ETH yet
+    eth = results / "full" / "eth"
+    (eth / "test").mkdir(parents=True)
+    (eth / "extras").mkdir()
+    (eth / "test" / "cddm-k4.json").write_text(json.dumps(_eval([4], 0.3)))  # 0.304 / 0.6
+    (eth / "test" / "cddm-k2.json").write_text(json.dumps(_eval([2], 0.3)))  # 0.302 / 0.6
+    (eth / "extras" / "cddm-h64-k2.json").write_text(json.dumps(_eval([2], 0.25)))
+    (eth / "extras" / "abl-no-init-k4.json").write_text(json.dumps(_eval([4], 0.5)))
+    (eth / "extras" / "bestof-n5-k4.json").write_text(json.dumps(_eval([4], 0.4)))
+    text = "\n".join(full_extras_section(results))
+    assert "(not chosen yet) at other denoiser widths" in text
+    # Table IV: counted parameters and FLOPs beside the paper's; H=16 from the test job
+    assert "| 16 | 153K | 52K (56K) | 5.29M | 0.304 / 0.600 | 0.46 / 0.69 | 4.10M | " in text
+    assert "| 64 | 153K | 433K (526K) |" in text and "| 0.252 / 0.500 | 0.51 / 0.72 |" in text
+    assert "| 256 | 153K | 5,389K (9,043K) |" in text and "not run yet" in text
+    # Table V: the ablation run, the others pending, CDDM itself from the test job
+    assert (
+        "(random init, one round from the 8-step teacher) | 0.504 / 1.000 | 0.60 / 0.76 |" in text
+    )
+    assert "| without data regularisation (lambda = 0) | not run yet | 0.52 / 0.73 |" in text
+    assert "| CDDM (all components) | 0.304 / 0.600 | 0.46 / 0.69 |" in text
+    # Table VI: N = 5 from the extras, N = 20 the test job's row
+    assert "| 5 | 0.404 / 0.800 | 0.71 / 1.28 | not run yet | 0.71 / 1.26 |" in text
+    assert "| 20 | 0.304 / 0.600 | 0.46 / 0.69 | 0.302 / 0.600 | 0.49 / 0.74 |" in text

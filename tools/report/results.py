@@ -19,6 +19,7 @@ from cddm.model.cost import cost_report
 from cddm.training.config import get_preset
 from tools.report.distill import distill_section, full_spread_section
 from tools.report.fit import section as fit_section
+from tools.report.full_extras import full_extras_section
 from tools.report.full_runs import full_runs_section
 from tools.report.full_test import full_test_section
 from tools.report.index import ResultIndex
@@ -519,6 +520,7 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += full_spread_section(results_root)
     lines += fit_section(results_root)
     lines += full_test_section(results_root, out.parent)
+    lines += full_extras_section(results_root)
     lines += round_schedule_section(results_root / "full" / "round_schedule")
     lines += round_length_section(results_root / "full" / "round_length")
     lines += nuscenes_section(results_root, out.parent)
