@@ -1,8 +1,11 @@
-"""Importing a file of ``scripts/`` (not a package) as a module, for tests of its functions."""
+"""Importing a file of ``scripts/`` (not a package) as a module, for tests of its functions;
+running its shell drivers as a job would."""
 
 from __future__ import annotations
 
 import importlib.util
+import os
+import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -23,3 +26,21 @@ def load_script(name: str, monkeypatch: pytest.MonkeyPatch) -> ModuleType:
     monkeypatch.setitem(sys.modules, name, module)
     spec.loader.exec_module(module)  # the scripts run only under __main__
     return module
+
+
+def driver_env(**settings: str) -> dict[str, str]:
+    """The environment of a shell driver run from a test: this interpreter's ``cddm`` and
+    Python (not ``.venv``'s), and ``settings`` (the driver's own variables)."""
+    exe = Path(sys.executable)
+    return {**os.environ, "CDDM": str(exe.parent / "cddm"), "PY": str(exe), **settings}
+
+
+def run_driver(name: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    """``bash scripts/<name>.sh`` from the repository root, its output captured."""
+    return subprocess.run(
+        ["bash", str(SCRIPTS / f"{name}.sh")],
+        cwd=SCRIPTS.parent,
+        env=env,
+        capture_output=True,
+        text=True,
+    )

@@ -5,42 +5,32 @@ widths), every result recorded once on test."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 from cddm.cli import main
 from cddm.eval.manifest import read_manifest
 from cddm.store.checkpoint import load_checkpoint
 from cddm.training.config import PRESETS
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.scripts import driver_env, run_driver
 
 
 def test_extras_driver_runs_tables_iv_to_vi_once(tmp_path: Path, synthetic_root: Path) -> None:
     runs, results = tmp_path / "runs", tmp_path / "results"
     common = ["--preset", "smoke", "--data-root", str(synthetic_root), "--no-progress"]
     assert main(["pretrain", "--scene", "eth", *common, "--out", str(runs / "eth")]) == 0
-    env = {
-        **os.environ,
-        "PRESET": "smoke",
-        "RUNS": str(runs),
-        "RESULTS": str(results),
-        "SCENES": "eth",
-        "LAMS": "0,0.5",  # the chosen lambda and 0 (the no-data-reg ablation)
-        "WINDOWS": "8",
-        "CDDM_DATA_ROOT": str(synthetic_root),
-        "CDDM": str(Path(sys.executable).parent / "cddm"),
-        "PY": sys.executable,
-    }
-    sweep = subprocess.run(
-        ["bash", "scripts/run_val_sweep.sh"], cwd=ROOT, env=env, capture_output=True, text=True
+    env = driver_env(
+        PRESET="smoke",
+        RUNS=str(runs),
+        RESULTS=str(results),
+        SCENES="eth",
+        LAMS="0,0.5",  # the chosen lambda and 0 (the no-data-reg ablation)
+        WINDOWS="8",
+        CDDM_DATA_ROOT=str(synthetic_root),
     )
+    sweep = run_driver("run_val_sweep", env)
     assert sweep.returncode == 0, sweep.stdout + sweep.stderr
-    extras = ["bash", "scripts/run_full_extras.sh"]
     # one scene of five: the stated rule refuses to choose, so the driver stops
-    refused = subprocess.run(extras, cwd=ROOT, env=env, capture_output=True, text=True)
+    refused = run_driver("run_full_extras", env)
     assert refused.returncode != 0 and "configurations" in refused.stderr
     # the smoke teacher samples in 8 steps: it is the 8-step teacher of the ablations
     smoke = PRESETS["smoke"]
@@ -48,7 +38,7 @@ def test_extras_driver_runs_tables_iv_to_vi_once(tmp_path: Path, synthetic_root:
     env |= {"CHOICE": "exact 0.5", "K8_TEACHER": str(runs / "eth" / "teacher" / "best")}
     env |= {"HIDDENS": str(3 * smoke.student.hidden), "BEST_OF": "1 5"}
     for _ in range(2):  # the second run finds everything done
-        res = subprocess.run(extras, cwd=ROOT, env=env, capture_output=True, text=True)
+        res = run_driver("run_full_extras", env)
         assert res.returncode == 0, res.stdout + res.stderr
     assert "target exact, lambda 0.5" in res.stdout
     test = [e for e in read_manifest(results / "manifest.jsonl") if e.split == "test"]

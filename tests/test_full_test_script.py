@@ -5,16 +5,12 @@ registry-benchmark/ built from the chosen student of every round."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 from cddm.cli import main
 from cddm.eval.manifest import read_manifest
 from cddm.store.registry import Registry
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.scripts import driver_env, run_driver
 
 
 def test_full_test_driver_evaluates_once_and_publishes(
@@ -26,35 +22,26 @@ def test_full_test_driver_evaluates_once_and_publishes(
     pd = ["--teacher", str(runs / "eth" / "student" / "best"), "--method", "pd", "--lam", "0"]
     out = ["--out", str(runs / "eth" / "pd-exact")]
     assert main(["distill", "--scene", "eth", *common, *pd, "--target", "exact", *out]) == 0
-    env = {
-        **os.environ,
-        "PRESET": "smoke",
-        "RUNS": str(runs),
-        "RESULTS": str(results),
-        "SCENES": "eth",
-        "LAMS": "0.5",  # one lambda per target is enough here
-        "WINDOWS": "8",
-        "TEACHER_WINDOWS": "4",
-        "REGISTRY": str(reg),
-        "GOLDEN_DIR": str(tmp_path / "golden"),
-        "CDDM_DATA_ROOT": str(synthetic_root),
-        "CDDM": str(Path(sys.executable).parent / "cddm"),
-        "PY": sys.executable,
-    }
-    sweep = subprocess.run(
-        ["bash", "scripts/run_val_sweep.sh"], cwd=ROOT, env=env, capture_output=True, text=True
+    env = driver_env(
+        PRESET="smoke",
+        RUNS=str(runs),
+        RESULTS=str(results),
+        SCENES="eth",
+        LAMS="0.5",  # one lambda per target is enough here
+        WINDOWS="8",
+        TEACHER_WINDOWS="4",
+        REGISTRY=str(reg),
+        GOLDEN_DIR=str(tmp_path / "golden"),
+        CDDM_DATA_ROOT=str(synthetic_root),
     )
+    sweep = run_driver("run_val_sweep", env)
     assert sweep.returncode == 0, sweep.stdout + sweep.stderr
     # one scene of five: the stated rule refuses to choose, so the driver stops
-    refused = subprocess.run(
-        ["bash", "scripts/run_full_test.sh"], cwd=ROOT, env=env, capture_output=True, text=True
-    )
+    refused = run_driver("run_full_test", env)
     assert refused.returncode != 0 and "configurations" in refused.stderr
     env["CHOICE"] = "exact 0.5"
     for _ in range(2):  # the second run finds everything done
-        res = subprocess.run(
-            ["bash", "scripts/run_full_test.sh"], cwd=ROOT, env=env, capture_output=True, text=True
-        )
+        res = run_driver("run_full_test", env)
         assert res.returncode == 0, res.stdout + res.stderr
     test = [e for e in read_manifest(results / "manifest.jsonl") if e.split == "test"]
     got = sorted((e.run, e.steps) for e in test)
