@@ -163,17 +163,20 @@ def _teacher_gap(results_root: Path) -> list[str]:
     teacher = stage_windows(test, "baseline-all", 128)
     if teacher is None:
         return []
-    rows, gains = [], []
+    rows, gains = [], {}
     for run, k, what in GAP_RUNS:
         other = stage_windows(test, run, k)
         if other is None or not np.array_equal(other.windows, teacher.windows):
             continue
-        ade, fde = (paired_difference(teacher, 128, other, k, m) for m in ("min_ade", "min_fde"))
+        d = tuple(paired_difference(teacher, 128, other, k, m) for m in ("min_ade", "min_fde"))
         seeds = sorted(set(teacher.seeds(128)) & set(other.seeds(k)))
-        own = float(np.mean([other.errors[(k, sd, "min_ade")].mean() for sd in seeds]))
-        gains.append(-ade.difference / own)
-        rel = f"{ade.difference / own:+.1%} of its minADE"
-        rows.append(f"- against {what}: {paired_text((ade, fde))} ({rel});")
+        own = [
+            float(np.mean([other.errors[(k, sd, m)].mean() for sd in seeds]))
+            for m in ("min_ade", "min_fde")
+        ]
+        gains[run] = (0.0 - d[0].difference / own[0], 0.0 - d[1].difference / own[1])
+        rel = f"{d[0].difference / own[0]:+.1%} / {d[1].difference / own[1]:+.1%} of its errors"
+        rows.append(f"- against {what}: {paired_text((d[0], d[1]))} ({rel});")
     if not rows:
         return []
     rows[-1] = rows[-1][:-1] + "."
@@ -210,20 +213,33 @@ def _teacher_gap(results_root: Path) -> list[str]:
             )
     res = _result(test, "baseline", 128)
     target = TARGETS[("baseline", 128)]
-    if res is not None and max(gains) < 0.05:
-        r = res["results"]["128"]
-        if r["min_ade"]["mean"] > target[0] or r["min_fde"]["mean"] > target[1]:
-            lines += [
-                "",
-                f"The teacher's 16x wider denoiser buys at most {max(gains):.1%} minADE "
-                "here: what these models lack is information, not denoiser capacity. The "
+    if res is None:
+        return lines
+    r = res["results"]["128"]
+    now = (r["min_ade"]["mean"], r["min_fde"]["mean"])
+    need = tuple(max(0.0, 1 - t / x) for t, x in zip(target, now, strict=True))
+    if max(need) == 0:  # met: nothing to explain
+        return lines
+    text = (
+        f"To meet its target ({target[0]:.2f} / {target[1]:.2f}) the teacher's minADE / minFDE "
+        f"would have to fall a further {need[0]:.1%} / {need[1]:.1%}."
+    )
+    width = gains.get(GAP_RUNS[0][0])  # what the width buys: against the pretrained student
+    if width is not None:
+        text += (
+            f" Its 16x wider denoiser buys {width[0]:.1%} / {width[1]:.1%} over {GAP_RUNS[0][2]}."
+        )
+        missing = [(n, w) for n, w in zip(need, width, strict=True) if n > 0]
+        if all(n > w for n, w in missing):
+            text += (
+                " The gap is larger than all that width buys with the same encoder and "
+                "data: what these models lack is more likely information than capacity. The "
                 "labels hold positions, yaw and type only (the rasterised maps of nuScenes "
                 "are not in this data, its `SOURCE.md`); the paper's context C may encode a "
-                "high-definition map (its eq. (1)) and its nuScenes encoder is not described "
-                "further. A map encoder is outside what this data allows, so the teacher's "
-                f"target ({target[0]:.2f} / {target[1]:.2f}) is left NOT met.",
-            ]
-    return lines
+                "high-definition map (its eq. (1)), and its nuScenes encoder is not "
+                "described further. A map encoder is outside what this data allows."
+            )
+    return [*lines, "", text]
 
 
 STEP_RUNS = (("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
