@@ -120,7 +120,12 @@ def extras_jobs(scenes: tuple[str, ...]) -> list[Job]:
     width chains once the five-scene choice is made (every sweep done). The extras read
     the CPD chain's round teachers (the 8-step one, and every one through
     --teachers-from), so on ETH they, not the spread diagnostic, free them; and the width
-    chains' round students (as wide as the teacher: about 20 MB each) once scored."""
+    chains' round students (as wide as the teacher: about 20 MB each) once scored.
+
+    What that holds in parked/: ETH's round teachers (six of about 23 MB) stay parked
+    until the last of the five sweeps is done and the extras have run, beside each other
+    scene's chain until its spread job, and the H=256 width chain's round students while
+    it runs; parks in those sessions need --max-mb above the default."""
     s = EXTRAS_SCENE
     run = f"runs/full/{s}"
     out = []
@@ -166,8 +171,9 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
             sweep = ["scripts/run_val_sweep.sh"]
             out.append(Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",)))
             out.append(Job(f"pd-{scene}", pd, {}, (f"pretrain-{scene}",)))
-            extras = scene == EXTRAS_SCENE and tuple(scenes) == SCENES
-            out.append(spread_job(scene, frees_teachers=not extras))
+            # ETH's chain teachers are read by the extras (Tables IV-VI), which free them;
+            # whatever the scene list (a park with fewer scenes must not drop them)
+            out.append(spread_job(scene, frees_teachers=scene != EXTRAS_SCENE))
             out.append(paired_job(scene))
     # nuScenes vehicles (issue 14; where CDDM_NUSCENES_ROOT is set): its own val sweep,
     # so its chain needs nothing of the pedestrians' and can finish a benchmark sooner
@@ -216,7 +222,8 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         ship = ["scripts/ship_full_registry.sh"]
         out.append(Job("ship-all", ship, {}, ("pretrain-all", *sweeps), shipped("pedestrian")))
         # Tables IV-VI on ETH: its other widths' pretraining beside ETH's chain, the rest
-        # once the choice is made, after the test job (they read what it chose)
+        # once the five-scene choice is made (the driver applies the rule itself; the
+        # report takes their H=16, N=20 rows from the test job)
         *pretrain_widths, extras = extras_jobs(tuple(scenes))
         at = next(i for i, j in enumerate(out) if j.name == "pretrain-all")
         out[at:at] = pretrain_widths  # after ETH's chain (and its diagnostics)

@@ -191,7 +191,7 @@ def test_the_vehicle_chain_joins_where_its_data_is_set(queue) -> None:
     assert names.index("teacher-all-nuscenes") < names.index("pretrain-eth")
 
 
-def test_tables_iv_to_vi_wait_for_the_choice_and_free_the_eth_chain(queue) -> None:
+def test_tables_iv_to_vi_wait_for_the_choice_and_free_the_eth_chain(queue, tmp_path: Path) -> None:
     jobs = {j.name: j for j in queue.jobs(nuscenes=False)}
     names = list(jobs)
     extras = jobs["extras-eth"]
@@ -211,9 +211,13 @@ def test_tables_iv_to_vi_wait_for_the_choice_and_free_the_eth_chain(queue) -> No
     assert jobs["spread-eth"].frees == ()
     assert "eth/cpd-exact/round*/teacher/*" in extras.frees
     assert jobs["spread-hotel"].frees == ("hotel/cpd-exact/round*/teacher/*",)
-    # one scene alone: no five-scene choice, so no extras, and the spread frees as usual
+    # one scene alone: no five-scene choice, so no extras; and ETH's teachers are still
+    # not freed by its spread job (a park with fewer scenes must not drop them)
     alone = {j.name: j for j in queue.jobs(("eth",), nuscenes=False)}
-    assert "extras-eth" not in alone and alone["spread-eth"].frees
+    assert "extras-eth" not in alone and alone["spread-eth"].frees == ()
+    (tmp_path / "spread-eth.done").write_text("")
+    (tmp_path / "spread-hotel.done").write_text("")
+    assert queue.park_leave_out(("eth", "hotel"), tmp_path) == ["hotel/cpd-exact/round*/teacher/*"]
 
 
 def test_the_shipped_model_waits_for_the_five_scene_choice(queue) -> None:

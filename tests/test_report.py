@@ -576,14 +576,17 @@ def test_nuscenes_teacher_gap_pairs_the_teacher_with_the_students(tmp_path: Path
     (root / "student_log.jsonl").write_text(json.dumps(student[0]))
     text = "\n".join(_teacher_gap(results))
     # -0.1 on every window (standard error 0), against the student's 2.6 at seed 0
-    assert "16x narrower): -0.100 ± 0.000 / +0.000 ± 0.000 m (-3.8% / +0.0% of its errors)." in text
+    assert (
+        "the table above): -0.100 ± 0.000 / +0.000 ± 0.000 m (-3.8% / +0.0% of its errors)." in text
+    )
     assert "CDDM student" not in text
     assert "all 4 test windows and the teacher's sampling seed (0)" in text
     assert "teacher's best is 0.510 / 1.000 (epoch 9)" in text
     assert "student's 0.550 / 0.900 (epoch 3)" in text
     assert "first 6 epochs was 0.540 / 1.000" in text and "moved it by -0.030 / +0.000 m" in text
-    assert "would have to fall a further 28.6% / 30.0%." in text
-    assert "Its 16x wider denoiser buys 3.8% / 0.0% over the pretrained H=16 student" in text
+    # 0.728 / 1.2 against 0.52 / 0.84, and the width's 0.1 / 0 m (in metres, both)
+    assert "fall a further 0.208 / 0.360 m (28.6% / 30.0% of its errors)." in text
+    assert "Its 16x wider denoiser buys 0.100 / 0.000 m over the pretrained H=16 student" in text
     assert "A map encoder is outside what this data allows." in text
     # a teacher that meets its target gets no explanation of a miss
     res["results"]["128"]["min_ade"]["mean"] = res["results"]["128"]["min_fde"]["mean"] = 0.5

@@ -13,7 +13,7 @@ from cddm.model.cost import cost_report
 from tools.report.distill import PAPER_TABLE_V, PAPER_TABLE_VI
 from tools.report.full_test import stage_result
 from tools.report.index import ResultIndex
-from tools.report.sweep import LAMBDAS, TARGETS, candidates, choose
+from tools.report.sweep import LAMBDAS, TARGETS, Candidate, candidates, choose
 
 SCENE = "eth"
 # Table IV: H -> (decoder parameters, (ADE, FDE) at K=4, at K=2) as the paper prints them
@@ -51,11 +51,10 @@ def _cddm(root: Path, k: int, hidden: int = 16) -> dict[str, Any] | None:
     return stage_result(root / "extras", f"cddm-h{hidden}", k)
 
 
-def _choice(results_root: Path) -> str:
+def _choice(results_root: Path) -> Candidate | None:
     """The configuration the five-scene val rule chose, once every one is complete."""
     cands = candidates(ResultIndex.open(results_root / "full"))
-    best = choose(cands) if len(cands) == len(TARGETS) * len(LAMBDAS) else None
-    return "not chosen yet" if best is None else f"target {best.target}, lambda {best.lam:g}"
+    return choose(cands) if len(cands) == len(TARGETS) * len(LAMBDAS) else None
 
 
 def full_extras_section(results_root: Path) -> list[str]:
@@ -63,13 +62,15 @@ def full_extras_section(results_root: Path) -> list[str]:
     extras = root / "extras"
     if not (root / "test").is_dir() and not extras.is_dir():
         return []
+    best = _choice(results_root)
+    chosen = "not chosen yet" if best is None else f"target {best.target}, lambda {best.lam:g}"
     lines = [
         "",
         "### Tables IV-VI at the paper's budget (ETH test)",
         "",
         "`scripts/run_full_extras.sh` (queued by `scripts/full_queue.py` as `extras-eth`, "
         "once the five-scene val choice is made): the chosen CPD configuration "
-        f"({_choice(results_root)}) at other denoiser widths, without each of its components, and "
+        f"({chosen}) at other denoiser widths, without each of its components, and "
         "sampled N times. minADE20 / minFDE20 (minADEN / minFDEN in Table VI) in metres on "
         "every ETH test window, mean over three sampling seeds; H=16 at N=20 is the test "
         "job's CDDM row. Machine: AMD EPYC, 2 cores, one torch thread per job.",
@@ -101,7 +102,16 @@ def full_extras_section(results_root: Path) -> list[str]:
         "",
         "Each run removes one component of the chosen configuration, with its target and "
         "lambda; without data regularisation is the val sweep's lambda = 0 student of the "
-        "chosen target.",
+        "chosen target. Without weight initialisation is, as the paper's text defines it, "
+        "the round without collaborative compression started from random weights (the "
+        "paper's numbers, 0.60 / 0.76 for it against 0.76 / 0.81, may mean another "
+        "reading)."
+        + (
+            " lambda = 0 was chosen: without data regularisation is CDDM itself, and "
+            "without collaborative acceleration is plain PD."
+            if best is not None and best.lam == 0
+            else ""
+        ),
         "",
         "| variant | ours | paper |",
         "|---|---|---|",

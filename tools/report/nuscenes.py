@@ -132,7 +132,8 @@ GAP_RUNS = (
         "ddim",
         64,
         "the pretrained H=16 student at 64 DDIM steps (the same encoder, data, "
-        "recipe and epochs; only the denoiser is 16x narrower)",
+        "recipe and epochs; its denoiser 16x narrower, sampled in half the teacher's "
+        "steps, where DDIM's accuracy is flat from 64 to 16 steps: the table above)",
     ),
     ("cddm", 2, "the CDDM student at K=2 (distilled from this teacher)"),
 )
@@ -174,7 +175,7 @@ def _teacher_gap(results_root: Path) -> list[str]:
             float(np.mean([other.errors[(k, sd, m)].mean() for sd in seeds]))
             for m in ("min_ade", "min_fde")
         ]
-        gains[run] = (0.0 - d[0].difference / own[0], 0.0 - d[1].difference / own[1])
+        gains[run] = (0.0 - d[0].difference, 0.0 - d[1].difference)  # metres
         rel = f"{d[0].difference / own[0]:+.1%} / {d[1].difference / own[1]:+.1%} of its errors"
         rows.append(f"- against {what}: {paired_text((d[0], d[1]))} ({rel});")
     if not rows:
@@ -217,17 +218,18 @@ def _teacher_gap(results_root: Path) -> list[str]:
         return lines
     r = res["results"]["128"]
     now = (r["min_ade"]["mean"], r["min_fde"]["mean"])
-    need = tuple(max(0.0, 1 - t / x) for t, x in zip(target, now, strict=True))
+    need = tuple(max(0.0, x - t) for t, x in zip(target, now, strict=True))  # metres
     if max(need) == 0:  # met: nothing to explain
         return lines
     text = (
         f"To meet its target ({target[0]:.2f} / {target[1]:.2f}) the teacher's minADE / minFDE "
-        f"would have to fall a further {need[0]:.1%} / {need[1]:.1%}."
+        f"would have to fall a further {need[0]:.3f} / {need[1]:.3f} m ({need[0] / now[0]:.1%} "
+        f"/ {need[1] / now[1]:.1%} of its errors)."
     )
     width = gains.get(GAP_RUNS[0][0])  # what the width buys: against the pretrained student
     if width is not None:
         text += (
-            f" Its 16x wider denoiser buys {width[0]:.1%} / {width[1]:.1%} over {GAP_RUNS[0][2]}."
+            f" Its 16x wider denoiser buys {width[0]:.3f} / {width[1]:.3f} m over {GAP_RUNS[0][2]}."
         )
         missing = [(n, w) for n, w in zip(need, width, strict=True) if n > 0]
         if all(n > w for n, w in missing):
