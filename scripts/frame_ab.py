@@ -1,13 +1,15 @@
 """How should vehicles be seen and what should the diffusion model? The same short
 nuScenes teacher run in the ``world`` frame (randomly rotated windows, the pedestrians'
 recipe) or the ``heading`` frame (each window rotated so the ego's heading is +x), with
-the future velocities or their deviation from constant velocity as the target, scored
-on val only.
+the future velocities or their deviation from constant velocity as the target, with or
+without mirrored training windows (``--mirror``: a random half reflected left to right),
+scored on val only.
 
 One variant per call, so two can run side by side (one torch thread each):
 
     CDDM_NUSCENES_ROOT=... python scripts/frame_ab.py --frame world --target velocity &
     CDDM_NUSCENES_ROOT=... python scripts/frame_ab.py --frame heading --target cv-residual &
+    CDDM_NUSCENES_ROOT=... python scripts/frame_ab.py --frame heading --target cv-residual --mirror
     # -> results/frame_ab/<frame>-<target>.json, shown by `python -m tools.report`
 
 Both runs: the `full` preset's H=256 teacher (seed 0, same batches drawn), a short
@@ -49,6 +51,11 @@ def main(argv: list[str] | None = None) -> int:
         default="velocity",
         help="the diffusion target: future velocities or their deviation from constant velocity",
     )
+    ap.add_argument(
+        "--mirror",
+        action="store_true",
+        help="reflect a random half of the training windows across the frame's x axis",
+    )
     ap.add_argument("--data-root", default=None, help="default $CDDM_NUSCENES_ROOT")
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--windows-per-epoch", type=int, default=16384)
@@ -75,8 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         epochs=args.epochs,
         windows_per_epoch=args.windows_per_epoch,
         patience=None,
+        mirror=args.mirror,
     )
-    name = f"{args.frame}-{args.target}"
+    name = f"{args.frame}-{args.target}" + ("-mirror" if args.mirror else "")
     run = args.runs / name
     pretrain(
         cfg,
@@ -99,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {
         "frame": args.frame,
         "target": args.target,
+        "mirror": args.mirror,
         "standardisation": model.config.standardisation.to_dict(),
         "val": score,
         "eval_windows": len(idx),

@@ -475,6 +475,7 @@ def collate(
     std: Standardisation = PEDESTRIAN,
     frame: str = "world",
     cv_residual: bool = False,
+    mirror: torch.Generator | None = None,
 ) -> Batch:
     """Gather windows ``idx`` (int ``[B]``) of ``ws`` into a :class:`Batch`.
 
@@ -486,7 +487,11 @@ def collate(
     histories and future together); ``heading``: each window is rotated into its
     ego's heading frame (:func:`heading_rotations_np`), with or without ``rotate``.
     ``cv_residual``: ``fut_vel`` is the deviation from constant velocity
-    (:attr:`Batch.drift`).
+    (:attr:`Batch.drift`). ``mirror``: a generator (kept apart from ``generator``, so
+    the other draws are the same with and without it) choosing, with probability 1/2
+    per window, to reflect the window across its frame's x axis through the ego's
+    current position, after the rotation (in the heading frame: left and right of the
+    ego's heading swapped); None: no reflection.
     """
     if frame not in FRAMES:
         raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
@@ -517,6 +522,11 @@ def collate(
         rot = torch.from_numpy(heading_rotations_np(ws.hist[idx], ws.hist_mask[idx], dt))
     elif rotate:
         rot = random_rotations(b, generator)  # [B, 2, 2]
+    if mirror is not None:
+        flip = torch.rand(b, generator=mirror) < 0.5
+        reflect = torch.ones(b, 2, 1)
+        reflect[flip, 1] = -1.0  # row y of the map negated: y -> -y after the rotation
+        rot = reflect * (torch.eye(2).expand(b, 2, 2) if rot is None else rot)
     if rot is not None:
         origin = ego[:, -1, :]
         ego = origin[:, None] + torch.einsum("bij,btj->bti", rot, ego - origin[:, None])

@@ -22,6 +22,8 @@ from cddm.model.encoder import EncoderConfig
 from cddm.model.trajectory import ModelConfig
 from cddm.store.card import Role
 
+MIRROR_SEED_OFFSET = 7919  # the mirror generator's seed: TrainConfig.seed + this
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -56,6 +58,10 @@ class TrainConfig:
     # Score val every this many epochs (and always after the schedule's last epoch);
     # patience is still counted in epochs. A resumed run may change it (logged).
     val_every: int = 1
+    # Reflect a random half of the training windows across their frame's x axis
+    # (cddm.data.features.collate's ``mirror``), drawn from a generator of their own
+    # (seeded seed + MIRROR_SEED_OFFSET), so every other draw is the same without it.
+    mirror: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -84,6 +90,8 @@ class TrainConfig:
                 raise ValueError(
                     f"TrainConfig.{name} must be one of {PRECISIONS}, got {getattr(self, name)!r}"
                 )
+        if not isinstance(self.mirror, bool):
+            raise ValueError(f"TrainConfig.mirror must be a bool, got {self.mirror!r}")
         if self.patience is not None and self.patience < 1:
             raise ValueError(f"TrainConfig.patience must be >= 1, got {self.patience}")
         if self.windows_per_epoch is not None and self.windows_per_epoch < 1:

@@ -36,7 +36,7 @@ from cddm.model.trajectory import ModelConfig, TrajectoryModel, feature_args
 from cddm.store import checkpoint
 from cddm.store.card import Card, Role
 from cddm.training import state as run_state
-from cddm.training.config import TrainConfig, model_config
+from cddm.training.config import MIRROR_SEED_OFFSET, TrainConfig, model_config
 from cddm.training.learner import Learner, OptimConfig, freeze
 
 BEST_DIR = "best"
@@ -65,6 +65,7 @@ class _Run:
     card: Card  # provenance of the checkpoints this run writes
     learner: Learner[TrajectoryModel]
     gen: torch.Generator
+    mirror_gen: torch.Generator | None  # TrainConfig.mirror's draws, apart from gen's
     frozen_encoder: bool
     # the frozen encoder's context natively (cddm.model.fused.FrozenEncoder), or None:
     # the model's own encoder (a teacher's trains; bf16, CUDA or no native module)
@@ -141,6 +142,9 @@ def _start(
         card=card,
         learner=Learner(model, optim),
         gen=torch.Generator().manual_seed(cfg.seed),
+        mirror_gen=(
+            torch.Generator().manual_seed(cfg.seed + MIRROR_SEED_OFFSET) if cfg.mirror else None
+        ),
         frozen_encoder=encoder_from is not None,
         frozen_context=None,  # set below, from the weights the run trains with
         device=device,
@@ -167,6 +171,8 @@ def _start(
         run.changed = {k: [had[k], wanted[k]] for k in RESUME_MAY_CHANGE if had[k] != wanted[k]}
         run.learner.load_state(tensors, meta.pop("learner"))
         run.gen.set_state(tensors["rng"])
+        if run.mirror_gen is not None:
+            run.mirror_gen.set_state(tensors["mirror_rng"])
         if "global_rng" in tensors:  # dropout's generator
             torch.set_rng_state(tensors["global_rng"])
         run.meta = {k: v for k, v in meta.items() if k != "train_config"}
@@ -202,6 +208,8 @@ def _validates(cfg: TrainConfig, epoch: int) -> bool:
 def _save(run: _Run, out: Path) -> None:
     tensors, learner_meta = run.learner.state()
     tensors["rng"] = run.gen.get_state()
+    if run.mirror_gen is not None:
+        tensors["mirror_rng"] = run.mirror_gen.get_state()
     tensors["global_rng"] = torch.get_rng_state()  # dropout draws from torch's global generator
     meta = {**run.meta, "train_config": run.cfg.to_dict(), "learner": learner_meta}
     run_state.save_state(out, tensors, meta)
@@ -229,7 +237,12 @@ def _train_epoch(
         idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
         # Random draws on the CPU generator, then moved: one stream on every device.
         batch = collate(
-            train_set, idx, rotate=True, generator=gen, **feature_args(model.config)
+            train_set,
+            idx,
+            rotate=True,
+            generator=gen,
+            mirror=run.mirror_gen,
+            **feature_args(model.config),
         ).to(run.device)
         t = losses.discrete_times(len(idx), cfg.steps, gen).to(run.device)
         eps = torch.randn(batch.fut_vel.shape, generator=gen).to(run.device)

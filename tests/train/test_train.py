@@ -53,13 +53,16 @@ def test_smoke_training_lowers_the_loss(tmp_path: Path, synthetic_windows) -> No
     assert card.metrics is not None and card.metrics["val_windows"] == min(16, len(val))
 
 
-@pytest.mark.parametrize("dropout", [False, True])
+@pytest.mark.parametrize("variant", ["plain", "dropout", "mirror"])
 def test_resume_reproduces_uninterrupted_run(
-    tmp_path: Path, synthetic_windows, dropout: bool
+    tmp_path: Path, synthetic_windows, variant: str
 ) -> None:
     train, val = synthetic_windows
-    # with dropout on, the global generator's state must be part of the saved state
-    cfg = (PRESETS["smoke"].teacher if dropout else TINY).override(epochs=3)
+    # with dropout on, the global generator's state must be part of the saved state;
+    # with mirrored windows, the mirror's generator's
+    cfg = (PRESETS["smoke"].teacher if variant == "dropout" else TINY).override(
+        epochs=3, mirror=variant == "mirror"
+    )
     pretrain(
         cfg,
         role="teacher",
