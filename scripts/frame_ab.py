@@ -33,6 +33,8 @@ from cddm.data import nuscenes
 from cddm.data.features import FRAMES
 from cddm.eval.evaluate import evaluate_windows, val_subset
 from cddm.eval.machine import describe
+from cddm.eval.paired import save_window_errors, windows_path
+from cddm.eval.progress import Partial
 from cddm.store import checkpoint
 from cddm.training.config import get_preset
 from cddm.training.data import load_training_data
@@ -103,7 +105,16 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{run} holds a run of another frame or target; remove it first")
     idx = val_subset(data.val, args.eval_windows, EVAL_SEED)
     t1 = time.perf_counter()
-    score = evaluate_windows(model, data.val, idx, num_samples=20, steps=args.steps, seed=0)
+    progress: list[Partial] = []  # after each batch; the last holds every window's errors
+    score = evaluate_windows(
+        model,
+        data.val,
+        idx,
+        num_samples=20,
+        steps=args.steps,
+        seed=0,
+        on_batch=progress.append,
+    )
     out = {
         "frame": args.frame,
         "target": args.target,
@@ -123,7 +134,15 @@ def main(argv: list[str] | None = None) -> int:
         "machine": describe(),
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    result = args.out / f"{name}.json"
+    last = progress[-1]
+    # per-window errors, for paired differences between variants (cddm.eval.paired)
+    save_window_errors(
+        windows_path(result),
+        idx,
+        {(args.steps, 0): {"min_ade": last.min_ade, "min_fde": last.min_fde}},
+    )
+    result.write_text(json.dumps(out, indent=2) + "\n")
     print(
         json.dumps({k: out[k] for k in ("frame", "target", "val", "best_epoch", "train_seconds")})
     )
