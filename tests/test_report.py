@@ -629,6 +629,50 @@ def test_nuscenes_frame_table_compares_with_the_pedestrians_recipe(tmp_path: Pat
     assert text.index("| world | velocity") < text.index("| heading | cv-residual")
 
 
+@pytest.mark.parametrize("gain", [0.10, 0.02])
+def test_nuscenes_mirror_table_pairs_the_arms_and_applies_its_rule(
+    tmp_path: Path, gain: float
+) -> None:
+    """scripts/frame_ab.py --mirror: both arms' val scores, their paired difference on
+    the same windows, and the rule's verdict from the measured gain; without the
+    per-window errors of both arms, no section."""
+    from tools.report.nuscenes import MIRROR_GAIN, _mirror_table
+
+    root = tmp_path / "results" / "mirror_ab"
+    root.mkdir(parents=True)
+    assert _mirror_table(root.parent) == []
+    windows = np.arange(5)
+    base_ade = torch.tensor([0.4, 0.5, 0.6, 0.7, 0.8])
+    base_fde = 2 * base_ade
+    for mirror in (False, True):
+        scale = 1.0 - gain if mirror else 1.0
+        ade, fde = base_ade * scale, base_fde * (1.0 - gain / 2 if mirror else 1.0)
+        name = "heading-cv-residual" + ("-mirror" if mirror else "")
+        r = {
+            "frame": "heading", "target": "cv-residual", "mirror": mirror,
+            "val": {"min_ade": float(ade.mean()), "min_fde": float(fde.mean())},
+            "eval_windows": 5, "eval_steps": 8, "best_epoch": 6, "epochs": 6,
+            "windows_per_epoch": 16384, "batch_size": 256, "preset": "full",
+            "train_seconds": 1500.0, "eval_seconds": 300.0, "threads": 1,
+            "machine": {"cpu": "Test CPU"},
+        }  # fmt: skip
+        (root / f"{name}.json").write_text(json.dumps(r))
+        if mirror:
+            assert _mirror_table(root.parent) == []  # its per-window errors not written yet
+        save_window_errors(
+            root / f"{name}.windows.safetensors",
+            windows,
+            {(8, 0): {"min_ade": ade, "min_fde": fde}},
+        )
+    text = "\n".join(_mirror_table(root.parent))
+    assert "| as recorded | 0.600 / 1.200 | 6 of 6 | 30 min |" in text
+    assert f"| half mirrored | {0.6 * (1 - gain):.3f} / " in text
+    assert f"paired over the 5 val windows (seed 0, K=8): {-0.6 * gain:+.3f} ± " in text
+    assert f"({-gain:+.1%} of the minADE20)" in text
+    verdict = "so it is retrained with them" if gain >= MIRROR_GAIN else "keeps the windows as"
+    assert verdict in text
+
+
 def test_round_schedule_section_compares_each_cap_with_the_preset(tmp_path: Path) -> None:
     from tools.report.round_schedule import section
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from cddm.eval.paired import paired_difference
+from cddm.eval.paired import load_window_errors, paired_difference, windows_path
 from tools.report.full_test import paired, paired_text, stage_result, stage_windows
 from tools.report.paper_numbers import ours_vs_paper_figure, paper_value
 
@@ -325,7 +325,12 @@ def nuscenes_section(results_root: Path, docs: Path | None = None) -> list[str]:
             f"| {row['radius_m']:g} | {row['neighbours_mean']:.2f} | "
             f"{row['neighbours_p95']:g} | {row['neighbours_max']} | {row['recall']:.1%} |"
         )
-    return lines + _frame_table(results_root) + _results_table(results_root, docs)
+    return (
+        lines
+        + _frame_table(results_root)
+        + _mirror_table(results_root)
+        + _results_table(results_root, docs)
+    )
 
 
 FRAME_ORDER = (
@@ -334,6 +339,65 @@ FRAME_ORDER = (
     ("world", "cv-residual"),
     ("heading", "cv-residual"),
 )
+
+
+# Fixed before the mirror A/B ran: the benchmark teacher is retrained with mirrored
+# windows only if they lower val minADE20 by at least this fraction, about the
+# teacher's gap to its test target (0.544 against 0.52 m, 4.4%); less could not close it.
+MIRROR_GAIN = 0.045
+
+
+def _mirror_table(results_root: Path) -> list[str]:
+    """``scripts/frame_ab.py --mirror``: mirrored training windows against none, on val,
+    both runs of the same code side by side, paired on the same val windows."""
+    root = results_root / "mirror_ab"
+    paths = {m: root / f"heading-cv-residual{'-mirror' if m else ''}.json" for m in (False, True)}
+    if not all(p.is_file() and windows_path(p).is_file() for p in paths.values()):
+        return []
+    runs = {m: json.loads(p.read_text()) for m, p in paths.items()}
+    errs = {m: load_window_errors(windows_path(p)) for m, p in paths.items()}
+    k = runs[True]["eval_steps"]
+    d = tuple(paired_difference(errs[True], k, errs[False], k, m) for m in ("min_ade", "min_fde"))
+    base = runs[False]["val"]
+    gain = -d[0].difference / base["min_ade"]
+    first = runs[False]
+    lines = [
+        "",
+        "### Mirrored training windows (val)",
+        "",
+        "`python scripts/frame_ab.py --frame heading --target cv-residual [--mirror] --runs "
+        "runs/mirror_ab --out results/mirror_ab`: the short run of the table above, both "
+        "arms of the same code, with or without a random half of the training windows "
+        "reflected left to right in the heading frame (`TrainConfig.mirror`, drawn from a "
+        "generator of its own: every other draw is the same). nuScenes holds left- and "
+        f"right-hand traffic (Singapore, Boston). Machine: {first['machine'].get('cpu', '?')}, "
+        f"the two runs side by side, {first['threads']} torch thread each, nothing else "
+        "running.",
+        "",
+        "| training windows | val minADE20 / minFDE20 | best epoch | wall time |",
+        "|---|---|---|---|",
+    ]
+    for m, r in runs.items():
+        v, wall = r["val"], (r["train_seconds"] + r["eval_seconds"]) / 60
+        lines.append(
+            f"| {'half mirrored' if m else 'as recorded'} | {v['min_ade']:.3f} / "
+            f"{v['min_fde']:.3f} | {r['best_epoch']} of {r['epochs']} | {wall:.0f} min |"
+        )
+    adopted = gain >= MIRROR_GAIN
+    lines += [
+        "",
+        f"Mirrored minus as recorded, paired over the {d[0].windows:,} val windows (seed 0, "
+        f"K={k}): {paired_text((d[0], d[1]))} ({-gain:+.1%} of the minADE20). The rule, "
+        "fixed before the runs: retrain the benchmark teacher with mirrored windows only "
+        f"if they lower val minADE20 by at least {MIRROR_GAIN:.1%}, about its gap to its "
+        "test target; "
+        + (
+            "they do, so it is retrained with them."
+            if adopted
+            else "they do not, so the teacher keeps the windows as recorded."
+        ),
+    ]
+    return lines
 
 
 def _frame_table(results_root: Path) -> list[str]:
