@@ -384,6 +384,16 @@ def _mirror_table(results_root: Path) -> list[str]:
             f"{v['min_fde']:.3f} | {r['best_epoch']} of {r['epochs']} | {wall:.0f} min |"
         )
     adopted = gain >= MIRROR_GAIN
+    earlier = results_root / "frame_ab" / "heading-cv-residual.json"
+    if earlier.is_file():
+        e = json.loads(earlier.read_text())["val"]
+        lines += [
+            "",
+            "The arm as recorded is the heading / cv-residual run of the table above again, "
+            f"on the code of this A/B: {e['min_ade']:.3f} / {e['min_fde']:.3f} there, "
+            f"{base['min_ade']:.3f} / {base['min_fde']:.3f} here (the training code changed "
+            "between them; the table above compares runs of one code, as this one does).",
+        ]
     lines += [
         "",
         f"Mirrored minus as recorded, paired over the {d[0].windows:,} val windows (seed 0, "
