@@ -241,6 +241,11 @@ def _teacher_gap(results_root: Path) -> list[str]:
                 "high-definition map (its eq. (1)), and its nuScenes encoder is not "
                 "described further. A map encoder is outside what this data allows."
             )
+    text += (
+        " What was tried on val to narrow it is above: the neighbour radius, the frame "
+        "and the target, mirrored training windows; the budget is the paper's 90 epochs, "
+        "and more epochs were not tried (outside that budget)."
+    )
     return [*lines, "", text]
 
 
