@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     root = nuscenes.resolve_data_root(args.data_root)
     t0 = time.perf_counter()
+    load_start = os.getloadavg()[0]  # what shared the machine: 1-minute load average
     data = load_training_data(root, "train", "nuscenes")
     residual = args.target == "cv-residual"
     model_data = {
@@ -105,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{run} holds a run of another frame or target; remove it first")
     idx = val_subset(data.val, args.eval_windows, EVAL_SEED)
     t1 = time.perf_counter()
-    progress: list[Partial] = []  # after each batch; the last holds every window's errors
+    latest: list[Partial] = []  # the latest batch's progress: every window's errors so far
+
+    def keep(p: Partial) -> None:
+        latest[:] = [p]
+
     score = evaluate_windows(
         model,
         data.val,
@@ -113,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         num_samples=20,
         steps=args.steps,
         seed=0,
-        on_batch=progress.append,
+        on_batch=keep,
     )
     out = {
         "frame": args.frame,
@@ -131,11 +137,12 @@ def main(argv: list[str] | None = None) -> int:
         "train_seconds": train_seconds,
         "eval_seconds": time.perf_counter() - t1,
         "threads": args.threads,
+        "load_average": {"start": load_start, "end": os.getloadavg()[0]},
         "machine": describe(),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     result = args.out / f"{name}.json"
-    last = progress[-1]
+    last = latest[0]
     # per-window errors, for paired differences between variants (cddm.eval.paired)
     save_window_errors(
         windows_path(result),
@@ -144,7 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     result.write_text(json.dumps(out, indent=2) + "\n")
     print(
-        json.dumps({k: out[k] for k in ("frame", "target", "val", "best_epoch", "train_seconds")})
+        json.dumps(
+            {k: out[k] for k in ("frame", "target", "mirror", "val", "best_epoch", "train_seconds")}
+        )
     )
     return 0
 

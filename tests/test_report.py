@@ -588,6 +588,13 @@ def test_nuscenes_teacher_gap_pairs_the_teacher_with_the_students(tmp_path: Path
     assert "fall a further 0.208 / 0.360 m (28.6% / 30.0% of its errors)." in text
     assert "Its 16x wider denoiser buys 0.100 / 0.000 m over the pretrained H=16 student" in text
     assert "A map encoder is outside what this data allows." in text
+    # what was tried on val is named only where its results are; the log's 9 epochs
+    # are not the paper's budget
+    assert "Tried on val" not in text and "the paper's budget" not in text
+    (results / "mirror_ab").mkdir()
+    assert "Tried on val to narrow it, in the sections above: mirrored training windows." in (
+        "\n".join(_teacher_gap(results))
+    )
     # a teacher that meets its target gets no explanation of a miss
     res["results"]["128"]["min_ade"]["mean"] = res["results"]["128"]["min_fde"]["mean"] = 0.5
     (test / "baseline-all-k128.json").write_text(json.dumps(res))
@@ -671,6 +678,18 @@ def test_nuscenes_mirror_table_pairs_the_arms_and_applies_its_rule(
     assert f"({-gain:+.1%} of the minADE20)" in text
     verdict = "so it is retrained with them" if gain >= MIRROR_GAIN else "keeps the windows as"
     assert verdict in text
+    assert "load average" not in text  # not recorded: not claimed
+    for i, name in enumerate(("heading-cv-residual", "heading-cv-residual-mirror")):
+        r = json.loads((root / f"{name}.json").read_text())
+        r["load_average"] = {"start": 1.0 + i, "end": 2.0}
+        (root / f"{name}.json").write_text(json.dumps(r))
+    assert "load average 1.0 to 2.0 and 2.0 to 2.0 (start to end)" in "\n".join(
+        _mirror_table(root.parent)
+    )
+    r["threads"] = 2  # the mirrored arm run otherwise: no comparison
+    (root / "heading-cv-residual-mirror.json").write_text(json.dumps(r))
+    text = "\n".join(_mirror_table(root.parent))
+    assert "differ in threads: not compared" in text and "paired" not in text
 
 
 def test_round_schedule_section_compares_each_cap_with_the_preset(tmp_path: Path) -> None:

@@ -172,6 +172,11 @@ def _start(
         run.learner.load_state(tensors, meta.pop("learner"))
         run.gen.set_state(tensors["rng"])
         if run.mirror_gen is not None:
+            if "mirror_rng" not in tensors:
+                raise ValueError(
+                    f"{where} holds no state of the mirror's generator (a run of before "
+                    "TrainConfig.mirror); start a new --out directory"
+                )
             run.mirror_gen.set_state(tensors["mirror_rng"])
         if "global_rng" in tensors:  # dropout's generator
             torch.set_rng_state(tensors["global_rng"])

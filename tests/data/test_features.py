@@ -376,21 +376,19 @@ def test_the_cv_residual_target_round_trips_to_the_future(windows: WindowSet, fr
 
 
 @pytest.mark.parametrize("frame", ["world", "heading"])
-def test_mirror_reflects_half_the_windows_left_to_right(windows: WindowSet, frame: str) -> None:
+@pytest.mark.parametrize("cv_residual", [False, True])
+def test_mirror_reflects_half_the_windows_left_to_right(
+    windows: WindowSet, frame: str, cv_residual: bool
+) -> None:
     """``mirror`` reflects the chosen windows across the frame's x axis through the ego
-    (y of every offset, velocity and target negated, x kept), leaves the others as they
-    were, and draws nothing from the rotation's generator."""
+    (the y of every offset, velocity, acceleration, heading, target and drift negated,
+    every x kept), leaves the others as they were, and draws nothing from the
+    rotation's generator."""
     idx = np.arange(len(windows))
     gen_a, gen_b = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
-    plain = collate(windows, idx, rotate=True, generator=gen_a, frame=frame)
-    mirrored = collate(
-        windows,
-        idx,
-        rotate=True,
-        generator=gen_b,
-        frame=frame,
-        mirror=torch.Generator().manual_seed(5),
-    )
+    kw = {"rotate": True, "frame": frame, "cv_residual": cv_residual}
+    plain = collate(windows, idx, generator=gen_a, **kw)
+    mirrored = collate(windows, idx, generator=gen_b, mirror=torch.Generator().manual_seed(5), **kw)
     assert torch.equal(gen_a.get_state(), gen_b.get_state())
     flip = torch.rand(len(idx), generator=torch.Generator().manual_seed(5)) < 0.5
     assert 0.3 < flip.float().mean() < 0.7
@@ -398,11 +396,11 @@ def test_mirror_reflects_half_the_windows_left_to_right(windows: WindowSet, fram
     rel = plain.fut_pos - plain.origin[:, None]
     want = torch.stack([rel[..., 0], rel[..., 1] * sign[:, None]], -1) + plain.origin[:, None]
     torch.testing.assert_close(mirrored.fut_pos, want, atol=1e-4, rtol=1e-5)
-    torch.testing.assert_close(mirrored.fut_vel[..., 0], plain.fut_vel[..., 0])
-    torch.testing.assert_close(mirrored.fut_vel[..., 1], plain.fut_vel[..., 1] * sign[:, None])
-    for name in ("hist", "nbr"):
+    named = ["hist", "nbr", "fut_vel"] + (["drift"] if cv_residual else [])
+    for name in named:
         a, b = getattr(plain, name), getattr(mirrored, name)
-        per_window = sign.view(-1, *([1] * (a.dim() - 2)))  # over [B, (M,) T]
-        torch.testing.assert_close(b[..., 0], a[..., 0])  # the x offset is kept
-        torch.testing.assert_close(b[..., 1], a[..., 1] * per_window, atol=1e-5, rtol=1e-5)
-    assert not torch.equal(mirrored.fut_vel, plain.fut_vel)
+        per_window = sign.view(-1, *([1] * (a.dim() - 1)))  # over [B, (M,) (T,) 1]
+        # features and targets are x, y pairs: (pos, vel, acc, heading) and (vx, vy)
+        torch.testing.assert_close(b[..., 0::2], a[..., 0::2], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(b[..., 1::2], a[..., 1::2] * per_window, atol=1e-5, rtol=1e-5)
+        assert not torch.equal(b, a), name

@@ -196,8 +196,10 @@ def _teacher_gap(results_root: Path) -> list[str]:
     root = results_root / "full" / "nuscenes"
     t_log = root / "teacher_log.jsonl"
     t, s = _best_val(t_log), _best_val(root / "student_log.jsonl")
+    epochs = None
     if t is not None and s is not None:
         last = max(json.loads(x)["epoch"] for x in t_log.read_text().splitlines() if x.strip())
+        epochs = last
         early = _best_val(t_log, (2 * last) // 3)
         lines += [
             "",
@@ -241,11 +243,22 @@ def _teacher_gap(results_root: Path) -> list[str]:
                 "high-definition map (its eq. (1)), and its nuScenes encoder is not "
                 "described further. A map encoder is outside what this data allows."
             )
-    text += (
-        " What was tried on val to narrow it is above: the neighbour radius, the frame "
-        "and the target, mirrored training windows; the budget is the paper's 90 epochs, "
-        "and more epochs were not tried (outside that budget)."
-    )
+    tried = [
+        what
+        for what, there in (
+            ("the neighbour radius", results_root / "nuscenes_radius.json"),
+            ("the frame and the target", results_root / "frame_ab"),
+            ("mirrored training windows", results_root / "mirror_ab"),
+        )
+        if there.exists()
+    ]
+    if tried:
+        text += f" Tried on val to narrow it, in the sections above: {', '.join(tried)}."
+    if epochs == PAPER_EPOCHS:
+        text += (
+            f" The teacher trained {epochs} epochs, the paper's budget; more were not tried "
+            "(outside it)."
+        )
     return [*lines, "", text]
 
 
@@ -346,10 +359,15 @@ FRAME_ORDER = (
 )
 
 
-# Fixed before the mirror A/B ran: the benchmark teacher is retrained with mirrored
-# windows only if they lower val minADE20 by at least this fraction, about the
-# teacher's gap to its test target (0.544 against 0.52 m, 4.4%); less could not close it.
+# Set before the mirror A/B's results existed: the benchmark teacher is retrained with
+# mirrored windows only if they lower val minADE20 by at least this fraction, about the
+# teacher's gap to its test target (0.544 against 0.52 m: 4.3% of its error); less could
+# not close it.
 MIRROR_GAIN = 0.045
+PAPER_EPOCHS = 90  # the paper's training budget
+# what the two arms of the mirror A/B must share to be compared
+MIRROR_ALIKE = ("frame", "target", "eval_windows", "eval_steps", "epochs", "windows_per_epoch",
+                "batch_size", "preset", "threads")  # fmt: skip
 
 
 def _mirror_table(results_root: Path) -> list[str]:
@@ -360,6 +378,12 @@ def _mirror_table(results_root: Path) -> list[str]:
     if not all(p.is_file() and windows_path(p).is_file() for p in paths.values()):
         return []
     runs = {m: json.loads(p.read_text()) for m, p in paths.items()}
+    unlike = [f for f in MIRROR_ALIKE if runs[False].get(f) != runs[True].get(f)]
+    if any(r.get("mirror", m) is not m for m, r in runs.items()):
+        unlike.insert(0, "mirror")
+    if unlike:
+        why = f"The two arms in `{root.name}/` differ in {', '.join(unlike)}: not compared."
+        return ["", "### Mirrored training windows (val)", "", why]
     errs = {m: load_window_errors(windows_path(p)) for m, p in paths.items()}
     k = runs[True]["eval_steps"]
     d = tuple(paired_difference(errs[True], k, errs[False], k, m) for m in ("min_ade", "min_fde"))
@@ -376,8 +400,9 @@ def _mirror_table(results_root: Path) -> list[str]:
         "reflected left to right in the heading frame (`TrainConfig.mirror`, drawn from a "
         "generator of its own: every other draw is the same). nuScenes holds left- and "
         f"right-hand traffic (Singapore, Boston). Machine: {first['machine'].get('cpu', '?')}, "
-        f"the two runs side by side, {first['threads']} torch thread each, nothing else "
-        "running.",
+        f"the two runs side by side, {first['threads']} torch thread each"
+        + _load_text(runs.values())
+        + ".",
         "",
         "| training windows | val minADE20 / minFDE20 | best epoch | wall time |",
         "|---|---|---|---|",
@@ -396,14 +421,17 @@ def _mirror_table(results_root: Path) -> list[str]:
             "",
             "The arm as recorded is the heading / cv-residual run of the table above again, "
             f"on the code of this A/B: {e['min_ade']:.3f} / {e['min_fde']:.3f} there, "
-            f"{base['min_ade']:.3f} / {base['min_fde']:.3f} here (the training code changed "
-            "between them; the table above compares runs of one code, as this one does).",
+            f"{base['min_ade']:.3f} / {base['min_fde']:.3f} here. The training code changed "
+            "between them (`git log` of `cddm/training`, `cddm/model`), and that moved the "
+            f"same recipe by {base['min_ade'] - e['min_ade']:+.3f} / "
+            f"{base['min_fde'] - e['min_fde']:+.3f} m: each table compares runs of one code, "
+            "and the ± below is over the windows evaluated, not over training runs.",
         ]
     lines += [
         "",
         f"Mirrored minus as recorded, paired over the {d[0].windows:,} val windows (seed 0, "
         f"K={k}): {paired_text((d[0], d[1]))} ({-gain:+.1%} of the minADE20). The rule, "
-        "fixed before the runs: retrain the benchmark teacher with mirrored windows only "
+        "set before the results existed: retrain the benchmark teacher with mirrored windows only "
         f"if they lower val minADE20 by at least {MIRROR_GAIN:.1%}, about its gap to its "
         "test target; "
         + (
@@ -413,6 +441,16 @@ def _mirror_table(results_root: Path) -> list[str]:
         ),
     ]
     return lines
+
+
+def _load_text(runs: Any) -> str:
+    """``, load average 2.1 to 2.0 and 1.9 to 2.0`` from the runs' recorded 1-minute load
+    at their start and end (what shared the machine), or nothing where not recorded."""
+    loads = [r["load_average"] for r in runs if "load_average" in r]
+    if not loads:
+        return ""
+    spans = " and ".join(f"{x['start']:.1f} to {x['end']:.1f}" for x in loads)
+    return f", load average {spans} (start to end)"
 
 
 def _frame_table(results_root: Path) -> list[str]:
