@@ -264,6 +264,19 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     (d / "superseded.txt").write_text("a better recipe\n")
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
     assert "4 / 90 (stopped by hand: a better recipe)" in row
+    (d / "superseded.txt").unlink()
+    # an early stop stands until a later patience lifts it
+    stop = [*events, {"event": "early_stop", "epoch": 4}]
+    (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in stop))
+    (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
+    assert "4 / 90 (stopped early)" in row and "resumed" not in row
+    lifted = [*stop, {"event": "early_stop_lifted", "epoch": 4, "patience": None}, epoch(5, 0.2)]
+    (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in lifted))
+    (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
+    assert "5 / 90 (unfinished)" in row and "| 5 | 0.200 / 0.400 |" in row
+    assert "stopped early at epoch 4, then resumed to the schedule's end" in row
+    text = "\n".join(full_runs_section(tmp_path))
+    assert "teachers run every epoch, students stop early after 20 epochs" in text
 
 
 def test_the_cpd_configuration_is_chosen_by_the_stated_val_rule(tmp_path: Path) -> None:

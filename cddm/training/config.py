@@ -158,10 +158,15 @@ PRESETS: dict[str, Preset] = {
     ),
     # The paper's schedule (90 epochs over every training window, AdamW 1e-3 decaying
     # linearly, EMA) sized for a CPU: the H=256 val metric on 128 windows (256 take
-    # ~45 s an epoch here, a third of the epoch), bf16 sampling only where native, and
-    # early stopping after 20 epochs without a better val score: the EMA (0.999 over
-    # ~150 steps an epoch) averages ~7 epochs, so 20 is about three of its horizons,
-    # long enough that a noisy val subset does not stop a run that is still improving.
+    # ~45 s an epoch here, a third of the epoch), bf16 sampling only where native.
+    # Teachers run every epoch of the schedule: under the linear decay a teacher's val
+    # can stall at mid learning rate and improve again as it falls (eth's stalled from
+    # epoch 38 to 58 at lr 4e-4 and was stopped by a patience of 20; an earlier eth
+    # teacher and nuScenes' were best at epoch 90), and the schedule's end is the paper's
+    # budget. Students stop early after 20 epochs without a better val score (they are
+    # cheap; the EMA, 0.999 over ~150 steps an epoch, averages ~7 epochs, so 20 is about
+    # three of its horizons, long enough that a noisy val subset does not stop a run that
+    # is still improving).
     # The teacher is scored every second epoch: its val is 15% of an epoch on 128
     # pedestrian windows and 36% on nuScenes' 512, and scores one epoch apart are of
     # nearly the same EMA (eth's and all's teachers, earlier, were scored every epoch).
@@ -171,12 +176,12 @@ PRESETS: dict[str, Preset] = {
             epochs=90,
             val_windows=128,
             eval_precision="auto",
-            patience=20,
             val_every=2,
         ),
         student=TrainConfig(hidden=16, epochs=90, val_windows=256, patience=20),
     ),
-    # `full` on a GPU: mixed precision (bf16 autocast) and a larger val subset (512).
+    # `full` on a GPU: mixed precision (bf16 autocast) and a larger val subset (512);
+    # the same stopping rules.
     "gpu": Preset(
         teacher=TrainConfig(
             hidden=256,
@@ -184,7 +189,6 @@ PRESETS: dict[str, Preset] = {
             val_windows=512,
             precision="auto",
             eval_precision="auto",
-            patience=20,
         ),
         student=TrainConfig(hidden=16, epochs=90, val_windows=512, precision="auto", patience=20),
     ),

@@ -193,9 +193,11 @@ def _start(
     return run
 
 
-# What a resumed run may change: only when val is scored (the epochs trained so far are
-# what they are; the change is logged and recorded in the state and the cards).
-RESUME_MAY_CHANGE = ("val_every",)
+# What a resumed run may change: when val is scored and when the run stops (the epochs
+# trained so far are what they are; the change is logged and recorded in the state and
+# the cards). A run stopped early under a patience that the new one would not have
+# stopped it at goes on from its saved state.
+RESUME_MAY_CHANGE = ("val_every", "patience")
 
 
 _DEFAULTS = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
@@ -358,6 +360,13 @@ def pretrain(
         )
         t_run = time.perf_counter() - float(run.meta["seconds"])
         last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
+        if run.meta.get("stopped_early") and not _patience_ran_out(cfg, run.meta):
+            # stopped under another patience, which this one would not have: it goes on
+            with (out / LOG_FILE).open("a") as log:
+                event = {"event": "early_stop_lifted", "epoch": run.meta["epoch"]}
+                log.write(json.dumps({**event, "patience": cfg.patience}) + "\n")
+            del run.meta["stopped_early"]
+            (out / FINISHED_FILE).unlink(missing_ok=True)  # not finished until it is again
         if run.meta.get("stopped_early"):  # resumed after an early stop: nothing left to do
             last_epoch = 0
         _epochs(run, train_set, val_set, out, last_epoch, t_run, progress)
@@ -444,6 +453,12 @@ def _finished(cfg: TrainConfig, out: Path) -> RunInfo | None:
         )
     if not (out / BEST_DIR).is_dir():
         raise ValueError(f"{out} says it finished, but its {BEST_DIR}/ checkpoint is missing")
+    if meta.get("stopped_early") and not _patience_ran_out(cfg, meta):
+        raise ValueError(
+            f"{out} stopped early at epoch {meta['epoch']} under patience "
+            f"{had['patience']}; under patience {cfg.patience} it would go on, but its "
+            "training state is gone: train it anew in another --out directory"
+        )
     return _info(cfg, out, meta)
 
 

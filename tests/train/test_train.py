@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import os
 import shutil
@@ -475,7 +476,9 @@ def test_patience_is_checked_only_after_a_scored_epoch(tmp_path: Path, synthetic
     assert info.stopped_early and info.epochs_run == best + 4
 
 
-def test_a_resumed_run_may_change_only_val_every(tmp_path: Path, synthetic_windows) -> None:
+def test_a_resumed_run_may_change_only_when_it_scores_and_stops(
+    tmp_path: Path, synthetic_windows
+) -> None:
     train, val = synthetic_windows
     cfg = TINY.override(epochs=4)
     kw = {"role": "teacher", "train_set": train, "val_set": val, "data": DATA, "progress": False}
@@ -503,6 +506,44 @@ def test_a_resumed_run_may_change_only_val_every(tmp_path: Path, synthetic_windo
     # any other change is still refused
     with pytest.raises(ValueError, match="another training configuration"):
         pretrain(cfg.override(val_every=2, lr=2e-3), out=out, **kw)
+
+
+def test_an_early_stop_is_lifted_by_a_patience_that_would_not_have_stopped_it(
+    tmp_path: Path, synthetic_windows
+) -> None:
+    """A run stopped early goes on from its saved state under a patience that would not
+    have stopped it (to the weights of a run that never stopped), stays stopped under
+    the same one, and, without its training state, is refused by name."""
+    train, val = synthetic_windows
+    kw = {"role": "teacher", "train_set": train, "val_set": val, "data": DATA, "progress": False}
+    # lr ~ 0: nothing improves after the first scores, so patience 2 stops it early
+    stopping = TINY.override(epochs=8, lr=1e-12, patience=2)
+    free = dataclasses.replace(stopping, patience=None)
+    pretrain(free, out=tmp_path / "a", **kw)
+    out = tmp_path / "c"
+    first = pretrain(stopping, out=out, **kw)
+    assert first.stopped_early and first.epochs_run < 8
+    assert (out / "finished.json").is_file()
+    assert pretrain(stopping, out=out, **kw) == first  # the same patience: still stopped
+    gone = tmp_path / "gone"
+    shutil.copytree(out, gone)
+    shutil.rmtree(gone / "state")
+    with pytest.raises(ValueError, match="it would go on, but its training state is gone"):
+        pretrain(free, out=gone, **kw)
+    info = pretrain(free, out=out, **kw)
+    assert not info.stopped_early and info.epochs_run == 8
+    assert [r["epoch"] for r in _epochs(out)] == list(range(1, 9))
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    lifted = [r for r in rows if r["event"] == "early_stop_lifted"]
+    assert lifted == [{"event": "early_stop_lifted", "epoch": first.epochs_run, "patience": None}]
+    changed = [r for r in rows if r["event"] == "config_changed"]
+    assert changed[0]["from_to"] == {"patience": [2, None]}
+    assert "stopped_early" not in json.loads((out / "finished.json").read_text())
+    a = checkpoint.load_tensors(tmp_path / "a" / "state" / "state.safetensors")
+    c = checkpoint.load_tensors(out / "state" / "state.safetensors")
+    for k in a:
+        if k.startswith("model."):
+            torch.testing.assert_close(a[k], c[k], msg=f"{k} differs")
 
 
 def test_a_finished_run_is_known_without_its_training_state(

@@ -28,13 +28,22 @@ def _row(
     cfg = get_preset("full").for_role(role)  # type: ignore[arg-type]
     scored = [e for e in epochs if "val_min_ade" in e]  # val_every > 1 skips some epochs
     per_epoch = sum(e["seconds"] + e.get("val_seconds", 0.0) for e in epochs) / len(epochs)
-    stopped = any(e.get("event") == "early_stop" for e in events)
+    stopped, lifted = False, []  # an early stop stands unless a later patience lifted it
+    for e in events:
+        if e.get("event") == "early_stop":
+            stopped = True
+        elif e.get("event") == "early_stop_lifted":
+            stopped = False
+            lifted.append(e["epoch"])
     restored = [e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"]
     state = "stopped early" if stopped else ("done" if len(epochs) >= cfg.epochs else "unfinished")
     if superseded is not None:  # given up for a better recipe, or lost with a machine
         unfinished = not stopped and len(epochs) < cfg.epochs
         state = f"stopped by hand: {superseded}" if unfinished else f"{state}; {superseded}"
     note = f"; restored from a snapshot after epoch {restored}" if restored else ""
+    if lifted:
+        at = ", ".join(map(str, lifted))
+        note += f"; stopped early at epoch {at}, then resumed to the schedule's end"
     if scored:
         best = min(scored, key=lambda e: e["val_min_ade"] + e["val_min_fde"])
         last = scored[-1]
@@ -48,6 +57,12 @@ def _row(
         f"| {scene} | {role} | {len(epochs)} / {cfg.epochs} ({state}) | {vals} | "
         f"{per_epoch / 60:.1f} min{note} |"
     )
+
+
+def _stop_rule(who: str, patience: int | None) -> str:
+    if patience is None:
+        return f"{who} run every epoch"
+    return f"{who} stop early after {patience} epochs without a better val score"
 
 
 def full_runs_section(results_root: Path) -> list[str]:
@@ -66,14 +81,16 @@ def full_runs_section(results_root: Path) -> list[str]:
         return []
     machine = root / "machine.json"
     where = json.loads(machine.read_text()) if machine.is_file() else {}
-    teacher = get_preset("full").teacher
+    teacher, student = get_preset("full").teacher, get_preset("full").student
     return [
         "",
         "## Paper-budget runs (`full` preset, issue 11)",
         "",
         f"`SCENE=<s> scripts/run_full_cpu.sh` ({teacher.epochs} epochs over every training "
-        f"window, early stopping after {teacher.patience} epochs without a better val score),",
-        "two scenes at a time with one torch thread each; val = minADE20 / minFDE20 at "
+        f"window; {_stop_rule('teachers', teacher.patience)}, "
+        f"{_stop_rule('students', student.patience)}),",
+        "one or two runs at a time (threads and load in each run's summary, "
+        "`results/full/<scene>/<role>_train.json`); val = minADE20 / minFDE20 at "
         f"K={teacher.val_steps} on the fixed val subset (selection",
         "only; test numbers come when a model is done). Minutes per epoch include the val",
         f"metric. Machine: {where.get('cpu', 'not recorded')}, {where.get('cores', '?')} cores.",
