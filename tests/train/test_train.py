@@ -114,26 +114,16 @@ def test_mirrored_training_draws_other_windows_and_is_part_of_the_run(
     """TrainConfig.mirror reaches the batches (the trained weights differ from the same
     run without it) and a run cannot be resumed with it switched."""
     train, val = synthetic_windows
+    kw = {"role": "teacher", "train_set": train, "val_set": val, "data": DATA, "progress": False}
     weights = {}
     for mirror in (False, True):
         out = tmp_path / f"m{int(mirror)}"
-        cfg = TINY.override(epochs=1, mirror=mirror)
-        pretrain(
-            cfg, role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False
-        )
+        pretrain(TINY.override(epochs=1, mirror=mirror), out=out, **kw)
         weights[mirror] = checkpoint.load_tensors(out / "state" / "state.safetensors")
     keys = [k for k in weights[False] if k.startswith("model.")]
     assert any(not torch.equal(weights[False][k], weights[True][k]) for k in keys)
     with pytest.raises(ValueError, match="another training configuration"):
-        pretrain(
-            TINY.override(epochs=1, mirror=True),
-            role="teacher",
-            train_set=train,
-            val_set=val,
-            out=tmp_path / "m0",
-            data=DATA,
-            progress=False,
-        )
+        pretrain(TINY.override(epochs=1, mirror=True), out=tmp_path / "m0", **kw)
 
 
 def test_student_shares_the_frozen_teacher_encoder(tmp_path: Path, synthetic_windows) -> None:
