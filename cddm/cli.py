@@ -126,6 +126,12 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         "threads": torch.get_num_threads(),
         "load_avg_1m": round(os.getloadavg()[0], 2),
     }
+    prior = out / "summary.json"
+    if info.epochs_trained == 0 and prior.is_file():
+        # this call trained nothing (found finished): the machine record stays that of
+        # the call that trained the last epochs, not this one's
+        had = json.loads(prior.read_text())
+        summary.update({k: had[k] for k in ("threads", "load_avg_1m") if k in had})
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary))
     return info

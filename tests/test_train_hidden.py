@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from cddm.cli import main
 from cddm.store.checkpoint import load_checkpoint
@@ -40,3 +41,23 @@ def test_hidden_must_be_a_positive_integer(value: str, capsys: pytest.CaptureFix
         main(["train", "--role", "student", "--out", "x", "--hidden", value])
     assert info.value.code == 2
     assert "--hidden" in capsys.readouterr().err
+
+
+def test_a_call_that_trains_nothing_keeps_the_machine_record_of_the_one_that_did(
+    tmp_path: Path, synthetic_root: Path
+) -> None:
+    # a queue re-runs a scene's script after a restart: the finished teacher is skipped,
+    # and its summary must still say what it trained under, not what the skip ran under
+    args = ["train", "--scene", "eth", "--preset", "smoke", "--data-root", str(synthetic_root)]
+    args += ["--no-progress", "--role", "teacher", "--out", str(tmp_path / "t")]
+    assert main(args) == 0
+    path = tmp_path / "t" / "summary.json"
+    first = json.loads(path.read_text())
+    assert first["threads"] == torch.get_num_threads()
+    path.write_text(json.dumps({**first, "threads": 64, "load_avg_1m": 63.5}))
+    assert main(args) == 0
+    again = json.loads(path.read_text())
+    assert (again["threads"], again["load_avg_1m"]) == (64, 63.5)
+    assert {k: again[k] for k in ("best_epoch", "epochs_run", "seconds")} == {
+        k: first[k] for k in ("best_epoch", "epochs_run", "seconds")
+    }

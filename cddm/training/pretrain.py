@@ -55,6 +55,7 @@ class RunInfo:
     epochs: int  # the schedule's length
     epochs_run: int = 0  # fewer when the run stopped early
     stopped_early: bool = False
+    epochs_trained: int = 0  # by this call: 0 for a run found finished, or resumed at its end
 
 
 @dataclass
@@ -359,6 +360,7 @@ def pretrain(
             cfg, card, train_set, val_set, out, encoder_from, torch.device(device), model_data or {}
         )
         t_run = time.perf_counter() - float(run.meta["seconds"])
+        first_epoch = int(run.meta["epoch"])
         last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
         if run.meta.get("stopped_early") and not _patience_ran_out(cfg, run.meta):
             # stopped under another patience, which this one would not have: it goes on
@@ -375,7 +377,8 @@ def pretrain(
             tmp = out / (FINISHED_FILE + ".tmp")
             tmp.write_text(json.dumps(finished, indent=2) + "\n")
             tmp.replace(out / FINISHED_FILE)
-        return _info(cfg, out, run.meta)
+        info = _info(cfg, out, run.meta)
+        return replace(info, epochs_trained=int(run.meta["epoch"]) - first_epoch)
 
 
 def _epochs(
