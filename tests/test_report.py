@@ -246,6 +246,7 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
         epoch(1, 0.5),
         epoch(2, 0.3),
         {"event": "restored_from_snapshot", "epoch": 2},
+        {"event": "restored_from_snapshot", "epoch": 2},  # the same restore, run again
         epoch(3, 0.4),
         # val_every > 1: an epoch without a score counts as trained, not as the last score
         {"event": "epoch", "epoch": 4, "seconds": 120.0, "val_seconds": 0.0, "validated": False},
@@ -253,7 +254,7 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
     assert "4 / 90 (unfinished)" in row and "| 2 |" in row and "0.300 / 0.600" in row
-    assert "0.400 / 0.800" in row and "2.0 min" in row and "snapshot after epoch [2]" in row
+    assert "0.400 / 0.800" in row and "2.0 min" in row and "snapshot after epoch 2 |" in row
     assert full_runs_section(tmp_path / "nothing") == []
     # a run that has trained but not yet been scored (val_every 2, epoch 1) is listed too
     (tmp_path / "full" / "hotel").mkdir()
@@ -274,7 +275,11 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in lifted))
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
     assert "5 / 90 (unfinished)" in row and "| 5 | 0.200 / 0.400 |" in row
-    assert "stopped early at epoch 4, then resumed to the schedule's end" in row
+    assert "stopped early at epoch 4, then resumed toward the schedule's end" in row
+    done = [*lifted, *(epoch(n, 0.2) for n in range(6, 91))]
+    (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in done))
+    (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
+    assert "90 / 90 (done)" in row and "then resumed to the schedule's end" in row
     text = "\n".join(full_runs_section(tmp_path))
     assert "teachers run every epoch, students stop early after 20 epochs" in text
 

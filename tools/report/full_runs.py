@@ -35,15 +35,19 @@ def _row(
         elif e.get("event") == "early_stop_lifted":
             stopped = False
             lifted.append(e["epoch"])
-    restored = [e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"]
+    # a restore is one event per epoch it restored at (a restore that was itself
+    # interrupted and run again logs the same epoch twice)
+    restored = sorted({e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"})
     state = "stopped early" if stopped else ("done" if len(epochs) >= cfg.epochs else "unfinished")
     if superseded is not None:  # given up for a better recipe, or lost with a machine
         unfinished = not stopped and len(epochs) < cfg.epochs
         state = f"stopped by hand: {superseded}" if unfinished else f"{state}; {superseded}"
-    note = f"; restored from a snapshot after epoch {restored}" if restored else ""
+    at = ", ".join(map(str, restored))
+    note = f"; restored from a snapshot after epoch {at}" if restored else ""
     if lifted:
         at = ", ".join(map(str, lifted))
-        note += f"; stopped early at epoch {at}, then resumed to the schedule's end"
+        to = "to" if len(epochs) >= cfg.epochs else "toward"
+        note += f"; stopped early at epoch {at}, then resumed {to} the schedule's end"
     if scored:
         best = min(scored, key=lambda e: e["val_min_ade"] + e["val_min_fde"])
         last = scored[-1]
