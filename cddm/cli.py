@@ -132,7 +132,9 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         # the call that trained the last epochs, not this one's
         had = json.loads(prior.read_text())
         summary.update({k: had[k] for k in ("threads", "load_avg_1m") if k in had})
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    tmp = out / "summary.json.tmp"  # whole or not at all: a later call reads it back
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.replace(out / "summary.json")
     print(json.dumps(summary))
     return info
 

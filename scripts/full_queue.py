@@ -457,7 +457,7 @@ def _parked_files(runs: Path) -> list[Path]:
         if state_dirs:
             i = state_dirs[0]
             owner = runs.joinpath(*rel.parts[:i])
-            if (owner / "finished.json").is_file():
+            if _done_for_good(owner / "finished.json"):
                 continue  # a finished run: no state needed
             if rel.parts[i] == "state.old" and (owner / "state" / "state.json").is_file():
                 continue  # superseded by a complete state/
@@ -503,11 +503,21 @@ def _held(lock: Path) -> bool:
     return False
 
 
+def _done_for_good(record: Path) -> bool:
+    """Whether the run whose ``finished.json`` is ``record`` needs no state in a park: it
+    ran its whole schedule. One stopped early keeps its state (a student's is small; the
+    full preset's teachers run every epoch): a later, longer patience goes on from it
+    (cddm.training.pretrain), and without it would be refused."""
+    if not record.is_file():
+        return False
+    return _finished_record(json.loads(record.read_text())) is not None
+
+
 def _finished_record(meta: dict[str, Any]) -> dict[str, Any] | None:
-    """``finished.json`` for a pretraining state that has finished (a run finished by code
-    from before the record existed), else None."""
+    """``finished.json`` for a pretraining state that ran its whole schedule (a run
+    finished by code from before the record existed), else None."""
     cfg = meta.get("train_config", {})
-    if meta.get("stopped_early") or int(meta.get("epoch", 0)) >= int(cfg.get("epochs", 1 << 30)):
+    if int(meta.get("epoch", 0)) >= int(cfg.get("epochs", 1 << 30)):
         return {k: v for k, v in meta.items() if k != "learner"}
     return None
 

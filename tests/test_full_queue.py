@@ -281,16 +281,22 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
     running = {"learner": {}, "epoch": 2, "train_config": {"epochs": 90}}
     # finished by code from before finished.json: known by its state's epoch
     ended = {"learner": {"big": 1}, "epoch": 90, "best_epoch": 80, "train_config": {"epochs": 90}}
+    stopped = {**ended, "epoch": 23, "best_epoch": 2, "stopped_early": 23}
     files = {
         # a running teacher: its state, best checkpoint and log
         "runs/full/eth/teacher/state/state.json": json.dumps(running).encode(),
         "runs/full/eth/teacher/state/state.safetensors": b"s" * 100,
         "runs/full/eth/teacher/best/weights.safetensors": b"w",
         "runs/full/eth/teacher/log.jsonl": b"a\n",
-        # a finished student: its best checkpoint and record, not its state
-        "runs/full/eth/student/finished.json": b"{}",
+        # a student that ran its schedule: its best checkpoint and record, not its state
+        "runs/full/eth/student/finished.json": json.dumps(ended).encode(),
         "runs/full/eth/student/state/state.safetensors": b"big",
         "runs/full/eth/student/best/weights.safetensors": b"v",
+        # one stopped early keeps its state too: a longer patience would go on from it
+        "runs/full/zara1/student/finished.json": json.dumps(stopped).encode(),
+        "runs/full/zara1/student/state/state.json": json.dumps(stopped).encode(),
+        "runs/full/zara1/student/state/state.safetensors": b"small",
+        "runs/full/zara1/student/best/weights.safetensors": b"z",
         "runs/full/hotel/teacher/state/state.json": json.dumps(ended).encode(),
         "runs/full/hotel/teacher/state/state.safetensors": b"big",
         "runs/full/hotel/teacher/best/weights.safetensors": b"u",
@@ -317,6 +323,10 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
         "runs/full/eth/teacher/log.jsonl",
         "runs/full/eth/student/finished.json",
         "runs/full/eth/student/best/weights.safetensors",
+        "runs/full/zara1/student/finished.json",
+        "runs/full/zara1/student/state/state.json",
+        "runs/full/zara1/student/state/state.safetensors",
+        "runs/full/zara1/student/best/weights.safetensors",
         "runs/full/hotel/teacher/best/weights.safetensors",
         "runs/full/hotel/teacher/finished.json",
         "runs/full/eth/cpd-exact/round1-k64/state.old/state.json",
@@ -328,7 +338,8 @@ def test_park_carries_what_a_new_checkout_needs_and_unpark_restores_it(
     assert record == {k: v for k, v in ended.items() if k != "learner"}
     # a new checkout gets every run back as it was parked, and the done markers
     units = ["runs/full/eth/cpd-exact", "runs/full/eth/student", "runs/full/eth/teacher",
-             "runs/full/hotel/teacher", "runs/queue/pretrain-eth.done"]  # fmt: skip
+             "runs/full/hotel/teacher", "runs/full/zara1/student",
+             "runs/queue/pretrain-eth.done"]  # fmt: skip
     assert queue.unpark(parked, fresh) == [Path(u) for u in units]
     got = _tree(fresh)
     assert got.pop("runs/queue/unparked.sha256")

@@ -280,6 +280,13 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in done))
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
     assert "90 / 90 (done)" in row and "then resumed to the schedule's end" in row
+    # lifted twice at the same epoch (a call killed before its save), then stopped again
+    lift = {"event": "early_stop_lifted", "epoch": 4, "patience": 30}
+    again = [*stop, lift, lift, epoch(5, 0.2), {"event": "early_stop", "epoch": 5}]
+    (d / "teacher_log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in again))
+    (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
+    assert "(stopped early)" in row
+    assert "stopped early at epoch 4, then resumed and stopped again at epoch 5" in row
     text = "\n".join(full_runs_section(tmp_path))
     assert "teachers run every epoch, students stop early after 20 epochs" in text
 

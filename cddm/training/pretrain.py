@@ -55,7 +55,8 @@ class RunInfo:
     epochs: int  # the schedule's length
     epochs_run: int = 0  # fewer when the run stopped early
     stopped_early: bool = False
-    epochs_trained: int = 0  # by this call: 0 for a run found finished, or resumed at its end
+    # by this call (0: found finished, or resumed at its end); not part of the run's identity
+    epochs_trained: int = field(default=0, compare=False)
 
 
 @dataclass
@@ -169,6 +170,7 @@ def _start(
             raise ValueError(
                 f"{out} holds a run with another training configuration; use a new --out directory"
             )
+        _check_patience(had["patience"], wanted["patience"], out)
         run.changed = {k: [had[k], wanted[k]] for k in RESUME_MAY_CHANGE if had[k] != wanted[k]}
         run.learner.load_state(tensors, meta.pop("learner"))
         run.gen.set_state(tensors["rng"])
@@ -295,6 +297,23 @@ def _select(run: _Run, val_set: WindowSet, epoch: int, out: Path) -> tuple[dict[
     return val, improved
 
 
+def _lifted(cfg: TrainConfig, meta: dict[str, Any]) -> bool:
+    """Whether a run that stopped early goes on under ``cfg``: its schedule has epochs
+    left and ``cfg.patience`` would not have stopped it where it stopped."""
+    stopped = meta.get("stopped_early") is not None
+    return stopped and int(meta["epoch"]) < cfg.epochs and not _patience_ran_out(cfg, meta)
+
+
+def _check_patience(had: int | None, wanted: int | None, out: Path) -> None:
+    """A resumed run may raise its patience (or drop it: None), not lower it: under a
+    lower one it might have stopped before the epochs it has run, with another best."""
+    if wanted is not None and (had is None or wanted < had):
+        raise ValueError(
+            f"{out} trains under patience {had}; a lower patience ({wanted}) could have "
+            "stopped it earlier than it has run: train it anew in another --out directory"
+        )
+
+
 def _patience_ran_out(cfg: TrainConfig, meta: dict[str, Any]) -> bool:
     """No val improvement in the last ``cfg.patience`` epochs (epochs counted from 1)."""
     if cfg.patience is None:
@@ -362,23 +381,32 @@ def pretrain(
         t_run = time.perf_counter() - float(run.meta["seconds"])
         first_epoch = int(run.meta["epoch"])
         last_epoch = cfg.epochs if stop_after is None else min(stop_after, cfg.epochs)
-        if run.meta.get("stopped_early") and not _patience_ran_out(cfg, run.meta):
-            # stopped under another patience, which this one would not have: it goes on
+        if _lifted(cfg, run.meta):
+            # stopped under a shorter patience, which this one would not have: it goes on.
+            # Logged and saved at once: a park or a kill before the next epoch ends must
+            # not find the state still saying it stopped (nor lift it twice)
             with (out / LOG_FILE).open("a") as log:
+                if run.changed:
+                    event = {"event": "config_changed", "epoch": run.meta["epoch"]}
+                    log.write(json.dumps({**event, "from_to": run.changed}) + "\n")
                 event = {"event": "early_stop_lifted", "epoch": run.meta["epoch"]}
                 log.write(json.dumps({**event, "patience": cfg.patience}) + "\n")
+            run.changed = {}
             del run.meta["stopped_early"]
             (out / FINISHED_FILE).unlink(missing_ok=True)  # not finished until it is again
+            _save(run, out)  # after the record is gone: a state beside it counts as done
         if run.meta.get("stopped_early"):  # resumed after an early stop: nothing left to do
             last_epoch = 0
         _epochs(run, train_set, val_set, out, last_epoch, t_run, progress)
-        if run.meta.get("stopped_early") or int(run.meta["epoch"]) >= cfg.epochs:
+        trained = int(run.meta["epoch"]) - first_epoch
+        ended = run.meta.get("stopped_early") or int(run.meta["epoch"]) >= cfg.epochs
+        if ended and (trained or not (out / FINISHED_FILE).is_file()):
+            # (a call that trained nothing leaves the record of the call that did alone)
             finished = {**run.meta, "train_config": run.cfg.to_dict()}
             tmp = out / (FINISHED_FILE + ".tmp")
             tmp.write_text(json.dumps(finished, indent=2) + "\n")
             tmp.replace(out / FINISHED_FILE)
-        info = _info(cfg, out, run.meta)
-        return replace(info, epochs_trained=int(run.meta["epoch"]) - first_epoch)
+        return replace(_info(cfg, out, run.meta), epochs_trained=trained)
 
 
 def _epochs(
@@ -422,6 +450,8 @@ def _epochs(
                     resolve_precision(cfg.precision, run.device),
                 ),
                 "best": improved,
+                # what the epoch's seconds were measured under (a run's calls may differ)
+                "threads": torch.get_num_threads(),
             }
             log.write(json.dumps(record) + "\n")
             log.flush()
@@ -429,7 +459,7 @@ def _epochs(
                 tqdm.write(json.dumps(record))
             run.meta["epoch"] = epoch + 1
             run.meta["seconds"] = time.perf_counter() - t_run
-            if scored and _patience_ran_out(cfg, run.meta):
+            if scored and epoch + 1 < cfg.epochs and _patience_ran_out(cfg, run.meta):
                 run.meta["stopped_early"] = epoch + 1
                 log.write(json.dumps({"event": "early_stop", "epoch": epoch + 1}) + "\n")
             _save(run, out)
@@ -456,7 +486,8 @@ def _finished(cfg: TrainConfig, out: Path) -> RunInfo | None:
         )
     if not (out / BEST_DIR).is_dir():
         raise ValueError(f"{out} says it finished, but its {BEST_DIR}/ checkpoint is missing")
-    if meta.get("stopped_early") and not _patience_ran_out(cfg, meta):
+    _check_patience(had.get("patience"), cfg.patience, out)
+    if _lifted(cfg, meta):
         raise ValueError(
             f"{out} stopped early at epoch {meta['epoch']} under patience "
             f"{had['patience']}; under patience {cfg.patience} it would go on, but its "

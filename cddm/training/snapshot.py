@@ -44,7 +44,7 @@ META = "snapshot.json"
 BEST = "best"
 LOG = "log.jsonl"
 KEPT_PREFIXES = ("model.", "ema.")
-KEPT_KEYS = ("rng", "global_rng", "ema_updates")
+KEPT_KEYS = ("rng", "mirror_rng", "global_rng", "ema_updates")
 
 
 def _fp16(tensors: dict[str, torch.Tensor], keep: Callable[[str], bool]) -> dict[str, torch.Tensor]:

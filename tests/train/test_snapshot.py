@@ -52,6 +52,23 @@ def test_snapshot_restore_and_continue(tmp_path: Path, synthetic_windows) -> Non
     assert card.extra.get("rounded_by_snapshot") == "fp16" or card.epoch == 3
 
 
+def test_a_mirrored_run_keeps_its_mirror_generator_through_a_snapshot(
+    tmp_path: Path, synthetic_windows
+) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=3, mirror=True)
+    run, snap, moved = tmp_path / "run", tmp_path / "snap", tmp_path / "moved"
+    kw = dict(role="teacher", train_set=train, val_set=val, data=DATA, progress=False)
+    pretrain(cfg, out=run, stop_after=2, **kw)  # type: ignore[arg-type]
+    save_snapshot(run, snap)
+    restore_snapshot(snap, moved)
+    original, _ = run_state.load_state(run_state.latest_state(run))  # type: ignore[arg-type]
+    tensors, _ = run_state.load_state(run_state.latest_state(moved))  # type: ignore[arg-type]
+    assert torch.equal(tensors["mirror_rng"], original["mirror_rng"])  # exact, not rounded
+    info = pretrain(cfg, out=moved, **kw)  # type: ignore[arg-type]  # resumes, not refused
+    assert info.epochs_run == 3 and [r["epoch"] for r in _epochs(moved)] == [1, 2, 3]
+
+
 def test_cli_refuses_a_run_without_state(tmp_path: Path, capsys) -> None:
     assert main(["save", str(tmp_path / "none"), str(tmp_path / "snap")]) == 2
     assert "no training state" in capsys.readouterr().err

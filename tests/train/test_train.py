@@ -520,6 +520,15 @@ def test_an_early_stop_is_lifted_by_a_patience_that_would_not_have_stopped_it(
     shutil.rmtree(gone / "state")
     with pytest.raises(ValueError, match="it would go on, but its training state is gone"):
         pretrain(free, out=gone, **kw)
+    # a lower patience could have stopped it before it did: refused, with state or without
+    for where in (out, gone):
+        with pytest.raises(ValueError, match=r"a lower patience \(1\)"):
+            pretrain(stopping.override(patience=1), out=where, **kw)
+    # the lift is saved before any epoch trains: a call killed then leaves a state that
+    # no longer says it stopped, and no record that says it finished
+    pretrain(free, out=out, stop_after=first.epochs_run, **kw)
+    assert "stopped_early" not in json.loads((out / "state" / "state.json").read_text())
+    assert not (out / "finished.json").exists()
     info = pretrain(free, out=out, **kw)
     assert not info.stopped_early and info.epochs_run == 8
     assert [r["epoch"] for r in _epochs(out)] == list(range(1, 9))
@@ -534,6 +543,29 @@ def test_an_early_stop_is_lifted_by_a_patience_that_would_not_have_stopped_it(
     for k in a:
         if k.startswith("model."):
             torch.testing.assert_close(a[k], c[k], msg=f"{k} differs")
+
+
+def test_a_patience_running_out_at_the_last_epoch_is_no_early_stop(
+    tmp_path: Path, synthetic_windows
+) -> None:
+    """The schedule ended it, not the patience: a longer patience later finds it done
+    (with or without its state), not a stopped run to go on with or to refuse."""
+    train, val = synthetic_windows
+    kw = {"role": "teacher", "train_set": train, "val_set": val, "data": DATA, "progress": False}
+    # lr ~ 0: epoch 2 does not improve on epoch 1, and patience 1 runs out at epoch 2
+    cfg = TINY.override(epochs=2, lr=1e-12, patience=1)
+    out = tmp_path / "end"
+    info = pretrain(cfg, out=out, **kw)
+    assert info.best_epoch == 1 and info.epochs_run == 2 and not info.stopped_early
+    longer = dataclasses.replace(cfg, patience=None)
+    again = pretrain(longer, out=out, **kw)
+    assert again == info and (info.epochs_trained, again.epochs_trained) == (2, 0)
+    # the call that trained nothing leaves the record of the one that did
+    assert json.loads((out / "finished.json").read_text())["train_config"]["patience"] == 1
+    shutil.rmtree(out / "state")
+    assert pretrain(longer, out=out, **kw) == info
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert not [r for r in rows if r["event"] in ("early_stop", "early_stop_lifted")]
 
 
 def test_a_finished_run_is_known_without_its_training_state(

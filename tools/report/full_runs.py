@@ -28,13 +28,17 @@ def _row(
     cfg = get_preset("full").for_role(role)  # type: ignore[arg-type]
     scored = [e for e in epochs if "val_min_ade" in e]  # val_every > 1 skips some epochs
     per_epoch = sum(e["seconds"] + e.get("val_seconds", 0.0) for e in epochs) / len(epochs)
-    stopped, lifted = False, []  # an early stop stands unless a later patience lifted it
+    # an early stop stands unless a later patience lifted it (one lift per epoch: a lift
+    # logged again by a call killed before it saved is the same lift)
+    stopped, again = False, None
+    lifted: list[int] = []
     for e in events:
         if e.get("event") == "early_stop":
             stopped = True
+            again = e["epoch"] if lifted else None
         elif e.get("event") == "early_stop_lifted":
-            stopped = False
-            lifted.append(e["epoch"])
+            stopped, again = False, None
+            lifted = sorted({*lifted, e["epoch"]})
     # a restore is one event per epoch it restored at (a restore that was itself
     # interrupted and run again logs the same epoch twice)
     restored = sorted({e["epoch"] for e in events if e.get("event") == "restored_from_snapshot"})
@@ -47,7 +51,10 @@ def _row(
     if lifted:
         at = ", ".join(map(str, lifted))
         to = "to" if len(epochs) >= cfg.epochs else "toward"
-        note += f"; stopped early at epoch {at}, then resumed {to} the schedule's end"
+        then = f"resumed {to} the schedule's end"
+        if again:
+            then = f"resumed and stopped again at epoch {again}"
+        note += f"; stopped early at epoch {at}, then {then}"
     if scored:
         best = min(scored, key=lambda e: e["val_min_ade"] + e["val_min_fde"])
         last = scored[-1]
