@@ -163,6 +163,18 @@ def _positive_int(s: str) -> int:
     return value
 
 
+def _target_list(s: str) -> list[str]:
+    from cddm.diffusion.target import TARGETS
+
+    values = [x.strip() for x in s.split(",") if x.strip()]
+    bad = [x for x in values if x not in TARGETS]
+    if bad or not values or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(
+            f"expected distinct targets among {', '.join(TARGETS)}, got {s!r}"
+        )
+    return values
+
+
 def _int_list(s: str, minimum: int = 1) -> list[int]:
     try:
         values = [int(x) for x in s.split(",") if x.strip()]
@@ -285,6 +297,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
         student_parent=s_card.weights_sha256 if s_card else None,
         teacher_source=t_card.weights_sha256,
     )
+    if args.targets and (not args.lams or args.target):
+        raise ValueError("--targets is a sweep over targets: give it with --lams, not --target")
     if args.lams:
         return _distill_lambdas(args, cfg, t_card, student, data, provenance)
     if args.registry and not args.model_name:
@@ -330,7 +344,8 @@ def _keeps_stop_rule(args: argparse.Namespace) -> bool:
 def _distill_lambdas(
     args: argparse.Namespace, cfg: Any, t_card: Any, student: Any, data: Any, provenance: Any
 ) -> int:
-    """``cddm distill --lams``: one student per lambda on one teacher chain (a val sweep)."""
+    """``cddm distill --lams``: one student per lambda on one teacher chain (a val sweep);
+    with ``--targets``, one per target and lambda on the same teacher passes."""
     from cddm.training.sweep import distill_lambdas
 
     if not args.teachers_from or student is None or args.registry:
@@ -338,6 +353,13 @@ def _distill_lambdas(
             "--lams trains one student per lambda on the accelerated teachers of an earlier "
             "CPD run: give --teachers-from and --student (and no --registry)"
         )
+    targets = args.targets or [cfg.target]
+    if args.targets and "{target}" not in args.out:
+        raise ValueError(
+            "--targets writes each target's students to a directory of its own: give --out "
+            "with {target} in it (for example runs/eth/sweep-{target})"
+        )
+    outs = {t: Path(args.out.format(target=t)) for t in targets}
     reports = distill_lambdas(
         cfg,
         lams=args.lams,
@@ -346,20 +368,20 @@ def _distill_lambdas(
         teachers_from=Path(args.teachers_from),
         train_set=data.train,
         val_set=data.val,
-        out=Path(args.out),
+        **({"outs": outs} if args.targets else {"out": outs[targets[0]]}),
         provenance=provenance,
         device=args.device,
         keep_stop_rule=_keeps_stop_rule(args),
     )
-    ran = _ran_with(Path(args.out))
-    for lam, reps in reports.items():
+    by_unit = reports if args.targets else {(targets[0], lam): r for lam, r in reports.items()}
+    brief: dict[str, dict[str, list[float]]] = {}
+    for (target, lam), reps in by_unit.items():
+        ran = _ran_with(outs[target])
         summary = {"config": {**ran, "lam": lam}, "rounds": reps}
-        path = Path(args.out) / f"lam{lam:g}" / "summary.json"
+        path = outs[target] / f"lam{lam:g}" / "summary.json"
         path.write_text(json.dumps(summary, indent=2) + "\n")
-    brief = {
-        f"{lam:g}": [r["student_val"]["min_fde"] for r in reps] for lam, reps in reports.items()
-    }
-    print(json.dumps({"val_min_fde_by_round": brief}))
+        brief.setdefault(target, {})[f"{lam:g}"] = [r["student_val"]["min_fde"] for r in reps]
+    print(json.dumps({"val_min_fde_by_round": brief if args.targets else brief[targets[0]]}))
     return 0
 
 
@@ -562,6 +584,13 @@ def _add_distill(sub: Any) -> None:
         default=None,
         help="a lambda sweep: one student per value (comma-separated), trained together on "
         "the teachers of --teachers-from; written to OUT/lam<value>/",
+    )
+    p.add_argument(
+        "--targets",
+        type=_target_list,
+        default=None,
+        help="with --lams: a sweep over targets too (comma-separated, e.g. exact,paper), every "
+        "student on the same teacher passes; each target's to --out with {target} replaced",
     )
     p.add_argument("--iterations", type=int, default=None, help="iterations per round")
     p.add_argument("--final-steps", type=int, default=None)

@@ -3,7 +3,8 @@
 # fixed before any result): for each scene, once its `full` teacher and student
 # exist, the CPD chain (exact target, lambda 0.5, teachers co-distilled), then
 # for target in {exact, paper} one student per lambda in {0, 0.25, 0.5, 0.75}
-# on that chain's teachers (`cddm distill --lams`), and every student's K = 4
+# on that chain's teachers, all eight on the same teacher passes (`cddm distill
+# --targets exact,paper --lams ...`), and every student's K = 4
 # and 2 rounds evaluated on the **val** split, recorded in the manifest as run
 # `sweep-<target>-lam<lambda>`. Resumable: finished runs are skipped.
 # The scene `nuscenes` is the vehicles' own sweep (issue 14): trained on its train/,
@@ -37,10 +38,20 @@ for scene in $SCENES; do
           --teacher "$run/teacher/best" --student "$run/student/best")
   echo "$(stamp) chain $scene"
   "$CDDM" distill "${common[@]}" --method cpd --target exact --lam 0.5 --out "$run/cpd-exact" > /dev/null
+  sweep=("${common[@]}" --method cpd --lams "$LAMS" --teachers-from "$run/cpd-exact")
+  if [ -f "$run/sweep-exact/config.json" ] && ! grep -q '"targets"' "$run/sweep-exact/config.json"; then
+    # a sweep begun one target at a time (before the targets shared their teacher
+    # passes) goes on as it began
+    for target in exact paper; do
+      echo "$(stamp) sweep $scene $target"
+      "$CDDM" distill "${sweep[@]}" --target "$target" --out "$run/sweep-$target" > /dev/null
+    done
+  else
+    # both targets' students on one pair of teacher passes per iteration
+    echo "$(stamp) sweep $scene exact,paper"
+    "$CDDM" distill "${sweep[@]}" --targets exact,paper --out "$run/sweep-{target}" > /dev/null
+  fi
   for target in exact paper; do
-    echo "$(stamp) sweep $scene $target"
-    "$CDDM" distill "${common[@]}" --method cpd --target "$target" --lams "$LAMS" \
-      --teachers-from "$run/cpd-exact" --out "$run/sweep-$target" > /dev/null
     for lam in ${LAMS//,/ }; do
       name="sweep-$target-lam$("$PY" -c "import sys; print(f'{float(sys.argv[1]):g}')" "$lam")"
       for k in 4 2; do

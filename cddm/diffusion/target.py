@@ -79,8 +79,36 @@ def distillation_target(
         target: ``"exact"`` or ``"paper"``.
         teacher_convention: the sampler convention the teacher was trained for.
     """
-    if target not in TARGETS:
-        raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+    return distillation_targets(
+        teacher,
+        y0=y0,
+        eps=eps,
+        t=t,
+        student_steps=student_steps,
+        targets=(target,),
+        teacher_convention=teacher_convention,
+    )[target]
+
+
+@torch.no_grad()
+def distillation_targets(
+    teacher: TeacherFn,
+    *,
+    y0: Tensor,
+    eps: Tensor,
+    t: Tensor,
+    student_steps: int,
+    targets: tuple[Target, ...],
+    teacher_convention: str = "standard",
+) -> dict[Target, DistillTarget]:
+    """:func:`distillation_target` for each of ``targets``, from one pair of teacher
+    half-steps: both targets are functions of the same z_t'' and x2 (a val sweep over
+    targets pays for the teacher once)."""
+    if not targets:
+        raise ValueError("distillation_targets needs at least one target")
+    for x in targets:
+        if x not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {x!r}")
     y0, eps = y0[:, None], eps[:, None]
     a_t, s_t = _b(schedule.alpha(t)), _b(schedule.sigma(t))
     z_t = param.noisy_from_x_eps(x=y0, eps=eps, alpha=a_t, sigma=s_t)
@@ -96,18 +124,21 @@ def distillation_target(
     d = 0.5 * math.pi * (t - t2)
     v_exact = (_b(torch.cos(d)) * z_t - z_2) / _b(torch.sin(d))
     v_true_exact = param.v_from_x_eps(x=y0, eps=eps, alpha=a_t, sigma=s_t)
-    if target == "exact":
-        return DistillTarget(z_t, t, v_exact, v_true_exact, z_2)
-    # 3. the paper's lines, with label t''; rows with t'' = 0 keep the exact target
-    a_2, s_2 = _b(schedule.alpha(t2)), _b(schedule.sigma(t2))
-    eps_hat = (z_t - a_2 * x2) / s_2.clamp_min(1e-12)
-    v_paper = param.v_from_x_eps(x=x2, eps=eps_hat, alpha=a_2, sigma=s_2)
-    v_true_paper = param.v_from_x_eps(x=y0, eps=eps, alpha=a_2, sigma=s_2)
-    last = _b(t2 <= 0)
-    return DistillTarget(
-        z_t=z_t,
-        label=t2,
-        v_teacher=torch.where(last, v_exact, v_paper),
-        v_true=torch.where(last, v_true_exact, v_true_paper),
-        z_teacher=z_2,
-    )
+    out: dict[Target, DistillTarget] = {}
+    if "exact" in targets:
+        out["exact"] = DistillTarget(z_t, t, v_exact, v_true_exact, z_2)
+    if "paper" in targets:
+        # 3. the paper's lines, with label t''; rows with t'' = 0 keep the exact target
+        a_2, s_2 = _b(schedule.alpha(t2)), _b(schedule.sigma(t2))
+        eps_hat = (z_t - a_2 * x2) / s_2.clamp_min(1e-12)
+        v_paper = param.v_from_x_eps(x=x2, eps=eps_hat, alpha=a_2, sigma=s_2)
+        v_true_paper = param.v_from_x_eps(x=y0, eps=eps, alpha=a_2, sigma=s_2)
+        last = _b(t2 <= 0)
+        out["paper"] = DistillTarget(
+            z_t=z_t,
+            label=t2,
+            v_teacher=torch.where(last, v_exact, v_paper),
+            v_true=torch.where(last, v_true_exact, v_true_paper),
+            z_teacher=z_2,
+        )
+    return out

@@ -49,7 +49,7 @@ from tqdm import tqdm
 from cddm.data.features import Batch, collate
 from cddm.data.windows import WindowSet
 from cddm.diffusion import losses
-from cddm.diffusion.target import TARGETS, DistillTarget, Target, distillation_target
+from cddm.diffusion.target import TARGETS, DistillTarget, Target, distillation_targets
 from cddm.eval.evaluate import (
     PRECISIONS,
     autocast,
@@ -202,6 +202,26 @@ def round_inputs(
        difference of large terms. ``encode``: the frozen encoder's context natively
        (:func:`frozen_encode`), else the teacher's encoder computes it.
     """
+    f, tgts = round_inputs_for(
+        cfg, (cfg.target,), teacher, train_set, gen, student_steps, convention, device, encode
+    )
+    return f, tgts[cfg.target]
+
+
+@torch.no_grad()
+def round_inputs_for(
+    cfg: DistillConfig,
+    targets: tuple[Target, ...],
+    teacher: TrajectoryModel,
+    train_set: WindowSet,
+    gen: torch.Generator,
+    student_steps: int,
+    convention: str,
+    device: torch.device,
+    encode: Callable[[Batch], torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, dict[Target, DistillTarget]]:
+    """:func:`round_inputs` with one target per entry of ``targets``, from the same
+    batch, draws and teacher half-steps (what a sweep over targets shares)."""
     idx = torch.randint(0, len(train_set), (cfg.batch_size,), generator=gen).numpy()
     batch = collate(train_set, idx, rotate=True, generator=gen, **feature_args(teacher.config)).to(
         device
@@ -209,16 +229,16 @@ def round_inputs(
     t = losses.discrete_times(len(idx), student_steps, gen).to(device)
     eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
     f = teacher.encode(batch) if encode is None else encode(batch)
-    tgt = distillation_target(
+    tgts = distillation_targets(
         partial(_velocity, teacher, f=f),
         y0=batch.fut_vel,
         eps=eps,
         t=t,
         student_steps=student_steps,
-        target=cfg.target,
+        targets=targets,
         teacher_convention=convention,
     )
-    return f, tgt
+    return f, tgts
 
 
 def frozen_encode(teacher: TrajectoryModel) -> Callable[[Batch], torch.Tensor] | None:

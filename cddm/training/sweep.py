@@ -10,6 +10,13 @@ them. Every lambda's rounds are written like a run of its own
 (``out/lam<lambda>/round<n>-k<K>/{student, report.json, rng.safetensors}``), so
 ``tools.rounds``, ``cddm evaluate`` and the manifest treat each as a run.
 
+Both of CPD's targets come from the same two teacher half-steps
+(:func:`cddm.diffusion.target.distillation_targets`), so a sweep over targets and
+lambdas (``targets=``, ``cddm distill --targets exact,paper --lams ...``) trains every
+(target, lambda) student on one pair of teacher passes per iteration. Each target's
+students are written under a directory of its own, as a sweep of that target alone
+would write them; the round's mid-round state is kept under the first target's.
+
 Dropout draws each student's masks from torch's one global generator in turn,
 so a lambda's student is not bit-identical to a run of that lambda alone (the
 same data, times, noise and teacher targets; other dropout masks).
@@ -17,8 +24,10 @@ same data, times, noise and teacher targets; other dropout masks).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
+from collections.abc import Hashable, Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
@@ -27,6 +36,7 @@ import numpy as np
 import torch
 
 from cddm.data.windows import WindowSet
+from cddm.diffusion.target import TARGETS
 from cddm.eval.evaluate import autocast, val_subset
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
@@ -43,7 +53,7 @@ from cddm.training.distill import (
     load_round_state,
     make_learner,
     round_dir,
-    round_inputs,
+    round_inputs_for,
     round_schedule,
     save_every,
     save_round_state,
@@ -58,33 +68,61 @@ def lam_dir(out: Path, lam: float) -> Path:
     return out / f"lam{lam:g}"
 
 
+def _unit_name(unit: Hashable) -> str:
+    """A student's name in the round state: ``lam<l>`` (one target), ``<target>-lam<l>``."""
+    if isinstance(unit, tuple):
+        target, lam = unit
+        return f"{target}-lam{lam:g}"
+    return f"lam{unit:g}"
+
+
+class _Tee:
+    """The log lines every target's log gets (a round's, a resume's)."""
+
+    def __init__(self, logs: list[IO[str]]) -> None:
+        self.logs = logs
+
+    def write(self, text: str) -> int:
+        for log in self.logs:
+            log.write(text)
+        return len(text)
+
+    def flush(self) -> None:
+        for log in self.logs:
+            log.flush()
+
+
 def _round(
-    cfgs: dict[float, DistillConfig],
+    cfgs: Mapping[Any, DistillConfig],
     teacher: TrajectoryModel,
-    students: dict[float, TrajectoryModel],
+    students: Mapping[Any, TrajectoryModel],
     k: int,
     train_set: WindowSet,
     gen: torch.Generator,
-    scores: dict[float, Any],
-    log: IO[str],
+    scores: Mapping[Any, Any],
+    log: IO[str] | _Tee,
     state_dir: Path | None = None,
-) -> tuple[dict[float, TrajectoryModel], dict[float, dict[str, float]]]:
-    """One round for every lambda on shared batches and targets; each stops on its own.
+    unit_logs: Mapping[Any, IO[str]] | None = None,
+) -> tuple[dict[Any, TrajectoryModel], dict[Any, dict[str, float]]]:
+    """One round for every student on shared batches and teacher passes; each stops on
+    its own. A student's key is its lambda, or (target, lambda) where the students'
+    configurations name more than one target (each regresses its own).
 
     With ``state_dir``, progress is saved there every ``save_every`` iterations
-    and an interrupted round continues from its last save."""
+    and an interrupted round continues from its last save. ``unit_logs``: where each
+    student's val scores go (``log`` by default)."""
     any_cfg = next(iter(cfgs.values()))
     device = next(teacher.parameters()).device
-    learners = {lam: make_learner(m, cfgs[lam]) for lam, m in students.items()}
-    stops = {
-        lam: RoundStop(cfgs[lam], scores[lam], learners[lam], tag={"lam": lam}) for lam in students
-    }
-    sums = {lam: 0.0 for lam in students}
-    done = {lam: 0 for lam in students}
+    targets = tuple(sorted({c.target for c in cfgs.values()}))
+    learners = {u: make_learner(m, cfgs[u]) for u, m in students.items()}
+    stops = {u: RoundStop(cfgs[u], scores[u], learners[u], tag=_tag(u)) for u in students}
+    own: dict[Any, Any] = dict(unit_logs) if unit_logs else dict.fromkeys(students, log)
+    sums = {u: 0.0 for u in students}
+    done = {u: 0 for u in students}
     active = set(students)
     encode = frozen_encode(teacher)
     start, before, t0 = 0, 0.0, time.perf_counter()
-    names = {f"lam{lam:g}": lam for lam in students}
+    names = {_unit_name(u): u for u in students}
     if state_dir is not None:
         resumed = load_round_state(
             state_dir,
@@ -102,63 +140,70 @@ def _round(
     for it in range(start, any_cfg.iterations):
         if not active:
             break
-        f, tgt = round_inputs(
-            any_cfg, teacher, train_set, gen, k, teacher.config.sampler, device, encode
+        f, tgts = round_inputs_for(
+            any_cfg, targets, teacher, train_set, gen, k, teacher.config.sampler, device, encode
         )
-        for lam in sorted(active):
+        for u in sorted(active):
+            tgt, lam = tgts[cfgs[u].target], cfgs[u].lam
             with autocast(any_cfg.precision, device):
-                v_s = students[lam].velocity(tgt.z_t, tgt.label, f)
+                v_s = students[u].velocity(tgt.z_t, tgt.label, f)
             l_teacher = torch.mean((v_s.float() - tgt.v_teacher) ** 2)
             l_true = torch.mean((v_s.float() - tgt.v_true) ** 2)
             loss = (1.0 - lam) * l_teacher + lam * l_true
-            learners[lam].step(loss)
-            sums[lam] += loss.item()
-            done[lam] = it + 1
-            if stops[lam].check(it + 1, log):
-                active.discard(lam)
+            learners[u].step(loss)
+            sums[u] += loss.item()
+            done[u] = it + 1
+            if stops[u].check(it + 1, own[u]):
+                active.discard(u)
         if state_dir is not None and active and (it + 1) % save_every(any_cfg) == 0:
-            by_name = {lam: n for n, lam in names.items()}
+            by_name = {u: n for n, u in names.items()}
             extra = {
-                "sums": {by_name[lam]: v for lam, v in sums.items()},
-                "done": {by_name[lam]: v for lam, v in done.items()},
-                "active": sorted(by_name[lam] for lam in active),
+                "sums": {by_name[u]: v for u, v in sums.items()},
+                "done": {by_name[u]: v for u, v in done.items()},
+                "active": sorted(by_name[u] for u in active),
                 "seconds": before + time.perf_counter() - t0,
             }
             save_round_state(
                 state_dir,
                 done=it + 1,
-                learners={n: learners[lam] for n, lam in names.items()},
-                stops={n: stops[lam] for n, lam in names.items()},
+                learners={n: learners[u] for n, u in names.items()},
+                stops={n: stops[u] for n, u in names.items()},
                 extra=extra,
                 gen=gen,
             )
-            log.flush()  # the log on disk reaches as far as the state a resume takes
+            for out in {id(x): x for x in (log, *own.values())}.values():
+                out.flush()  # the logs on disk reach as far as the state a resume takes
     for stop in stops.values():
         stop.restore_best()
-    means = {
-        lam: {"student": sums[lam] / max(done[lam], 1), "iterations": done[lam]} for lam in sums
-    }
+    means = {u: {"student": sums[u] / max(done[u], 1), "iterations": done[u]} for u in sums}
     for m in means.values():
         m["seconds"] = before + time.perf_counter() - t0
-    return {lam: learners[lam].ema for lam in students}, means
+    return {u: learners[u].ema for u in students}, means
+
+
+def _tag(unit: Hashable) -> dict[str, Any]:
+    """What a student's val scores are tagged with in the log (its target: if several)."""
+    if isinstance(unit, tuple):
+        return {"target": unit[0], "lam": unit[1]}
+    return {"lam": unit}
 
 
 def _resume(
-    dirs: dict[float, Path],
-    students: dict[float, TrajectoryModel],
-    parent: dict[float, str | None],
-    reports: dict[float, list[dict[str, Any]]],
+    dirs: Mapping[Any, Path],
+    students: dict[Any, TrajectoryModel],
+    parent: dict[Any, str | None],
+    reports: dict[Any, list[dict[str, Any]]],
     gen: torch.Generator,
-    conv: str,
+    convs: Mapping[Any, str],
     device: str,
 ) -> None:
-    """Pick up every lambda after a round finished earlier, as if it had just run."""
-    for lam, d in dirs.items():
+    """Pick up every student after a round finished earlier, as if it had just run."""
+    for u, d in dirs.items():
         done = json.loads((d / "report.json").read_text())
-        parent[lam] = done["parents_after"]["student"]
+        parent[u] = done["parents_after"]["student"]
         model = checkpoint.load_checkpoint(d / "student")[0]
-        students[lam] = trainable_copy(model, conv).to(device)
-        reports[lam].append(done)
+        students[u] = trainable_copy(model, convs[u]).to(device)
+        reports[u].append(done)
     rng = checkpoint.load_tensors(next(iter(dirs.values())) / "rng.safetensors")
     gen.set_state(rng["rng"])
     torch.set_rng_state(rng["global_rng"])
@@ -173,45 +218,79 @@ def distill_lambdas(
     teachers_from: Path,
     train_set: WindowSet,
     val_set: WindowSet,
-    out: Path,
+    out: Path | None = None,
+    outs: Mapping[str, Path] | None = None,
     provenance: Provenance | None = None,
     device: str = "cpu",
     keep_stop_rule: bool = True,
-) -> dict[float, list[dict[str, Any]]]:
+) -> dict[Any, list[dict[str, Any]]]:
     """Distil one student per lambda through every round of ``teachers_from``'s chain.
 
-    Rounds finished earlier (every lambda's ``report.json``) are skipped; a resumed
-    sweep refuses another configuration and keeps the stop rule it started with
-    (``keep_stop_rule``, :func:`cddm.training.distill.check_record`).
-    Returns each lambda's round reports.
+    ``out``: one target (``cfg.target``), its students under ``out/lam<l>/``; the
+    reports are keyed by lambda. ``outs``: a directory per target (``{"exact": ...,
+    "paper": ...}``), one student per target and lambda on the same teacher passes;
+    the reports are keyed by (target, lambda). Rounds finished earlier (every
+    student's ``report.json``) are skipped; a resumed sweep refuses another
+    configuration (a sweep of more targets than it had included) and keeps the stop
+    rule it started with (``keep_stop_rule``, :func:`cddm.training.distill.check_record`).
     """
     if not lams or len(set(lams)) != len(lams) or not all(0.0 <= lam <= 1.0 for lam in lams):
         raise ValueError(f"lambdas must be distinct values in [0, 1], got {lams}")
     if cfg.method != "cpd":
         raise ValueError("a lambda sweep distils the small model with CPD's targets")
-    out.mkdir(parents=True, exist_ok=True)
-    with exclusive(out), (out / "log.jsonl").open("a") as log:
-        record = {
-            "distill_config": cfg.to_dict(),  # its lam unused: each student has one of lams
-            "lams": lams,
-            "teacher": teacher_card.weights_sha256,
-            "teachers_from": str(teachers_from),
-        }
-        cfg = replace(cfg, **check_record(out, record, keep_stop_rule=keep_stop_rule))
+    if (out is None) == (outs is None):
+        raise ValueError("give out= (the one target cfg.target) or outs= (a directory per target)")
+    multi = outs is not None
+    where: dict[str, Path] = dict(outs) if outs is not None else {cfg.target: Path(str(out))}
+    for target in where:
+        if target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+    if len({p.resolve() for p in where.values()}) != len(where):
+        raise ValueError(f"each target needs a directory of its own, got {where}")
+    targets = list(where)
+    units: list[Any] = [(t, lam) for t in targets for lam in lams] if multi else list(lams)
+
+    def target_of(u: Any) -> str:
+        return str(u[0]) if multi else cfg.target
+
+    def lam_of(u: Any) -> float:
+        return float(u[1]) if multi else float(u)
+
+    with contextlib.ExitStack() as stack:
+        logs = {}
+        rules = []
+        for target, d in where.items():
+            d.mkdir(parents=True, exist_ok=True)
+            stack.enter_context(exclusive(d))
+            logs[target] = stack.enter_context((d / "log.jsonl").open("a"))
+            record = {
+                # its lam unused: each student has one of lams
+                "distill_config": replace(cfg, target=target).to_dict(),  # type: ignore[arg-type]
+                "lams": lams,
+                "teacher": teacher_card.weights_sha256,
+                "teachers_from": str(teachers_from),
+                **({"targets": targets} if multi else {}),
+            }
+            rules.append(check_record(d, record, keep_stop_rule=keep_stop_rule))
+        if any(r != rules[0] for r in rules):
+            raise ValueError(f"the targets' directories hold other stop rules: {rules}")
+        cfg = replace(cfg, **rules[0])
         torch.manual_seed(cfg.seed)
         origin = provenance or Provenance()
-        cfgs = {lam: replace(cfg, lam=lam) for lam in lams}
-        conv = "paper" if cfg.target == "paper" else "standard"
-        students = {lam: trainable_copy(student, conv).to(device) for lam in lams}
+        cfgs = {u: replace(cfg, target=target_of(u), lam=lam_of(u)) for u in units}  # type: ignore[arg-type]
+        convs = {u: "paper" if target_of(u) == "paper" else "standard" for u in units}
+        students = {u: trainable_copy(student, convs[u]).to(device) for u in units}
         gen = torch.Generator().manual_seed(cfg.seed)
         val_idx = val_subset(val_set, cfg.val_windows, cfg.seed)
         select_idx = val_subset(val_set, cfg.val_windows, cfg.seed + 1)
-        parent = {lam: origin.student_parent for lam in lams}
-        reports: dict[float, list[dict[str, Any]]] = {lam: [] for lam in lams}
+        parent = {u: origin.student_parent for u in units}
+        reports: dict[Any, list[dict[str, Any]]] = {u: [] for u in units}
+        shared_log = _Tee(list(logs.values())) if multi else logs[targets[0]]
+        unit_logs = {u: logs[target_of(u)] for u in units}
         for n, k in enumerate(round_schedule(teacher_card.steps, cfg.final_steps), start=1):
-            dirs = {lam: round_dir(lam_dir(out, lam), n, k) for lam in lams}
+            dirs = {u: round_dir(lam_dir(where[target_of(u)], lam_of(u)), n, k) for u in units}
             if all((d / "report.json").is_file() for d in dirs.values()):  # resume after it
-                _resume(dirs, students, parent, reports, gen, conv, device)
+                _resume(dirs, students, parent, reports, gen, convs, device)
                 continue
             path = teachers_from / round_dir(teachers_from, n, k).name / "teacher"
             teacher = frozen_copy(checkpoint.load_checkpoint(path)[0]).to(device)
@@ -223,7 +302,8 @@ def distill_lambdas(
 
                 return score if cfg.val_every is not None else None
 
-            shared = round_dir(out, n, k)  # the round's mid-round state, shared by the lambdas
+            # the round's mid-round state, shared by the students: under the first target's
+            shared = round_dir(where[targets[0]], n, k)
             emas, means = _round(
                 cfgs,
                 teacher,
@@ -231,37 +311,38 @@ def distill_lambdas(
                 k,
                 train_set,
                 gen,
-                {lam: scorer() for lam in lams},
-                log,
+                {u: scorer() for u in units},
+                shared_log,
                 state_dir=shared,
+                unit_logs=unit_logs,
             )
-            seconds = means[lams[0]]["seconds"]  # training time, across restarts
-            for lam in lams:
+            seconds = means[units[0]]["seconds"]  # training time, across restarts
+            for u in units:
                 rep = _save_lambda_round(
-                    cfgs[lam],
+                    cfgs[u],
                     origin,
                     teacher_card,
-                    emas[lam],
+                    emas[u],
                     n,
                     k,
-                    dirs[lam],
+                    dirs[u],
                     val=(val_set, val_idx),
-                    parent=parent[lam],
+                    parent=parent[u],
                     device=device,
                 )
-                rep.update(seconds=seconds, iterations=means[lam]["iterations"])
-                rep["losses"] = {"student": means[lam]["student"]}
-                parent[lam] = rep["parents_after"]["student"]
-                (dirs[lam] / "report.json").write_text(json.dumps(rep, indent=2) + "\n")
+                rep.update(seconds=seconds, iterations=means[u]["iterations"])
+                rep["losses"] = {"student": means[u]["student"]}
+                parent[u] = rep["parents_after"]["student"]
+                (dirs[u] / "report.json").write_text(json.dumps(rep, indent=2) + "\n")
                 checkpoint.save_tensors(
-                    dirs[lam] / "rng.safetensors",
+                    dirs[u] / "rng.safetensors",
                     {"rng": gen.get_state(), "global_rng": torch.get_rng_state()},
                 )
-                reports[lam].append(rep)
-                students[lam] = trainable_copy(emas[lam], conv)
+                reports[u].append(rep)
+                students[u] = trainable_copy(emas[u], convs[u])
             clear_round_state(shared)
-            log.write(json.dumps({"event": "round", "round": n, "steps": k}) + "\n")
-            log.flush()
+            shared_log.write(json.dumps({"event": "round", "round": n, "steps": k}) + "\n")
+            shared_log.flush()
     return reports
 
 

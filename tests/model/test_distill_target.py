@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cddm.diffusion import param, sampler, schedule
-from cddm.diffusion.target import distillation_target
+from cddm.diffusion.target import distillation_target, distillation_targets
 from cddm.model.denoiser import Denoiser, DenoiserConfig
 
 
@@ -77,3 +77,22 @@ def test_paper_convention_gives_every_step_its_own_label() -> None:
     ]
     assert labels == [0.5, 0.0]
     assert float(sampler.readout_time(grid[1:2], grid[2:3], "paper")) == 0.5
+
+
+def test_both_targets_come_from_one_pair_of_teacher_passes(setup) -> None:
+    teacher, y0, eps, t, k = setup
+    calls = {"n": 0}
+
+    def counted(z: torch.Tensor, lab: torch.Tensor) -> torch.Tensor:
+        calls["n"] += 1
+        return teacher(z, lab)
+
+    kw = {"y0": y0, "eps": eps, "t": t, "student_steps": k}
+    both = distillation_targets(counted, targets=("exact", "paper"), **kw)
+    assert calls["n"] == 2  # two half-steps serve both targets
+    for target in ("exact", "paper"):
+        alone = distillation_target(teacher, target=target, **kw)
+        for name in ("z_t", "label", "v_teacher", "v_true", "z_teacher"):
+            assert torch.equal(getattr(both[target], name), getattr(alone, name)), (target, name)
+    with pytest.raises(ValueError, match="got 'bogus'"):
+        distillation_targets(teacher, targets=("exact", "bogus"), **kw)  # type: ignore[arg-type]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import io
 import json
 from dataclasses import replace
 from functools import partial
@@ -15,7 +16,7 @@ import torch
 from cddm.cli import main
 from cddm.data.features import collate
 from cddm.diffusion import losses
-from cddm.diffusion.target import distillation_target
+from cddm.diffusion.target import TARGETS, distillation_target
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card
@@ -29,6 +30,7 @@ from cddm.training.distill import (
     distill_round,
     make_learner,
     round_schedule,
+    trainable_copy,
 )
 from cddm.training.snapshot import compact_round_state
 from tests.conftest import TINY
@@ -635,6 +637,93 @@ def test_an_interrupted_lambda_sweep_round_resumes_bit_for_bit(
             assert torch.equal(x, y), (lam, name)
         m_ref[lam].pop("seconds"), m_res[lam].pop("seconds")
     assert m_res == m_ref
+
+
+def test_a_sweep_over_targets_trains_each_student_as_its_targets_own_sweep(
+    synthetic_windows, tmp_path: Path
+) -> None:
+    """One pair of teacher passes per iteration serves both targets' students: without
+    dropout, each ends bit for bit where a sweep of its target alone ends."""
+    from cddm.training.sweep import _round
+
+    train, _ = synthetic_windows
+    base = DistillConfig(iterations=6, batch_size=16, val_every=None)
+    lams = (0.0, 0.5)
+
+    def run(cfgs: dict) -> dict:
+        teacher, student, _ = _round_models()
+        convs = {u: "paper" if c.target == "paper" else "standard" for u, c in cfgs.items()}
+        students = {u: trainable_copy(student, convs[u]) for u in cfgs}
+        gen = torch.Generator().manual_seed(1)
+        with (tmp_path / "log.jsonl").open("a") as log:
+            emas, _ = _round(cfgs, teacher, students, 4, train, gen, dict.fromkeys(cfgs), log)
+        return emas
+
+    both = run({(t, lam): replace(base, target=t, lam=lam) for t in TARGETS for lam in lams})
+    for target in TARGETS:
+        alone = run({lam: replace(base, target=target, lam=lam) for lam in lams})
+        for lam in lams:
+            mine, its = both[(target, lam)].state_dict(), alone[lam].state_dict()
+            for name in its:
+                assert torch.equal(mine[name], its[name]), (target, lam, name)
+    # the two targets' students do differ
+    a, b = both[("exact", 0.5)].state_dict(), both[("paper", 0.5)].state_dict()
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    # each student's val scores go to its target's log, named by target and lambda
+    teacher, student, _ = _round_models()
+    cfgs = {(t, 0.5): replace(base, target=t, lam=0.5, val_every=3) for t in TARGETS}
+    logs = {u: io.StringIO() for u in cfgs}
+    shared = io.StringIO()
+    students = {u: copy.deepcopy(student) for u in cfgs}
+    gen = torch.Generator().manual_seed(1)
+    scores = dict.fromkeys(cfgs, lambda model: 1.0)
+    _round(cfgs, teacher, students, 4, train, gen, scores, shared, unit_logs=logs)
+    for (target, lam), log in logs.items():
+        scored = [json.loads(x) for x in log.getvalue().splitlines() if '"round_val"' in x]
+        assert [(e["iter"], e["target"], e["lam"]) for e in scored] == [
+            (3, target, lam),
+            (6, target, lam),
+        ]
+    assert '"round_val"' not in shared.getvalue()
+
+
+def test_cli_a_sweep_over_targets_writes_each_targets_students_as_its_own_sweep(
+    tmp_path: Path, pretrained, synthetic_root
+) -> None:
+    from tools.rounds import round_checkpoint
+
+    t_dir, s_dir = pretrained
+    common = _cli_distill(t_dir, s_dir, synthetic_root)
+    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    sweep = [*common, "--method", "cpd", "--lams", "0,0.5", "--teachers-from", str(tmp_path / "a")]
+    both = [*sweep, "--targets", "exact,paper", "--out", str(tmp_path / "sweep-{target}")]
+    assert main(both) == 0
+    for target in ("exact", "paper"):
+        record = json.loads((tmp_path / f"sweep-{target}" / "config.json").read_text())
+        assert record["targets"] == ["exact", "paper"]
+        assert record["distill_config"]["target"] == target
+        for lam in ("0", "0.5"):
+            card = checkpoint.read_card(
+                round_checkpoint(tmp_path / f"sweep-{target}" / f"lam{lam}", "student", 2)
+            )
+            assert (card.target, card.lam, card.steps) == (target, float(lam), 2)
+        log = (tmp_path / f"sweep-{target}" / "log.jsonl").read_text().splitlines()
+        assert [json.loads(x)["steps"] for x in log if '"event": "round"' in x] == [4, 2]
+    report = tmp_path / "sweep-paper" / "lam0" / "round02-k2" / "report.json"
+    before = report.read_text()
+    assert main(both) == 0 and report.read_text() == before  # done rounds are skipped
+    # a sweep of one target into a directory of the two-target sweep is another sweep
+    assert main([*sweep, "--target", "exact", "--out", str(tmp_path / "sweep-exact")]) == 2
+    # --targets needs {target} in --out, --lams, and no --target
+    assert main([*sweep, "--targets", "exact,paper", "--out", str(tmp_path / "s")]) == 2
+    assert (
+        main(
+            [*sweep, "--targets", "exact", "--target", "paper", "--out", str(tmp_path / "{target}")]
+        )
+        == 2
+    )
+    with pytest.raises(SystemExit):
+        main([*sweep, "--targets", "exact,bogus", "--out", str(tmp_path / "{target}")])
 
 
 def test_a_resumed_round_keeps_the_stop_rule_it_started_with(tmp_path: Path) -> None:
