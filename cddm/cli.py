@@ -266,6 +266,13 @@ def cmd_distill(args: argparse.Namespace) -> int:
     student, s_card = None, None
     if args.student:
         student, s_card = checkpoint.load_checkpoint(Path(args.student))
+    if args.targets and (not args.lams or args.target):
+        raise ValueError("--targets is a sweep over targets: give it with --lams, not --target")
+    if args.targets and "{target}" not in args.out:
+        raise ValueError(
+            "--targets writes each target's students to a directory of its own: give --out "
+            "with {target} in it (for example runs/eth/sweep-{target})"
+        )
     cfg = PRESETS[args.preset]
     overrides = {
         "method": args.method,
@@ -297,8 +304,6 @@ def cmd_distill(args: argparse.Namespace) -> int:
         student_parent=s_card.weights_sha256 if s_card else None,
         teacher_source=t_card.weights_sha256,
     )
-    if args.targets and (not args.lams or args.target):
-        raise ValueError("--targets is a sweep over targets: give it with --lams, not --target")
     if args.lams:
         return _distill_lambdas(args, cfg, t_card, student, data, provenance)
     if args.registry and not args.model_name:
@@ -354,12 +359,7 @@ def _distill_lambdas(
             "CPD run: give --teachers-from and --student (and no --registry)"
         )
     targets = args.targets or [cfg.target]
-    if args.targets and "{target}" not in args.out:
-        raise ValueError(
-            "--targets writes each target's students to a directory of its own: give --out "
-            "with {target} in it (for example runs/eth/sweep-{target})"
-        )
-    outs = {t: Path(args.out.format(target=t)) for t in targets}
+    outs = {t: Path(args.out.replace("{target}", t) if args.targets else args.out) for t in targets}
     reports = distill_lambdas(
         cfg,
         lams=args.lams,

@@ -807,14 +807,22 @@ def stage_live(
                 how[name] = f"{what}, not stopped ({'no pid' if pid is None else 'this process'})"
                 del busy[owner]
                 continue
-            if _saving(owner) and not forced:  # caught in a save: let it finish first
+            # every directory the process holds, copied in the same pause: a sweep over
+            # targets locks one per target and saves its state under the first only
+            group = [owner, *(o for o, lk in busy.items() if o != owner and _lock_pid(lk) == pid)]
+            if any(_saving(o) for o in group) and not forced:  # caught in a save: wait
                 continue
             with _paused(pid) as stopped:
-                if (not stopped or _saving(owner)) and not forced:
+                if (not stopped or any(_saving(o) for o in group)) and not forced:
                     continue
-                _copy_tree(owner, dest)
-            how[name] = what if stopped else f"{what}, not seen to stop"
-            del busy[owner]
+                for o in group:
+                    _copy_tree(o, stage / o.relative_to(runs))
+            for o in group:
+                done = what if o == owner else f"{what} (with {name})"
+                how[o.relative_to(runs).as_posix()] = (
+                    done if stopped else f"{done}, not seen to stop"
+                )
+                del busy[o]
         if busy:
             time.sleep(poll)
     return how

@@ -476,12 +476,14 @@ def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) ->
 
 
 _FAKE_RUN = """
-import json, sys, time
+import contextlib, json, sys, time
 from pathlib import Path
 import torch
 from cddm.training.state import exclusive, save_state
 out, mode = Path(sys.argv[1]), sys.argv[2]
-with exclusive(out), (out / "log.jsonl").open("a") as log:
+with contextlib.ExitStack() as held, (out / "log.jsonl").open("a") as log:
+    for d in [out, *map(Path, sys.argv[3:])]:  # a sweep over targets: one lock per target
+        held.enter_context(exclusive(d))
     for n in range(1, 100_000):
         time.sleep(0.8)
         if mode == "ends":  # within the wait for the others
@@ -519,7 +521,9 @@ def test_live_park_copies_each_running_run_just_after_its_save_and_lets_it_go_on
     idle, ends = runs / "full/eth/sweep-exact/lam0.5", runs / "full/hotel/teacher"
     other = runs / "round_schedule/cap800"  # not parked: not waited for
     finished = runs / "full/eth/sweep-exact/lam0"
-    for d in (teacher, chain, idle, ends, other, finished, runs / "queue"):
+    # a sweep over two targets: one process, a lock per target, its state under the first's
+    sweep, paired = runs / "full/zara1/sweep-exact", runs / "full/zara1/sweep-paper"
+    for d in (teacher, chain, idle, ends, other, finished, sweep, paired, runs / "queue"):
         d.mkdir(parents=True)
     (finished / "report.json").write_text("{}")
     (runs / "queue/pretrain-eth.done").write_text("12:00\n")
@@ -530,30 +534,38 @@ def test_live_park_copies_each_running_run_just_after_its_save_and_lets_it_go_on
         d: subprocess.Popen([sys.executable, "-c", _FAKE_RUN, str(d), m], start_new_session=True)
         for d, m in modes.items()
     }
+    args = [sys.executable, "-c", _FAKE_RUN, str(sweep), "distill", str(paired)]
+    procs[sweep] = procs[paired] = subprocess.Popen(args, start_new_session=True)
     try:
         for _ in range(3000):  # all hold their locks, the two that save have saved
-            locked = all(queue._lock_pid(d / ".lock") for d in modes)
+            locked = all(queue._lock_pid(d / ".lock") for d in [*modes, sweep, paired])
             if locked and (teacher / "state").is_dir() and (chain / "round01-k64/state").is_dir():
                 break
             time.sleep(0.01)
         stage = tmp_path / "stage"
-        copy, states = queue._copy_tree, {}
+        copy, states, when = queue._copy_tree, {}, {}
 
         def watched(src: Path, dest: Path, leave: frozenset[Path] = frozenset()) -> None:
-            if src in (teacher, chain, idle):  # the process state (T: stopped) during the copy
+            if src in (teacher, chain, idle, sweep, paired):  # its process's state (T: stopped)
                 states[src] = _proc_state(procs[src].pid)
+                when[src] = time.monotonic()
             copy(src, dest, leave)
 
         monkeypatch.setattr(queue, "_copy_tree", watched)
         # settle 0.5 s: the distillation run flushes its log 0.1 s after its save
+        start = time.monotonic()
         how = queue.stage_live(runs, stage, wait=4.0, settle=0.5, poll=0.01)
         assert how == {
             "full/eth/teacher": "copied after its state save",
             "full/eth/cpd-exact": "copied after its state save",
             "full/eth/sweep-exact/lam0.5": "copied without a new save",
             "full/hotel/teacher": "ended before its copy",
+            "full/zara1/sweep-exact": "copied after its state save",
+            "full/zara1/sweep-paper": "copied after its state save (with full/zara1/sweep-exact)",
         }
-        assert states == {teacher: "T", chain: "T", idle: "T"}
+        assert states == {teacher: "T", chain: "T", idle: "T", sweep: "T", paired: "T"}
+        # the directory that never saves went with the one that did, not at the deadline
+        assert when[paired] - when[sweep] < 0.5 and when[paired] - start < 3.0
         # each copy is of one instant: the log on disk reaches exactly its state
         staged = stage / "full/eth/teacher"
         lines = [json.loads(x) for x in (staged / "log.jsonl").read_text().splitlines()]

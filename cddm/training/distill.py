@@ -624,7 +624,7 @@ def check_record(
     # a record written before a setting existed has that setting's default
     with contextlib.suppress(TypeError, ValueError, KeyError):
         had["distill_config"] = DistillConfig(**had["distill_config"]).to_dict()
-    if _without_stop_rule(had) != _without_stop_rule(wanted):
+    if without_stop_rule(had) != without_stop_rule(wanted):
         raise ValueError(
             f"{out} holds a run with another configuration ({record}); use a new --out directory"
         )
@@ -646,7 +646,7 @@ def check_record(
 STOP_RULE = ("round_patience", "round_min_delta")
 
 
-def _without_stop_rule(record: dict[str, Any]) -> dict[str, Any]:
+def without_stop_rule(record: dict[str, Any]) -> dict[str, Any]:
     cfg = {k: v for k, v in record.get("distill_config", {}).items() if k not in STOP_RULE}
     return {**record, "distill_config": cfg}
 

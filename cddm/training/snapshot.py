@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import sys
 from collections.abc import Callable
@@ -44,6 +45,7 @@ META = "snapshot.json"
 BEST = "best"
 LOG = "log.jsonl"
 KEPT_PREFIXES = ("model.", "ema.")
+_MOMENTS = re.compile(r"(^|\.)opt\.\d+\.")
 KEPT_KEYS = ("rng", "mirror_rng", "global_rng", "ema_updates")
 
 
@@ -86,7 +88,9 @@ def compact_round_state(rdir: Path, dest: Path) -> int:
     if where is None:
         raise FileNotFoundError(f"{rdir}: no round state to compact")
     tensors, meta = run_state.load_state(where)
-    kept = _fp16(tensors, lambda k: k.split(".")[1:2] != ["opt"])  # <learner>.opt.<p>.<m>
+    # AdamW's moments are <learner>.opt.<p>.<m>, and a sweep's learner names hold dots
+    # of their own (lam0.25): matched by the component, not by the position
+    kept = _fp16(tensors, lambda k: _MOMENTS.search(k) is None)
     extra = meta["extra"]
     extra["compacted_at"] = [*extra.get("compacted_at", []), int(meta["done"])]
     run_state.save_state(dest, kept, meta)

@@ -17,9 +17,15 @@ lambdas (``targets=``, ``cddm distill --targets exact,paper --lams ...``) trains
 students are written under a directory of its own, as a sweep of that target alone
 would write them; the round's mid-round state is kept under the first target's.
 
-Dropout draws each student's masks from torch's one global generator in turn,
-so a lambda's student is not bit-identical to a run of that lambda alone (the
-same data, times, noise and teacher targets; other dropout masks).
+What a student sees is not what it would see trained alone, in two ways. Dropout
+draws each student's masks from torch's one global generator in turn (other masks).
+And a round stopped by val runs until the last of its students stops, so the
+batches, times and noise of the next round start where that one left the generator:
+from round 2 on, a student's draws depend on every student of its sweep (on the
+other lambdas, and in a sweep over targets on the other target's students too).
+Without dropout and with rounds of a fixed length, each student ends bit for bit
+where it would trained alone (tested). Every student of a sweep is trained alike, so
+the comparison between them is fair; each is one draw of its configuration.
 """
 
 from __future__ import annotations
@@ -60,6 +66,7 @@ from cddm.training.distill import (
     trainable_copy,
     trained_card,
     val_metrics,
+    without_stop_rule,
 )
 from cddm.training.state import exclusive
 
@@ -122,6 +129,7 @@ def _round(
     active = set(students)
     encode = frozen_encode(teacher)
     start, before, t0 = 0, 0.0, time.perf_counter()
+    carried: dict[str, Any] = {}  # what a later save must keep saying about this round
     names = {_unit_name(u): u for u in students}
     if state_dir is not None:
         resumed = load_round_state(
@@ -136,7 +144,10 @@ def _round(
             done = {names[n]: v for n, v in extra["done"].items()}
             active = {names[n] for n in extra["active"]}
             before = extra["seconds"]
-            log.write(json.dumps({"event": "resume", "steps": k, "iter": start}) + "\n")
+            event = {"event": "resume", "steps": k, "iter": start}
+            if "compacted_at" in extra:  # fp16, no AdamW moments (parked): said in every save
+                carried["compacted_at"] = event["compacted_at"] = extra["compacted_at"]
+            log.write(json.dumps(event) + "\n")
     for it in range(start, any_cfg.iterations):
         if not active:
             break
@@ -162,6 +173,7 @@ def _round(
                 "done": {by_name[u]: v for u, v in done.items()},
                 "active": sorted(by_name[u] for u in active),
                 "seconds": before + time.perf_counter() - t0,
+                **carried,
             }
             save_round_state(
                 state_dir,
@@ -257,13 +269,11 @@ def distill_lambdas(
         return float(u[1]) if multi else float(u)
 
     with contextlib.ExitStack() as stack:
-        logs = {}
-        rules = []
-        for target, d in where.items():
+        for d in where.values():  # every directory held before any is read or written
             d.mkdir(parents=True, exist_ok=True)
             stack.enter_context(exclusive(d))
-            logs[target] = stack.enter_context((d / "log.jsonl").open("a"))
-            record = {
+        records = {
+            target: {
                 # its lam unused: each student has one of lams
                 "distill_config": replace(cfg, target=target).to_dict(),  # type: ignore[arg-type]
                 "lams": lams,
@@ -271,9 +281,15 @@ def distill_lambdas(
                 "teachers_from": str(teachers_from),
                 **({"targets": targets} if multi else {}),
             }
-            rules.append(check_record(d, record, keep_stop_rule=keep_stop_rule))
+            for target in targets
+        }
+        _check_together(where, records, lams)
+        rules = [
+            check_record(d, records[t], keep_stop_rule=keep_stop_rule) for t, d in where.items()
+        ]
         if any(r != rules[0] for r in rules):
             raise ValueError(f"the targets' directories hold other stop rules: {rules}")
+        logs = {t: stack.enter_context((d / "log.jsonl").open("a")) for t, d in where.items()}
         cfg = replace(cfg, **rules[0])
         torch.manual_seed(cfg.seed)
         origin = provenance or Provenance()
@@ -316,7 +332,9 @@ def distill_lambdas(
                 state_dir=shared,
                 unit_logs=unit_logs,
             )
-            seconds = means[units[0]]["seconds"]  # training time, across restarts
+            # training time, across restarts: the round's, shared by all its students (a
+            # sweep over two targets trains eight: not comparable with a one-target sweep's)
+            seconds = means[units[0]]["seconds"]
             for u in units:
                 rep = _save_lambda_round(
                     cfgs[u],
@@ -344,6 +362,35 @@ def distill_lambdas(
             shared_log.write(json.dumps({"event": "round", "round": n, "steps": k}) + "\n")
             shared_log.flush()
     return reports
+
+
+def _check_together(where: dict[str, Path], records: dict[str, Any], lams: list[float]) -> None:
+    """Refuse, before anything is written, a sweep over targets whose directories do not
+    go together: one holding another run (checked without writing, as
+    :func:`cddm.training.distill.check_record` would refuse it), or one without a record
+    beside another's trained rounds (the round they shared would be trained again)."""
+    had = {t: d / "config.json" for t, d in where.items() if (d / "config.json").is_file()}
+    for target, path in had.items():
+        old = json.loads(path.read_text())
+        with contextlib.suppress(TypeError, ValueError, KeyError):
+            old["distill_config"] = DistillConfig(**old["distill_config"]).to_dict()
+        if without_stop_rule(old) != without_stop_rule(records[target]):
+            raise ValueError(
+                f"{where[target]} holds a run with another configuration ({path}); "
+                "use a new --out directory"
+            )
+    trained = [
+        p
+        for d in where.values()
+        for lam in lams
+        for p in lam_dir(d, lam).glob("round*/report.json")
+    ]
+    if had and len(had) < len(where) and trained:
+        missing = sorted(str(where[t]) for t in where if t not in had)
+        raise ValueError(
+            f"{', '.join(missing)} has no record of the sweep the other targets' directories "
+            "trained rounds of: give the sweep all its directories, or use new ones"
+        )
 
 
 def _save_lambda_round(

@@ -264,6 +264,49 @@ def test_a_compacted_round_state_resumes_as_a_warm_restart(
                 assert v.dtype == torch.float32 and torch.equal(v, best[k].float()), k
 
 
+def test_a_compacted_sweep_round_drops_every_moment_and_says_so_in_each_save(
+    synthetic_windows, tmp_path: Path
+) -> None:
+    """A sweep's students are named with dots of their own (exact-lam0.25): compaction
+    still drops all their moments, and the resumed round keeps saying it was compacted."""
+    from cddm.training import state as run_state
+    from cddm.training.sweep import _round
+
+    train, _ = synthetic_windows
+    base = DistillConfig(iterations=8, batch_size=16, val_every=2, round_patience=100)
+    cfgs = {(t, lam): replace(base, target=t, lam=lam) for t in TARGETS for lam in (0.0, 0.25)}
+    calls = {"n": 0}
+
+    def score(model: TrajectoryModel) -> float:
+        calls["n"] += 1
+        if calls["n"] == len(cfgs) + 1:  # the second check (iteration 4), after a save at 2
+            raise _Interrupted
+        return 1.0 if calls["n"] <= len(cfgs) else 2.0
+
+    def run(state_dir: Path, log: io.StringIO) -> None:
+        teacher, student, _ = _round_models()
+        students = {u: copy.deepcopy(student) for u in cfgs}
+        gen = torch.Generator().manual_seed(1)
+        _round(cfgs, teacher, students, 4, train, gen, dict.fromkeys(cfgs, score), log, state_dir)
+
+    here, there = tmp_path / "here", tmp_path / "there"
+    with pytest.raises(_Interrupted):
+        run(here, io.StringIO())
+    full = checkpoint.load_tensors(here / "state" / "state.safetensors")
+    assert [k for k in full if k.startswith("exact-lam0.25.opt.")]  # moments were saved
+    assert compact_round_state(here, there) == 2
+    tensors = checkpoint.load_tensors(there / "state" / "state.safetensors")
+    assert not [k for k in tensors if ".opt." in k]
+    log = io.StringIO()
+    run(there, log)
+    rows = [json.loads(line) for line in log.getvalue().splitlines()]
+    assert [r for r in rows if r["event"] == "resume"] == [
+        {"event": "resume", "steps": 4, "iter": 2, "compacted_at": [2]}
+    ]
+    _, meta = run_state.load_state(run_state.latest_state(there))  # type: ignore[arg-type]
+    assert meta["done"] == 8 and meta["extra"]["compacted_at"] == [2]
+
+
 def test_an_interrupted_round_leaves_its_log_as_far_as_its_state(
     synthetic_windows, tmp_path: Path
 ) -> None:
@@ -643,7 +686,8 @@ def test_a_sweep_over_targets_trains_each_student_as_its_targets_own_sweep(
     synthetic_windows, tmp_path: Path
 ) -> None:
     """One pair of teacher passes per iteration serves both targets' students: without
-    dropout, each ends bit for bit where a sweep of its target alone ends."""
+    dropout and in a round of fixed length, each ends bit for bit where a sweep of its
+    target alone ends (a round stopped by val moves the next round's draws)."""
     from cddm.training.sweep import _round
 
     train, _ = synthetic_windows
@@ -714,6 +758,15 @@ def test_cli_a_sweep_over_targets_writes_each_targets_students_as_its_own_sweep(
     assert main(both) == 0 and report.read_text() == before  # done rounds are skipped
     # a sweep of one target into a directory of the two-target sweep is another sweep
     assert main([*sweep, "--target", "exact", "--out", str(tmp_path / "sweep-exact")]) == 2
+    # a directory that lost its record beside the other's trained rounds: refused (the
+    # rounds they shared would be trained again)
+    (tmp_path / "sweep-paper" / "config.json").unlink()
+    assert main(both) == 2
+    # beside a sweep of one target, refused before anything is written
+    old = tmp_path / "old"
+    assert main([*sweep, "--target", "paper", "--out", str(old / "sweep-paper")]) == 0
+    assert main([*sweep, "--targets", "exact,paper", "--out", str(old / "sweep-{target}")]) == 2
+    assert not (old / "sweep-exact" / "config.json").exists()
     # --targets needs {target} in --out, --lams, and no --target
     assert main([*sweep, "--targets", "exact,paper", "--out", str(tmp_path / "s")]) == 2
     assert (
