@@ -193,35 +193,18 @@ def round_inputs(
     convention: str,
     device: torch.device,
     encode: Callable[[Batch], torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, DistillTarget]:
-    """Steps 1-2 of an iteration: a batch's shared context f and the teacher's target.
+    targets: tuple[Target, ...] | None = None,
+) -> tuple[torch.Tensor, dict[Target, DistillTarget]]:
+    """Steps 1-2 of an iteration: a batch's shared context f and the teacher's targets.
 
     1. A batch (drawn with replacement, randomly rotated) and the noisy input at a
        student grid time. 2. The frozen teacher's two DDIM half-steps give the target,
        in fp32 whatever the training precision: a 2-step target is a small
        difference of large terms. ``encode``: the frozen encoder's context natively
-       (:func:`frozen_encode`), else the teacher's encoder computes it.
+       (:func:`frozen_encode`), else the teacher's encoder computes it. ``targets``:
+       the targets wanted (``cfg.target``'s by default), all from the same batch, draws
+       and teacher half-steps (what a sweep over targets shares).
     """
-    f, tgts = round_inputs_for(
-        cfg, (cfg.target,), teacher, train_set, gen, student_steps, convention, device, encode
-    )
-    return f, tgts[cfg.target]
-
-
-@torch.no_grad()
-def round_inputs_for(
-    cfg: DistillConfig,
-    targets: tuple[Target, ...],
-    teacher: TrajectoryModel,
-    train_set: WindowSet,
-    gen: torch.Generator,
-    student_steps: int,
-    convention: str,
-    device: torch.device,
-    encode: Callable[[Batch], torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, dict[Target, DistillTarget]]:
-    """:func:`round_inputs` with one target per entry of ``targets``, from the same
-    batch, draws and teacher half-steps (what a sweep over targets shares)."""
     idx = torch.randint(0, len(train_set), (cfg.batch_size,), generator=gen).numpy()
     batch = collate(train_set, idx, rotate=True, generator=gen, **feature_args(teacher.config)).to(
         device
@@ -235,7 +218,7 @@ def round_inputs_for(
         eps=eps,
         t=t,
         student_steps=student_steps,
-        targets=targets,
+        targets=targets or (cfg.target,),
         teacher_convention=convention,
     )
     return f, tgts
@@ -295,7 +278,8 @@ def distill_round(
         range(done, cfg.iterations), desc=f"K={student_steps}", disable=not progress, leave=False
     )
     for it in bar:
-        f, tgt = round_inputs(cfg, teacher, train_set, gen, student_steps, conv, device, encode)
+        f, tgts = round_inputs(cfg, teacher, train_set, gen, student_steps, conv, device, encode)
+        tgt = tgts[cfg.target]
         # 3. the student regresses the teacher's v and the data's v
         with autocast(cfg.precision, device):
             v_s = student.velocity(tgt.z_t, tgt.label, f)

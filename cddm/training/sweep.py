@@ -59,7 +59,7 @@ from cddm.training.distill import (
     load_round_state,
     make_learner,
     round_dir,
-    round_inputs_for,
+    round_inputs,
     round_schedule,
     save_every,
     save_round_state,
@@ -151,9 +151,8 @@ def _round(
     for it in range(start, any_cfg.iterations):
         if not active:
             break
-        f, tgts = round_inputs_for(
-            any_cfg, targets, teacher, train_set, gen, k, teacher.config.sampler, device, encode
-        )
+        conv = teacher.config.sampler
+        f, tgts = round_inputs(any_cfg, teacher, train_set, gen, k, conv, device, encode, targets)
         for u in sorted(active):
             tgt, lam = tgts[cfgs[u].target], cfgs[u].lam
             with autocast(any_cfg.precision, device):

@@ -491,6 +491,14 @@ def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_wind
     assert not (tmp_path / "lam0" / "round01-k4" / "teacher").exists()
 
 
+def _chain_into(out: Path, pretrained: tuple[Path, Path], root: Path) -> list[str]:
+    """A smoke CPD chain from the pretrained pair trained into ``out``; returns the
+    ``cddm distill`` arguments it ran with (less its --out)."""
+    common = _cli_distill(*pretrained, root)
+    assert main([*common, "--out", str(out)]) == 0
+    return common
+
+
 def _cli_distill(t_dir: Path, s_dir: Path, root: Path) -> list[str]:
     """``cddm distill`` arguments of a smoke CPD run from the pretrained pair."""
     return [
@@ -500,9 +508,7 @@ def _cli_distill(t_dir: Path, s_dir: Path, root: Path) -> list[str]:
 
 
 def test_cli_distill_teachers_from(tmp_path: Path, pretrained, synthetic_root) -> None:
-    t_dir, s_dir = pretrained
-    common = _cli_distill(t_dir, s_dir, synthetic_root)
-    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    common = _chain_into(tmp_path / "a", pretrained, synthetic_root)
     assert (
         main(
             [
@@ -603,9 +609,7 @@ def test_lambda_sweep_trains_one_student_per_lambda_on_shared_targets(
 ) -> None:
     from tools.rounds import round_checkpoint
 
-    t_dir, s_dir = pretrained
-    common = _cli_distill(t_dir, s_dir, synthetic_root)
-    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    common = _chain_into(tmp_path / "a", pretrained, synthetic_root)
     sweep = [
         *common,
         "--out",
@@ -736,9 +740,7 @@ def test_cli_a_sweep_over_targets_writes_each_targets_students_as_its_own_sweep(
 ) -> None:
     from tools.rounds import round_checkpoint
 
-    t_dir, s_dir = pretrained
-    common = _cli_distill(t_dir, s_dir, synthetic_root)
-    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    common = _chain_into(tmp_path / "a", pretrained, synthetic_root)
     sweep = [*common, "--method", "cpd", "--lams", "0,0.5", "--teachers-from", str(tmp_path / "a")]
     both = [*sweep, "--targets", "exact,paper", "--out", str(tmp_path / "sweep-{target}")]
     assert main(both) == 0
@@ -797,9 +799,7 @@ def test_a_resumed_round_keeps_the_stop_rule_it_started_with(tmp_path: Path) -> 
 def test_cli_a_resumed_lambda_sweep_keeps_its_stop_rule_unless_told(
     tmp_path: Path, pretrained, synthetic_root
 ) -> None:
-    t_dir, s_dir = pretrained
-    common = _cli_distill(t_dir, s_dir, synthetic_root)
-    assert main([*common, "--out", str(tmp_path / "a")]) == 0
+    common = _chain_into(tmp_path / "a", pretrained, synthetic_root)
     sweep = [*common, "--out", str(tmp_path / "sw"), "--teachers-from", str(tmp_path / "a")]
     assert main([*sweep, "--lams", "0,0.5"]) == 0
     record = tmp_path / "sw" / "config.json"
