@@ -21,6 +21,11 @@ def test_the_fit_table_sets_the_chains_side_by_side(tmp_path: Path) -> None:
         _report(rounds / "pd-exact" / f"round{n:02d}-k{k}.json", k, {"student": 0.01 * n}, 0.5)
         cpd = {"student": 0.3, "student_teacher": 0.05 * n, "accelerate": 0.002}
         _report(rounds / "cpd-exact" / f"round{n:02d}-k{k}.json", k, cpd, 0.6)
+    # the first round's length and wall time (a report from before they were kept: none)
+    path = rounds / "cpd-exact" / "round01-k4.json"
+    path.write_text(
+        json.dumps({**json.loads(path.read_text()), "iterations": 1500, "seconds": 3361})
+    )
     _report(rounds / "sweep-exact" / "lam0" / "round01-k4.json", 4, {"student": 0.03}, 0.55)
     (rounds / "pd-exact" / "notes.json").write_text("{}")  # not a round report: ignored
     record = {"distill_config": {"lam": 0.25}}
@@ -29,8 +34,9 @@ def test_the_fit_table_sets_the_chains_side_by_side(tmp_path: Path) -> None:
     assert any("| CPD (lambda 0.25) val |" in x for x in lines)  # what the chain ran with
     rows = [x for x in lines if x.startswith("| 4 |") or x.startswith("| 2 |")]
     assert rows == [
-        "| 4 | 0.0100 | 0.0500 | 0.0020 | 0.0300 | 0.500 / 1.000 | 0.600 / 1.200 | 0.550 / 1.100 |",
-        "| 2 | 0.0200 | 0.1000 | 0.0020 | – | 0.500 / 1.000 | 0.600 / 1.200 | – |",
+        "| 4 | 0.0100 | 0.0500 | 0.0020 | 0.0300 | 0.500 / 1.000 | 0.600 / 1.200 | 0.550 / 1.100 "
+        "| 1500, 56 min |",
+        "| 2 | 0.0200 | 0.1000 | 0.0020 | – | 0.500 / 1.000 | 0.600 / 1.200 | – | – |",
     ]
     assert lines[lines.index(rows[-1]) + 2].endswith(": K=4 5.0x, K=2 5.0x.")
     # lambda 0 (0.55 / 1.10) against PD (0.5 / 1.0) where both have the round

@@ -55,6 +55,13 @@ def _cell(value: float | None) -> str:
     return "–" if value is None else f"{value:.4f}"
 
 
+def _cost(rep: dict[str, Any] | None) -> str:
+    """A round's length and wall time (its training, across restarts; val included)."""
+    if rep is None or "iterations" not in rep or "seconds" not in rep:
+        return "–"
+    return f"{int(rep['iterations'])}, {float(rep['seconds']) / 60:.0f} min"
+
+
 def _lam(run: Path) -> str:
     """The run's lambda, from the configuration copied beside its reports."""
     record = run / "config.json"
@@ -75,8 +82,8 @@ def scene_lines(scene: str, rounds: Path) -> list[str]:
         "",
         "| K | PD: student vs itself | CPD: student vs H=256 | CPD: H=256 vs itself | "
         f"lambda 0: student vs H=256 | PD val | CPD ({_lam(rounds / RUNS['cpd'])}) val | "
-        "lambda 0 val |",
-        "|---|---|---|---|---|---|---|---|",
+        "lambda 0 val | CPD iterations, wall time |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     ratios, versus = [], []
     for k in ks:
@@ -90,7 +97,7 @@ def scene_lines(scene: str, rounds: Path) -> list[str]:
             versus.append((k, a / b - 1))
         lines.append(
             f"| {k} | {_cell(fit_pd)} | {_cell(fit_cpd)} | {_cell(_loss(cpd, 'accelerate'))} | "
-            f"{_cell(fit_lam0)} | {_val(pd)} | {_val(cpd)} | {_val(lam0)} |"
+            f"{_cell(fit_lam0)} | {_val(pd)} | {_val(cpd)} | {_val(lam0)} | {_cost(cpd)} |"
         )
     if ratios or versus:
         lines.append("")
@@ -127,7 +134,9 @@ def section(results_root: Path) -> list[str]:
         "total also holds the data term), that teacher against its own previous round, and the",
         "exact-target sweep's lambda = 0 student against the same H=256 teachers. Val: the",
         "round's student on the chain's selection subset (the same windows for every chain of",
-        f"a scene). Machine: {where.get('cpu', 'not recorded')}, {where.get('cores', '?')} cores.",
+        f"a scene). Machine: {where.get('cpu', 'not recorded')}, {where.get('cores', '?')} cores;",
+        "`full` preset; a round's wall time is its training's and val's, across restarts, with",
+        "what else ran beside it (threads, other jobs) in the closing note of its session.",
         "",
         *body,
     ]
