@@ -588,6 +588,23 @@ def _check_inputs(
     return student
 
 
+def refuse_another_record(out: Path, wanted: dict[str, Any]) -> dict[str, Any] | None:
+    """The record ``out`` holds (None: none yet), refused where it is of another run than
+    ``wanted`` (its stop rule aside). Reads only."""
+    record = out / "config.json"
+    if not record.is_file():
+        return None
+    had: dict[str, Any] = json.loads(record.read_text())
+    # a record written before a setting existed has that setting's default
+    with contextlib.suppress(TypeError, ValueError, KeyError):
+        had["distill_config"] = DistillConfig(**had["distill_config"]).to_dict()
+    if without_stop_rule(had) != without_stop_rule(wanted):
+        raise ValueError(
+            f"{out} holds a run with another configuration ({record}); use a new --out directory"
+        )
+    return had
+
+
 def check_record(
     out: Path, wanted: dict[str, Any], *, keep_stop_rule: bool = True
 ) -> dict[str, Any]:
@@ -601,17 +618,10 @@ def check_record(
     """
     record = out / "config.json"
     given = {k: wanted["distill_config"][k] for k in STOP_RULE}
-    if not record.is_file():
+    had = refuse_another_record(out, wanted)
+    if had is None:
         record.write_text(json.dumps(wanted, indent=2) + "\n")
         return given
-    had = json.loads(record.read_text())
-    # a record written before a setting existed has that setting's default
-    with contextlib.suppress(TypeError, ValueError, KeyError):
-        had["distill_config"] = DistillConfig(**had["distill_config"]).to_dict()
-    if without_stop_rule(had) != without_stop_rule(wanted):
-        raise ValueError(
-            f"{out} holds a run with another configuration ({record}); use a new --out directory"
-        )
     kept = {k: had["distill_config"][k] for k in STOP_RULE}
     if kept == given:
         return given

@@ -58,6 +58,7 @@ from cddm.training.distill import (
     frozen_encode,
     load_round_state,
     make_learner,
+    refuse_another_record,
     round_dir,
     round_inputs,
     round_schedule,
@@ -66,7 +67,6 @@ from cddm.training.distill import (
     trainable_copy,
     trained_card,
     val_metrics,
-    without_stop_rule,
 )
 from cddm.training.state import exclusive
 
@@ -127,7 +127,7 @@ def _round(
     sums = {u: 0.0 for u in students}
     done = {u: 0 for u in students}
     active = set(students)
-    encode = frozen_encode(teacher)
+    encode, conv = frozen_encode(teacher), teacher.config.sampler
     start, before, t0 = 0, 0.0, time.perf_counter()
     carried: dict[str, Any] = {}  # what a later save must keep saying about this round
     names = {_unit_name(u): u for u in students}
@@ -151,7 +151,6 @@ def _round(
     for it in range(start, any_cfg.iterations):
         if not active:
             break
-        conv = teacher.config.sampler
         f, tgts = round_inputs(any_cfg, teacher, train_set, gen, k, conv, device, encode, targets)
         for u in sorted(active):
             tgt, lam = tgts[cfgs[u].target], cfgs[u].lam
@@ -365,19 +364,9 @@ def distill_lambdas(
 
 def _check_together(where: dict[str, Path], records: dict[str, Any], lams: list[float]) -> None:
     """Refuse, before anything is written, a sweep over targets whose directories do not
-    go together: one holding another run (checked without writing, as
-    :func:`cddm.training.distill.check_record` would refuse it), or one without a record
-    beside another's trained rounds (the round they shared would be trained again)."""
-    had = {t: d / "config.json" for t, d in where.items() if (d / "config.json").is_file()}
-    for target, path in had.items():
-        old = json.loads(path.read_text())
-        with contextlib.suppress(TypeError, ValueError, KeyError):
-            old["distill_config"] = DistillConfig(**old["distill_config"]).to_dict()
-        if without_stop_rule(old) != without_stop_rule(records[target]):
-            raise ValueError(
-                f"{where[target]} holds a run with another configuration ({path}); "
-                "use a new --out directory"
-            )
+    go together: one holding another run, or one without a record beside another's
+    trained rounds (the round they shared would be trained again)."""
+    had = {t for t, d in where.items() if refuse_another_record(d, records[t]) is not None}
     trained = [
         p
         for d in where.values()
