@@ -694,6 +694,7 @@ def _resume_round(chain: _Chain, rdir: Path) -> dict[str, Any]:
     chain.gen.set_state(rng["rng"])
     if "global_rng" in rng:  # dropout's generator, as the round left it
         torch.set_rng_state(rng["global_rng"])
+    clear_round_state(rdir)  # a stop between the report and its clearing left it behind
     return done
 
 

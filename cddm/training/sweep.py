@@ -303,8 +303,11 @@ def distill_lambdas(
         unit_logs = {u: logs[target_of(u)] for u in units}
         for n, k in enumerate(round_schedule(teacher_card.steps, cfg.final_steps), start=1):
             dirs = {u: round_dir(lam_dir(where[target_of(u)], lam_of(u)), n, k) for u in units}
+            # the round's mid-round state, shared by the students: under the first target's
+            shared = round_dir(where[targets[0]], n, k)
             if all((d / "report.json").is_file() for d in dirs.values()):  # resume after it
                 _resume(dirs, students, parent, reports, gen, convs, device)
+                clear_round_state(shared)  # a stop after the reports left it behind
                 continue
             path = teachers_from / round_dir(teachers_from, n, k).name / "teacher"
             teacher = frozen_copy(checkpoint.load_checkpoint(path)[0]).to(device)
@@ -316,8 +319,6 @@ def distill_lambdas(
 
                 return score if cfg.val_every is not None else None
 
-            # the round's mid-round state, shared by the students: under the first target's
-            shared = round_dir(where[targets[0]], n, k)
             emas, means = _round(
                 cfgs,
                 teacher,

@@ -33,6 +33,7 @@ from cddm.training.distill import (
     trainable_copy,
 )
 from cddm.training.snapshot import compact_round_state
+from cddm.training.state import STATE_DIR
 from tests.conftest import TINY
 
 
@@ -380,7 +381,11 @@ def test_rounds_publish_and_resume(tmp_path: Path, pretrained, synthetic_windows
     assert card.precision["dropout"] == dropout.impl_for("cpu", "fp32")
     native = fused.encoder_unsupported(teacher.encoder) is None
     assert card.precision["frozen_encoder"] == ("native" if native else "torch")
-    # Running again skips finished rounds (and does not re-publish).
+    # Running again skips finished rounds (and does not re-publish), and drops the
+    # mid-round state that a stop between a round's report and its clearing left behind.
+    stale = tmp_path / "run" / "round01-k4" / STATE_DIR
+    stale.mkdir()
+    (stale / "meta.json").write_text("{}")
     again = distill(
         cfg,
         teacher=teacher,
@@ -394,6 +399,7 @@ def test_rounds_publish_and_resume(tmp_path: Path, pretrained, synthetic_windows
         progress=False,
     )
     assert [r["student_val"] for r in again] == [r["student_val"] for r in reports]
+    assert not stale.exists()
 
 
 def test_pd_and_ablations(tmp_path: Path, pretrained, synthetic_windows) -> None:
@@ -631,10 +637,14 @@ def test_lambda_sweep_trains_one_student_per_lambda_on_shared_targets(
         assert [r["steps"] for r in summary["rounds"]] == [4, 2]
     # different lambdas, different students (the same batches and targets)
     assert any(not torch.equal(finals["0"][k], finals["0.5"][k]) for k in finals["0"])
-    # finished rounds are skipped: a second call reproduces the reports
+    # finished rounds are skipped: a second call reproduces the reports, and drops the
+    # shared mid-round state a stop after a round's reports left behind
     before = (tmp_path / "sw" / "lam0" / "round02-k2" / "report.json").read_text()
+    stale = tmp_path / "sw" / "round02-k2" / STATE_DIR
+    stale.mkdir(parents=True)
     assert main(sweep) == 0
     assert (tmp_path / "sw" / "lam0" / "round02-k2" / "report.json").read_text() == before
+    assert not stale.exists()
     # a sweep needs the teacher chain: a clear error, exit code 2
     assert main([*common, "--out", str(tmp_path / "x"), "--lams", "0,0.5"]) == 2
 
