@@ -543,6 +543,7 @@ def park(
     compact_mb: float = 20.0,
     leave_out: tuple[str, ...] | list[str] = (),
     max_change_mb: float | None = None,
+    hold: tuple[str, ...] | list[str] = (),
 ) -> dict[str, Any]:
     """Copy what a new checkout needs from ``runs`` (``runs/full`` and the queue's done
     markers) into ``dest`` (tracked in git: a new checkout of main is all that is carried
@@ -563,7 +564,13 @@ def park(
     refused where the files written and removed in ``dest`` (:func:`park_change`, against
     what ``dest`` holds now) add up to more (a session's submitted diffs are capped, and
     a park that drops a chain's teachers and adds a snapshot can pass the cap alone);
-    the change is recorded in the manifest as ``change``."""
+    the change is recorded in the manifest as ``change``. ``hold``: runs still training
+    (``<scene>/<run>`` under ``runs/full``) whose parked copy stays as the last park left
+    it, their progress since carried by a later park (one session's park cannot both
+    drop a chain's teachers and add another's); the manifest records each under
+    ``held`` with the park its copy comes from. Refused for a run parked/ does not hold
+    or one with no training state left in ``runs`` (finished: what reads it must find it
+    as it ended)."""
     from cddm.training import snapshot  # torch: only when parking
 
     busy = [lock.parent for lock in sorted(runs.rglob(".lock")) if _held(lock)]
@@ -577,6 +584,12 @@ def park(
         for f in _parked_files(runs)
         if f.parts[0] == "full" or (f.parts[0] == "queue" and f.suffix == ".done")
     ]
+    previous = None
+    if (dest / "MANIFEST.json").is_file():
+        previous = json.loads((dest / "MANIFEST.json").read_text())
+    held = _runs_to_hold(files, previous, hold)
+    held_files, held_entries = _parked_copies(previous, held)
+    files = [f for f in files if not any(f.is_relative_to(o) for o in held)]
     unread = [f for f in files if f.parts[0] == "full" and _matches(f, leave_out)]
     files = [f for f in files if f not in set(unread)]
     snapshots, compacted, records = [], [], {}
@@ -609,6 +622,9 @@ def park(
             snapshot.save_snapshot(runs / owner, tmp / "snapshots" / owner)
         for owner in compacted:
             snapshot.compact_round_state(runs / owner, tmp / "runs" / owner)
+        for name in held_files:
+            (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(dest / name, tmp / name)
         parked = sorted(p for p in tmp.rglob("*") if p.is_file())
         total = sum(p.stat().st_size for p in parked)
         if total > max_mb * 1e6:
@@ -620,8 +636,12 @@ def park(
             raise ValueError(f"{total / 1e6:.0f} MB to park is above --max-mb {max_mb:g} ({big})")
         manifest: dict[str, Any] = {
             "parked": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "snapshots": [f"runs/{o.as_posix()}" for o in snapshots],
-            "compacted": [f"runs/{o.as_posix()}" for o in compacted],
+            "snapshots": sorted(
+                [f"runs/{o.as_posix()}" for o in snapshots] + held_entries["snapshots"]
+            ),
+            "compacted": sorted(
+                [f"runs/{o.as_posix()}" for o in compacted] + held_entries["compacted"]
+            ),
             "left_out": {
                 "patterns": sorted(set(leave_out)),
                 "files": len(unread),
@@ -632,9 +652,8 @@ def park(
                 for p in parked
             },
         }
-        previous = None
-        if (dest / "MANIFEST.json").is_file():
-            previous = json.loads((dest / "MANIFEST.json").read_text())
+        if held:
+            manifest["held"] = {o.relative_to("full").as_posix(): t for o, t in held.items()}
         change = park_change(previous, manifest)
         moved = (change["written"] + change["removed"]) / 1e6
         if max_change_mb is not None and moved > max_change_mb:
@@ -651,6 +670,53 @@ def park(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return manifest
+
+
+def _runs_to_hold(
+    files: list[Path], previous: dict[str, Any] | None, hold: tuple[str, ...] | list[str]
+) -> dict[Path, str]:
+    """Each run of ``hold`` (``<scene>/<run>``) as ``full/<scene>/<run>``, with the time of
+    the park its parked copy comes from; refused by name where there is no parked copy or
+    the run holds no training state (it is finished, or not there)."""
+    out: dict[Path, str] = {}
+    for name in hold:
+        owner = Path("full") / name
+        if len(Path(name).parts) != 2:
+            raise ValueError(f"--hold {name}: give a run as <scene>/<run> under runs/full")
+        prefix = f"runs/{owner.as_posix()}"
+        kept = (previous or {}).get("files", {})
+        snaps = (previous or {}).get("snapshots", [])
+        if not any(n.startswith(prefix + "/") for n in kept) and prefix not in snaps:
+            raise ValueError(f"--hold {name}: parked/ holds no copy of runs/{owner} to keep")
+        in_state = (f for f in files if set(f.parts[:-1]) & set(_STATE_DIRS))
+        if not any(f.is_relative_to(owner) for f in in_state):
+            raise ValueError(
+                f"--hold {name}: runs/{owner} holds no training state (finished, or not "
+                "there): park it as it is"
+            )
+        assert previous is not None
+        out[owner] = previous.get("held", {}).get(name, previous["parked"])
+    return out
+
+
+def _parked_copies(
+    previous: dict[str, Any] | None, held: dict[Path, str]
+) -> tuple[list[str], dict[str, list[str]]]:
+    """The parked files of the held runs, and their snapshot and compacted entries."""
+    if not held or previous is None:
+        return [], {"snapshots": [], "compacted": []}
+    prefixes = [f"runs/{o.as_posix()}" for o in held]
+    snaps = [s for s in previous.get("snapshots", []) if s in prefixes]
+    under = [f"snapshots/{Path(s).relative_to('runs').as_posix()}/" for s in snaps]
+    names = [
+        n
+        for n in previous["files"]
+        if any(n.startswith(p + "/") for p in prefixes) or any(n.startswith(u) for u in under)
+    ]
+    compacted = [
+        c for c in previous.get("compacted", []) if any(c.startswith(p + "/") for p in prefixes)
+    ]
+    return names, {"snapshots": snaps, "compacted": compacted}
 
 
 def _walk(root: Path, name: str) -> list[Path]:
@@ -990,6 +1056,13 @@ def main(argv: list[str] | None = None) -> int:
         "(default 120; a session's submitted diffs are capped, removals count too; it "
         "measures this park against the parked/ on disk, so parks within one session add up)",
     )
+    ap.add_argument(
+        "--hold",
+        default="",
+        help="with --park: runs still training (<scene>/<run>, comma-separated) whose "
+        "parked copy is kept as it is, their progress left to a later park (to keep one "
+        "session's change under the cap)",
+    )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument(
         "--stop", action="store_true", help="stop the queue and its jobs (end of a session)"
@@ -997,6 +1070,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.live and not args.park:
         ap.error("--live goes with --park")
+    if args.hold and not args.park:
+        ap.error("--hold goes with --park")
+    hold = [h for h in args.hold.split(",") if h]
     if args.stop:
         print(f"stopped {', '.join(stop()) or 'nothing'}")
         return 0
@@ -1012,11 +1088,21 @@ def main(argv: list[str] | None = None) -> int:
             for name, how in stage_live(ROOT / "runs", stage, args.wait).items():
                 print(f"{name}: {how}", flush=True)
             manifest = park(
-                stage, PARKED, args.max_mb, leave_out=unread, max_change_mb=args.max_change_mb
+                stage,
+                PARKED,
+                args.max_mb,
+                leave_out=unread,
+                max_change_mb=args.max_change_mb,
+                hold=hold,
             )
     elif args.park:
         manifest = park(
-            ROOT / "runs", PARKED, args.max_mb, leave_out=unread, max_change_mb=args.max_change_mb
+            ROOT / "runs",
+            PARKED,
+            args.max_mb,
+            leave_out=unread,
+            max_change_mb=args.max_change_mb,
+            hold=hold,
         )
     if args.park:
         total = sum(f["bytes"] for f in manifest["files"].values())
@@ -1026,6 +1112,8 @@ def main(argv: list[str] | None = None) -> int:
             f"changed in parked/: {change['written'] / 1e6:.1f} MB written, "
             f"{change['removed'] / 1e6:.1f} MB removed"
         )
+        for owner, when in manifest.get("held", {}).items():
+            print(f"held runs/full/{owner} as parked at {when}")
         if manifest["left_out"]["files"]:
             out = manifest["left_out"]
             mb = out["bytes"] / 1e6

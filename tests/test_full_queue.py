@@ -460,6 +460,11 @@ def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) ->
     assert manifest["compacted"] == ["runs/full/eth/cpd-exact/round1-k64"]
     assert not any(name.startswith("runs/full/eth/teacher") for name in manifest["files"])
     assert "runs/full/eth/cpd-exact/log.jsonl" in manifest["files"]
+    # held, the snapshot and the compacted round stay as they were parked, listed as such
+    held = queue.park(runs, parked, max_mb=10, compact_mb=0, hold=["eth/teacher", "eth/cpd-exact"])
+    assert held["files"] == manifest["files"] and held["change"]["written"] == 0
+    assert held["snapshots"] == manifest["snapshots"]
+    assert held["compacted"] == manifest["compacted"]
     fresh = tmp_path / "fresh"
     assert queue.unpark(parked, fresh) == [
         Path("runs/full/eth/cpd-exact"), Path("runs/full/eth/teacher")
@@ -696,6 +701,65 @@ def test_park_counts_what_it_writes_and_removes_and_refuses_above_the_cap(
     assert (parked / "MANIFEST.json").read_text() == before  # refused: parked/ untouched
     again = queue.park(runs, parked, max_mb=10, leave_out=unread, max_change_mb=1)
     assert again["change"] == {"written": 1000, "removed": 600_000}
+
+
+def test_a_held_run_keeps_its_parked_copy_and_a_new_checkout_goes_on_from_it(
+    queue, tmp_path: Path
+) -> None:
+    """--hold keeps a run still training as the last park left it, so that one session's
+    park can drop a chain's teachers without also carrying another run's progress."""
+    runs, parked = tmp_path / "runs", tmp_path / "parked"
+    meta = {"learner": {}, "train_config": {"epochs": 9}}
+    _write_tree(
+        runs,
+        {
+            "full/all/teacher/state/state.json": json.dumps({"epoch": 1, **meta}).encode(),
+            "full/all/teacher/state/state.safetensors": b"1" * 1000,
+            "full/all/teacher/log.jsonl": b"epoch 1\n",
+            "full/eth/student/best/weights.safetensors": b"s" * 100,
+        },
+    )
+    first = queue.park(runs, parked, max_mb=10)
+    # both runs go on: the teacher two epochs further, the student retrained
+    _write_tree(
+        runs,
+        {
+            "full/all/teacher/state/state.json": json.dumps({"epoch": 3, **meta}).encode(),
+            "full/all/teacher/state/state.safetensors": b"3" * 1000,
+            "full/all/teacher/log.jsonl": b"epoch 1\nepoch 2\nepoch 3\n",
+            "full/all/teacher/new.json": b"{}",
+            "full/eth/student/best/weights.safetensors": b"S" * 100,
+        },
+    )
+    kept = queue.park(runs, parked, max_mb=10, hold=["all/teacher"])
+    assert kept["held"] == {"all/teacher": first["parked"]}
+    assert kept["change"] == {"written": 100, "removed": 0}  # the student only
+    held = {n: f for n, f in kept["files"].items() if n.startswith("runs/full/all/")}
+    assert held == {n: f for n, f in first["files"].items() if n.startswith("runs/full/all/")}
+    # a new checkout goes on from the held copy (epoch 1), with the student as it is now
+    fresh = tmp_path / "fresh"
+    queue.unpark(parked, fresh)
+    teacher = fresh / "runs/full/all/teacher"
+    assert json.loads((teacher / "state/state.json").read_text())["epoch"] == 1
+    assert not (teacher / "new.json").exists()
+    student = fresh / "runs/full/eth/student/best/weights.safetensors"
+    assert student.read_bytes() == b"S" * 100
+    # held again: the copy still dates from the first park
+    again = queue.park(runs, parked, max_mb=10, hold=["all/teacher"])
+    assert again["held"] == {"all/teacher": first["parked"]}
+    # refused by name: a run parked/ has no copy of, one finished, a path that is no run
+    with pytest.raises(ValueError, match="--hold eth/pd-exact: parked/ holds no copy"):
+        queue.park(runs, parked, max_mb=10, hold=["eth/pd-exact"])
+    with pytest.raises(ValueError, match=r"--hold eth/student: .* holds no training state"):
+        queue.park(runs, parked, max_mb=10, hold=["eth/student"])
+    with pytest.raises(ValueError, match="--hold all: give a run as <scene>/<run>"):
+        queue.park(runs, parked, max_mb=10, hold=["all"])
+    # without --hold the run's progress is parked
+    last = queue.park(runs, parked, max_mb=10)
+    assert "held" not in last
+    assert last["change"]["written"] == 1000 + len(b"{}") + 24 + len(
+        json.dumps({"epoch": 3, **meta})
+    )
 
 
 def test_park_leaves_out_the_vehicles_frees_without_their_data_root(
