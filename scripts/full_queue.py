@@ -69,6 +69,9 @@ class Job:
     # chain itself, its scene's lambda sweep and the spread diagnostic after them; a
     # shipped chain's only by its ship job.
     frees: tuple[str, ...] = ()
+    # the directory of runs/full it writes ("": several, or none): --park --hold keeps a
+    # held scene's done markers with its runs
+    scene: str = ""
 
 
 # a benchmark CPD chain's round teachers (scripts/run_val_sweep.sh's chain)
@@ -105,7 +108,7 @@ def spread_job(scene: str, frees_teachers: bool = True) -> Job:
     cmd = [".venv/bin/python", "scripts/sample_spread.py", "--layout", "full", "--scene", scene]
     after = (f"sweep-{scene}", f"pd-{scene}")
     frees = (f"{scene}/{CHAIN_TEACHERS}",) if frees_teachers else ()
-    return Job(f"spread-{scene}", [*cmd, "--max-windows", "256"], {}, after, frees)
+    return Job(f"spread-{scene}", [*cmd, "--max-windows", "256"], {}, after, frees, scene)
 
 
 # the scene of the paper's Tables IV-VI (scripts/run_full_extras.sh), and the widths of
@@ -135,7 +138,7 @@ def extras_jobs(scenes: tuple[str, ...]) -> list[Job]:
             "--hidden", str(h), "--encoder-from", f"{run}/teacher/best",
             "--out", f"{run}/student-h{h}", "--no-progress",
         ]  # fmt: skip
-        out.append(Job(f"pretrain-{s}-h{h}", cmd, {}, (f"pretrain-{s}",)))
+        out.append(Job(f"pretrain-{s}-h{h}", cmd, {}, (f"pretrain-{s}",), scene=s))
     after = (
         *(f"pretrain-{s}-h{h}" for h in EXTRAS_HIDDENS),
         f"spread-{s}",
@@ -143,7 +146,7 @@ def extras_jobs(scenes: tuple[str, ...]) -> list[Job]:
     )
     frees = (f"{s}/{CHAIN_TEACHERS}", f"{s}/cpd-h*/round*/student/*")
     env = {"SCENE": s, "HIDDENS": " ".join(map(str, EXTRAS_HIDDENS))}
-    out.append(Job(f"extras-{s}", ["scripts/run_full_extras.sh"], env, after, frees))
+    out.append(Job(f"extras-{s}", ["scripts/run_full_extras.sh"], env, after, frees, s))
     return out
 
 
@@ -151,7 +154,7 @@ def paired_job(scene: str) -> Job:
     """``scripts/paired_val.py`` once a scene's PD chain and CPD sweep are done: the sweep's
     configurations, PD and DDIM against the val choice, paired (minutes on one thread)."""
     cmd = [".venv/bin/python", "scripts/paired_val.py", "--scene", scene]
-    return Job(f"paired-{scene}", cmd, {}, (f"sweep-{scene}", f"pd-{scene}"))
+    return Job(f"paired-{scene}", cmd, {}, (f"sweep-{scene}", f"pd-{scene}"), scene=scene)
 
 
 def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list[Job]:
@@ -159,7 +162,8 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     ``nuscenes``: the vehicles' chain too (None: where CDDM_NUSCENES_ROOT is set)."""
     out: list[Job] = []
     for scene in (*scenes, "all"):
-        out.append(Job(f"pretrain-{scene}", ["scripts/run_full_cpu.sh"], {"SCENE": scene}))
+        run = ["scripts/run_full_cpu.sh"]
+        out.append(Job(f"pretrain-{scene}", run, {"SCENE": scene}, scene=scene))
         pd = [
             ".venv/bin/cddm", "distill", "--scene", scene, "--preset", "full", "--no-progress",
             "--teacher", f"runs/full/{scene}/student/best", "--method", "pd", "--lam", "0",
@@ -169,8 +173,9 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
             # the sweep (the CPD chain, then a student per target x lambda) before PD: it is
             # the longer, so one free slot starts it first
             sweep = ["scripts/run_val_sweep.sh"]
-            out.append(Job(f"sweep-{scene}", sweep, {"SCENES": scene}, (f"pretrain-{scene}",)))
-            out.append(Job(f"pd-{scene}", pd, {}, (f"pretrain-{scene}",)))
+            after = (f"pretrain-{scene}",)
+            out.append(Job(f"sweep-{scene}", sweep, {"SCENES": scene}, after, scene=scene))
+            out.append(Job(f"pd-{scene}", pd, {}, after, scene=scene))
             # ETH's chain teachers are read by the extras (Tables IV-VI), which free them;
             # whatever the scene list (a park with fewer scenes must not drop them)
             out.append(spread_job(scene, frees_teachers=scene != EXTRAS_SCENE))
@@ -179,23 +184,31 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     # so its chain needs nothing of the pedestrians' and can finish a benchmark sooner
     if nuscenes or (nuscenes is None and os.environ.get("CDDM_NUSCENES_ROOT")):
         ns = ["scripts/run_nuscenes_full.sh"]
-        out.append(Job("pretrain-nuscenes", ns, {"STAGE": "pretrain"}))
-        out.append(Job("sweep-nuscenes", ns, {"STAGE": "sweep"}, ("pretrain-nuscenes",)))
-        out.append(Job("pd-nuscenes", ns, {"STAGE": "pd"}, ("pretrain-nuscenes",)))
-        out.append(Job("test-nuscenes", ns, {"STAGE": "test"}, ("pd-nuscenes", "sweep-nuscenes")))
+
+        def stage(
+            name: str, env: str, after: tuple[str, ...] = (), frees: tuple[str, ...] = (),
+            scene: str = "nuscenes",
+        ) -> Job:  # fmt: skip
+            return Job(name, ns, {"STAGE": env}, after, frees, scene)
+
+        out.append(stage("pretrain-nuscenes", "pretrain"))
+        out.append(stage("sweep-nuscenes", "sweep", ("pretrain-nuscenes",)))
+        out.append(stage("pd-nuscenes", "pd", ("pretrain-nuscenes",)))
+        out.append(stage("test-nuscenes", "test", ("pd-nuscenes", "sweep-nuscenes")))
         # the served vehicle model: trained on train + val beside the benchmark's stages
         # (a teacher's hours off the chain's critical path), then distilled with the
         # configuration chosen on val, once the sweep is done: it needs nothing of the
         # test stage (hours of the H=256 teacher at 128 steps), so it does not wait for it
-        out.append(Job("pretrain-vehicle", ns, {"STAGE": "trainval"}))
+        out.append(stage("pretrain-vehicle", "trainval", scene="nuscenes-trainval"))
         ship_after = ("sweep-nuscenes", "pretrain-vehicle")
-        out.append(Job("ship-vehicle", ns, {"STAGE": "ship"}, ship_after, shipped("vehicle")))
+        trainval = "nuscenes-trainval"
+        out.append(stage("ship-vehicle", "ship", ship_after, shipped("vehicle"), trainval))
         # DDIM at the PD chain's other K, for the steps figure (minutes, so before the
         # hours below; after the test stage: the K it scores in ddim.json are not redone)
         ddim_after = ("pd-nuscenes", "test-nuscenes")
-        out.append(Job("ddim-steps-nuscenes", ns, {"STAGE": "ddim-steps"}, ddim_after))
+        out.append(stage("ddim-steps-nuscenes", "ddim-steps", ddim_after))
         # the teacher on the whole test split (hours), after the served model's jobs
-        whole = Job("teacher-all-nuscenes", ns, {"STAGE": "teacher-all"}, ("test-nuscenes",))
+        whole = stage("teacher-all-nuscenes", "teacher-all", ("test-nuscenes",))
         out.append(whole)
         # the val diagnostics last (below ETH's pretraining): the spread job frees the CPD
         # chain's round teachers (about 130 MB of parked/), and the park that drops them
@@ -215,12 +228,13 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes
     if tuple(scenes) == SCENES:
-        after = tuple(f"{k}-{s}" for s in scenes for k in ("sweep", "pd"))
-        out.append(Job("test", ["scripts/run_full_test.sh"], {}, after))
+        every = tuple(f"{k}-{s}" for s in scenes for k in ("sweep", "pd"))
+        out.append(Job("test", ["scripts/run_full_test.sh"], {}, every))
         # and the shipped pedestrian model rebuilt from `all` with that configuration
         sweeps = tuple(f"sweep-{s}" for s in scenes)
         ship = ["scripts/ship_full_registry.sh"]
-        out.append(Job("ship-all", ship, {}, ("pretrain-all", *sweeps), shipped("pedestrian")))
+        ship_all: tuple[str, ...] = ("pretrain-all", *sweeps)
+        out.append(Job("ship-all", ship, {}, ship_all, shipped("pedestrian"), "all"))
         # Tables IV-VI on ETH: its other widths' pretraining beside ETH's chain, the rest
         # once the five-scene choice is made (the driver applies the rule itself; the
         # report takes their H=16, N=20 rows from the test job)
@@ -544,6 +558,7 @@ def park(
     leave_out: tuple[str, ...] | list[str] = (),
     max_change_mb: float | None = None,
     hold: tuple[str, ...] | list[str] = (),
+    pipeline: list[Job] | None = None,
 ) -> dict[str, Any]:
     """Copy what a new checkout needs from ``runs`` (``runs/full`` and the queue's done
     markers) into ``dest`` (tracked in git: a new checkout of main is all that is carried
@@ -564,13 +579,13 @@ def park(
     refused where the files written and removed in ``dest`` (:func:`park_change`, against
     what ``dest`` holds now) add up to more (a session's submitted diffs are capped, and
     a park that drops a chain's teachers and adds a snapshot can pass the cap alone);
-    the change is recorded in the manifest as ``change``. ``hold``: runs still training
-    (``<scene>/<run>`` under ``runs/full``) whose parked copy stays as the last park left
-    it, their progress since carried by a later park (one session's park cannot both
-    drop a chain's teachers and add another's); the manifest records each under
-    ``held`` with the park its copy comes from. Refused for a run parked/ does not hold
-    or one with no training state left in ``runs`` (finished: what reads it must find it
-    as it ended)."""
+    the change is recorded in the manifest as ``change``. ``hold``: scenes (directories
+    of ``runs/full``) parked as the last park left them, their runs and their jobs' done
+    markers (:func:`scene_of`) alike, their progress since carried by a later park: one
+    session's park cannot both drop a chain's teachers and add another's. The manifest
+    records each under ``held`` with the park its copy comes from. Refused where a job
+    of another scene that reads a held scene's work (by ``pipeline``'s dependencies) is
+    done since that park: its outputs would be parked beside older inputs."""
     from cddm.training import snapshot  # torch: only when parking
 
     busy = [lock.parent for lock in sorted(runs.rglob(".lock")) if _held(lock)]
@@ -587,9 +602,10 @@ def park(
     previous = None
     if (dest / "MANIFEST.json").is_file():
         previous = json.loads((dest / "MANIFEST.json").read_text())
-    held = _runs_to_hold(files, previous, hold)
-    held_files, held_entries = _parked_copies(previous, held)
-    files = [f for f in files if not any(f.is_relative_to(o) for o in held)]
+    scene_of = {j.name: j.scene for j in pipeline or []}
+    held = _scenes_to_hold(runs, previous, hold, pipeline or [])
+    held_files, held_entries = _parked_copies(previous, held, scene_of)
+    files = [f for f in files if _scene_part(f, scene_of) not in held]
     unread = [f for f in files if f.parts[0] == "full" and _matches(f, leave_out)]
     files = [f for f in files if f not in set(unread)]
     snapshots, compacted, records = [], [], {}
@@ -653,7 +669,7 @@ def park(
             },
         }
         if held:
-            manifest["held"] = {o.relative_to("full").as_posix(): t for o, t in held.items()}
+            manifest["held"] = held
         change = park_change(previous, manifest)
         moved = (change["written"] + change["removed"]) / 1e6
         if max_change_mb is not None and moved > max_change_mb:
@@ -672,50 +688,77 @@ def park(
     return manifest
 
 
-def _runs_to_hold(
-    files: list[Path], previous: dict[str, Any] | None, hold: tuple[str, ...] | list[str]
-) -> dict[Path, str]:
-    """Each run of ``hold`` (``<scene>/<run>``) as ``full/<scene>/<run>``, with the time of
-    the park its parked copy comes from; refused by name where there is no parked copy or
-    the run holds no training state (it is finished, or not there)."""
-    out: dict[Path, str] = {}
-    for name in hold:
-        owner = Path("full") / name
-        if len(Path(name).parts) != 2:
-            raise ValueError(f"--hold {name}: give a run as <scene>/<run> under runs/full")
-        prefix = f"runs/{owner.as_posix()}"
-        kept = (previous or {}).get("files", {})
-        snaps = (previous or {}).get("snapshots", [])
-        if not any(n.startswith(prefix + "/") for n in kept) and prefix not in snaps:
-            raise ValueError(f"--hold {name}: parked/ holds no copy of runs/{owner} to keep")
-        in_state = (f for f in files if set(f.parts[:-1]) & set(_STATE_DIRS))
-        if not any(f.is_relative_to(owner) for f in in_state):
+def _scene_part(rel: Path, scene_of: dict[str, str]) -> str:
+    """The scene of a parked path: ``full/<scene>/...``, or the queue's done marker of a
+    job of ``scene_of`` (job name -> its ``Job.scene``); "" for anything else."""
+    if rel.parts[0] == "full" and len(rel.parts) > 2:
+        return rel.parts[1]
+    if rel.parts[0] == "queue" and rel.suffix == ".done":
+        return scene_of.get(rel.stem, "")
+    return ""
+
+
+def _scenes_to_hold(
+    runs: Path,
+    previous: dict[str, Any] | None,
+    hold: tuple[str, ...] | list[str],
+    pipeline: list[Job],
+) -> dict[str, str]:
+    """Each scene of ``hold`` with the time of the park its parked copy comes from;
+    refused by name where nothing was parked before, where the scene is not one of
+    ``runs/full``, or where a done job of another scene reads a held scene's jobs (by
+    ``pipeline``) and was not done at that park."""
+    if not hold:
+        return {}
+    if previous is None:
+        raise ValueError(f"--hold {','.join(hold)}: nothing parked to keep")
+    out: dict[str, str] = {}
+    for scene in hold:
+        if "/" in scene or not (runs / "full" / scene).is_dir():
+            raise ValueError(f"--hold {scene}: not a scene of runs/full")
+        out[scene] = previous.get("held", {}).get(scene, previous["parked"])
+    by_name = {j.name: j for j in pipeline}
+
+    def reads_held(name: str, seen: frozenset[str] = frozenset()) -> bool:
+        job = by_name.get(name)
+        if job is None or name in seen:
+            return False
+        return any(
+            by_name[a].scene in out or reads_held(a, seen | {name})
+            for a in job.after
+            if a in by_name
+        )
+
+    was_done = {n for n in previous["files"] if n.startswith("runs/queue/")}
+    for marker in sorted((runs / "queue").glob("*.done")):
+        name = marker.stem
+        if name not in by_name or by_name[name].scene in out:
+            continue
+        if f"runs/queue/{marker.name}" in was_done:
+            continue
+        if reads_held(name):
             raise ValueError(
-                f"--hold {name}: runs/{owner} holds no training state (finished, or not "
-                "there): park it as it is"
+                f"--hold {','.join(hold)}: {name} is done since the park held and reads the "
+                "held scenes' work: park them as they are"
             )
-        assert previous is not None
-        out[owner] = previous.get("held", {}).get(name, previous["parked"])
     return out
 
 
 def _parked_copies(
-    previous: dict[str, Any] | None, held: dict[Path, str]
+    previous: dict[str, Any] | None, held: dict[str, str], scene_of: dict[str, str]
 ) -> tuple[list[str], dict[str, list[str]]]:
-    """The parked files of the held runs, and their snapshot and compacted entries."""
+    """The parked files of the held scenes (their runs, snapshots and done markers) and
+    their snapshot and compacted entries."""
     if not held or previous is None:
         return [], {"snapshots": [], "compacted": []}
-    prefixes = [f"runs/{o.as_posix()}" for o in held]
-    snaps = [s for s in previous.get("snapshots", []) if s in prefixes]
-    under = [f"snapshots/{Path(s).relative_to('runs').as_posix()}/" for s in snaps]
-    names = [
-        n
-        for n in previous["files"]
-        if any(n.startswith(p + "/") for p in prefixes) or any(n.startswith(u) for u in under)
-    ]
-    compacted = [
-        c for c in previous.get("compacted", []) if any(c.startswith(p + "/") for p in prefixes)
-    ]
+
+    def is_held(name: str) -> bool:  # runs/..., or snapshots/full/<scene>/...
+        rel = Path(name)
+        return _scene_part(Path(*rel.parts[1:]), scene_of) in held
+
+    names = [n for n in previous["files"] if is_held(n)]
+    snaps = [x for x in previous.get("snapshots", []) if is_held(x)]
+    compacted = [x for x in previous.get("compacted", []) if is_held(x)]
     return names, {"snapshots": snaps, "compacted": compacted}
 
 
@@ -1059,9 +1102,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--hold",
         default="",
-        help="with --park: runs still training (<scene>/<run>, comma-separated) whose "
-        "parked copy is kept as it is, their progress left to a later park (to keep one "
-        "session's change under the cap)",
+        help="with --park: scenes of runs/full (comma-separated) whose parked copy is kept "
+        "as it is, runs and done markers, their progress left to a later park (to keep "
+        "one session's change under the cap)",
     )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument(
@@ -1080,6 +1123,7 @@ def main(argv: list[str] | None = None) -> int:
     # files under runs/full that no job still to run reads (their jobs are done)
     scenes = tuple(s for s in args.scenes.split(",") if s)
     unread = park_leave_out(scenes, QUEUE) if args.park else []
+    park_pipeline = jobs(scenes, nuscenes=True)  # the whole pipeline's dependencies
     if args.park and args.live:
         # SIGTERM ends this through its finally blocks: no run is left paused
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
@@ -1094,6 +1138,7 @@ def main(argv: list[str] | None = None) -> int:
                 leave_out=unread,
                 max_change_mb=args.max_change_mb,
                 hold=hold,
+                pipeline=park_pipeline,
             )
     elif args.park:
         manifest = park(
@@ -1103,6 +1148,7 @@ def main(argv: list[str] | None = None) -> int:
             leave_out=unread,
             max_change_mb=args.max_change_mb,
             hold=hold,
+            pipeline=park_pipeline,
         )
     if args.park:
         total = sum(f["bytes"] for f in manifest["files"].values())
@@ -1113,7 +1159,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{change['removed'] / 1e6:.1f} MB removed"
         )
         for owner, when in manifest.get("held", {}).items():
-            print(f"held runs/full/{owner} as parked at {when}")
+            print(f"held runs/full/{owner} (its runs and done markers) as parked at {when}")
         if manifest["left_out"]["files"]:
             out = manifest["left_out"]
             mb = out["bytes"] / 1e6

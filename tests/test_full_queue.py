@@ -461,7 +461,7 @@ def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) ->
     assert not any(name.startswith("runs/full/eth/teacher") for name in manifest["files"])
     assert "runs/full/eth/cpd-exact/log.jsonl" in manifest["files"]
     # held, the snapshot and the compacted round stay as they were parked, listed as such
-    held = queue.park(runs, parked, max_mb=10, compact_mb=0, hold=["eth/teacher", "eth/cpd-exact"])
+    held = queue.park(runs, parked, max_mb=10, compact_mb=0, hold=["eth"])
     assert held["files"] == manifest["files"] and held["change"]["written"] == 0
     assert held["snapshots"] == manifest["snapshots"]
     assert held["compacted"] == manifest["compacted"]
@@ -703,63 +703,65 @@ def test_park_counts_what_it_writes_and_removes_and_refuses_above_the_cap(
     assert again["change"] == {"written": 1000, "removed": 600_000}
 
 
-def test_a_held_run_keeps_its_parked_copy_and_a_new_checkout_goes_on_from_it(
+def test_a_held_scene_keeps_its_parked_copy_and_a_new_checkout_goes_on_from_it(
     queue, tmp_path: Path
 ) -> None:
-    """--hold keeps a run still training as the last park left it, so that one session's
-    park can drop a chain's teachers without also carrying another run's progress."""
+    """--hold keeps scenes (their runs and their jobs' done markers) as the last park left
+    them, so that one session's park can drop a chain's teachers without also carrying
+    another scene's progress; never where a done job of another scene reads them."""
     runs, parked = tmp_path / "runs", tmp_path / "parked"
+    pipeline = queue.jobs(nuscenes=False)
     meta = {"learner": {}, "train_config": {"epochs": 9}}
     _write_tree(
         runs,
         {
             "full/all/teacher/state/state.json": json.dumps({"epoch": 1, **meta}).encode(),
             "full/all/teacher/state/state.safetensors": b"1" * 1000,
-            "full/all/teacher/log.jsonl": b"epoch 1\n",
             "full/eth/student/best/weights.safetensors": b"s" * 100,
+            "queue/pretrain-eth.done": b"",
         },
     )
+    with pytest.raises(ValueError, match="--hold all: nothing parked to keep"):
+        queue.park(runs, parked, max_mb=10, hold=["all"], pipeline=pipeline)
     first = queue.park(runs, parked, max_mb=10)
-    # both runs go on: the teacher two epochs further, the student retrained
+    # both scenes go on: the teacher two epochs further, ETH's PD chain done
     _write_tree(
         runs,
         {
             "full/all/teacher/state/state.json": json.dumps({"epoch": 3, **meta}).encode(),
             "full/all/teacher/state/state.safetensors": b"3" * 1000,
-            "full/all/teacher/log.jsonl": b"epoch 1\nepoch 2\nepoch 3\n",
             "full/all/teacher/new.json": b"{}",
-            "full/eth/student/best/weights.safetensors": b"S" * 100,
+            "full/eth/pd-exact/round01-k64/student/weights.safetensors": b"p" * 100,
+            "queue/pd-eth.done": b"",
         },
     )
-    kept = queue.park(runs, parked, max_mb=10, hold=["all/teacher"])
-    assert kept["held"] == {"all/teacher": first["parked"]}
-    assert kept["change"] == {"written": 100, "removed": 0}  # the student only
-    held = {n: f for n, f in kept["files"].items() if n.startswith("runs/full/all/")}
-    assert held == {n: f for n, f in first["files"].items() if n.startswith("runs/full/all/")}
-    # a new checkout goes on from the held copy (epoch 1), with the student as it is now
+    kept = queue.park(runs, parked, max_mb=10, hold=["eth", "all"], pipeline=pipeline)
+    assert kept["held"] == {"eth": first["parked"], "all": first["parked"]}
+    assert kept["files"] == first["files"]  # PD's run and its marker wait with ETH
+    assert kept["change"] == {"written": 0, "removed": 0}
+    again = queue.park(runs, parked, max_mb=10, hold=["all"], pipeline=pipeline)
+    assert again["held"] == {"all": first["parked"]}  # the copy's time, not the last park's
+    assert {"runs/queue/pd-eth.done"} < set(again["files"])
+    assert again["change"]["written"] == 100
+    # a new checkout goes on from the held copy of `all` (epoch 1), and ETH's as it is
     fresh = tmp_path / "fresh"
     queue.unpark(parked, fresh)
     teacher = fresh / "runs/full/all/teacher"
     assert json.loads((teacher / "state/state.json").read_text())["epoch"] == 1
     assert not (teacher / "new.json").exists()
-    student = fresh / "runs/full/eth/student/best/weights.safetensors"
-    assert student.read_bytes() == b"S" * 100
-    # held again: the copy still dates from the first park
-    again = queue.park(runs, parked, max_mb=10, hold=["all/teacher"])
-    assert again["held"] == {"all/teacher": first["parked"]}
-    # refused by name: a run parked/ has no copy of, one finished, a path that is no run
-    with pytest.raises(ValueError, match="--hold eth/pd-exact: parked/ holds no copy"):
-        queue.park(runs, parked, max_mb=10, hold=["eth/pd-exact"])
-    with pytest.raises(ValueError, match=r"--hold eth/student: .* holds no training state"):
-        queue.park(runs, parked, max_mb=10, hold=["eth/student"])
-    with pytest.raises(ValueError, match="--hold all: give a run as <scene>/<run>"):
-        queue.park(runs, parked, max_mb=10, hold=["all"])
-    # without --hold the run's progress is parked
+    done = sorted(p.name for p in (fresh / "runs/queue").glob("*.done"))
+    assert done == ["pd-eth.done", "pretrain-eth.done"]
+    # refused: a scene that is not there; a held scene read by a done job of another
+    with pytest.raises(ValueError, match="--hold hotel: not a scene of runs/full"):
+        queue.park(runs, parked, max_mb=10, hold=["hotel"], pipeline=pipeline)
+    (runs / "queue/test.done").write_bytes(b"")  # test reads every scene's sweep and PD
+    with pytest.raises(ValueError, match="test is done since the park held"):
+        queue.park(runs, parked, max_mb=10, hold=["eth"], pipeline=pipeline)
+    (runs / "queue/test.done").unlink()
+    # without --hold every scene's progress is parked
     last = queue.park(runs, parked, max_mb=10)
     assert "held" not in last
-    assert last["change"]["written"] == 1000 + len(b"{}") + 24 + len(
-        json.dumps({"epoch": 3, **meta})
-    )
+    assert {"runs/queue/pd-eth.done", "runs/full/all/teacher/new.json"} <= set(last["files"])
 
 
 def test_park_leaves_out_the_vehicles_frees_without_their_data_root(
