@@ -26,6 +26,7 @@ from cddm.data.windows import WindowSet, load_windows
 from cddm.eval.metrics import best_of_n
 from cddm.eval.paired import PAIRED_METRICS, save_window_errors
 from cddm.eval.progress import Partial, Progress, card_digest, fingerprint, windows_digest
+from cddm.model import fused
 from cddm.model.trajectory import TrajectoryModel, feature_args
 from cddm.store import checkpoint
 
@@ -75,6 +76,34 @@ def autocast(precision: str, device: torch.device | str = "cpu") -> torch.autoca
     return torch.autocast(kind, dtype=torch.bfloat16, enabled=resolved == "bf16")
 
 
+EVAL_SAMPLERS: Final = ("auto", "fused", "torch")
+
+
+def eval_sampler(model: TrajectoryModel, precision: str = "fp32", sampler: str = "auto") -> str:
+    """The sampler an evaluation of ``model`` runs: ``"fused"`` (the native K-step loop
+    of :class:`cddm.model.fused.FusedPlan`, the served path) or ``"torch"``
+    (``TrajectoryModel.sample``). ``"auto"``: fused on the CPU in fp32 where the native
+    module supports the model, else torch. Both compute the same samples from the same
+    noise, to ~1e-6 m in positions (``tests/eval``); fused was 1.7-4.5x faster
+    (H = 256 to 16, 2 threads shared, one thread each), which is most of a distillation
+    round's val checks. ``"fused"`` where it cannot run is refused naming why."""
+    if sampler not in EVAL_SAMPLERS:
+        raise ValueError(f"sampler must be one of {EVAL_SAMPLERS}, got {sampler!r}")
+    if sampler == "torch":
+        return "torch"
+    device = next(model.parameters()).device
+    why = fused.unsupported(model)
+    if why is None and device.type != "cpu":
+        why = f"the model is on {device}"
+    if why is None and resolve_precision(precision, device) != "fp32":
+        why = f"precision {precision} is not fp32 on {device}"
+    if why is None:
+        return "fused"
+    if sampler == "fused":
+        raise ValueError(f"sampler fused: {why}")
+    return "torch"
+
+
 @torch.no_grad()
 def evaluate_windows(
     model: TrajectoryModel,
@@ -88,14 +117,17 @@ def evaluate_windows(
     precision: str = "fp32",
     resume: Partial | None = None,
     on_batch: Callable[[Partial], None] | None = None,
+    sampler: str = "auto",
 ) -> dict[str, float]:
     """Mean best-of-N errors (metres) of ``model`` on windows ``idx`` (no rotation),
-    on the device the model is on (noise drawn on the CPU: the same on every device).
+    on the device the model is on (noise drawn on the CPU: the same on every device),
+    sampled by :func:`eval_sampler`'s choice (the same numbers either way).
 
     ``resume`` continues from the batches a stopped evaluation did (the same numbers
     as an uninterrupted one); ``on_batch`` gets the progress after every batch."""
     model.eval()
     device = next(model.parameters()).device
+    plan = fused.FusedPlan(model) if eval_sampler(model, precision, sampler) == "fused" else None
     gen = torch.Generator().manual_seed(seed)
     ade, fde, joint = [], [], []
     first, seconds = 0, 0.0
@@ -115,8 +147,12 @@ def evaluate_windows(
             **feature_args(model.config),
         )
         batch = batch.to(device)
-        with autocast(precision, device):
-            pred = model.sample(batch, num_samples=num_samples, steps=steps, generator=gen)
+        if plan is not None:  # the noise model.sample draws, in the same order
+            shape = (batch.hist.shape[0], num_samples, model.config.horizon, 2)
+            pred = plan.sample(batch, steps=steps, noise=torch.randn(shape, generator=gen))
+        else:
+            with autocast(precision, device):
+                pred = model.sample(batch, num_samples=num_samples, steps=steps, generator=gen)
         res = best_of_n(pred, batch.fut_pos)
         ade.append(res.min_ade.cpu())
         fde.append(res.min_fde.cpu())
@@ -282,6 +318,7 @@ def evaluate_checkpoint(
         "num_samples": num_samples,
         "seeds": seeds,
         "precision": precision,
+        "sampler": eval_sampler(model, precision),
         "windows_total": len(ws),
         "windows_evaluated": len(idx),
         "subset": "all" if len(idx) == len(ws) else f"first {len(idx)} of a seed-0 permutation",

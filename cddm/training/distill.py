@@ -53,6 +53,7 @@ from cddm.diffusion.target import TARGETS, DistillTarget, Target, distillation_t
 from cddm.eval.evaluate import (
     PRECISIONS,
     autocast,
+    eval_sampler,
     evaluate_windows,
     resolve_precision,
     val_subset,
@@ -756,6 +757,7 @@ def _run_round(
         "iterations": iterations,
         "losses": means,
         "student_val": s_val,
+        "samplers": {"student_val": eval_sampler(s_ema)},  # cddm.eval.evaluate.eval_sampler
     }
     common = chain.template.with_(round=n, steps=k)
     s_card = common.with_(
@@ -769,6 +771,7 @@ def _run_round(
     if a_ema is not None:
         a_val = val_metrics(a_ema, val_set, val_idx, k, cfg, cfg.eval_precision)
         rep["teacher_val"] = a_val
+        rep["samplers"]["teacher_val"] = eval_sampler(a_ema, cfg.eval_precision)
         a_card = common.with_(
             role="teacher",
             parent=chain.parent["teacher"],

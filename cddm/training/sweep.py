@@ -43,7 +43,7 @@ import torch
 
 from cddm.data.windows import WindowSet
 from cddm.diffusion.target import TARGETS
-from cddm.eval.evaluate import autocast, val_subset
+from cddm.eval.evaluate import autocast, eval_sampler, val_subset
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card
@@ -409,6 +409,7 @@ def _save_lambda_round(
         "steps": k,
         "lambda": cfg.lam,
         "student_val": s_val,
+        "samplers": {"student_val": eval_sampler(ema)},  # cddm.eval.evaluate.eval_sampler
         "versions": {"student": full.version_name()},
         "parents_after": {"student": full.weights_sha256, "teacher": None},
     }

@@ -1,0 +1,76 @@
+"""Evaluation samples through the fused native sampler where it can: the same numbers
+as TrajectoryModel.sample from the same seed, in whichever frame and target."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cddm.eval.evaluate import eval_sampler, evaluate_checkpoint, evaluate_windows
+from cddm.model import fused
+from cddm.model.trajectory import ModelConfig, TrajectoryModel
+from cddm.store import checkpoint
+from cddm.store.card import Card
+from tests.model.test_inference import _randomise
+
+BUILT = pytest.mark.skipif(not fused.available(), reason="cddm.model._fused not built")
+
+
+@BUILT
+@pytest.mark.parametrize(("frame", "residual"), [("world", False), ("heading", True)])
+@pytest.mark.parametrize("hidden", [16, 64])
+def test_fused_evaluation_gives_the_torch_numbers(
+    synthetic_windows, frame: str, residual: bool, hidden: int
+) -> None:
+    """Several batches (the noise stream runs across them), a short last batch."""
+    _, val = synthetic_windows
+    torch.manual_seed(0)
+    config = ModelConfig(frame=frame, cv_residual=residual).with_hidden(hidden)
+    model = _randomise(TrajectoryModel(config), 3).eval()
+    idx = np.arange(min(len(val), 11))
+    kw = dict(num_samples=6, steps=3, seed=4, batch_size=4)
+    torch_res = evaluate_windows(model, val, idx, sampler="torch", **kw)  # type: ignore[arg-type]
+    fused_res = evaluate_windows(model, val, idx, sampler="fused", **kw)  # type: ignore[arg-type]
+    assert set(fused_res) == set(torch_res)
+    for name, value in torch_res.items():
+        assert fused_res[name] == pytest.approx(value, rel=1e-5, abs=1e-6), name
+    # and the default takes the fused path here
+    assert eval_sampler(model) == "fused"
+    calls = []
+    real = fused.FusedPlan.sample
+
+    def counted(self, batch, *, steps, noise):
+        calls.append(noise.shape)
+        return real(self, batch, steps=steps, noise=noise)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fused.FusedPlan, "sample", counted)
+        assert evaluate_windows(model, val, idx, **kw) == fused_res  # type: ignore[arg-type]
+    assert [s[0] for s in calls] == [4, 4, 3]
+
+
+def test_the_sampler_falls_back_to_torch_and_names_why_fused_cannot_run(
+    tiny_model, monkeypatch
+) -> None:
+    assert eval_sampler(tiny_model, "fp32", "torch") == "torch"
+    assert eval_sampler(tiny_model, "bf16") == "torch"  # fused is fp32 only
+    with pytest.raises(ValueError, match="sampler fused: precision bf16 is not fp32"):
+        eval_sampler(tiny_model, "bf16", "fused")
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        eval_sampler(tiny_model, "fp32", "native")
+    monkeypatch.setattr(fused, "_fused", None)  # a machine without a compiler
+    assert eval_sampler(tiny_model) == "torch"
+    with pytest.raises(ValueError, match=r"sampler fused: .*not built"):
+        eval_sampler(tiny_model, "fp32", "fused")
+
+
+def test_an_evaluation_records_its_sampler(tmp_path: Path, tiny_model, synthetic_root) -> None:
+    checkpoint.save_checkpoint(
+        tmp_path / "ck", tiny_model, Card(role="teacher", steps=8, method="pretrain")
+    )
+    args = dict(data_root=synthetic_root, scene="eth", steps=[2], seeds=[0], num_samples=3)
+    res = evaluate_checkpoint(tmp_path / "ck", max_windows=6, **args)  # type: ignore[arg-type]
+    assert res["sampler"] == ("fused" if fused.available() else "torch")
