@@ -225,6 +225,15 @@ def test_training_speed_verdicts_follow_the_measured_ratios(tmp_path: Path) -> N
     assert "| native | 1 | 0.260 / 0.520 | 100 |" in text
     # means 0.520 (torch) and 0.515 (native): 0.005 apart; seeds up to 0.040 apart
     assert "by 0.005 m against 0.040 m between seeds" in text
+    assert "Val checks through the fused sampler" not in text  # no benchmark run yet
+    row = {"hidden": 16, "steps": 2, "windows": 256, "samples": 20, "max_abs_diff_m": 1e-6}
+    row |= {"seconds": {"torch": 0.8, "fused": 0.2}, "torch_over_fused": 4.0}
+    evals = {"machine": {"cpu": "test cpu"}, "threads": 1, "repeats": 3, "rows": [row]}
+    evals |= {"wall_s": 120.0, "load_average": {"start": [2.5, 0, 0], "end": [3.0, 0, 0]}}
+    (tmp_path / "bench_eval.json").write_text(json.dumps(evals))
+    text = "\n".join(training_speed_section(tmp_path))
+    assert "| 16 | 2 | 256 | 0.80 | 0.20 | 4.00 | 1.0e-06 m |" in text
+    assert "median of 3 interleaved calls" in text and "load average 2.50" in text
 
 
 def test_full_runs_progress_from_logs(tmp_path: Path) -> None:

@@ -204,5 +204,39 @@ def training_speed_section(results_root: Path) -> list[str]:
         '`precision["frozen_encoder"]`, `precision["trunk"]`).',
         *_impl_check(results_root, "dropout"),
         *_impl_check(results_root, "trunk"),
+        *_eval_sampler(results_root),
     ]
+    return lines
+
+
+def _eval_sampler(results_root: Path) -> list[str]:
+    """The val checks' sampler, from ``results/bench_eval.json``."""
+    path = results_root / "bench_eval.json"
+    if not path.is_file():
+        return []
+    bench = json.loads(path.read_text())
+    load = bench["load_average"]
+    lines = [
+        "",
+        "### Val checks through the fused sampler (`python scripts/bench_eval.py`)",
+        "",
+        "Every val score in training and evaluation samples through the served path's "
+        "native K-step loop (`cddm.model.fused.FusedPlan`) where it runs: on the CPU in "
+        "fp32 (`cddm.eval.evaluate.eval_sampler`; round reports record it under "
+        "`samplers`). Random weights, five neighbours per window, N = "
+        f"{bench['rows'][0]['samples']}; median of {bench['repeats']} interleaved calls on "
+        f"the same noise. {bench['machine']['cpu']}, {bench['threads']} torch thread(s); "
+        f"wall time {bench['wall_s'] / 60:.1f} min; load average {load['start'][0]:.2f} at "
+        f"the start, {load['end'][0]:.2f} at the end (what else ran is in the session's "
+        "closing note).",
+        "",
+        "| H | K | windows | torch s | fused s | torch / fused | max position difference |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in bench["rows"]:
+        sec = r["seconds"]
+        lines.append(
+            f"| {r['hidden']} | {r['steps']} | {r['windows']} | {sec['torch']:.2f} | "
+            f"{sec['fused']:.2f} | {r['torch_over_fused']:.2f} | {r['max_abs_diff_m']:.1e} m |"
+        )
     return lines
