@@ -84,9 +84,10 @@ def eval_sampler(model: TrajectoryModel, precision: str = "fp32", sampler: str =
     of :class:`cddm.model.fused.FusedPlan`, the served path) or ``"torch"``
     (``TrajectoryModel.sample``). ``"auto"``: fused on the CPU in fp32 where the native
     module supports the model, else torch. Both compute the same samples from the same
-    noise, to ~1e-6 m in positions (``tests/eval``); fused was 1.7-4.5x faster
-    (H = 256 to 16, 2 threads shared, one thread each), which is most of a distillation
-    round's val checks. ``"fused"`` where it cannot run is refused naming why."""
+    noise, to ~1e-6 m in positions (``tests/test_eval_sampler.py``), fused several
+    times faster at the students' val checks (``scripts/bench_eval.py``, docs/results.md
+    "Val checks through the fused sampler"). ``"fused"`` where it cannot run is refused
+    naming why."""
     if sampler not in EVAL_SAMPLERS:
         raise ValueError(f"sampler must be one of {EVAL_SAMPLERS}, got {sampler!r}")
     if sampler == "torch":
