@@ -78,11 +78,15 @@ class Job:
 CHAIN_TEACHERS = "cpd-exact/round*/teacher/*"
 
 
+# the run each shipped model is distilled from (scripts/ship_full_registry.sh)
+SHIPPED_RUNS = {"pedestrian": "all", "vehicle": "nuscenes-trainval"}
+
+
 def shipped(model: str) -> tuple[str, ...]:
     """What a ship job (scripts/ship_full_registry.sh) frees once done: its chain's round
     teachers, its staging registry (every round's teacher and student, published by the
     chain) and the fresh registry it swapped into registry/."""
-    run = {"pedestrian": "all", "vehicle": "nuscenes-trainval"}[model]
+    run = SHIPPED_RUNS[model]
     return (f"{run}/cpd-*/round*/teacher/*", f"registry-{run}-*", f"registry-ship-{model}/*")
 
 
@@ -641,6 +645,8 @@ def park(
         for name in held_files:
             (tmp / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(dest / name, tmp / name)
+            if _sha256(tmp / name) != previous["files"][name]["sha256"]:  # type: ignore[index]
+                raise ValueError(f"{dest / name} differs from {dest / 'MANIFEST.json'}")
         parked = sorted(p for p in tmp.rglob("*") if p.is_file())
         total = sum(p.stat().st_size for p in parked)
         if total > max_mb * 1e6:
@@ -689,10 +695,16 @@ def park(
 
 
 def _scene_part(rel: Path, scene_of: dict[str, str]) -> str:
-    """The scene of a parked path: ``full/<scene>/...``, or the queue's done marker of a
-    job of ``scene_of`` (job name -> its ``Job.scene``); "" for anything else."""
+    """The scene of a parked path: ``full/<scene>/...`` (a ship job's registries,
+    ``full/registry-<run>-*`` and ``full/registry-ship-<model>``, its run's), or the
+    queue's done marker of a job of ``scene_of`` (job name -> its ``Job.scene``); ""
+    for anything else."""
     if rel.parts[0] == "full" and len(rel.parts) > 2:
-        return rel.parts[1]
+        top = rel.parts[1]
+        for model, run in SHIPPED_RUNS.items():
+            if top == f"registry-ship-{model}" or top.startswith(f"registry-{run}-"):
+                return run
+        return top
     if rel.parts[0] == "queue" and rel.suffix == ".done":
         return scene_of.get(rel.stem, "")
     return ""
@@ -704,19 +716,25 @@ def _scenes_to_hold(
     hold: tuple[str, ...] | list[str],
     pipeline: list[Job],
 ) -> dict[str, str]:
-    """Each scene of ``hold`` with the time of the park its parked copy comes from;
-    refused by name where nothing was parked before, where the scene is not one of
-    ``runs/full``, or where a done job of another scene reads a held scene's jobs (by
-    ``pipeline``) and was not done at that park."""
+    """Each scene of ``hold`` with the time of the park its parked copy comes from (None:
+    never parked, so a new checkout starts it over); refused by name where nothing was
+    parked before, where the scene is not one of ``runs/full`` (nor of that park), or
+    where a job of another scene that reads a held scene's jobs (by ``pipeline``, all of
+    it) is done since that park or running (a live pid file in ``runs/queue``)."""
     if not hold:
         return {}
+    if not pipeline:
+        raise ValueError("--hold needs the pipeline, to keep each scene's done markers")
     if previous is None:
         raise ValueError(f"--hold {','.join(hold)}: nothing parked to keep")
+    parked_scenes = {_scene_part(Path(*Path(n).parts[1:]), {}) for n in previous["files"]}
     out: dict[str, str] = {}
     for scene in hold:
-        if "/" in scene or not (runs / "full" / scene).is_dir():
+        there = (runs / "full" / scene).is_dir() or scene in parked_scenes
+        if "/" in scene or scene.startswith("registry-") or not there:
             raise ValueError(f"--hold {scene}: not a scene of runs/full")
-        out[scene] = previous.get("held", {}).get(scene, previous["parked"])
+        when = previous["parked"] if scene in parked_scenes else None
+        out[scene] = previous.get("held", {}).get(scene, when)
     by_name = {j.name: j for j in pipeline}
 
     def reads_held(name: str, seen: frozenset[str] = frozenset()) -> bool:
@@ -730,16 +748,20 @@ def _scenes_to_hold(
         )
 
     was_done = {n for n in previous["files"] if n.startswith("runs/queue/")}
-    for marker in sorted((runs / "queue").glob("*.done")):
-        name = marker.stem
+    queue = runs / "queue"
+    running = [p.stem for p in sorted(queue.glob("*.pid")) if _alive(p)]
+    done = [p.stem for p in sorted(queue.glob("*.done"))]
+    for name, how in [*((n, "is done since the park held") for n in done), *(
+        (n, "is running") for n in running
+    )]:  # fmt: skip
         if name not in by_name or by_name[name].scene in out:
             continue
-        if f"runs/queue/{marker.name}" in was_done:
+        if how.startswith("is done") and f"runs/queue/{name}.done" in was_done:
             continue
         if reads_held(name):
             raise ValueError(
-                f"--hold {','.join(hold)}: {name} is done since the park held and reads the "
-                "held scenes' work: park them as they are"
+                f"--hold {','.join(hold)}: {name} {how} and reads the held scenes' work: "
+                "park them as they are"
             )
     return out
 
@@ -864,6 +886,7 @@ def stage_live(
     settle: float = 1.0,
     poll: float = 0.1,
     overtime: float = 60.0,
+    skip_scenes: tuple[str, ...] = (),
 ) -> dict[str, str]:
     """Copy ``runs`` (``full/`` and the queue's done markers) into ``stage`` while the
     runs go on training, for :func:`park` to park from (``--park --live``: the last
@@ -876,11 +899,22 @@ def stage_live(
     is under way, its log then perhaps ahead of its state (as after a crash), and a
     checkpoint it was writing at that instant perhaps half written (the runs here save
     every few minutes, well within ``wait``); past ``wait + overtime`` it is copied
-    whatever it is doing. Returns each run that trained with how it was copied."""
+    whatever it is doing. ``skip_scenes``: directories of ``full/`` left as empty
+    directories in ``stage`` (held by :func:`park`: their parked copies stay), their
+    runs neither waited for nor stopped. Returns each run that trained with how it was
+    copied."""
     full = runs / "full"
-    busy = {lock.parent: lock for lock in sorted(_walk(full, ".lock")) if _held(lock)}
+    skipped = frozenset(full / s for s in skip_scenes)
+    busy = {
+        lock.parent: lock
+        for lock in sorted(_walk(full, ".lock"))
+        if _held(lock) and not any(lock.is_relative_to(d) for d in skipped)
+    }
     if full.is_dir():
-        _copy_tree(full, stage / "full", frozenset(busy))
+        _copy_tree(full, stage / "full", frozenset(busy) | skipped)
+    for d in skipped:
+        if d.is_dir():
+            (stage / d.relative_to(runs)).mkdir(parents=True, exist_ok=True)
     (stage / "queue").mkdir(parents=True, exist_ok=True)
     for marker in sorted((runs / "queue").glob("*.done")):
         shutil.copy2(marker, stage / "queue" / marker.name)
@@ -1123,13 +1157,20 @@ def main(argv: list[str] | None = None) -> int:
     # files under runs/full that no job still to run reads (their jobs are done)
     scenes = tuple(s for s in args.scenes.split(",") if s)
     unread = park_leave_out(scenes, QUEUE) if args.park else []
-    park_pipeline = jobs(scenes, nuscenes=True)  # the whole pipeline's dependencies
+    park_pipeline = jobs(SCENES, nuscenes=True)  # every job's scene and dependencies
     if args.park and args.live:
         # SIGTERM ends this through its finally blocks: no run is left paused
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
+        # a refused hold is refused before the wait for the runs' saves, and a held
+        # scene's runs are neither waited for nor copied (its parked copy stays)
+        previous = None
+        if (PARKED / "MANIFEST.json").is_file():
+            previous = json.loads((PARKED / "MANIFEST.json").read_text())
+        _scenes_to_hold(ROOT / "runs", previous, hold, park_pipeline)
         with tempfile.TemporaryDirectory(prefix="cddm-park-") as tmp:
             stage = Path(tmp) / "runs"
-            for name, how in stage_live(ROOT / "runs", stage, args.wait).items():
+            staged = stage_live(ROOT / "runs", stage, args.wait, skip_scenes=tuple(hold))
+            for name, how in staged.items():
                 print(f"{name}: {how}", flush=True)
             manifest = park(
                 stage,

@@ -461,7 +461,8 @@ def test_park_keeps_big_state_small(queue, tmp_path: Path, synthetic_windows) ->
     assert not any(name.startswith("runs/full/eth/teacher") for name in manifest["files"])
     assert "runs/full/eth/cpd-exact/log.jsonl" in manifest["files"]
     # held, the snapshot and the compacted round stay as they were parked, listed as such
-    held = queue.park(runs, parked, max_mb=10, compact_mb=0, hold=["eth"])
+    pipeline = queue.jobs(nuscenes=False)
+    held = queue.park(runs, parked, max_mb=10, compact_mb=0, hold=["eth"], pipeline=pipeline)
     assert held["files"] == manifest["files"] and held["change"]["written"] == 0
     assert held["snapshots"] == manifest["snapshots"]
     assert held["compacted"] == manifest["compacted"]
@@ -718,11 +719,15 @@ def test_a_held_scene_keeps_its_parked_copy_and_a_new_checkout_goes_on_from_it(
             "full/all/teacher/state/state.json": json.dumps({"epoch": 1, **meta}).encode(),
             "full/all/teacher/state/state.safetensors": b"1" * 1000,
             "full/eth/student/best/weights.safetensors": b"s" * 100,
+            # a ship job's staging registry goes with its run's scene
+            "full/registry-all-exact-lam0.5/ped/r01.json": b"1",
             "queue/pretrain-eth.done": b"",
         },
     )
     with pytest.raises(ValueError, match="--hold all: nothing parked to keep"):
         queue.park(runs, parked, max_mb=10, hold=["all"], pipeline=pipeline)
+    with pytest.raises(ValueError, match="--hold needs the pipeline"):
+        queue.park(runs, parked, max_mb=10, hold=["all"])
     first = queue.park(runs, parked, max_mb=10)
     # both scenes go on: the teacher two epochs further, ETH's PD chain done
     _write_tree(
@@ -731,6 +736,7 @@ def test_a_held_scene_keeps_its_parked_copy_and_a_new_checkout_goes_on_from_it(
             "full/all/teacher/state/state.json": json.dumps({"epoch": 3, **meta}).encode(),
             "full/all/teacher/state/state.safetensors": b"3" * 1000,
             "full/all/teacher/new.json": b"{}",
+            "full/registry-all-exact-lam0.5/ped/r02.json": b"2",
             "full/eth/pd-exact/round01-k64/student/weights.safetensors": b"p" * 100,
             "queue/pd-eth.done": b"",
         },
@@ -749,15 +755,35 @@ def test_a_held_scene_keeps_its_parked_copy_and_a_new_checkout_goes_on_from_it(
     teacher = fresh / "runs/full/all/teacher"
     assert json.loads((teacher / "state/state.json").read_text())["epoch"] == 1
     assert not (teacher / "new.json").exists()
+    staging = fresh / "runs/full/registry-all-exact-lam0.5/ped"
+    assert sorted(p.name for p in staging.iterdir()) == ["r01.json"]
     done = sorted(p.name for p in (fresh / "runs/queue").glob("*.done"))
     assert done == ["pd-eth.done", "pretrain-eth.done"]
-    # refused: a scene that is not there; a held scene read by a done job of another
-    with pytest.raises(ValueError, match="--hold hotel: not a scene of runs/full"):
-        queue.park(runs, parked, max_mb=10, hold=["hotel"], pipeline=pipeline)
+    # a scene never parked can be held: none of it is parked (a new checkout starts it)
+    _write_tree(runs, {"full/hotel/teacher/log.jsonl": b"epoch 1\n"})
+    new = queue.park(runs, parked, max_mb=10, hold=["hotel", "all"], pipeline=pipeline)
+    assert new["held"] == {"hotel": None, "all": first["parked"]}
+    assert not any(n.startswith("runs/full/hotel/") for n in new["files"])
+    # refused: a scene that is not there; a held scene read by a job of another scene,
+    # done since the park or running
+    with pytest.raises(ValueError, match="--hold zara1: not a scene of runs/full"):
+        queue.park(runs, parked, max_mb=10, hold=["zara1"], pipeline=pipeline)
     (runs / "queue/test.done").write_bytes(b"")  # test reads every scene's sweep and PD
     with pytest.raises(ValueError, match="test is done since the park held"):
         queue.park(runs, parked, max_mb=10, hold=["eth"], pipeline=pipeline)
     (runs / "queue/test.done").unlink()
+    (runs / "queue/test.pid").write_text(str(os.getpid()))
+    with pytest.raises(ValueError, match="test is running and reads the held"):
+        queue.park(runs, parked, max_mb=10, hold=["eth"], pipeline=pipeline)
+    (runs / "queue/test.pid").unlink()
+    # a live park stages a held scene as an empty directory, its runs not waited for
+    stage = tmp_path / "stage"
+    queue.stage_live(runs, stage, wait=0, skip_scenes=("all",))
+    assert (stage / "full/all").is_dir() and not any((stage / "full/all").iterdir())
+    assert (stage / "full/eth/pd-exact/round01-k64/student/weights.safetensors").is_file()
+    staged = queue.park(stage, parked, max_mb=10, hold=["all"], pipeline=pipeline)
+    assert staged["held"] == {"all": first["parked"]}
+    assert "runs/full/all/teacher/state/state.json" in staged["files"]
     # without --hold every scene's progress is parked
     last = queue.park(runs, parked, max_mb=10)
     assert "held" not in last
