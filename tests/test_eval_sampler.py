@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from cddm.eval import evaluate
 from cddm.eval.evaluate import eval_sampler, evaluate_checkpoint, evaluate_windows
 from cddm.model import fused
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
@@ -50,6 +51,22 @@ def test_fused_evaluation_gives_the_torch_numbers(
         mp.setattr(fused.FusedPlan, "sample", counted)
         assert evaluate_windows(model, val, idx, **kw) == fused_res  # type: ignore[arg-type]
     assert [s[0] for s in calls] == [4, 4, 3]
+
+
+@BUILT
+def test_a_wide_denoiser_takes_the_fused_sampler_only_on_one_thread() -> None:
+    """The native loop runs on one thread; torch's products on all of them."""
+    wide = TrajectoryModel(ModelConfig().with_hidden(evaluate.FUSED_MAX_HIDDEN * 2))
+    narrow = TrajectoryModel(ModelConfig().with_hidden(evaluate.FUSED_MAX_HIDDEN))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert (eval_sampler(wide), eval_sampler(narrow)) == ("torch", "fused")
+        assert eval_sampler(wide, "fp32", "fused") == "fused"  # asked for: it runs
+        torch.set_num_threads(1)
+        assert eval_sampler(wide) == "fused"
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_the_sampler_falls_back_to_torch_and_names_why_fused_cannot_run(

@@ -77,17 +77,24 @@ def autocast(precision: str, device: torch.device | str = "cpu") -> torch.autoca
 
 
 EVAL_SAMPLERS: Final = ("auto", "fused", "torch")
+# the widest denoiser the fused sampler takes on any thread count under "auto": at H = 64
+# one thread of it beat one of torch 2.4x (scripts/bench_eval.py), more than a second
+# thread gives torch
+FUSED_MAX_HIDDEN: Final = 64
 
 
 def eval_sampler(model: TrajectoryModel, precision: str = "fp32", sampler: str = "auto") -> str:
     """The sampler an evaluation of ``model`` runs: ``"fused"`` (the native K-step loop
     of :class:`cddm.model.fused.FusedPlan`, the served path) or ``"torch"``
     (``TrajectoryModel.sample``). ``"auto"``: fused on the CPU in fp32 where the native
-    module supports the model, else torch. Both compute the same samples from the same
-    noise, to ~1e-6 m in positions (``tests/test_eval_sampler.py``), fused several
-    times faster at the students' val checks (``scripts/bench_eval.py``, docs/results.md
-    "Val checks through the fused sampler"). ``"fused"`` where it cannot run is refused
-    naming why."""
+    module supports the model, and for a denoiser wider than H = ``FUSED_MAX_HIDDEN``
+    only on one torch thread (the native loop runs on one; torch's products use them
+    all, and at H = 256 fused was only 1.5x one thread of torch), else torch. Both
+    compute the same samples from the same noise, to ~1e-6 m in positions
+    (``tests/test_eval_sampler.py``); one thread each, fused was 2.4-4.9x faster at the
+    students' val checks (``scripts/bench_eval.py``, docs/results.md "Val checks
+    through the fused sampler"). ``"fused"`` where it cannot run is refused naming
+    why."""
     if sampler not in EVAL_SAMPLERS:
         raise ValueError(f"sampler must be one of {EVAL_SAMPLERS}, got {sampler!r}")
     if sampler == "torch":
@@ -98,6 +105,10 @@ def eval_sampler(model: TrajectoryModel, precision: str = "fp32", sampler: str =
         why = f"the model is on {device}"
     if why is None and resolve_precision(precision, device) != "fp32":
         why = f"precision {precision} is not fp32 on {device}"
+    if sampler == "auto" and why is None:
+        wide = model.denoiser.config.hidden > FUSED_MAX_HIDDEN
+        if wide and torch.get_num_threads() > 1:
+            return "torch"
     if why is None:
         return "fused"
     if sampler == "fused":
