@@ -612,6 +612,9 @@ def test_live_park_copies_each_running_run_just_after_its_save_and_lets_it_go_on
 def test_a_paused_run_goes_on_when_the_parking_process_is_told_to_end(queue) -> None:
     import subprocess
 
+    # Python's own SIGINT handler, also where the suite was started in the background (a
+    # shell starts those with SIGINT ignored, and Python then leaves it ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     sleeper = subprocess.Popen(["sleep", "30"], start_new_session=True)
     try:
         with pytest.raises(KeyboardInterrupt), queue._paused(sleeper.pid) as stopped:
@@ -622,6 +625,7 @@ def test_a_paused_run_goes_on_when_the_parking_process_is_told_to_end(queue) -> 
     finally:
         sleeper.kill()
         sleeper.wait()
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_list_shows_where_each_running_run_is(queue, tmp_path: Path) -> None:
