@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from cddm.data.ethucy import ALL_SCENES, SCENES, DataError, resolve_data_root
-from cddm.eval.evaluate import PRECISIONS
+from cddm.eval.evaluate import EVAL_SAMPLERS, PRECISIONS
 from cddm.store.card import Role
 from cddm.training.config import get_preset
 
@@ -228,6 +228,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         max_windows=args.max_windows,
         precision=args.precision,
         device=args.device,
+        sampler=args.sampler,
         progress_dir=progress,
         windows_out=None if args.out is None else windows_path(Path(args.out)),
     )
@@ -537,6 +538,13 @@ def _add_evaluate(sub: Any) -> None:
         "--precision", choices=PRECISIONS, default="fp32", help="auto: bf16 where native"
     )
     p.add_argument("--device", default="cpu", help="where to sample: cpu (default) or cuda")
+    p.add_argument(
+        "--sampler",
+        choices=EVAL_SAMPLERS,
+        default="auto",
+        help="auto: the fused native sampler where it runs (CPU, fp32), else torch's; the "
+        "same samples either way, to ~1e-6 m",
+    )
     p.add_argument("--threads", type=int, default=None)
     p.add_argument(
         "--out",

@@ -3,12 +3,14 @@ as TrajectoryModel.sample from the same seed, in whichever frame and target."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from cddm.cli import main
 from cddm.eval import evaluate
 from cddm.eval.evaluate import eval_sampler, evaluate_checkpoint, evaluate_windows
 from cddm.model import fused
@@ -91,3 +93,20 @@ def test_an_evaluation_records_its_sampler(tmp_path: Path, tiny_model, synthetic
     args = dict(data_root=synthetic_root, scene="eth", steps=[2], seeds=[0], num_samples=3)
     res = evaluate_checkpoint(tmp_path / "ck", max_windows=6, **args)  # type: ignore[arg-type]
     assert res["sampler"] == ("fused" if fused.available() else "torch")
+    # chosen by hand from the command line: the same numbers
+    out = tmp_path / "torch.json"
+    cli = [
+        "evaluate",
+        "--checkpoint",
+        str(tmp_path / "ck"),
+        "--data-root",
+        str(synthetic_root),
+        "--scene",
+    ]
+    cli += ["eth", "--steps", "2", "--seeds", "0", "--num-samples", "3", "--max-windows", "6"]
+    assert main([*cli, "--sampler", "torch", "--out", str(out)]) == 0
+    by_hand = json.loads(out.read_text())
+    assert by_hand["sampler"] == "torch"
+    for name, value in by_hand["results"]["2"].items():
+        if isinstance(value, dict):
+            assert value["mean"] == pytest.approx(res["results"]["2"][name]["mean"], rel=1e-5)

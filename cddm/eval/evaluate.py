@@ -238,6 +238,7 @@ def evaluate_checkpoint(
     precision: str = "fp32",
     batch_size: int = 256,
     device: str = "cpu",
+    sampler: str = "auto",
     progress_dir: Path | None = None,
     windows_out: Path | None = None,
 ) -> dict[str, Any]:
@@ -249,6 +250,7 @@ def evaluate_checkpoint(
     (:mod:`cddm.eval.paired`)."""
     model, card = checkpoint.load_checkpoint(ckpt)
     model.to(device)
+    chosen = eval_sampler(model, precision, sampler)  # refused before any work
     dataset = str((card.data or {}).get("dataset", "eth_ucy"))
     ws = load_eval_windows(data_root, dataset, scene, split)
     idx = window_subset(ws, max_windows)
@@ -297,6 +299,7 @@ def evaluate_checkpoint(
                 precision=precision,
                 resume=start,
                 on_batch=saver,
+                sampler=sampler,
             )
             seconds += saver.seconds
             if saver.last is not None:
@@ -330,7 +333,7 @@ def evaluate_checkpoint(
         "num_samples": num_samples,
         "seeds": seeds,
         "precision": precision,
-        "sampler": eval_sampler(model, precision),
+        "sampler": chosen,
         "windows_total": len(ws),
         "windows_evaluated": len(idx),
         "subset": "all" if len(idx) == len(ws) else f"first {len(idx)} of a seed-0 permutation",
