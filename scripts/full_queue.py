@@ -542,16 +542,18 @@ def _finished_record(meta: dict[str, Any]) -> dict[str, Any] | None:
 
 def park_change(old: dict[str, Any] | None, new: dict[str, Any]) -> dict[str, int]:
     """What replacing the parked manifest ``old`` (None: nothing parked) with ``new``
-    changes in the tracked tree, in bytes: files added or changed (their new contents)
-    and files removed (their old contents). A submission's diffs are limited, and a
-    removed file counts as much as an added one."""
+    changes in the tracked tree, in bytes: files added or changed (their new contents),
+    files removed (their old contents) and the old contents of the changed ones
+    (``replaced``). A submission's diffs are limited, and a binary diff carries both
+    directions: a removed file counts as much as an added one, a changed one about twice
+    (an H=256 snapshot and best checkpoint, 44 MB changed, were 79 MB of diff)."""
     before = (old or {}).get("files", {})
     after = new["files"]
-    written = sum(
-        f["bytes"] for n, f in after.items() if before.get(n, {}).get("sha256") != f["sha256"]
-    )
+    changed = [n for n, f in after.items() if before.get(n, {}).get("sha256") != f["sha256"]]
+    written = sum(after[n]["bytes"] for n in changed)
+    replaced = sum(before[n]["bytes"] for n in changed if n in before)
     removed = sum(f["bytes"] for n, f in before.items() if n not in after)
-    return {"written": written, "removed": removed}
+    return {"written": written, "removed": removed, "replaced": replaced}
 
 
 def park(
@@ -677,10 +679,11 @@ def park(
         if held:
             manifest["held"] = held
         change = park_change(previous, manifest)
-        moved = (change["written"] + change["removed"]) / 1e6
+        moved = sum(change.values()) / 1e6
         if max_change_mb is not None and moved > max_change_mb:
             raise ValueError(
-                f"the park would write {change['written'] / 1e6:.0f} MB and remove "
+                f"the park would write {change['written'] / 1e6:.0f} MB (replacing "
+                f"{change['replaced'] / 1e6:.0f} MB) and remove "
                 f"{change['removed'] / 1e6:.0f} MB of parked/, {moved:.0f} MB in all, above "
                 f"--max-change-mb {max_change_mb:g}: park before the job that frees or "
                 "adds that much finishes, or raise the cap knowing the submission's limit"
@@ -1129,8 +1132,9 @@ def main(argv: list[str] | None = None) -> int:
         "--max-change-mb",
         type=float,
         default=120.0,
-        help="--park refuses where it would write and remove more of parked/ than this "
-        "(default 120; a session's submitted diffs are capped, removals count too; it "
+        help="--park refuses where it would write, replace and remove more of parked/ than "
+        "this (default 120; a session's submitted diffs are capped, removals count too and "
+        "a changed file twice; it "
         "measures this park against the parked/ on disk, so parks within one session add up)",
     )
     ap.add_argument(
@@ -1196,8 +1200,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"parked {len(manifest['files'])} files, {total / 1e6:.1f} MB, in parked/")
         change = manifest["change"]
         print(
-            f"changed in parked/: {change['written'] / 1e6:.1f} MB written, "
-            f"{change['removed'] / 1e6:.1f} MB removed"
+            f"changed in parked/: {change['written'] / 1e6:.1f} MB written (replacing "
+            f"{change.get('replaced', 0) / 1e6:.1f} MB), {change['removed'] / 1e6:.1f} MB removed"
         )
         for owner, when in manifest.get("held", {}).items():
             print(f"held runs/full/{owner} (its runs and done markers) as parked at {when}")

@@ -689,11 +689,12 @@ def test_park_counts_what_it_writes_and_removes_and_refuses_above_the_cap(
     }
     _write_tree(runs, files)
     first = queue.park(runs, parked, max_mb=10, max_change_mb=1)
-    assert first["change"] == {"written": 601_000, "removed": 0}
+    assert first["change"] == {"written": 601_000, "removed": 0, "replaced": 0}
     # the same runs again: nothing changes
     assert queue.park(runs, parked, max_mb=10, max_change_mb=0)["change"] == {
         "written": 0,
         "removed": 0,
+        "replaced": 0,
     }
     # the chain's teacher freed and the student changed: 600 kB removed, 1 kB written
     (runs / "full/eth/student/best/weights.safetensors").write_bytes(b"S" * 1000)
@@ -705,7 +706,8 @@ def test_park_counts_what_it_writes_and_removes_and_refuses_above_the_cap(
         queue.park(runs, parked, max_mb=10, leave_out=unread, max_change_mb=0.5)
     assert (parked / "MANIFEST.json").read_text() == before  # refused: parked/ untouched
     again = queue.park(runs, parked, max_mb=10, leave_out=unread, max_change_mb=1)
-    assert again["change"] == {"written": 1000, "removed": 600_000}
+    # the changed student counts twice: its new contents and the old ones they replace
+    assert again["change"] == {"written": 1000, "removed": 600_000, "replaced": 1000}
 
 
 def test_a_held_scene_keeps_its_parked_copy_and_a_new_checkout_goes_on_from_it(
@@ -748,7 +750,7 @@ def test_a_held_scene_keeps_its_parked_copy_and_a_new_checkout_goes_on_from_it(
     kept = queue.park(runs, parked, max_mb=10, hold=["eth", "all"], pipeline=pipeline)
     assert kept["held"] == {"eth": first["parked"], "all": first["parked"]}
     assert kept["files"] == first["files"]  # PD's run and its marker wait with ETH
-    assert kept["change"] == {"written": 0, "removed": 0}
+    assert kept["change"] == {"written": 0, "removed": 0, "replaced": 0}
     again = queue.park(runs, parked, max_mb=10, hold=["all"], pipeline=pipeline)
     assert again["held"] == {"all": first["parked"]}  # the copy's time, not the last park's
     assert {"runs/queue/pd-eth.done"} < set(again["files"])
