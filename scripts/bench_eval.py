@@ -31,12 +31,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cddm.data.features import batch_from_positions
+from bench_sampler import NEIGHBOURS, scene  # its windows: five neighbours each
+
 from cddm.eval.machine import describe
 from cddm.model import fused
 from cddm.model.trajectory import ModelConfig, TrajectoryModel
 
-NEIGHBOURS = 5
 PATHS = ("torch", "fused")
 # (H, K, windows)
 CASES = (
@@ -46,22 +46,10 @@ CASES = (
 )
 
 
-def windows(count: int, seed: int):
-    gen = torch.Generator().manual_seed(seed)
-    ego = torch.cumsum(torch.randn(count, 8, 2, generator=gen) * 0.4, dim=1)
-    nbr = ego[:, None] + torch.randn(count, NEIGHBOURS, 8, 2, generator=gen)
-    return batch_from_positions(
-        ego,
-        torch.ones(count, 8, dtype=torch.bool),
-        nbr,
-        torch.ones(count, NEIGHBOURS, 8, dtype=torch.bool),
-    )
-
-
 def bench(hidden: int, steps: int, count: int, samples: int, repeats: int) -> dict:
     torch.manual_seed(hidden)
     model = TrajectoryModel(ModelConfig().with_hidden(hidden)).eval()
-    batch = windows(count, seed=steps)
+    batch = scene(count, seed=steps)
     noise = torch.randn(count, samples, model.config.horizon, 2)
     times: dict[str, list[float]] = {p: [] for p in PATHS}
     out: dict[str, torch.Tensor] = {}

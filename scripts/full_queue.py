@@ -1162,6 +1162,12 @@ def main(argv: list[str] | None = None) -> int:
     scenes = tuple(s for s in args.scenes.split(",") if s)
     unread = park_leave_out(scenes, QUEUE) if args.park else []
     park_pipeline = jobs(SCENES, nuscenes=True)  # every job's scene and dependencies
+    park_args: dict[str, Any] = {
+        "leave_out": unread,
+        "max_change_mb": args.max_change_mb,
+        "hold": hold,
+        "pipeline": park_pipeline,
+    }
     if args.park and args.live:
         # SIGTERM ends this through its finally blocks: no run is left paused
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
@@ -1176,25 +1182,9 @@ def main(argv: list[str] | None = None) -> int:
             staged = stage_live(ROOT / "runs", stage, args.wait, skip_scenes=tuple(hold))
             for name, how in staged.items():
                 print(f"{name}: {how}", flush=True)
-            manifest = park(
-                stage,
-                PARKED,
-                args.max_mb,
-                leave_out=unread,
-                max_change_mb=args.max_change_mb,
-                hold=hold,
-                pipeline=park_pipeline,
-            )
+            manifest = park(stage, PARKED, args.max_mb, **park_args)
     elif args.park:
-        manifest = park(
-            ROOT / "runs",
-            PARKED,
-            args.max_mb,
-            leave_out=unread,
-            max_change_mb=args.max_change_mb,
-            hold=hold,
-            pipeline=park_pipeline,
-        )
+        manifest = park(ROOT / "runs", PARKED, args.max_mb, **park_args)
     if args.park:
         total = sum(f["bytes"] for f in manifest["files"].values())
         print(f"parked {len(manifest['files'])} files, {total / 1e6:.1f} MB, in parked/")
