@@ -169,9 +169,9 @@ def main() -> None:
                     plan.sample(batch, steps=2, noise=noise)
                     if i >= 2:
                         ms.append((time.perf_counter() - t0) * 1e3)
-            med = statistics.median(ms)
+            median_ms = statistics.median(ms)
             batch_sweep.append(
-                {"agents": agents, "median_ms": med, "agents_per_s": agents / med * 1e3}
+                {"agents": agents, "median_ms": median_ms, "agents_per_s": agents / median_ms * 1e3}
             )
             print(json.dumps(batch_sweep[-1]), flush=True)
         result = {
