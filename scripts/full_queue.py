@@ -400,15 +400,29 @@ def _tail_events(log: Path, nbytes: int = 1 << 18) -> list[dict[str, Any]]:
     return out
 
 
+def _rounds_in_progress(owner: Path) -> list[int]:
+    """The K of each round directory of ``owner`` holding a mid-round state."""
+    return [
+        int(d.name.rsplit("-k", 1)[1])
+        for d in sorted(owner.glob("round*-k*"))
+        if any((d / x).is_dir() for x in _STATE_DIRS) and d.name.rsplit("-k", 1)[1].isdigit()
+    ]
+
+
 def progress(runs: Path) -> list[str]:
     """A line for each run that trains now (its lock is held): a pretraining run's epoch,
     best val epoch, minutes per epoch and the most hours left; a distillation run's
     round (its K), iteration and last val score."""
     lines = []
-    for lock in sorted(_walk(runs, ".lock")):
+    held = [k for k in sorted(_walk(runs, ".lock")) if k.parent != runs / "queue" and _held(k)]
+    # the round in progress: the one holding a mid-round state (a sweep's "round" events
+    # name the round just finished), shared by the directories one process holds (a
+    # sweep over targets keeps its state under the first)
+    by_pid: dict[int | None, list[int]] = {}
+    for lock in held:
+        by_pid.setdefault(_lock_pid(lock), []).extend(_rounds_in_progress(lock.parent))
+    for lock in held:
         owner = lock.parent
-        if owner == runs / "queue" or not _held(lock):
-            continue
         events = _tail_events(owner / "log.jsonl")
         epochs = [e for e in events if e.get("event") == "epoch"]
         name = owner.relative_to(runs).as_posix()
@@ -440,6 +454,13 @@ def progress(runs: Path) -> list[str]:
         steps = [e["steps"] for e in events if e.get("event") in ("iter", "resume", "round")]
         scores = [e for e in events if e.get("event") == "round_val"]
         rounds = sum(e.get("event") == "round" for e in events)
+        # the K: the run's own mid-round state, its last iteration's (a chain logs them),
+        # the state of another directory its process holds, or its log's last
+        own = _rounds_in_progress(owner)
+        iters = [e["steps"] for e in events if e.get("event") == "iter"]
+        current = own or iters[-1:] or by_pid.get(_lock_pid(lock), [])
+        if current:
+            steps.append(current[-1])
         if marks:
             k = f"K={steps[-1]}" if steps else "K unknown"
             score = f", last val score {scores[-1]['score']:.4f}" if scores else ""

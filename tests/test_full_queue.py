@@ -654,7 +654,16 @@ def test_list_shows_where_each_running_run_is(queue, tmp_path: Path) -> None:
     events = [
         {"event": "resume", "steps": 16, "iter": 200},
         {"event": "round_val", "iter": 300, "score": 0.5},
+        {"event": "round", "round": 3, "steps": 16},  # the round finished
+        {"event": "round_val", "iter": 100, "score": 0.4},
     ]
+    # the round in progress is the one with a mid-round state (a finished one's is gone)
+    (sweep / "round03-k16").mkdir()
+    (sweep / "round04-k8" / "state").mkdir(parents=True)
+    paper = runs / "full/eth/sweep-paper"  # the same sweep's other target: its state there
+    paper.mkdir()
+    paper_val = {"event": "round_val", "iter": 100, "score": 0.3}
+    (paper / "log.jsonl").write_text(json.dumps(paper_val) + "\n")
     (sweep / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
     assert queue.progress(runs) == []  # nothing trains
     cut = len(json.dumps(epochs[-1])) + 5  # the tail starts inside the line before: dropped
@@ -664,12 +673,15 @@ def test_list_shows_where_each_running_run_is(queue, tmp_path: Path) -> None:
         run_state.exclusive(chain),
         run_state.exclusive(idle),
         run_state.exclusive(sweep),
+        run_state.exclusive(paper),
     ):
         (idle / "log.jsonl").unlink()
         assert queue.progress(runs) == [
             "full/eth/cpd-exact: round K=32, iteration 25, last val score 0.6123 "
             "(1 rounds done in the log's tail)",
-            "full/eth/sweep-exact: round K=16, iteration 300, last val score 0.5000 "
+            "full/eth/sweep-exact: round K=8, iteration 100, last val score 0.4000 "
+            "(1 rounds done in the log's tail)",
+            "full/eth/sweep-paper: round K=8, iteration 100, last val score 0.3000 "
             "(0 rounds done in the log's tail)",
             "full/eth/teacher: epoch 2/12, best val 0.300 / 0.600 at epoch 1, "
             "1.0 min/epoch, at most 0.2 h left",
