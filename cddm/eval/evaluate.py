@@ -105,15 +105,14 @@ def eval_sampler(model: TrajectoryModel, precision: str = "fp32", sampler: str =
         why = f"the model is on {device}"
     if why is None and resolve_precision(precision, device) != "fp32":
         why = f"precision {precision} is not fp32 on {device}"
-    if sampler == "auto" and why is None:
-        wide = model.denoiser.config.hidden > FUSED_MAX_HIDDEN
-        if wide and torch.get_num_threads() > 1:
-            return "torch"
-    if why is None:
-        return "fused"
-    if sampler == "fused":
-        raise ValueError(f"sampler fused: {why}")
-    return "torch"
+    if why is not None:
+        if sampler == "fused":
+            raise ValueError(f"sampler fused: {why}")
+        return "torch"
+    wide = model.denoiser.config.hidden > FUSED_MAX_HIDDEN
+    if sampler == "auto" and wide and torch.get_num_threads() > 1:
+        return "torch"
+    return "fused"
 
 
 @torch.no_grad()
