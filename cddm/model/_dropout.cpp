@@ -74,6 +74,45 @@ void fill_mask(float* out, int64_t n, uint64_t key, uint32_t threshold, float sc
   }
 }
 
+// The same mask as 16-bit words (a bfloat16 multiplier): `bits` where kept, else 0.
+// Elements map to bits exactly as in fill_mask, so one key drops the same elements.
+static inline void block16(int64_t b, uint32_t k0, uint32_t k1, uint32_t threshold, uint16_t bits,
+                           uint16_t* o) {
+  uint32_t w[4];
+  philox(static_cast<uint32_t>(b), static_cast<uint32_t>(b >> 32), k0, k1, w);
+  for (int j = 0; j < 4; ++j) {
+    o[2 * j] = (w[j] & 0xFFFFu) >= threshold ? bits : uint16_t{0};
+    o[2 * j + 1] = (w[j] >> 16) >= threshold ? bits : uint16_t{0};
+  }
+}
+
+void fill_mask16(uint16_t* out, int64_t n, uint64_t key, uint32_t threshold, uint16_t bits) {
+  const uint32_t k0 = static_cast<uint32_t>(key), k1 = static_cast<uint32_t>(key >> 32);
+  const int64_t full = n / kPerBlock;
+  for (int64_t b = 0; b < full; ++b) block16(b, k0, k1, threshold, bits, out + b * kPerBlock);
+  const int64_t rest = n - full * kPerBlock;
+  if (rest > 0) {
+    uint16_t tail[kPerBlock];
+    block16(full, k0, k1, threshold, bits, tail);
+    for (int64_t j = 0; j < rest; ++j) out[full * kPerBlock + j] = tail[j];
+  }
+}
+
+PyObject* py_fill_mask16(PyObject*, PyObject* args) {
+  unsigned long long ptr = 0, key = 0;
+  long long n = 0;
+  unsigned int threshold = 0, bits = 0;
+  if (!PyArg_ParseTuple(args, "KLKII", &ptr, &n, &key, &threshold, &bits)) return nullptr;
+  if (n < 0 || threshold > 65536u || bits > 0xFFFFu) {
+    PyErr_SetString(PyExc_ValueError, "n must be >= 0, threshold <= 65536 and bits < 65536");
+    return nullptr;
+  }
+  Py_BEGIN_ALLOW_THREADS
+  fill_mask16(reinterpret_cast<uint16_t*>(ptr), n, key, threshold, static_cast<uint16_t>(bits));
+  Py_END_ALLOW_THREADS
+  Py_RETURN_NONE;
+}
+
 PyObject* py_fill_mask(PyObject*, PyObject* args) {
   unsigned long long ptr = 0, key = 0;
   long long n = 0;
@@ -93,6 +132,8 @@ PyObject* py_fill_mask(PyObject*, PyObject* args) {
 PyMethodDef kMethods[] = {
     {"fill_mask", py_fill_mask, METH_VARARGS,
      "fill_mask(ptr, n, key, threshold, scale): a float32 dropout multiplier in place."},
+    {"fill_mask16", py_fill_mask16, METH_VARARGS,
+     "fill_mask16(ptr, n, key, threshold, bits): the same mask as 16-bit words (bfloat16)."},
     {nullptr, nullptr, 0, nullptr},
 };
 

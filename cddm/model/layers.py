@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cddm.model import dropout
 from cddm.model.dropout import Dropout
 
 MIN_KEYS: Final = 16  # shortest attention row that avoids the slow CPU softmax path
@@ -76,6 +77,13 @@ class EncoderLayer(nn.Module):
     (the H=256 teacher's 128) torch's attention over the 6 or 12 keys as they are is
     2-4x faster than over the padded 16, so they are not padded.
     ``scripts/bench_attention.py`` measures both.
+
+    In training, where the native dropout masks apply (:mod:`cddm.model.dropout`), the
+    attention weights are dropped by them, the attention written out (scores, softmax,
+    mask, product) instead of SDPA's math path, which draws its own masks from torch's
+    sequential generator: half the time of SDPA's forward and backward with dropout at
+    the teacher's shapes, in bf16 and fp32 (``scripts/bench_train.py``). Without dropout
+    (eval, p = 0) it is SDPA, as before.
     """
 
     def __init__(self, d_model: int, nhead: int, d_ff: int, dropout: float) -> None:
@@ -101,7 +109,15 @@ class EncoderLayer(nn.Module):
             v = F.pad(v, (0, 0, 0, MIN_KEYS - p))
             mask = torch.arange(MIN_KEYS, device=x.device)[None, :] < p
         drop = self.dropout.p if self.training else 0.0
-        att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=drop)
+        if drop > 0.0 and dropout.applies(q):
+            scores = torch.matmul(q, k.transpose(-1, -2)) * (d // h) ** -0.5
+            if mask is not None:
+                scores = scores.masked_fill(~mask, float("-inf"))
+            # the softmax in fp32 (the scores are few: [B, heads, P, keys]), as SDPA's math
+            weights = dropout.dropout(torch.softmax(scores.float(), dim=-1), drop, True)
+            att = torch.matmul(weights.to(v.dtype), v)
+        else:
+            att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=drop)
         return self.out(att.transpose(1, 2).reshape(b, p, d))
 
     def forward(self, x: Tensor) -> Tensor:

@@ -61,6 +61,31 @@ def test_a_partial_block_is_the_start_of_the_full_one(n: int) -> None:
     assert set(full.tolist()) <= {0.0, 2.0}
 
 
+def test_bf16_drops_the_elements_fp32_drops_and_keeps_its_dtype() -> None:
+    x = torch.rand(100_000) + 0.5
+    torch.manual_seed(5)
+    full = D.dropout(x, 0.1, True)
+    torch.manual_seed(5)
+    half = D.dropout(x.to(torch.bfloat16), 0.1, True)
+    assert half.dtype == torch.bfloat16
+    assert torch.equal(half == 0, full == 0)  # the same mask from the same seed
+    kept = full != 0
+    # x and 1 / 0.9 each rounded to bf16, then their product: within a few bf16 ulps
+    torch.testing.assert_close(half[kept].float(), full[kept], rtol=2e-2, atol=0)
+    xb = x.to(torch.bfloat16).requires_grad_()
+    torch.manual_seed(5)
+    D.dropout(xb, 0.1, True).sum().backward()
+    assert xb.grad is not None and xb.grad.dtype == torch.bfloat16
+    assert torch.equal(xb.grad == 0, full == 0)
+    torch.manual_seed(6)
+    m32 = D.keep_mask((1000,), 0.1)
+    torch.manual_seed(6)
+    m16 = D.keep_mask((1000,), 0.1, torch.bfloat16)
+    assert torch.equal(m16, m32.to(torch.bfloat16))  # scale rounded as torch rounds it
+    with pytest.raises(ValueError, match="mask dtype"):
+        D.keep_mask((4,), 0.1, torch.float64)
+
+
 def test_gradient_is_the_mask() -> None:
     torch.manual_seed(2)
     x = torch.randn(64, 12, 32, requires_grad=True)
@@ -75,15 +100,19 @@ def test_eval_p0_and_other_dtypes_behave_as_torch() -> None:
     assert D.dropout(x, 0.5, False) is x and D.dropout(x, 0.0, True) is x
     module = D.Dropout(0.5).eval()
     assert module(x) is x
-    bf = x.to(torch.bfloat16)
-    assert D.dropout(bf, 0.5, True).dtype == torch.bfloat16  # torch's dropout
+    half = x.to(torch.float16)
+    torch.manual_seed(3)
+    h = D.dropout(half, 0.5, True)
+    torch.manual_seed(3)
+    assert h.dtype == torch.float16 and torch.equal(h, F.dropout(half, 0.5, True))  # torch's
     with D.use("torch"):
         assert D.current() == "torch" and D.impl_for("cpu", "fp32") == "torch"
         torch.manual_seed(3)
         ours = D.dropout(x, 0.5, True)
         torch.manual_seed(3)
         assert torch.equal(ours, F.dropout(x, 0.5, True))
-    assert D.impl_for("cpu", "fp32") == "native" and D.impl_for("cpu", "bf16") == "torch"
+    assert D.impl_for("cpu", "fp32") == "native" and D.impl_for("cpu", "bf16") == "native"
+    assert D.impl_for("meta", "fp32") == "torch"
     with pytest.raises(ValueError, match="dropout implementation"):
         D.use("fast").__enter__()  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="dropout p"):

@@ -90,6 +90,44 @@ def test_padded_attention_matches_plain_attention() -> None:
     torch.testing.assert_close(layer(x), ref, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize(("d", "heads"), [(32, 4), (512, 4)])  # padded keys; the teacher's
+def test_training_attention_drops_its_weights_by_the_native_masks(d: int, heads: int) -> None:
+    from cddm.model import dropout as D
+
+    if not D.available():
+        pytest.skip("native dropout module not built")
+    torch.manual_seed(0)
+    layer = EncoderLayer(d, heads, 32, 0.2).train()
+    x = torch.randn(5, 12, d, requires_grad=True)
+    torch.manual_seed(1)
+    got = layer._attention(x)
+    got.sum().backward()
+    grad = x.grad.clone()
+    # the reference: softmax over the 12 keys, then the first mask drawn after the seed
+    x.grad = None
+    dh = d // heads
+    q, k, v = layer.qkv(x).view(5, 12, 3, heads, dh).permute(2, 0, 3, 1, 4)
+    torch.manual_seed(1)
+    keys = 16 if dh <= 32 else 12  # the padded keys' weights are 0 before the mask
+    mask = D.keep_mask((5, heads, 12, keys), 0.2)[..., :12]
+    weights = F.softmax(q @ k.transpose(-1, -2) / dh**0.5, dim=-1) * mask
+    ref = layer.out((weights @ v).transpose(1, 2).reshape(5, 12, d))
+    ref.sum().backward()
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(grad, x.grad, atol=1e-5, rtol=1e-5)
+    # torch's masks: SDPA with its own dropout, as before
+    with D.use("torch"):
+        torch.manual_seed(1)
+        theirs = layer._attention(x)
+    assert theirs.shape == got.shape and not torch.allclose(theirs, got)
+    # bf16 autocast: the same masks, the weights' softmax in fp32
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        torch.manual_seed(1)
+        half = layer._attention(x)
+    assert half.dtype == torch.bfloat16
+    torch.testing.assert_close(half.float(), got, atol=0.05, rtol=0.05)
+
+
 def test_configs_fail_early_with_the_field_name() -> None:
     with pytest.raises(ValueError, match="hidden"):
         DenoiserConfig(hidden=15)
