@@ -94,6 +94,7 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         seed=args.seed,
         val_windows=args.val_windows,
         val_every=args.val_every,
+        precision=args.precision,
     )
     data = _load_data(args)
     info = pretrain(
@@ -486,6 +487,13 @@ def _training_args(p: argparse.ArgumentParser) -> None:
         "a resumed run may change it",
     )
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=None,
+        help="override the preset's training precision (fp32, bf16 autocast, or auto: bf16 "
+        "where the device has it natively); a resumed run may change it, each epoch logs its own",
+    )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs still written)")
     p.add_argument("--device", default="cpu", help="where to train: cpu (default) or cuda")
 

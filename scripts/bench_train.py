@@ -125,6 +125,14 @@ VARIANTS: tuple[Variant, ...] = (
         trunk="native",
     ),
     Variant("bf16-autocast", "torch.autocast cpu bf16 around forward + loss", bf16=True),
+    Variant(
+        "adopted-bf16",
+        "adopted + torch.autocast cpu bf16 around forward + loss",
+        bf16=True,
+        mask="native",
+        native_context=True,
+        trunk="native",
+    ),
     Variant("compile-bf16", "torch.compile(denoiser) + bf16 autocast", bf16=True, compile=True),
     Variant("compile-fp32", "torch.compile(denoiser), fp32", compile=True),
     Variant(
@@ -900,6 +908,7 @@ PROFILED = (
     ("eager-fp32", "teacher"),
     ("no-dropout", "teacher"),
     ("compile-fp32", "teacher"),
+    ("adopted-bf16", "teacher"),  # where the time goes once the products are bf16
     ("eager-fp32", "student"),
     ("adopted", "student"),  # where the adopted student step's time goes now
     ("eager-fp32", "cpd"),

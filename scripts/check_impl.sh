@@ -8,6 +8,11 @@
 #                 preset, 3 epochs
 #   KIND=trunk    cddm.model.trunk's layers (CDDM_TRUNK, with the native masks): an H=16
 #                 student on TEACHER's frozen encoder, `full` preset, 6 epochs
+#   KIND=precision  bf16 autocast against fp32 (`cddm train --precision`, the native masks
+#                 in both: one seed drops the same elements in either): an H=256 teacher,
+#                 `cpu` preset, 5 epochs; then both ways: each run's best checkpoint
+#                 sampled in fp32 and in bf16 on VAL_WINDOWS val windows at K = 8
+#                 (results/precision_check/<impl>-seed<s>.val-<fp32|bf16>.json)
 #   CDDM_DATA_ROOT=... KIND=trunk nohup scripts/check_impl.sh > runs/check_trunk.log 2>&1 &
 # The body is one brace group, read whole before it runs: a long job's bash instance
 # is not derailed by this file being edited under it (bash reads a script as it goes).
@@ -23,26 +28,43 @@ RESULTS="${RESULTS:-results/${KIND}_check}"
 : "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
 case "$KIND" in
   dropout) env_var=CDDM_DROPOUT; role=(--role teacher); PRESET="${PRESET:-cpu}"
-           EPOCHS="${EPOCHS:-3}" ;;
+           EPOCHS="${EPOCHS:-3}"; impls=(torch native) ;;
+  precision) env_var=""; role=(--role teacher); PRESET="${PRESET:-cpu}"
+             EPOCHS="${EPOCHS:-5}"; impls=(fp32 bf16) ;;
   trunk) env_var=CDDM_TRUNK; PRESET="${PRESET:-full}"; EPOCHS="${EPOCHS:-6}"
          TEACHER="${TEACHER:-runs/full/$SCENE/teacher/best}"
          [ -f "$TEACHER/card.json" ] || { echo "no teacher at $TEACHER (set TEACHER)" >&2; exit 2; }
-         role=(--role student --encoder-from "$TEACHER") ;;
-  *) echo "KIND must be dropout or trunk, got $KIND" >&2; exit 2 ;;
+         role=(--role student --encoder-from "$TEACHER"); impls=(torch native) ;;
+  *) echo "KIND must be dropout, trunk or precision, got $KIND" >&2; exit 2 ;;
 esac
 export OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
 mkdir -p "$RESULTS"
 for seed in 0 1; do
-  for impl in torch native; do
+  for impl in "${impls[@]}"; do
     out="$RESULTS/$impl-seed$seed.json"
     [ -f "$out" ] && continue
     echo "$(date -u +%H:%M:%S) $KIND $impl seed $seed"
-    env "$env_var=$impl" "$CDDM" train --scene "$SCENE" "${role[@]}" --preset "$PRESET" \
-      --epochs "$EPOCHS" --seed "$seed" --out "$RUNS/$impl-seed$seed" --no-progress > /dev/null
+    if [ "$KIND" = precision ]; then how=(--precision "$impl"); else how=(); fi
+    env ${env_var:+"$env_var=$impl"} "$CDDM" train --scene "$SCENE" "${role[@]}" \
+      --preset "$PRESET" --epochs "$EPOCHS" --seed "$seed" "${how[@]}" \
+      --out "$RUNS/$impl-seed$seed" --no-progress > /dev/null
     cp "$RUNS/$impl-seed$seed/log.jsonl" "$RESULTS/$impl-seed$seed.log.jsonl"
     cp "$RUNS/$impl-seed$seed/summary.json" "$out"
   done
 done
+if [ "$KIND" = precision ]; then  # both ways: every run sampled in both precisions
+  for seed in 0 1; do
+    for impl in "${impls[@]}"; do
+      for p in fp32 bf16; do
+        out="$RESULTS/$impl-seed$seed.val-$p.json"
+        [ -f "$out" ] && continue
+        "$CDDM" evaluate --checkpoint "$RUNS/$impl-seed$seed/best" --split val --steps 8 \
+          --seeds 0,1,2 --max-windows "${VAL_WINDOWS:-256}" --precision "$p" --out "$out" \
+          > /dev/null
+      done
+    done
+  done
+fi
 echo "$(date -u +%H:%M:%S) done"
 exit
 }

@@ -539,6 +539,8 @@ def card_template(
             "val_teacher": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",
             "dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
+            # where the masks are native, the attention weights are dropped by them too
+            "attention_dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
             "frozen_encoder": "native" if native else "torch",
         },
     )

@@ -172,6 +172,11 @@ def _start(
             )
         _check_patience(had["patience"], wanted["patience"], out)
         run.changed = {k: [had[k], wanted[k]] for k in RESUME_MAY_CHANGE if had[k] != wanted[k]}
+        if "epochs_by_precision" not in meta and int(meta["epoch"]) > 0:
+            # a state from before the count: every epoch so far at the precision it was run with
+            # (the only runs of then with "auto" were fp32 on machines without native bf16)
+            was = "fp32" if had["precision"] == "auto" else had["precision"]
+            meta["epochs_by_precision"] = {was: int(meta["epoch"])}
         run.learner.load_state(tensors, meta.pop("learner"))
         run.gen.set_state(tensors["rng"])
         if run.mirror_gen is not None:
@@ -200,7 +205,14 @@ def _start(
 # trained so far are what they are; the change is logged and recorded in the state and
 # the cards). A run stopped early under a patience that the new one would not have
 # stopped it at goes on from its saved state.
-RESUME_MAY_CHANGE = ("val_every", "patience")
+#
+# And the training precision: "auto" trains each epoch in bf16 where the machine has it
+# natively and in fp32 elsewhere (a run's state moves between machines, and bf16 without
+# native support is ~10x slower), so a run may change precision at a resume. Weights,
+# optimiser and EMA are fp32 either way; each epoch's log line says how it was trained,
+# and the state and the best checkpoint's card count the epochs of each
+# (``epochs_by_precision``; bf16 against fp32 on val: scripts/check_train_precision.sh).
+RESUME_MAY_CHANGE = ("val_every", "patience", "precision")
 
 
 _DEFAULTS = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
@@ -290,11 +302,17 @@ def _select(run: _Run, val_set: WindowSet, epoch: int, out: Path) -> tuple[dict[
         run.meta.update(best_score=score, best_epoch=epoch, best_val=val)
         metrics = {f"val_{k}@{cfg.val_steps}": v for k, v in val.items()}
         card = run.card.with_(
+            precision={**(run.card.precision or {}), "epochs": _epochs_by_precision(run.meta)},
             epoch=epoch + 1,
             metrics=metrics | {"val_windows": len(run.val_idx), "val_samples": cfg.val_samples},
         )
         checkpoint.save_checkpoint(out / BEST_DIR, run.learner.ema, card)
     return val, improved
+
+
+def _epochs_by_precision(meta: dict[str, Any]) -> dict[str, int]:
+    """The epochs trained so far in each precision, the one being scored included."""
+    return dict(meta.get("epochs_by_precision", {}))
 
 
 def _lifted(cfg: TrainConfig, meta: dict[str, Any]) -> bool:
@@ -338,6 +356,8 @@ def _card(
             "val": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",  # torch.compile was no faster here (results/bench_train.json)
             "dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
+            # where the masks are native, the attention weights are dropped by them too
+            "attention_dropout": dropout.impl_for(device, resolve_precision(cfg.precision, device)),
         },
     )
 
@@ -429,6 +449,9 @@ def _epochs(
             t0 = time.perf_counter()
             train_loss = _train_epoch(run, train_set, epoch, log, progress)
             train_seconds = time.perf_counter() - t0
+            trained_in = resolve_precision(cfg.precision, run.device)
+            by = run.meta.setdefault("epochs_by_precision", {})
+            by[trained_in] = by.get(trained_in, 0) + 1
             scored = _validates(cfg, epoch)
             val, improved = _select(run, val_set, epoch, out) if scored else ({}, False)
             record = {
@@ -439,7 +462,7 @@ def _epochs(
                 "val_seconds": time.perf_counter() - t0 - train_seconds,
                 "validated": scored,
                 **{f"val_{k}": v for k, v in val.items()},
-                "precision": resolve_precision(cfg.precision, run.device),
+                "precision": trained_in,
                 "val_precision": resolve_precision(cfg.eval_precision, run.device),
                 "dropout": dropout.impl_for(
                     run.device, resolve_precision(cfg.precision, run.device)

@@ -606,6 +606,8 @@ def test_a_second_run_into_the_same_directory_is_refused(tmp_path: Path, synthet
 
 
 def test_bf16_training_runs_and_is_logged(tmp_path: Path, synthetic_windows) -> None:
+    from cddm.model import dropout
+
     train, val = synthetic_windows
     cfg = TINY.override(epochs=1, precision="bf16")
     info = pretrain(
@@ -621,8 +623,14 @@ def test_bf16_training_runs_and_is_logged(tmp_path: Path, synthetic_windows) -> 
     assert rec["precision"] == "bf16" and np.isfinite(rec["train_loss"])
     # weights, EMA and checkpoints stay fp32; the card says what ran
     model, card = checkpoint.load_checkpoint(info.best_dir)
-    want = {"train": "bf16", "val": "fp32", "compile": "eager", "dropout": "torch"}
-    assert card.precision == {**want, "trunk": "torch"}  # bf16: torch's masks and layers
+    native = "native" if dropout.available() else "torch"  # bf16 draws the native masks too
+    want = {"train": "bf16", "val": "fp32", "compile": "eager", "dropout": native}
+    assert card.precision == {
+        **want,
+        "attention_dropout": native,
+        "trunk": "torch",  # bf16: torch's layers
+        "epochs": {"bf16": 1},
+    }
     assert {p.dtype for p in model.parameters()} == {torch.float32}
 
 
@@ -683,3 +691,32 @@ def test_a_student_on_the_native_frozen_context_trains_as_on_torchs(
     for a, b in zip(native, torch_ctx, strict=True):  # f agrees to ~1e-6: the same run
         assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)
         assert a["val_min_ade"] == pytest.approx(b["val_min_ade"], rel=1e-4)
+
+
+def test_a_resumed_run_may_change_precision_and_counts_its_epochs_in_each(
+    tmp_path: Path, synthetic_windows
+) -> None:
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=4)
+    kw = {"role": "teacher", "train_set": train, "val_set": val, "data": DATA, "progress": False}
+    out = tmp_path / "mixed"
+    pretrain(cfg, out=out, stop_after=2, **kw)
+    # a state of before the count: its two epochs are counted at the precision they ran in
+    state_json = out / "state" / "state.json"
+    meta = json.loads(state_json.read_text())
+    del meta["epochs_by_precision"]
+    state_json.write_text(json.dumps(meta))
+    info = pretrain(cfg.override(precision="bf16"), out=out, **kw)
+    assert info.epochs_run == 4
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    changed = [r for r in rows if r["event"] == "config_changed"]
+    assert changed == [
+        {"event": "config_changed", "epoch": 2, "from_to": {"precision": ["fp32", "bf16"]}}
+    ]
+    assert [r["precision"] for r in _epochs(out)] == ["fp32", "fp32", "bf16", "bf16"]
+    saved = json.loads(state_json.read_text())
+    assert saved["epochs_by_precision"] == {"fp32": 2, "bf16": 2}
+    assert saved["train_config"]["precision"] == "bf16"
+    card = checkpoint.read_card(info.best_dir)  # counted up to the best epoch
+    by = card.precision["epochs"]
+    assert sum(by.values()) == info.best_epoch and by["fp32"] == min(2, info.best_epoch)
