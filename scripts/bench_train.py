@@ -934,6 +934,7 @@ def _settings(
     return {
         "rounds_requested": args.rounds,
         "rounds_done": rounds.done,
+        "kinds": [k for k in args.kinds.split(",") if k],
         "warm": args.warm,
         "timed": args.timed,
         "slow_factor": args.slow_factor,

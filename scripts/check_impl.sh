@@ -58,7 +58,8 @@ if [ "$KIND" = precision ]; then  # both ways: every run sampled in both precisi
       for p in fp32 bf16; do
         out="$RESULTS/$impl-seed$seed.val-$p.json"
         [ -f "$out" ] && continue
-        "$CDDM" evaluate --checkpoint "$RUNS/$impl-seed$seed/best" --split val --steps 8 \
+        "$CDDM" evaluate --scene "$SCENE" --checkpoint "$RUNS/$impl-seed$seed/best" \
+          --split val --steps 8 \
           --seeds 0,1,2 --max-windows "${VAL_WINDOWS:-256}" --precision "$p" --out "$out" \
           > /dev/null
       done

@@ -170,12 +170,18 @@ PRESETS: dict[str, Preset] = {
     # The teacher is scored every second epoch: its val is 15% of an epoch on 128
     # pedestrian windows and 36% on nuScenes' 512, and scores one epoch apart are of
     # nearly the same EMA (eth's and all's teachers, earlier, were scored every epoch).
+    # The teacher trains in bf16 autocast where the machine has bf16 natively (AMX or
+    # AVX512-BF16: its step ~3x eager fp32 at one thread, scripts/bench_train.py) and in
+    # fp32 elsewhere, epoch by epoch as its state moves between machines (the check of
+    # bf16 against fp32 on val: KIND=precision scripts/check_impl.sh). The students stay
+    # fp32: at H = 16 bf16 is slower, and the native trunk is fp32.
     "full": Preset(
         teacher=TrainConfig(
             hidden=256,
             epochs=90,
             val_windows=128,
             eval_precision="auto",
+            precision="auto",
             val_every=2,
         ),
         student=TrainConfig(hidden=16, epochs=90, val_windows=256, patience=20),

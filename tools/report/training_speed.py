@@ -20,6 +20,7 @@ SAME_RECIPE = (
     "native-trunk",
     "adopted",
     "bf16-autocast",
+    "adopted-bf16",
     "compile-bf16",
     "compile-fp32",
     "pretensor-data",
@@ -110,6 +111,19 @@ CHECKS = {  # scripts/check_impl.sh KIND=<kind>: (table column, what differs, th
         "H=16 student",
         " (`cddm.model.trunk`; the native dropout masks in both)",
     ),
+    "precision": (
+        "training",
+        "training precision",
+        "H=256 teacher",
+        " (bf16 autocast against fp32; the native dropout masks in both, which drop the same "
+        "elements in either precision from one seed)",
+    ),
+}
+# Each check's two implementations: (the one before, the one adopted).
+IMPLS = {
+    "dropout": ("torch", "native"),
+    "trunk": ("torch", "native"),
+    "precision": ("fp32", "bf16"),
 }
 
 
@@ -121,6 +135,8 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
     root = results_root / f"{kind}_check"
     runs = {}
     for path in sorted(root.glob("*-seed*.json")):
+        if ".val-" in path.name:  # check_impl.sh KIND=precision's evaluations (below)
+            continue
         name, number = path.stem.rsplit("-seed", 1)
         runs[(name, int(number))] = json.loads(path.read_text())
     if not runs:
@@ -144,13 +160,14 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
             f"| {impl} | {seed} | {v['min_ade']:.3f} / {v['min_fde']:.3f} | "
             f"{r['seconds_per_epoch']:.0f} |"
         )
-    by = {impl: [r for (i, _), r in runs.items() if i == impl] for impl in ("torch", "native")}
+    before, after = IMPLS[kind]
+    by = {impl: [r for (i, _), r in runs.items() if i == impl] for impl in (before, after)}
     if all(len(v) == 2 for v in by.values()):
 
         def mean(rs: list[dict[str, Any]], m: str) -> float:
             return sum(r["best_val"][m] for r in rs) / len(rs)
 
-        impl_gap = abs(mean(by["native"], "min_fde") - mean(by["torch"], "min_fde"))
+        impl_gap = abs(mean(by[after], "min_fde") - mean(by[before], "min_fde"))
         seed_gap = max(
             abs(rs[0]["best_val"]["min_fde"] - rs[1]["best_val"]["min_fde"]) for rs in by.values()
         )
@@ -159,10 +176,44 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
             means[impl] = f"{mean(rs, 'min_ade'):.3f} / {mean(rs, 'min_fde'):.3f}"
         lines += [
             "",
-            f"Means: torch {means['torch']}, native {means['native']}; the {what} move "
-            f"minFDE20 by {impl_gap:.3f} m against {seed_gap:.3f} m between seeds of one "
-            "implementation.",
+            f"Means: {before} {means[before]}, {after} {means[after]}; the {what} move"
+            f"{'s' if kind == 'precision' else ''} minFDE20 by {impl_gap:.3f} m against "
+            f"{seed_gap:.3f} m between seeds of one implementation.",
         ]
+    return lines + _both_ways(root)
+
+
+def _both_ways(root: Path) -> list[str]:
+    """check_impl.sh KIND=precision: each run's best checkpoint sampled in fp32 and in bf16
+    (``<impl>-seed<s>.val-<precision>.json``, ``cddm evaluate`` on val)."""
+    cells: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
+    for path in sorted(root.glob("*-seed*.val-*.json")):
+        run, sampled = path.name.removesuffix(".json").split(".val-")
+        impl, seed = run.rsplit("-seed", 1)
+        cells.setdefault((impl, int(seed)), {})[sampled] = json.loads(path.read_text())
+    if not cells:
+        return []
+    any_eval = next(iter(next(iter(cells.values())).values()))
+    (k,) = any_eval["results"]
+    lines = [
+        "",
+        f"Both ways: each run's best checkpoint sampled in fp32 and in bf16 (`cddm evaluate "
+        f"--split val --steps {k} --precision ...`, {any_eval['windows_evaluated']} of "
+        f"{any_eval['windows_total']} val windows, seeds "
+        f"{', '.join(map(str, any_eval['seeds']))}; mean minADE20 / minFDE20):",
+        "",
+        "| trained in | seed | sampled in fp32 | sampled in bf16 |",
+        "|---|---|---|---|",
+    ]
+    for (impl, seed), by in sorted(cells.items()):
+
+        def cell(p: str, by: dict[str, dict[str, Any]] = by) -> str:
+            if p not in by:
+                return "–"
+            r = by[p]["results"][k]
+            return f"{r['min_ade']['mean']:.3f} / {r['min_fde']['mean']:.3f}"
+
+        lines.append(f"| {impl} | {seed} | {cell('fp32')} | {cell('bf16')} |")
     return lines
 
 
@@ -195,6 +246,7 @@ def training_speed_section(results_root: Path) -> list[str]:
         "`*`: far slower than eager, timed on one batch and left out of later rounds.",
         "",
         *_targets(bench),
+        *_one_thread(results_root),
         "* Adopted in training: `adopted` (dropout masks from Philox4x32-10 in native code, "
         "`cddm.model.dropout`; a frozen encoder's context natively, its rows split over "
         "torch's OpenMP threads, `cddm.model.fused.FrozenEncoder`; the H=16 denoiser's "
@@ -204,9 +256,38 @@ def training_speed_section(results_root: Path) -> list[str]:
         '`precision["frozen_encoder"]`, `precision["trunk"]`).',
         *_impl_check(results_root, "dropout"),
         *_impl_check(results_root, "trunk"),
+        *_impl_check(results_root, "precision"),
         *_eval_sampler(results_root),
     ]
     return lines
+
+
+ONE_THREAD = "bench_train_threads1.json"  # scripts/bench_train.py --threads 1 --out ...
+
+
+def _one_thread(results_root: Path) -> list[str]:
+    """The same benchmark at one torch thread: what the queue's runs train with (two
+    runs of one thread each on the two cores)."""
+    path = results_root / ONE_THREAD
+    if not path.is_file():
+        return []
+    bench = json.loads(path.read_text())
+    load, kinds = bench["load"], bench["settings"].get("kinds", [k for k, _ in KINDS])
+    return [
+        "",
+        f"#### At one torch thread (`python scripts/bench_train.py --threads 1 --out "
+        f"results/{ONE_THREAD}`)",
+        "",
+        f"What the paper-budget runs train with (two runs of one thread each on the two "
+        f"cores), the same machine and code, the variants {', '.join(bench['variants'])} and "
+        f"the step kinds {', '.join(kinds)}; {bench['settings']['rounds_done']} rounds; wall "
+        f"time {bench['wall_s'] / 60:.1f} min; load average {load['start'][0]:.2f} at the "
+        f"start, {load['end'][0]:.2f} at the end.",
+        "",
+        *_table(bench),
+        "",
+        *_targets(bench),
+    ]
 
 
 def _eval_sampler(results_root: Path) -> list[str]:
