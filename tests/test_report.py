@@ -234,6 +234,30 @@ def test_training_speed_verdicts_follow_the_measured_ratios(tmp_path: Path) -> N
     text = "\n".join(training_speed_section(tmp_path))
     assert "| 16 | 2 | 256 | 0.80 | 0.20 | 4.00 | 1.0e-06 m |" in text
     assert "median of 3 interleaved calls" in text and "load average 2.50" in text
+    # the precision check: fp32 against bf16, then each run sampled both ways
+    check = tmp_path / "precision_check"
+    check.mkdir()
+    for (impl, seed), fde in {("fp32", 0): 0.40, ("fp32", 1): 0.42, ("bf16", 0): 0.41}.items():
+        summary = {"preset": "cpu", "epochs": 5, "scene": "eth", "seconds_per_epoch": 50.0}
+        summary["best_val"] = {"min_ade": fde / 2, "min_fde": fde}
+        (check / f"{impl}-seed{seed}.json").write_text(json.dumps(summary))
+        for sampled in ("fp32", "bf16"):
+            r = {"min_ade": {"mean": fde / 2}, "min_fde": {"mean": fde + (sampled == "bf16")}}
+            ev = {"results": {"8": r}, "windows_evaluated": 256, "windows_total": 5000}
+            (check / f"{impl}-seed{seed}.val-{sampled}.json").write_text(
+                json.dumps(ev | {"seeds": [0, 1, 2]})
+            )
+    text = "\n".join(training_speed_section(tmp_path))
+    assert "trained in fp32 and in bf16 autocast" in text and "| bf16 | 0 | 0.205 / 0.410 |" in text
+    assert "Means: fp32" not in text  # bf16 has one seed: no means yet
+    assert "| fp32 | 1 | 0.210 / 0.420 | 0.210 / 1.420 |" in text  # sampled in fp32 | in bf16
+    assert "256 of 5000 val windows, seeds 0, 1, 2" in text
+    assert "At one torch thread" not in text
+    (tmp_path / "bench_train_threads1.json").write_text(
+        json.dumps(bench | {"threads": 1, "settings": {"rounds_done": 2, "kinds": ["teacher"]}})
+    )
+    text = "\n".join(training_speed_section(tmp_path))
+    assert "### At one torch thread" in text and "the step kinds teacher; 2 rounds" in text
 
 
 def test_full_runs_progress_from_logs(tmp_path: Path) -> None:

@@ -115,10 +115,11 @@ CHECKS = {  # scripts/check_impl.sh KIND=<kind>: (table column, what differs, th
         "training",
         "training precision",
         "H=256 teacher",
-        " (bf16 autocast against fp32; the native dropout masks in both, which drop the same "
-        "elements in either precision from one seed)",
+        " (the native dropout masks in both, which drop the same elements in either "
+        "precision from one seed)",
     ),
 }
+PAIRS = {"precision": "trained in fp32 and in bf16 autocast"}  # else torch's and native
 # Each check's two implementations: (the one before, the one adopted).
 IMPLS = {
     "dropout": ("torch", "native"),
@@ -142,13 +143,15 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
     if not runs:
         return []
     any_run = next(iter(runs.values()))
+    pair = PAIRS.get(kind, f"with torch's {what} and with the native ones")
     lines = [
         "",
         f"### Does the adopted step keep the metrics? (`KIND={kind} scripts/check_impl.sh`)",
         "",
         f"The same {model} run (`{any_run['preset']}` preset, {any_run['epochs']} epochs, "
-        f"{any_run['scene']}, one torch thread, beside the background training) with torch's "
-        f"{what} and with the native ones{note}, two seeds each; val minADE20 / minFDE20 at "
+        f"{any_run['scene']}, one torch thread, beside the background training) "
+        f"{pair}{note}, "
+        "two seeds each; val minADE20 / minFDE20 at "
         "K = 8 of the best epoch (val only: a check of the training tool).",
         "",
         f"| {column} | seed | best val | s per epoch |",
@@ -246,14 +249,19 @@ def training_speed_section(results_root: Path) -> list[str]:
         "`*`: far slower than eager, timed on one batch and left out of later rounds.",
         "",
         *_targets(bench),
-        *_one_thread(results_root),
         "* Adopted in training: `adopted` (dropout masks from Philox4x32-10 in native code, "
-        "`cddm.model.dropout`; a frozen encoder's context natively, its rows split over "
+        "`cddm.model.dropout`, the attention weights' too, the attention written out where "
+        "they apply; a frozen encoder's context natively, its rows split over "
         "torch's OpenMP threads, `cddm.model.fused.FrozenEncoder`; the H=16 denoiser's "
         "Transformer layers forward and backward natively, on the same threads, "
-        "`cddm.model.trunk`); eager fp32, no compile, "
-        'the same recipe. Cards record each (`precision["dropout"]`, '
-        '`precision["frozen_encoder"]`, `precision["trunk"]`).',
+        "`cddm.model.trunk`); no compile, the same recipe. The `full` preset's H=256 "
+        "teachers add bf16 autocast where the CPU has bf16 natively (`adopted-bf16`; "
+        "`precision: auto`, fp32 elsewhere, epoch by epoch as a run moves between machines); "
+        "the students stay fp32 (bf16 is slower at H=16). Cards record each "
+        '(`precision["train"]`, `precision["epochs"]`, `precision["dropout"]`, '
+        '`precision["attention_dropout"]`, `precision["frozen_encoder"]`, '
+        '`precision["trunk"]`).',
+        *_one_thread(results_root),
         *_impl_check(results_root, "dropout"),
         *_impl_check(results_root, "trunk"),
         *_impl_check(results_root, "precision"),
@@ -275,7 +283,7 @@ def _one_thread(results_root: Path) -> list[str]:
     load, kinds = bench["load"], bench["settings"].get("kinds", [k for k, _ in KINDS])
     return [
         "",
-        f"#### At one torch thread (`python scripts/bench_train.py --threads 1 --out "
+        f"### At one torch thread (`python scripts/bench_train.py --threads 1 --out "
         f"results/{ONE_THREAD}`)",
         "",
         f"What the paper-budget runs train with (two runs of one thread each on the two "
