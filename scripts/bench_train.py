@@ -380,23 +380,25 @@ def build_cpd(v: Variant, student_steps: int) -> StepFn:
     native = fused.FrozenEncoder(teacher.encoder) if v.native_context else None
 
     def step(inp: Inputs, fwd: FwdCtx) -> list[float]:
+        # the context and the teacher's target outside the variant's autocast, as in
+        # cddm.training.distill.round_inputs: the target is fp32 whatever the precision
+        if inp.f is not None:
+            f = inp.f
+        elif native is not None:
+            f = native(inp.batch)
+        else:
+            with torch.no_grad():
+                f = teacher.encode(inp.batch)
+        tgt = distillation_target(
+            lambda z, label: teacher.velocity(z, label, f),
+            y0=inp.batch.fut_vel,
+            eps=inp.eps,
+            t=inp.t,
+            student_steps=student_steps,
+            target=cfg.target,
+            teacher_convention=teacher.config.sampler,
+        )
         with fwd():
-            if inp.f is not None:
-                f = inp.f
-            elif native is not None:
-                f = native(inp.batch)
-            else:
-                with torch.no_grad():
-                    f = teacher.encode(inp.batch)
-            tgt = distillation_target(
-                lambda z, label: teacher.velocity(z, label, f),
-                y0=inp.batch.fut_vel,
-                eps=inp.eps,
-                t=inp.t,
-                student_steps=student_steps,
-                target=cfg.target,
-                teacher_convention=teacher.config.sampler,
-            )
             v_s = student.velocity(tgt.z_t, tgt.label, f)
             l_teacher = torch.mean((v_s - tgt.v_teacher) ** 2)
             l_true = torch.mean((v_s - tgt.v_true) ** 2)

@@ -192,8 +192,8 @@ def _both_ways(root: Path) -> list[str]:
     cells: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
     for path in sorted(root.glob("*-seed*.val-*.json")):
         run, sampled = path.name.removesuffix(".json").split(".val-")
-        impl, seed = run.rsplit("-seed", 1)
-        cells.setdefault((impl, int(seed)), {})[sampled] = json.loads(path.read_text())
+        trained, number = run.rsplit("-seed", 1)
+        cells.setdefault((trained, int(number)), {})[sampled] = json.loads(path.read_text())
     if not cells:
         return []
     any_eval = next(iter(next(iter(cells.values())).values()))
