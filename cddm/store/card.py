@@ -79,7 +79,7 @@ class Card:
     ema_warmup: bool | None = None
     # what training and the val metric actually ran in ("auto" resolved on the device),
     # and the compile mode
-    precision: dict[str, str] | None = None
+    precision: dict[str, Any] | None = None  # names; "epochs": {precision: epochs trained}
     metrics: dict[str, float] | None = None
     # save_checkpoint
     config: ModelConfig | None = None

@@ -173,10 +173,8 @@ def _start(
         _check_patience(had["patience"], wanted["patience"], out)
         run.changed = {k: [had[k], wanted[k]] for k in RESUME_MAY_CHANGE if had[k] != wanted[k]}
         if "epochs_by_precision" not in meta and int(meta["epoch"]) > 0:
-            # a state from before the count: every epoch so far at the precision it was run with
-            # (the only runs of then with "auto" were fp32 on machines without native bf16)
-            was = "fp32" if had["precision"] == "auto" else had["precision"]
-            meta["epochs_by_precision"] = {was: int(meta["epoch"])}
+            # a state from before the count: its log's epoch lines say how each epoch ran
+            meta["epochs_by_precision"] = _logged_precisions(out, int(meta["epoch"]), had)
         run.learner.load_state(tensors, meta.pop("learner"))
         run.gen.set_state(tensors["rng"])
         if run.mirror_gen is not None:
@@ -211,7 +209,7 @@ def _start(
 # native support is ~10x slower), so a run may change precision at a resume. Weights,
 # optimiser and EMA are fp32 either way; each epoch's log line says how it was trained,
 # and the state and the best checkpoint's card count the epochs of each
-# (``epochs_by_precision``; bf16 against fp32 on val: scripts/check_train_precision.sh).
+# (``epochs_by_precision``; bf16 against fp32 on val: KIND=precision scripts/check_impl.sh).
 RESUME_MAY_CHANGE = ("val_every", "patience", "precision")
 
 
@@ -220,6 +218,26 @@ _DEFAULTS = {f.name: f.default for f in fields(TrainConfig) if f.default is not 
 
 def _without(cfg: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
     return {k: v for k, v in cfg.items() if k not in keys}
+
+
+def _logged_precisions(out: Path, epochs: int, had: dict[str, Any]) -> dict[str, int]:
+    """Epochs 1..``epochs`` of the run in ``out`` counted by the precision each epoch's
+    log line records (the last line of an epoch logged twice: one rerun after a kill);
+    an epoch without a line counts at the state's own precision ("auto" as fp32: before
+    the count, "auto" ran in fp32 on every CPU that trained these runs)."""
+    logged: dict[int, str] = {}
+    log = out / LOG_FILE
+    if log.is_file():
+        for line in log.read_text().splitlines():
+            rec = json.loads(line) if line.strip() else {}
+            if rec.get("event") == "epoch" and "precision" in rec and rec["epoch"] <= epochs:
+                logged[int(rec["epoch"])] = str(rec["precision"])
+    fallback = "fp32" if had["precision"] == "auto" else str(had["precision"])
+    counts: dict[str, int] = {}
+    for epoch in range(1, epochs + 1):
+        p = logged.get(epoch, fallback)
+        counts[p] = counts.get(p, 0) + 1
+    return counts
 
 
 def _validates(cfg: TrainConfig, epoch: int) -> bool:

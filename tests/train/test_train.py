@@ -701,11 +701,26 @@ def test_a_resumed_run_may_change_precision_and_counts_its_epochs_in_each(
     kw = {"role": "teacher", "train_set": train, "val_set": val, "data": DATA, "progress": False}
     out = tmp_path / "mixed"
     pretrain(cfg, out=out, stop_after=2, **kw)
-    # a state of before the count: its two epochs are counted at the precision they ran in
+    # a state of before the count: its epochs are counted by their log lines (here the
+    # second says bf16, as a gpu run's "auto" did), an epoch without one at the state's own
     state_json = out / "state" / "state.json"
     meta = json.loads(state_json.read_text())
     del meta["epochs_by_precision"]
     state_json.write_text(json.dumps(meta))
+    log = out / "log.jsonl"
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    for r in rows:
+        if r["event"] == "epoch" and r["epoch"] == 2:
+            r["precision"] = "bf16"
+    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    from cddm.training.pretrain import _logged_precisions
+
+    assert _logged_precisions(out, 2, {"precision": "fp32"}) == {"fp32": 1, "bf16": 1}
+    assert _logged_precisions(out, 3, {"precision": "auto"}) == {"fp32": 2, "bf16": 1}
+    for r in rows:
+        if r["event"] == "epoch" and r["epoch"] == 2:
+            r["precision"] = "fp32"
+    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
     info = pretrain(cfg.override(precision="bf16"), out=out, **kw)
     assert info.epochs_run == 4
     rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]

@@ -74,7 +74,9 @@ def _targets(bench: dict[str, Any]) -> list[str]:
             f"* {kind} step >= {goal:.0f}x eager fp32: **{verdict}**: best with the same "
             f"training recipe {same} {same_x:.2f}x; best of all variants {any_name} {any_x:.2f}x."
         )
-    eager = bench["variants"]["eager-fp32"]["steps"]["teacher"]
+    eager = bench["variants"]["eager-fp32"]["steps"].get("teacher")
+    if eager is None or "teacher" not in bench.get("flops", {}):  # a run of other kinds
+        return lines
     floor = bench["flops"]["teacher"]["used"] / 1e9 / bench["gemm_peak_gflops"]["float32"]
     lines.append(
         f"* The teacher step's matrix products alone take {floor:.2f} s at the fp32 GEMM rate "
@@ -197,7 +199,7 @@ def _both_ways(root: Path) -> list[str]:
     if not cells:
         return []
     any_eval = next(iter(next(iter(cells.values())).values()))
-    (k,) = any_eval["results"]
+    k = min(any_eval["results"], key=int)  # the check's one K (the fewest, if more)
     lines = [
         "",
         f"Both ways: each run's best checkpoint sampled in fp32 and in bf16 (`cddm evaluate "
@@ -211,7 +213,7 @@ def _both_ways(root: Path) -> list[str]:
     for (impl, seed), by in sorted(cells.items()):
 
         def cell(p: str, by: dict[str, dict[str, Any]] = by) -> str:
-            if p not in by:
+            if p not in by or k not in by[p]["results"]:
                 return "–"
             r = by[p]["results"][k]
             return f"{r['min_ade']['mean']:.3f} / {r['min_fde']['mean']:.3f}"
