@@ -50,50 +50,30 @@ static inline void philox(uint32_t lo, uint32_t hi, uint32_t k0, uint32_t k1, ui
   out[3] = c3;
 }
 
-static inline void block(int64_t b, uint32_t k0, uint32_t k1, uint32_t threshold, float scale,
-                         float* o) {
+// One block's 8 values: `kept` where the element's 16 bits are >= threshold, else 0. T is
+// the mask's word: float (its value the scale) or uint16_t (the scale's bfloat16 bits).
+template <typename T>
+static inline void block(int64_t b, uint32_t k0, uint32_t k1, uint32_t threshold, T kept, T* o) {
   uint32_t w[4];
   philox(static_cast<uint32_t>(b), static_cast<uint32_t>(b >> 32), k0, k1, w);
   for (int j = 0; j < 4; ++j) {
-    o[2 * j] = (w[j] & 0xFFFFu) >= threshold ? scale : 0.0f;
-    o[2 * j + 1] = (w[j] >> 16) >= threshold ? scale : 0.0f;
+    o[2 * j] = (w[j] & 0xFFFFu) >= threshold ? kept : T{0};
+    o[2 * j + 1] = (w[j] >> 16) >= threshold ? kept : T{0};
   }
 }
 
-// out[i] = scale where element i's 16 bits are >= threshold, else 0, for i in [0, n):
-// element i is half (i % 2) of word (i % 8) / 2 of block i / 8.
-void fill_mask(float* out, int64_t n, uint64_t key, uint32_t threshold, float scale) {
+// out[i] = kept where element i's 16 bits are >= threshold, else 0, for i in [0, n):
+// element i is half (i % 2) of word (i % 8) / 2 of block i / 8, whatever T, so one key
+// drops the same elements in a float32 mask and in a bfloat16 one.
+template <typename T>
+void fill(T* out, int64_t n, uint64_t key, uint32_t threshold, T kept) {
   const uint32_t k0 = static_cast<uint32_t>(key), k1 = static_cast<uint32_t>(key >> 32);
   const int64_t full = n / kPerBlock;
-  for (int64_t b = 0; b < full; ++b) block(b, k0, k1, threshold, scale, out + b * kPerBlock);
+  for (int64_t b = 0; b < full; ++b) block(b, k0, k1, threshold, kept, out + b * kPerBlock);
   const int64_t rest = n - full * kPerBlock;
   if (rest > 0) {  // the last, partial block: its first `rest` values
-    float tail[kPerBlock];
-    block(full, k0, k1, threshold, scale, tail);
-    for (int64_t j = 0; j < rest; ++j) out[full * kPerBlock + j] = tail[j];
-  }
-}
-
-// The same mask as 16-bit words (a bfloat16 multiplier): `bits` where kept, else 0.
-// Elements map to bits exactly as in fill_mask, so one key drops the same elements.
-static inline void block16(int64_t b, uint32_t k0, uint32_t k1, uint32_t threshold, uint16_t bits,
-                           uint16_t* o) {
-  uint32_t w[4];
-  philox(static_cast<uint32_t>(b), static_cast<uint32_t>(b >> 32), k0, k1, w);
-  for (int j = 0; j < 4; ++j) {
-    o[2 * j] = (w[j] & 0xFFFFu) >= threshold ? bits : uint16_t{0};
-    o[2 * j + 1] = (w[j] >> 16) >= threshold ? bits : uint16_t{0};
-  }
-}
-
-void fill_mask16(uint16_t* out, int64_t n, uint64_t key, uint32_t threshold, uint16_t bits) {
-  const uint32_t k0 = static_cast<uint32_t>(key), k1 = static_cast<uint32_t>(key >> 32);
-  const int64_t full = n / kPerBlock;
-  for (int64_t b = 0; b < full; ++b) block16(b, k0, k1, threshold, bits, out + b * kPerBlock);
-  const int64_t rest = n - full * kPerBlock;
-  if (rest > 0) {
-    uint16_t tail[kPerBlock];
-    block16(full, k0, k1, threshold, bits, tail);
+    T tail[kPerBlock];
+    block(full, k0, k1, threshold, kept, tail);
     for (int64_t j = 0; j < rest; ++j) out[full * kPerBlock + j] = tail[j];
   }
 }
@@ -108,7 +88,7 @@ PyObject* py_fill_mask16(PyObject*, PyObject* args) {
     return nullptr;
   }
   Py_BEGIN_ALLOW_THREADS
-  fill_mask16(reinterpret_cast<uint16_t*>(ptr), n, key, threshold, static_cast<uint16_t>(bits));
+  fill(reinterpret_cast<uint16_t*>(ptr), n, key, threshold, static_cast<uint16_t>(bits));
   Py_END_ALLOW_THREADS
   Py_RETURN_NONE;
 }
@@ -124,7 +104,7 @@ PyObject* py_fill_mask(PyObject*, PyObject* args) {
     return nullptr;
   }
   Py_BEGIN_ALLOW_THREADS
-  fill_mask(reinterpret_cast<float*>(ptr), n, key, threshold, scale);
+  fill(reinterpret_cast<float*>(ptr), n, key, threshold, scale);
   Py_END_ALLOW_THREADS
   Py_RETURN_NONE;
 }
