@@ -285,6 +285,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "round_patience": args.round_patience,
         "round_min_delta": args.round_min_delta,
+        "teacher_precision": args.teacher_precision,
     }
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     cfg = apply_ablation(cfg, args.ablation, t_card.steps)
@@ -622,6 +623,14 @@ def _add_distill(sub: Any) -> None:
         type=float,
         default=None,
         help="the relative val gain that counts as one (the preset's by default)",
+    )
+    p.add_argument(
+        "--teacher-precision",
+        choices=PRECISIONS,
+        default=None,
+        help="the large model's passes (the frozen teacher's half-steps, the accelerated "
+        "teacher's step): fp32, bf16 or auto (bf16 where native); the preset's by default. "
+        "The targets' arithmetic stays fp32; a resumed run takes the value given",
     )
     p.add_argument(
         "--ablation",

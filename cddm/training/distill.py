@@ -88,6 +88,11 @@ class DistillConfig:
     val_samples: int = 20
     eval_precision: str = "fp32"  # for the large model's val metrics (fp32, bf16 or auto)
     precision: str = "fp32"  # training: fp32, bf16 autocast, or auto (bf16 where native)
+    # The large model's side of an iteration: the frozen teacher's two half-steps (its
+    # network only: the targets' arithmetic, a small difference of large terms, stays
+    # fp32) and the accelerated teacher's training step. fp32, bf16 or auto; a resumed
+    # run takes the value it is given (TAKEN_ON_RESUME), each round reports what it ran.
+    teacher_precision: str = "fp32"
     # Round length by val: every ``val_every`` iterations the EMA student is scored
     # (val minADE + minFDE at the round's K, on ``val_windows`` windows); the round
     # ends after ``round_patience`` scores without improvement (``iterations`` is then
@@ -106,6 +111,11 @@ class DistillConfig:
         if self.precision not in PRECISIONS:
             raise ValueError(
                 f"DistillConfig.precision must be one of {PRECISIONS}, got {self.precision!r}"
+            )
+        if self.teacher_precision not in PRECISIONS:
+            raise ValueError(
+                f"DistillConfig.teacher_precision must be one of {PRECISIONS}, "
+                f"got {self.teacher_precision!r}"
             )
         if self.eval_precision not in PRECISIONS:
             raise ValueError(
@@ -179,9 +189,16 @@ def make_learner(model: TrajectoryModel, cfg: DistillConfig) -> Learner[Trajecto
 
 
 def _velocity(
-    model: TrajectoryModel, z: torch.Tensor, label: torch.Tensor, *, f: torch.Tensor
+    model: TrajectoryModel,
+    z: torch.Tensor,
+    label: torch.Tensor,
+    *,
+    f: torch.Tensor,
+    precision: str = "fp32",
 ) -> torch.Tensor:
-    return model.velocity(z, label, f)
+    """The frozen teacher's v at ``precision``, returned in fp32 (what the targets take)."""
+    with autocast(precision, z.device):
+        return model.velocity(z, label, f).float()
 
 
 @torch.no_grad()
@@ -214,7 +231,7 @@ def round_inputs(
     eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
     f = teacher.encode(batch) if encode is None else encode(batch)
     tgts = distillation_targets(
-        partial(_velocity, teacher, f=f),
+        partial(_velocity, teacher, f=f, precision=cfg.teacher_precision),
         y0=batch.fut_vel,
         eps=eps,
         t=t,
@@ -293,7 +310,7 @@ def distill_round(
         sums["student_true"] += l_true.item()
         # 4. collaborative acceleration: a copy of the teacher regresses the same target
         if a_learn is not None and accelerate is not None:
-            with autocast(cfg.precision, device):
+            with autocast(cfg.teacher_precision, device):
                 v_a = accelerate.velocity(tgt.z_t, tgt.label, f)
             l_a = torch.mean((v_a.float() - tgt.v_teacher) ** 2)
             a_learn.step(l_a)
@@ -535,6 +552,8 @@ def card_template(
         ema_warmup=True,
         precision={
             "train": resolve_precision(cfg.precision, device),
+            # the frozen teacher's passes and the accelerated teacher's step
+            "teacher": resolve_precision(cfg.teacher_precision, device),
             "val_student": "fp32",
             "val_teacher": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",
@@ -550,9 +569,16 @@ def trained_card(
     card: Card, model: TrajectoryModel, cfg: DistillConfig, device: str | torch.device
 ) -> Card:
     """``card`` with how ``model``'s denoiser trunk ran in training (``precision["trunk"]``:
-    cddm.model.trunk's native layers for the small model, torch's for the large)."""
-    how = trunk.impl_for(model.denoiser, device, resolve_precision(cfg.precision, device))
-    return card.with_(precision={**(card.precision or {}), "trunk": how})
+    cddm.model.trunk's native layers for the small model, torch's for the large). An
+    accelerated teacher's card (role teacher) says it trained at ``cfg.teacher_precision``."""
+    how = dict(card.precision or {})
+    train = resolve_precision(cfg.precision, device)
+    if card.role == "teacher":
+        train = resolve_precision(cfg.teacher_precision, device)
+        impl = dropout.impl_for(device, train)
+        how |= {"train": train, "dropout": impl, "attention_dropout": impl}
+    how["trunk"] = trunk.impl_for(model.denoiser, device, train)
+    return card.with_(precision=how)
 
 
 def _round0(template: Card) -> Card:
@@ -617,7 +643,9 @@ def check_record(
     run keeps the rule it started with (``keep_stop_rule``): a preset whose rule
     changed between sessions does not change a chain mid-way, and its rounds stay
     comparable. With ``keep_stop_rule=False`` (an explicit ``--round-patience`` or
-    ``--round-min-delta``) the new rule is taken. Either way a difference is logged.
+    ``--round-min-delta``) the new rule is taken. ``TAKEN_ON_RESUME``'s settings are
+    taken as given (each round reports what it ran with). Every difference is logged
+    and the record rewritten to what the run goes on with.
     """
     record = out / "config.json"
     given = {k: wanted["distill_config"][k] for k in STOP_RULE}
@@ -626,25 +654,41 @@ def check_record(
         record.write_text(json.dumps(wanted, indent=2) + "\n")
         return given
     kept = {k: had["distill_config"][k] for k in STOP_RULE}
-    if kept == given:
-        return given
-    changes = {k: [kept[k], given[k]] for k in STOP_RULE}
-    event = "stop_rule_kept" if keep_stop_rule else "stop_rule_changed"
-    with (out / "log.jsonl").open("a") as log:
-        log.write(json.dumps({"event": event, "from_to": changes}) + "\n")
-    if keep_stop_rule:
-        return kept
-    record.write_text(json.dumps(wanted, indent=2) + "\n")  # what was trained stays valid
-    return given
+    rule = kept if keep_stop_rule else given
+    events = []
+    if kept != given:
+        event = "stop_rule_kept" if keep_stop_rule else "stop_rule_changed"
+        events.append({"event": event, "from_to": {k: [kept[k], given[k]] for k in STOP_RULE}})
+    taken = {
+        k: [had["distill_config"][k], wanted["distill_config"][k]]
+        for k in TAKEN_ON_RESUME
+        if had["distill_config"][k] != wanted["distill_config"][k]
+    }
+    if taken:
+        events.append({"event": "resume_changed", "from_to": taken})
+    if events:
+        with (out / "log.jsonl").open("a") as log:
+            for ev in events:
+                log.write(json.dumps(ev) + "\n")
+    now = {**wanted, "distill_config": {**wanted["distill_config"], **rule}}
+    if now != had:
+        record.write_text(json.dumps(now, indent=2) + "\n")  # what was trained stays valid
+    return rule
 
 
 # The settings that only decide when a round ends: a resumed run keeps those it started
 # with unless told otherwise (:func:`check_record`); the rounds trained are what they are.
 STOP_RULE = ("round_patience", "round_min_delta")
+# Settings a resumed run takes as given: how fast the machine it landed on runs the large
+# model (bf16 where native) is not a property of the run; each round reports its own.
+TAKEN_ON_RESUME = ("teacher_precision",)
 
 
 def without_stop_rule(record: dict[str, Any]) -> dict[str, Any]:
-    cfg = {k: v for k, v in record.get("distill_config", {}).items() if k not in STOP_RULE}
+    """``record`` without the settings a resumed run may differ in (its stop rule and
+    ``TAKEN_ON_RESUME``)."""
+    free = STOP_RULE + TAKEN_ON_RESUME
+    cfg = {k: v for k, v in record.get("distill_config", {}).items() if k not in free}
     return {**record, "distill_config": cfg}
 
 
@@ -760,6 +804,9 @@ def _run_round(
         "losses": means,
         "student_val": s_val,
         "samplers": {"student_val": eval_sampler(s_ema)},  # cddm.eval.evaluate.eval_sampler
+        # the large model's passes as this round ended (a round resumed on another
+        # machine ran its earlier part as that machine resolved it)
+        "teacher_precision": resolve_precision(cfg.teacher_precision, chain.device),
     }
     common = chain.template.with_(round=n, steps=k)
     s_card = common.with_(

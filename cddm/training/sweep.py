@@ -43,7 +43,7 @@ import torch
 
 from cddm.data.windows import WindowSet
 from cddm.diffusion.target import TARGETS
-from cddm.eval.evaluate import autocast, eval_sampler, val_subset
+from cddm.eval.evaluate import autocast, eval_sampler, resolve_precision, val_subset
 from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card
@@ -348,6 +348,7 @@ def distill_lambdas(
                     device=device,
                 )
                 rep.update(seconds=seconds, iterations=means[u]["iterations"])
+                rep["teacher_precision"] = resolve_precision(cfgs[u].teacher_precision, device)
                 rep["losses"] = {"student": means[u]["student"]}
                 parent[u] = rep["parents_after"]["student"]
                 (dirs[u] / "report.json").write_text(json.dumps(rep, indent=2) + "\n")

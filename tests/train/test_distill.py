@@ -450,6 +450,8 @@ def test_cli_distill_smoke(tmp_path: Path, pretrained, synthetic_root) -> None:
             str(s_dir),
             "--preset",
             "smoke",
+            "--teacher-precision",
+            "bf16",
             "--out",
             str(tmp_path / "d"),
             "--registry",
@@ -462,6 +464,15 @@ def test_cli_distill_smoke(tmp_path: Path, pretrained, synthetic_root) -> None:
     assert rc == 0
     summary = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert [r["steps"] for r in summary["rounds"]] == [4, 2]
+    assert summary["config"]["teacher_precision"] == "bf16"
+    assert [r["teacher_precision"] for r in summary["rounds"]] == ["bf16", "bf16"]
+    # the accelerated teacher trained at the teacher's precision, the student at its own
+    reg = Registry(tmp_path / "reg")
+    teacher_how = reg.card("ped", "r02-teacher-k2").precision
+    student_how = reg.card("ped", "r02-student-k2").precision
+    assert teacher_how is not None and student_how is not None
+    assert (teacher_how["train"], teacher_how["teacher"]) == ("bf16", "bf16")
+    assert (student_how["train"], student_how["teacher"]) == ("fp32", "bf16")
     assert main(["registry", "verify", "--root", str(tmp_path / "reg")]) == 0
 
 
@@ -804,6 +815,51 @@ def test_a_resumed_round_keeps_the_stop_rule_it_started_with(tmp_path: Path) -> 
     assert check_record(tmp_path, later)["round_patience"] == 3  # the record now says 3
     with pytest.raises(ValueError, match="another configuration"):
         check_record(tmp_path, {**later, "teacher": "u"})
+
+
+def test_a_resumed_run_takes_the_teacher_precision_it_is_given(tmp_path: Path) -> None:
+    """The large model's precision follows the machine a run lands on: taken, logged,
+    recorded; a record from before the setting reads as fp32; anything else still refused."""
+    from cddm.training.distill import check_record
+
+    old = DistillConfig(round_patience=5).to_dict()
+    del old["teacher_precision"]  # written before the setting existed
+    (tmp_path / "config.json").write_text(json.dumps({"distill_config": old, "teacher": "t"}))
+    later = {"distill_config": DistillConfig(teacher_precision="auto").to_dict(), "teacher": "t"}
+    assert check_record(tmp_path, later)["round_patience"] == 5  # the stop rule is kept
+    record = json.loads((tmp_path / "config.json").read_text())["distill_config"]
+    assert (record["teacher_precision"], record["round_patience"]) == ("auto", 5)
+    events = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert {"event": "resume_changed", "from_to": {"teacher_precision": ["fp32", "auto"]}} in events
+    with pytest.raises(ValueError, match="another configuration"):
+        check_record(tmp_path, {**later, "distill_config": {**later["distill_config"], "lam": 0.1}})
+    with pytest.raises(ValueError, match="teacher_precision"):
+        DistillConfig(teacher_precision="fp16")
+
+
+def test_bf16_teacher_passes_move_the_targets_little_and_keep_them_fp32(
+    synthetic_windows, tiny_model
+) -> None:
+    """round_inputs at teacher_precision bf16: the teacher's network in bf16, the targets
+    fp32 and close to fp32's (same batch and draws), but not the same numbers."""
+    from cddm.training.distill import round_inputs
+
+    train, _ = synthetic_windows
+    teacher = tiny_model.eval()
+    got = {}
+    for prec in ("fp32", "bf16"):
+        cfg = DistillConfig(batch_size=32, teacher_precision=prec)
+        gen = torch.Generator().manual_seed(5)
+        conv = teacher.config.sampler
+        cpu = torch.device("cpu")
+        got[prec] = round_inputs(cfg, teacher, train, gen, 4, conv, cpu, None, TARGETS)
+    (f32, a), (f16, b) = got["fp32"], got["bf16"]
+    assert torch.equal(f32, f16)  # the context is fp32 either way
+    for target in TARGETS:
+        x, y = a[target].v_teacher, b[target].v_teacher
+        assert y.dtype == torch.float32 and not torch.equal(x, y)
+        assert torch.equal(a[target].v_true, b[target].v_true)
+        assert ((x - y) ** 2).mean() < 1e-3 * (x**2).mean()
 
 
 def test_cli_a_resumed_lambda_sweep_keeps_its_stop_rule_unless_told(
