@@ -260,6 +260,45 @@ def test_training_speed_verdicts_follow_the_measured_ratios(tmp_path: Path) -> N
     assert "### At one torch thread" in text and "the step kinds teacher; 2 rounds" in text
 
 
+def test_the_teacher_precision_check_sets_the_precisions_gap_beside_the_seeds(
+    tmp_path: Path,
+) -> None:
+    from tools.report.training_speed import _teacher_precision
+
+    check = tmp_path / "teacher-precision_check"
+    check.mkdir()
+    assert _teacher_precision(tmp_path) == []
+    fdes = {("fp32", 0): 0.46, ("fp32", 1): 0.50, ("bf16", 0): 0.47, ("bf16", 1): 0.49}
+    for (impl, seed), fde in fdes.items():
+        rnd = {"seconds": 600.0 if impl == "fp32" else 300.0, "iterations": 300}
+        summary = {"config": {"iterations": 300}, "rounds": [rnd | {"teacher_precision": impl}]}
+        (check / f"{impl}-seed{seed}.json").write_text(json.dumps(summary))
+        for role, d in (("student", 0.0), ("teacher", -0.1)):
+            r = {"min_ade": {"mean": fde / 2}, "min_fde": {"mean": fde + d}}
+            ev = {"results": {"2": r}, "windows_evaluated": 256, "windows_total": 5000}
+            (check / f"{impl}-seed{seed}.val-{role}.json").write_text(
+                json.dumps(ev | {"seeds": [0, 1, 2]})
+            )
+    text = "\n".join(_teacher_precision(tmp_path))
+    assert "| bf16 | 1 | 1.00 | 0.245 / 0.490 | 0.245 / 0.390 |" in text
+    assert "| fp32 | 0 | 2.00 | 0.230 / 0.460 |" in text
+    # means 0.480 both ways; seeds 0.04 (fp32) and 0.02 (bf16) apart
+    assert "fp32 0.480, bf16 0.480" in text and "by 0.000 m against 0.040 m" in text
+    assert "How far bf16 moves" not in text  # scripts/target_precision.py not run yet
+    row = {"round": 1, "k": 64, "batches": 4, "batch_size": 256}
+    row |= {"exact": {"target_ms": 0.5, "bf16_diff_ms": 1e-5, "student_err_ms": 0.01}}
+    row |= {"paper": {"target_ms": 0.6, "bf16_diff_ms": 3e-5, "student_err_ms": 0.02}}
+    row |= {"seconds": {"fp32": 1.0, "bf16": 0.4}}
+    targets = {"chain": "runs/c", "threads": 1, "load_end": [2.0], "wall_s": 70.0}
+    (check / "targets.json").write_text(
+        json.dumps(targets | {"rounds": [row | {"exact": row["exact"] | {"ratio": 1e-3}}]})
+    )
+    text = "\n".join(_teacher_precision(tmp_path))
+    assert (
+        "| 1 | 64 | 1.0e-05 | 0.0020% | 0.10% | 3.0e-05 | 0.0050% | 1.00 | 0.40 | 2.50x |" in text
+    )
+
+
 def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     from tools.report.full_runs import full_runs_section
 

@@ -267,8 +267,122 @@ def training_speed_section(results_root: Path) -> list[str]:
         *_impl_check(results_root, "dropout"),
         *_impl_check(results_root, "trunk"),
         *_impl_check(results_root, "precision"),
+        *_teacher_precision(results_root),
         *_eval_sampler(results_root),
     ]
+    return lines
+
+
+def _k2(path: Path) -> str:
+    """An evaluation's mean minADE20 / minFDE20 at K = 2 ("–": not run)."""
+    if not path.is_file():
+        return "–"
+    r = json.loads(path.read_text())["results"]["2"]
+    return f"{r['min_ade']['mean']:.3f} / {r['min_fde']['mean']:.3f}"
+
+
+def _teacher_precision(results_root: Path) -> list[str]:
+    """scripts/check_impl.sh KIND=teacher-precision: CPD's last round with the large
+    model's passes in fp32 and in bf16 (two seeds), and scripts/target_precision.py."""
+    root = results_root / "teacher-precision_check"
+    runs = {}
+    for path in sorted(root.glob("*-seed*.json")):
+        if ".val-" not in path.name:
+            impl, number = path.stem.rsplit("-seed", 1)
+            runs[(impl, int(number))] = json.loads(path.read_text())
+    lines: list[str] = []
+    if runs:
+        cfg = next(iter(runs.values()))["config"]
+        evals = sorted(root.glob("*.val-student.json"))
+        how = json.loads(evals[0].read_text()) if evals else None
+        sampled = (
+            f"`cddm evaluate --split val --steps 2`, {how['windows_evaluated']} of "
+            f"{how['windows_total']} val windows, seeds {', '.join(map(str, how['seeds']))}"
+            if how
+            else "not yet sampled"
+        )
+        lines += [
+            "",
+            "### The large model's side of CPD in bf16 (`KIND=teacher-precision "
+            "scripts/check_impl.sh`)",
+            "",
+            "CPD's last round (K = 4 -> 2) from ETH's chain round-5 teacher and student, "
+            f"`full` preset, {cfg['iterations']} iterations, one torch thread beside the "
+            "background training, with the frozen teacher's half-steps and the accelerated "
+            "teacher's step in fp32 and in bf16 autocast (`cddm distill --teacher-precision`; "
+            "the targets' arithmetic fp32 either way, the student fp32), two seeds each. "
+            f"Each round's K = 2 student and accelerated teacher sampled alike in fp32 "
+            f"({sampled}; mean minADE20 / minFDE20). Val only: a check of the training tool.",
+            "",
+            "| teacher passes | seed | s per iteration | student at K = 2 | "
+            "accelerated teacher at K = 2 |",
+            "|---|---|---|---|---|",
+        ]
+        for (impl, seed), r in sorted(runs.items()):
+            (rnd,) = r["rounds"]
+            per = rnd["seconds"] / rnd["iterations"]
+            stem = root / f"{impl}-seed{seed}"
+            student, teacher = (_k2(Path(f"{stem}.val-{role}.json")) for role in ROLES)
+            lines.append(
+                f"| {rnd.get('teacher_precision', impl)} | {seed} | {per:.2f} | {student} | "
+                f"{teacher} |"
+            )
+        lines += _teacher_precision_gaps(root, runs)
+    return lines + _target_noise(root / "targets.json")
+
+
+ROLES = ("student", "teacher")
+
+
+def _teacher_precision_gaps(root: Path, runs: dict[tuple[str, int], Any]) -> list[str]:
+    """The K = 2 student's minFDE20: the precisions' gap against the seeds' gap."""
+    fde: dict[str, list[float]] = {}
+    for impl, seed in sorted(runs):
+        path = root / f"{impl}-seed{seed}.val-student.json"
+        if path.is_file():
+            r = json.loads(path.read_text())["results"]["2"]
+            fde.setdefault(impl, []).append(r["min_fde"]["mean"])
+    if sorted(fde) != ["bf16", "fp32"] or any(len(v) != 2 for v in fde.values()):
+        return []
+    mean = {p: sum(v) / 2 for p, v in fde.items()}
+    seed_gap = max(abs(v[0] - v[1]) for v in fde.values())
+    return [
+        "",
+        f"The K = 2 student's minFDE20: fp32 {mean['fp32']:.3f}, bf16 {mean['bf16']:.3f} "
+        f"(means of two seeds); precision moves it by {abs(mean['bf16'] - mean['fp32']):.3f} m "
+        f"against {seed_gap:.3f} m between seeds of one precision.",
+    ]
+
+
+def _target_noise(path: Path) -> list[str]:
+    """scripts/target_precision.py: bf16's change of every round's targets."""
+    if not path.is_file():
+        return []
+    got = json.loads(path.read_text())
+    rows = got["rounds"]
+    lines = [
+        "",
+        f"How far bf16 moves the targets (`python scripts/target_precision.py --chain "
+        f"{got['chain']}`; {rows[0]['batches']} train batches of {rows[0]['batch_size']} a "
+        f"round, the same draws both ways; {got['threads']} thread, load average "
+        f"{got['load_end'][0]:.2f} at the end, {got['wall_s']:.0f} s): the mean square of "
+        "the bf16 target's difference from the fp32 target, against the fp32 target's own "
+        "mean square and (exact, the target the chain's students regress) against the "
+        "round's student's error on it; and the seconds of one iteration's teacher passes "
+        "(`round_inputs`, both targets), interleaved.",
+        "",
+        "| round | K | exact: bf16 change | / target | / student's error | paper: bf16 change "
+        "| / target | teacher passes fp32 (s) | bf16 (s) | speed-up |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        sec, ex, pa = r["seconds"], r["exact"], r["paper"]
+        lines.append(
+            f"| {r['round']} | {r['k']} | {ex['bf16_diff_ms']:.1e} | "
+            f"{100 * ex['bf16_diff_ms'] / ex['target_ms']:.4f}% | {100 * ex['ratio']:.2f}% | "
+            f"{pa['bf16_diff_ms']:.1e} | {100 * pa['bf16_diff_ms'] / pa['target_ms']:.4f}% | "
+            f"{sec['fp32']:.2f} | {sec['bf16']:.2f} | {sec['fp32'] / sec['bf16']:.2f}x |"
+        )
     return lines
 
 
