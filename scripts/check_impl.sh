@@ -20,7 +20,8 @@
 #                 from CHAIN's round-5 teacher and student (runs/full/$SCENE/cpd-exact);
 #                 then each run's student and accelerated teacher sampled on VAL_WINDOWS val
 #                 windows at K = 2 (results/teacher-precision_check/<impl>-seed<s>.val-<role>.json),
-#                 and the targets of every round of CHAIN both ways (scripts/target_precision.py)
+#                 the targets of every round of CHAIN both ways (scripts/target_precision.py),
+#                 and the runs' weights' distances (scripts/weight_distance.py)
 #   CDDM_DATA_ROOT=... KIND=trunk nohup scripts/check_impl.sh > runs/check_trunk.log 2>&1 &
 # The body is one brace group, read whole before it runs: a long job's bash instance
 # is not derailed by this file being edited under it (bash reads a script as it goes).
@@ -51,6 +52,10 @@ case "$KIND" in
 esac
 export OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
 mkdir -p "$RESULTS"
+gone() {  # a run whose summary was kept but whose checkpoint is not here (another machine)
+  [ -d "$1" ] && return 1
+  echo "no $1 to sample: delete $2 to train that run again" >&2
+}
 for seed in 0 1; do
   for impl in "${impls[@]}"; do
     out="$RESULTS/$impl-seed$seed.json"
@@ -78,6 +83,7 @@ if [ "$KIND" = precision ]; then  # both ways: every run sampled in both precisi
       for p in fp32 bf16; do
         out="$RESULTS/$impl-seed$seed.val-$p.json"
         [ -f "$out" ] && continue
+        gone "$RUNS/$impl-seed$seed/best" "$RESULTS/$impl-seed$seed.json" && continue
         "$CDDM" evaluate --scene "$SCENE" --checkpoint "$RUNS/$impl-seed$seed/best" \
           --split val --steps 8 \
           --seeds 0,1,2 --max-windows "${VAL_WINDOWS:-256}" --precision "$p" --out "$out" \
@@ -89,11 +95,20 @@ fi
 if [ "$KIND" = teacher-precision ]; then  # every run's K = 2 models, sampled alike (fp32)
   [ -f "$RESULTS/targets.json" ] || .venv/bin/python scripts/target_precision.py \
     --chain "$CHAIN" --scene "$SCENE" --threads "$THREADS" --out "$RESULTS/targets.json"
+  for role in student teacher; do  # how far apart the runs' weights are, and from the start
+    named=(--name "start=$from/$role")
+    for impl in "${impls[@]}"; do
+      for seed in 0 1; do named+=(--name "$impl-seed$seed=$RUNS/$impl-seed$seed/round01-k2/$role"); done
+    done
+    [ -f "$RESULTS/weights-$role.json" ] || .venv/bin/python scripts/weight_distance.py \
+      "${named[@]}" --out "$RESULTS/weights-$role.json"
+  done
   for seed in 0 1; do
     for impl in "${impls[@]}"; do
       for role in student teacher; do
         out="$RESULTS/$impl-seed$seed.val-$role.json"
         [ -f "$out" ] && continue
+        gone "$RUNS/$impl-seed$seed/round01-k2/$role" "$RESULTS/$impl-seed$seed.json" && continue
         "$CDDM" evaluate --scene "$SCENE" --checkpoint "$RUNS/$impl-seed$seed/round01-k2/$role" \
           --split val --steps 2 --seeds 0,1,2 --max-windows "${VAL_WINDOWS:-256}" \
           --out "$out" > /dev/null

@@ -285,6 +285,15 @@ def test_the_teacher_precision_check_sets_the_precisions_gap_beside_the_seeds(
     # means 0.480 both ways; seeds 0.04 (fp32) and 0.02 (bf16) apart
     assert "fp32 0.480, bf16 0.480" in text and "by 0.000 m against 0.040 m" in text
     assert "How far bf16 moves" not in text  # scripts/target_precision.py not run yet
+    pairs = [{"a": "start", "b": "fp32-seed0", "relative_l2": 0.05}]
+    pairs += [{"a": "fp32-seed0", "b": "fp32-seed1", "relative_l2": 0.03}]
+    pairs += [{"a": "fp32-seed0", "b": "bf16-seed0", "relative_l2": 0.002}]
+    pairs += [{"a": "fp32-seed0", "b": "bf16-seed1", "relative_l2": 0.9}]  # neither kind
+    (check / "weights-student.json").write_text(json.dumps({"pairs": pairs}))
+    text = "\n".join(_teacher_precision(tmp_path))
+    assert "* student: training moved its denoiser's weights 5.0%" in text
+    assert "seeds of one precision end 3.0% apart, one seed's two precisions 0.20%" in text
+    assert "* accelerated teacher" not in text
     row = {"round": 1, "k": 64, "batches": 4, "batch_size": 256}
     row |= {"exact": {"target_ms": 0.5, "bf16_diff_ms": 1e-5, "student_err_ms": 0.01}}
     row |= {"paper": {"target_ms": 0.6, "bf16_diff_ms": 3e-5, "student_err_ms": 0.02}}

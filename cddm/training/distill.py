@@ -945,6 +945,10 @@ PRESETS: dict[str, DistillConfig] = {
     # student patience 5 kept in all three (PD 4 -> 2 and 16 -> 8, CPD 64 -> 32 on
     # nuScenes), by the rule stated before the CPD result; it saves 2 of a round's 6
     # checks. Runs started under patience 5 keep it when resumed (check_record).
+    # The large model's passes in bf16 where native (teacher_precision): on an
+    # AVX512-BF16 CPU (Zen 5, one thread) a CPD iteration ran 3.4x faster and the K = 2
+    # student's val did not move (KIND=teacher-precision scripts/check_impl.sh,
+    # docs/results.md).
     "full": DistillConfig(
         iterations=4000,
         val_every=100,
@@ -952,6 +956,7 @@ PRESETS: dict[str, DistillConfig] = {
         round_min_delta=0.0025,
         val_windows=256,
         eval_precision="auto",
+        teacher_precision="auto",
     ),
     "gpu": DistillConfig(
         iterations=4000,
@@ -961,6 +966,7 @@ PRESETS: dict[str, DistillConfig] = {
         val_windows=512,
         precision="auto",
         eval_precision="auto",
+        teacher_precision="auto",
     ),
 }
 

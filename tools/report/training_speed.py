@@ -328,7 +328,42 @@ def _teacher_precision(results_root: Path) -> list[str]:
                 f"{teacher} |"
             )
         lines += _teacher_precision_gaps(root, runs)
+        lines += _weight_gaps(root)
     return lines + _target_noise(root / "targets.json")
+
+
+def _weight_gaps(root: Path) -> list[str]:
+    """scripts/weight_distance.py over the runs' K = 2 models: the distance between one
+    seed's two precisions beside that between two seeds and that from the start."""
+    out = []
+    for role in ROLES:
+        path = root / f"weights-{role}.json"
+        if not path.is_file():
+            continue
+        kinds: dict[str, list[float]] = {"start": [], "seeds": [], "precisions": []}
+        for p in json.loads(path.read_text())["pairs"]:
+            a, b = p["a"], p["b"]
+            if a == "start":
+                kinds["start"].append(p["relative_l2"])
+                continue
+            (pa, sa), (pb, sb) = a.split("-seed"), b.split("-seed")
+            if pa == pb:
+                kinds["seeds"].append(p["relative_l2"])
+            elif sa == sb:
+                kinds["precisions"].append(p["relative_l2"])
+        if not all(kinds.values()):
+            continue
+        mean = {k: 100 * sum(v) / len(v) for k, v in kinds.items()}
+        name = "student" if role == "student" else "accelerated teacher"
+        out.append(
+            f"* {name}: training moved its denoiser's weights {mean['start']:.1f}% (relative "
+            f"L2) from where the round started; two seeds of one precision end "
+            f"{mean['seeds']:.1f}% apart, one seed's two precisions {mean['precisions']:.2f}%."
+        )
+    if not out:
+        return []
+    head = "How far apart the runs' weights end (`python scripts/weight_distance.py`, means):"
+    return ["", head, "", *out]
 
 
 ROLES = ("student", "teacher")
