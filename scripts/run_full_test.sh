@@ -29,6 +29,10 @@ SCENES="${SCENES:-eth hotel univ zara1 zara2}"
 # windows are drawn as much as from the seed, so this estimates the whole split better
 TEACHER_WINDOWS="${TEACHER_WINDOWS:-768}"
 TEACHER_SEEDS="${TEACHER_SEEDS:-0}"
+# and in bf16 where native (auto): 1.8x faster at 128 steps here (2.2 s a window on one
+# thread against 4.0 with the fused fp32 sampler), its metrics within 0.001 m of fp32's
+# (docs/results.md, "Both ways"); each result records the precision it ran
+TEACHER_PRECISION="${TEACHER_PRECISION:-auto}"
 REGISTRY="${REGISTRY:-registry-benchmark}"
 GOLDEN_DIR="${GOLDEN_DIR:-tests/service/golden/benchmark}"
 : "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
@@ -47,7 +51,7 @@ for scene in $SCENES; do
   }
   echo "$(date -u +%H:%M:%S) test $scene"
   ev "$res/baseline-k128.json" "$run/teacher/best" 128 baseline --max-windows "$TEACHER_WINDOWS" \
-    --seeds "$TEACHER_SEEDS"
+    --seeds "$TEACHER_SEEDS" --precision "$TEACHER_PRECISION"
   ev "$res/ddim.json" "$run/student/best" 4,2 ddim "${students[@]}"
   for pair in "pd-exact pd" "sweep-$target/lam$lam cddm"; do
     read -r dir name <<< "$pair"

@@ -62,6 +62,11 @@ def test_full_test_driver_evaluates_once_and_publishes(
         n: json.loads((done / f"{n}.json").read_text())["seeds"] for n in ("baseline-k128", "ddim")
     }
     assert seeds == {"baseline-k128": [0], "ddim": [0, 1, 2]}
+    # the teacher in bf16 where native (TEACHER_PRECISION=auto), the students in fp32
+    from cddm.eval.evaluate import resolve_precision
+
+    ran = {n: json.loads((done / f"{n}.json").read_text())["precision"] for n in seeds}
+    assert ran == {"baseline-k128": resolve_precision("auto"), "ddim": "fp32"}
     registry = Registry(reg)
     assert registry.models() == ["eth"]
     assert set(registry.servable("eth")) == {4, 2}

@@ -331,7 +331,7 @@ def evaluate_checkpoint(
         "split": split,
         "num_samples": num_samples,
         "seeds": seeds,
-        "precision": precision,
+        "precision": resolve_precision(precision, device),  # what ran ("auto" resolved)
         "sampler": chosen,
         "windows_total": len(ws),
         "windows_evaluated": len(idx),
