@@ -144,6 +144,13 @@ class DistillConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @property
+    def teacher_passes(self) -> str:
+        """The precision the frozen teacher's half-steps run at: ``teacher_precision``
+        for CPD (the large model); fp32 for PD, whose teacher is the small model itself
+        (bf16 is slower at H = 16, and its native trunk is fp32)."""
+        return self.teacher_precision if self.method == "cpd" else "fp32"
+
 
 def round_schedule(teacher_steps: int, final_steps: int) -> list[int]:
     """Student step counts of the rounds: teacher_steps / 2, / 4, ... down to final_steps."""
@@ -216,10 +223,13 @@ def round_inputs(
     """Steps 1-2 of an iteration: a batch's shared context f and the teacher's targets.
 
     1. A batch (drawn with replacement, randomly rotated) and the noisy input at a
-       student grid time. 2. The frozen teacher's two DDIM half-steps give the target,
-       in fp32 whatever the training precision: a 2-step target is a small
-       difference of large terms. ``encode``: the frozen encoder's context natively
-       (:func:`frozen_encode`), else the teacher's encoder computes it. ``targets``:
+       student grid time. 2. The frozen teacher's two DDIM half-steps give the target.
+       Its network runs at ``cfg.teacher_passes`` (CPD's ``teacher_precision``); the
+       half-steps and the target are fp32 from its v whatever the precision: a 2-step
+       target is a small difference of large terms. bf16 moves the targets by ~0.1% of
+       the student's own error (scripts/target_precision.py, docs/results.md).
+       ``encode``: the frozen encoder's context natively (:func:`frozen_encode`), else
+       the teacher's encoder computes it. ``targets``:
        the targets wanted (``cfg.target``'s by default), all from the same batch, draws
        and teacher half-steps (what a sweep over targets shares).
     """
@@ -231,7 +241,7 @@ def round_inputs(
     eps = torch.randn(batch.fut_vel.shape, generator=gen).to(device)
     f = teacher.encode(batch) if encode is None else encode(batch)
     tgts = distillation_targets(
-        partial(_velocity, teacher, f=f, precision=cfg.teacher_precision),
+        partial(_velocity, teacher, f=f, precision=cfg.teacher_passes),
         y0=batch.fut_vel,
         eps=eps,
         t=t,
@@ -553,7 +563,7 @@ def card_template(
         precision={
             "train": resolve_precision(cfg.precision, device),
             # the frozen teacher's passes and the accelerated teacher's step
-            "teacher": resolve_precision(cfg.teacher_precision, device),
+            "teacher": resolve_precision(cfg.teacher_passes, device),
             "val_student": "fp32",
             "val_teacher": resolve_precision(cfg.eval_precision, device),
             "compile": "eager",
@@ -806,7 +816,7 @@ def _run_round(
         "samplers": {"student_val": eval_sampler(s_ema)},  # cddm.eval.evaluate.eval_sampler
         # the large model's passes as this round ended (a round resumed on another
         # machine ran its earlier part as that machine resolved it)
-        "teacher_precision": resolve_precision(cfg.teacher_precision, chain.device),
+        "teacher_precision": resolve_precision(cfg.teacher_passes, chain.device),
     }
     common = chain.template.with_(round=n, steps=k)
     s_card = common.with_(

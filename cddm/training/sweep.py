@@ -348,7 +348,7 @@ def distill_lambdas(
                     device=device,
                 )
                 rep.update(seconds=seconds, iterations=means[u]["iterations"])
-                rep["teacher_precision"] = resolve_precision(cfgs[u].teacher_precision, device)
+                rep["teacher_precision"] = resolve_precision(cfgs[u].teacher_passes, device)
                 rep["losses"] = {"student": means[u]["student"]}
                 parent[u] = rep["parents_after"]["student"]
                 (dirs[u] / "report.json").write_text(json.dumps(rep, indent=2) + "\n")

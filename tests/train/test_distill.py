@@ -847,13 +847,19 @@ def test_bf16_teacher_passes_move_the_targets_little_and_keep_them_fp32(
     train, _ = synthetic_windows
     teacher = tiny_model.eval()
     got = {}
-    for prec in ("fp32", "bf16"):
-        cfg = DistillConfig(batch_size=32, teacher_precision=prec)
+    for name, method, prec in (
+        ("fp32", "cpd", "fp32"),
+        ("bf16", "cpd", "bf16"),
+        ("pd", "pd", "bf16"),
+    ):
+        cfg = DistillConfig(method=method, batch_size=32, teacher_precision=prec)
         gen = torch.Generator().manual_seed(5)
         conv = teacher.config.sampler
         cpu = torch.device("cpu")
-        got[prec] = round_inputs(cfg, teacher, train, gen, 4, conv, cpu, None, TARGETS)
+        got[name] = round_inputs(cfg, teacher, train, gen, 4, conv, cpu, None, TARGETS)
     (f32, a), (f16, b) = got["fp32"], got["bf16"]
+    # PD's teacher is the small model itself: fp32 whatever teacher_precision says
+    assert all(torch.equal(a[t].v_teacher, got["pd"][1][t].v_teacher) for t in TARGETS)
     assert torch.equal(f32, f16)  # the context is fp32 either way
     for target in TARGETS:
         x, y = a[target].v_teacher, b[target].v_teacher
