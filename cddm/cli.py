@@ -294,6 +294,11 @@ def cmd_distill(args: argparse.Namespace) -> int:
             "--method pd distils the --teacher model into itself; --student is "
             "not used (pass the small model as --teacher)"
         )
+    if cfg.method == "pd" and args.teacher_precision not in (None, "fp32"):
+        raise ValueError(
+            "--teacher-precision sets CPD's large model; --method pd has none (its "
+            "teacher is the small model itself, fp32)"
+        )
     made_for = str((t_card.data or {}).get("dataset", "eth_ucy"))
     if made_for != args.dataset:
         raise ValueError(

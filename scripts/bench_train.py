@@ -380,8 +380,9 @@ def build_cpd(v: Variant, student_steps: int) -> StepFn:
     native = fused.FrozenEncoder(teacher.encoder) if v.native_context else None
 
     def step(inp: Inputs, fwd: FwdCtx) -> list[float]:
-        # the context and the teacher's target outside the variant's autocast, as in
-        # cddm.training.distill.round_inputs: the target is fp32 whatever the precision
+        # as cddm.training.distill.round_inputs: the context fp32, the frozen teacher's
+        # network at the variant's precision (the `full` preset's teacher_precision), the
+        # target's arithmetic fp32 from its v whatever the precision
         if inp.f is not None:
             f = inp.f
         elif native is not None:
@@ -389,8 +390,13 @@ def build_cpd(v: Variant, student_steps: int) -> StepFn:
         else:
             with torch.no_grad():
                 f = teacher.encode(inp.batch)
+
+        def teacher_v(z: Tensor, label: Tensor) -> Tensor:
+            with torch.no_grad(), fwd():
+                return teacher.velocity(z, label, f).float()
+
         tgt = distillation_target(
-            lambda z, label: teacher.velocity(z, label, f),
+            teacher_v,
             y0=inp.batch.fut_vel,
             eps=inp.eps,
             t=inp.t,

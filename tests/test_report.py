@@ -870,7 +870,8 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     text = "\n".join(lines)
     assert "| eth | ours Baseline | 0.250 / 0.440 | – |" in text
     assert "| 256 of 400 |" in text and "| average | ours CDDM |" in text
-    teacher = "- Teacher H=256 at 128 steps <= 0.26 / 0.46, ours 0.250 / 0.440"
+    # the results say no precision: fp32 (from before the field was resolved)
+    teacher = "- Teacher H=256 at 128 steps (sampled in fp32) <= 0.26 / 0.46, ours 0.250 / 0.440"
     assert f"{teacher} (± 0.004 / 0.009 over the windows): met." in lines
     assert "- CDDM H=16 at K=4 <= 0.27 / 0.47, ours 0.260 / 0.450: met." in lines
     assert "- CDDM H=16 at K=2 <= 0.28 / 0.49, ours 0.260 / 0.500: NOT met." in lines

@@ -117,6 +117,10 @@ class DistillConfig:
                 f"DistillConfig.teacher_precision must be one of {PRECISIONS}, "
                 f"got {self.teacher_precision!r}"
             )
+        if self.method == "pd" and self.teacher_precision != "fp32":
+            # PD has no large model: its teacher is the small model itself (fp32), so a
+            # preset's setting for CPD's large model does not apply (and is not recorded)
+            object.__setattr__(self, "teacher_precision", "fp32")
         if self.eval_precision not in PRECISIONS:
             raise ValueError(
                 f"DistillConfig.eval_precision must be one of {PRECISIONS}, "
@@ -193,6 +197,17 @@ def make_learner(model: TrajectoryModel, cfg: DistillConfig) -> Learner[Trajecto
         total_steps=cfg.iterations,
     )
     return Learner(model, optim)
+
+
+PASSES_KEY = "teacher_passes"  # a round state's count of iterations per teacher precision
+
+
+def passes_so_far(extra: dict[str, Any] | None, done: int) -> dict[str, int]:
+    """Iterations a round ran so far at each precision of the teacher's passes (a state
+    saved before they were counted ran them all in fp32)."""
+    if extra is None or not done:
+        return {}
+    return {str(k): int(v) for k, v in extra.get(PASSES_KEY, {"fp32": done}).items()}
 
 
 def _velocity(
@@ -274,7 +289,8 @@ def distill_round(
     state_dir: Path | None = None,
 ) -> tuple[TrajectoryModel, TrajectoryModel | None, dict[str, float]]:
     """One round (Algorithm 1, lines 11-27); returns the EMA student, the EMA
-    accelerated teacher and the mean losses (and ``iterations`` run).
+    accelerated teacher and the mean losses (and ``iterations`` run, and per precision of
+    the teacher's passes its iterations, ``teacher_passes:<precision>``).
 
     With ``score`` (lower is better) and ``cfg.val_every``, the round ends once
     ``cfg.round_patience`` scores of the EMA student in a row have not improved,
@@ -293,10 +309,14 @@ def distill_round(
     sums = {"student": 0.0, "student_teacher": 0.0, "student_true": 0.0, "accelerate": 0.0}
     done, before, t0 = 0, 0.0, time.perf_counter()
     carried: dict[str, Any] = {}  # what a later save must keep saying about this round
+    passes = resolve_precision(cfg.teacher_passes, device)
+    ran: dict[str, int] = {}  # iterations per precision of the teacher's passes
+    carried[PASSES_KEY] = ran
     if state_dir is not None:
         resumed = load_round_state(state_dir, learners=learners, stops={"s": stop}, gen=gen)
         if resumed is not None:
             done, sums, before = resumed[0], resumed[1]["sums"], resumed[1]["seconds"]
+            ran.update(passes_so_far(resumed[1], done))
             if log is not None:
                 event = {"event": "resume", "steps": student_steps, "iter": done}
                 if "compacted_at" in resumed[1]:  # fp16, no AdamW moments (parked)
@@ -325,6 +345,7 @@ def distill_round(
             l_a = torch.mean((v_a.float() - tgt.v_teacher) ** 2)
             a_learn.step(l_a)
             sums["accelerate"] += l_a.item()
+        ran[passes] = ran.get(passes, 0) + 1
         bar.set_postfix(loss=f"{loss.item():.4f}")
         if log is not None and it % 25 == 0:
             rec = {"event": "iter", "steps": student_steps, "iter": it, "loss": loss.item()}
@@ -348,6 +369,7 @@ def distill_round(
     means["seconds"] = before + time.perf_counter() - t0
     stop.restore_best()
     means["iterations"] = float(done)
+    means |= {f"{PASSES_KEY}:{p}": float(n) for p, n in ran.items()}
     return s_learn.ema, (a_learn.ema if a_learn is not None else None), means
 
 
@@ -654,8 +676,9 @@ def check_record(
     changed between sessions does not change a chain mid-way, and its rounds stay
     comparable. With ``keep_stop_rule=False`` (an explicit ``--round-patience`` or
     ``--round-min-delta``) the new rule is taken. ``TAKEN_ON_RESUME``'s settings are
-    taken as given (each round reports what it ran with). Every difference is logged
-    and the record rewritten to what the run goes on with.
+    taken as given, and the record keeps those the run started with: each round's
+    report says what it ran (``teacher_precision``, ``teacher_passes``). Every
+    difference is logged.
     """
     record = out / "config.json"
     given = {k: wanted["distill_config"][k] for k in STOP_RULE}
@@ -680,7 +703,10 @@ def check_record(
         with (out / "log.jsonl").open("a") as log:
             for ev in events:
                 log.write(json.dumps(ev) + "\n")
-    now = {**wanted, "distill_config": {**wanted["distill_config"], **rule}}
+    # the record keeps what the run started with for TAKEN_ON_RESUME (each round's report
+    # says what it ran), and the stop rule it goes on with
+    started = {k: had["distill_config"][k] for k in TAKEN_ON_RESUME}
+    now = {**wanted, "distill_config": {**wanted["distill_config"], **rule, **started}}
     if now != had:
         record.write_text(json.dumps(now, indent=2) + "\n")  # what was trained stays valid
     return rule
@@ -805,6 +831,7 @@ def _run_round(
     )
     seconds = means.pop("seconds")  # the round's training time, across restarts
     iterations = int(means.pop("iterations"))
+    ran = {k.split(":", 1)[1]: int(means.pop(k)) for k in list(means) if k.startswith(PASSES_KEY)}
     s_val = val_metrics(s_ema, val_set, val_idx, k, cfg, "fp32")
     rep: dict[str, Any] = {
         "round": n,
@@ -814,9 +841,10 @@ def _run_round(
         "losses": means,
         "student_val": s_val,
         "samplers": {"student_val": eval_sampler(s_ema)},  # cddm.eval.evaluate.eval_sampler
-        # the large model's passes as this round ended (a round resumed on another
-        # machine ran its earlier part as that machine resolved it)
+        # the teacher's passes as this round ended, and its iterations at each precision
+        # (a round resumed on another machine may have run its earlier part at another)
         "teacher_precision": resolve_precision(cfg.teacher_passes, chain.device),
+        PASSES_KEY: ran,
     }
     common = chain.template.with_(round=n, steps=k)
     s_card = common.with_(

@@ -48,6 +48,7 @@ from cddm.model.trajectory import TrajectoryModel
 from cddm.store import checkpoint
 from cddm.store.card import Card
 from cddm.training.distill import (
+    PASSES_KEY,
     DistillConfig,
     Provenance,
     RoundStop,
@@ -58,6 +59,7 @@ from cddm.training.distill import (
     frozen_encode,
     load_round_state,
     make_learner,
+    passes_so_far,
     refuse_another_record,
     round_dir,
     round_inputs,
@@ -130,6 +132,9 @@ def _round(
     encode, conv = frozen_encode(teacher), teacher.config.sampler
     start, before, t0 = 0, 0.0, time.perf_counter()
     carried: dict[str, Any] = {}  # what a later save must keep saying about this round
+    passes = resolve_precision(any_cfg.teacher_passes, device)
+    ran: dict[str, int] = {}  # iterations per precision of the teacher's passes
+    carried[PASSES_KEY] = ran
     names = {_unit_name(u): u for u in students}
     if state_dir is not None:
         resumed = load_round_state(
@@ -144,6 +149,7 @@ def _round(
             done = {names[n]: v for n, v in extra["done"].items()}
             active = {names[n] for n in extra["active"]}
             before = extra["seconds"]
+            ran.update(passes_so_far(extra, start))
             event = {"event": "resume", "steps": k, "iter": start}
             if "compacted_at" in extra:  # fp16, no AdamW moments (parked): said in every save
                 carried["compacted_at"] = event["compacted_at"] = extra["compacted_at"]
@@ -152,6 +158,7 @@ def _round(
         if not active:
             break
         f, tgts = round_inputs(any_cfg, teacher, train_set, gen, k, conv, device, encode, targets)
+        ran[passes] = ran.get(passes, 0) + 1
         for u in sorted(active):
             tgt, lam = tgts[cfgs[u].target], cfgs[u].lam
             with autocast(any_cfg.precision, device):
@@ -188,6 +195,7 @@ def _round(
     means = {u: {"student": sums[u] / max(done[u], 1), "iterations": done[u]} for u in sums}
     for m in means.values():
         m["seconds"] = before + time.perf_counter() - t0
+        m |= {f"{PASSES_KEY}:{p}": float(n) for p, n in ran.items()}
     return {u: learners[u].ema for u in students}, means
 
 
@@ -349,6 +357,11 @@ def distill_lambdas(
                 )
                 rep.update(seconds=seconds, iterations=means[u]["iterations"])
                 rep["teacher_precision"] = resolve_precision(cfgs[u].teacher_passes, device)
+                rep[PASSES_KEY] = {  # the round's iterations (shared by its students)
+                    key.split(":", 1)[1]: int(v)
+                    for key, v in means[u].items()
+                    if key.startswith(PASSES_KEY)
+                }
                 rep["losses"] = {"student": means[u]["student"]}
                 parent[u] = rep["parents_after"]["student"]
                 (dirs[u] / "report.json").write_text(json.dumps(rep, indent=2) + "\n")

@@ -218,6 +218,26 @@ def test_an_interrupted_round_resumes_bit_for_bit(synthetic_windows, tmp_path: P
     assert m_res == m_ref
 
 
+def test_a_round_resumed_at_another_teacher_precision_counts_each(
+    synthetic_windows, tmp_path: Path
+) -> None:
+    """A round moved mid-way to a machine with bf16: its report says how many iterations
+    ran at each precision (a state saved before the count existed ran them in fp32)."""
+    from cddm.training.distill import passes_so_far
+
+    train, _ = synthetic_windows
+    cfg = DistillConfig(iterations=12, batch_size=16, val_every=2, round_patience=100)
+    calls = {"n": 0}
+    with pytest.raises(_Interrupted):
+        _round_of(cfg, train, partial(_dies_at_the_third_check, calls), state_dir=tmp_path)
+    calls["n"] = 10  # past the failing call
+    bf16 = replace(cfg, teacher_precision="bf16")
+    *_, means = _round_of(bf16, train, partial(_dies_at_the_third_check, calls), state_dir=tmp_path)
+    assert means["teacher_passes:fp32"] == 4 and means["teacher_passes:bf16"] == 8
+    assert passes_so_far({"sums": {}}, 300) == {"fp32": 300}  # a state from before the count
+    assert passes_so_far(None, 0) == {}
+
+
 def _dies_at_the_third_check(calls: dict[str, int], model: TrajectoryModel) -> float:
     """A score that counts its calls and raises in the 3rd (iteration 6 at val_every 2,
     the state saved at 4), as a killed process would stop."""
@@ -466,6 +486,8 @@ def test_cli_distill_smoke(tmp_path: Path, pretrained, synthetic_root) -> None:
     assert [r["steps"] for r in summary["rounds"]] == [4, 2]
     assert summary["config"]["teacher_precision"] == "bf16"
     assert [r["teacher_precision"] for r in summary["rounds"]] == ["bf16", "bf16"]
+    # every iteration's teacher passes in bf16 (smoke: 3 a round)
+    assert [r["teacher_passes"] for r in summary["rounds"]] == [{"bf16": 3}, {"bf16": 3}]
     # the accelerated teacher trained at the teacher's precision, the student at its own
     reg = Registry(tmp_path / "reg")
     teacher_how = reg.card("ped", "r02-teacher-k2").precision
@@ -828,13 +850,17 @@ def test_a_resumed_run_takes_the_teacher_precision_it_is_given(tmp_path: Path) -
     later = {"distill_config": DistillConfig(teacher_precision="auto").to_dict(), "teacher": "t"}
     assert check_record(tmp_path, later)["round_patience"] == 5  # the stop rule is kept
     record = json.loads((tmp_path / "config.json").read_text())["distill_config"]
-    assert (record["teacher_precision"], record["round_patience"]) == ("auto", 5)
+    # the record says what the run started with (absent: from before the setting, fp32);
+    # the rounds' reports say what each ran
+    assert record.get("teacher_precision", "fp32") == "fp32" and record["round_patience"] == 5
     events = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert {"event": "resume_changed", "from_to": {"teacher_precision": ["fp32", "auto"]}} in events
     with pytest.raises(ValueError, match="another configuration"):
         check_record(tmp_path, {**later, "distill_config": {**later["distill_config"], "lam": 0.1}})
     with pytest.raises(ValueError, match="teacher_precision"):
         DistillConfig(teacher_precision="fp16")
+    # PD has no large model: a preset's setting for CPD's does not apply to it
+    assert DistillConfig(method="pd", teacher_precision="auto").teacher_precision == "fp32"
 
 
 def test_bf16_teacher_passes_move_the_targets_little_and_keep_them_fp32(

@@ -141,7 +141,15 @@ def _targets(root: Path) -> list[str]:
     teacher = _pair(root, "avg", "baseline", 128)
     lines = ["", "Targets (five-scene test averages):", ""]
     se = _window_se(root, "avg", "baseline", 128)
-    lines.append(f"- Teacher H=256 at 128 steps {_at_most(teacher, TEACHER_TARGET, se)}.")
+    ran = sorted(
+        {
+            json.loads(path.read_text()).get("precision", "fp32")
+            for path in (root / s / "test" / "baseline-k128.json" for s in SCENES)
+            if path.is_file()
+        }
+    )
+    sampled = f" (sampled in {' and '.join(ran)})" if ran else ""
+    lines.append(f"- Teacher H=256 at 128 steps{sampled} {_at_most(teacher, TEACHER_TARGET, se)}.")
     for k, goal in CDDM_TARGETS.items():
         got, se = _pair(root, "avg", "cddm", k), _window_se(root, "avg", "cddm", k)
         lines.append(f"- CDDM H=16 at K={k} {_at_most(got, goal, se)}.")
