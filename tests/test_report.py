@@ -276,6 +276,7 @@ def test_the_teacher_precision_check_sets_the_precisions_gap_beside_the_seeds(
         for role, d in (("student", 0.0), ("teacher", -0.1)):
             r = {"min_ade": {"mean": fde / 2}, "min_fde": {"mean": fde + d}}
             ev = {"results": {"2": r}, "windows_evaluated": 256, "windows_total": 5000}
+            ev["seconds"] = 7.5  # 8 evaluations: 1.0 min
             (check / f"{impl}-seed{seed}.val-{role}.json").write_text(
                 json.dumps(ev | {"seeds": [0, 1, 2]})
             )
@@ -285,6 +286,8 @@ def test_the_teacher_precision_check_sets_the_precisions_gap_beside_the_seeds(
     # means 0.480 both ways; seeds 0.04 (fp32) and 0.02 (bf16) apart
     assert "fp32 0.480, bf16 0.480" in text and "by 0.000 m against 0.040 m" in text
     assert "How far bf16 moves" not in text  # scripts/target_precision.py not run yet
+    # 4 x (600 or 300 s) of training
+    assert "Machine: machine not recorded; wall time 30 min of training and 1.0 min" in text
     pairs = [{"a": "start", "b": "fp32-seed0", "relative_l2": 0.05}]
     pairs += [{"a": "fp32-seed0", "b": "fp32-seed1", "relative_l2": 0.03}]
     pairs += [{"a": "fp32-seed0", "b": "bf16-seed0", "relative_l2": 0.002}]
@@ -299,6 +302,7 @@ def test_the_teacher_precision_check_sets_the_precisions_gap_beside_the_seeds(
     row |= {"paper": {"target_ms": 0.6, "bf16_diff_ms": 3e-5, "student_err_ms": 0.02}}
     row |= {"seconds": {"fp32": 1.0, "bf16": 0.4}}
     targets = {"chain": "runs/c", "threads": 1, "load_end": [2.0], "wall_s": 70.0}
+    targets["machine"] = {"cpu": "test cpu", "cores": 2}
     (check / "targets.json").write_text(
         json.dumps(targets | {"rounds": [row | {"exact": row["exact"] | {"ratio": 1e-3}}]})
     )
@@ -306,6 +310,7 @@ def test_the_teacher_precision_check_sets_the_precisions_gap_beside_the_seeds(
     assert (
         "| 1 | 64 | 1.0e-05 | 0.0020% | 0.10% | 3.0e-05 | 0.0050% | 1.00 | 0.40 | 2.50x |" in text
     )
+    assert "Machine: test cpu, 2 cores;" in text
 
 
 def test_full_runs_progress_from_logs(tmp_path: Path) -> None:

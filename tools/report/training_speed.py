@@ -313,11 +313,24 @@ def _teacher_precision(results_root: Path) -> list[str]:
             "the targets' arithmetic fp32 either way, the student fp32), two seeds each. "
             f"Each round's K = 2 student and accelerated teacher sampled alike in fp32 "
             f"({sampled}; mean minADE20 / minFDE20). Val only: a check of the training tool.",
-            "",
+        ]
+        lines_table_head = [
             "| teacher passes | seed | s per iteration | student at K = 2 | "
             "accelerated teacher at K = 2 |",
             "|---|---|---|---|---|",
         ]
+        trained = sum(r["rounds"][0]["seconds"] for r in runs.values())
+        sampling = sum(json.loads(p.read_text())["seconds"] for p in root.glob("*.val-*.json"))
+        targets = root / "targets.json"
+        machine = json.loads(targets.read_text())["machine"] if targets.is_file() else None
+        where = f"{machine['cpu']}, {machine['cores']} cores" if machine else "machine not recorded"
+        lines += [
+            "",
+            f"Machine: {where}; wall time {trained / 60:.0f} min of training and "
+            f"{sampling / 60:.1f} min of sampling (the runs' own seconds).",
+            "",
+        ]
+        lines += lines_table_head
         for (impl, seed), r in sorted(runs.items()):
             (rnd,) = r["rounds"]
             per = rnd["seconds"] / rnd["iterations"]
