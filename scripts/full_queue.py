@@ -477,7 +477,9 @@ def progress(runs: Path) -> list[str]:
 # ``state/``, or ``state.old/`` in the instant of a swap), locks, the queue's logs and pid
 # files, and the training state of a finished pretraining run (``finished.json`` says it
 # finished; its ``best/`` checkpoint is what the next stage reads).
-_SKIP_DIRS = {"state.tmp", "__pycache__"}
+# A pretraining run's staged best checkpoint is parked as its best/ where the state
+# names it (cddm.training.state.best_for), never as itself.
+_SKIP_DIRS = {"state.tmp", "best.staged", "__pycache__"}
 _SKIP_FILES = {".lock"}
 _STATE_DIRS = ("state", "state.old")
 
@@ -614,6 +616,7 @@ def park(
     of another scene that reads a held scene's work (by ``pipeline``'s dependencies) is
     done since that park: its outputs would be parked beside older inputs."""
     from cddm.training import snapshot  # torch: only when parking
+    from cddm.training import state as run_state
 
     busy = [lock.parent for lock in sorted(runs.rglob(".lock")) if _held(lock)]
     if _held(runs / "queue" / "queue.lock"):
@@ -636,9 +639,15 @@ def park(
     unread = [f for f in files if f.parts[0] == "full" and _matches(f, leave_out)]
     files = [f for f in files if f not in set(unread)]
     snapshots, compacted, records = [], [], {}
+    best_from: dict[Path, Path] = {}  # a run's best/ taken from where its state names it
     for owner, size in _state_owners(runs, files).items():
         meta = json.loads(run_json(runs / owner).read_text())
         if "learner" in meta:  # a pretraining run
+            best = run_state.best_for(runs / owner, int(meta.get("best_epoch", -1)))
+            if best is not None and best != runs / owner / run_state.BEST_DIR:
+                # (a run paused between its save and the swap of the best it staged)
+                best_from[owner] = best
+                files = [f for f in files if not f.is_relative_to(owner / run_state.BEST_DIR)]
             record = _finished_record(meta)
             if record is not None:  # finished: its best/ and the record, not its state
                 records[owner] = record
@@ -659,6 +668,9 @@ def park(
         for f in files:
             (tmp / "runs" / f).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(runs / f, tmp / "runs" / f)
+        for owner, best in best_from.items():
+            if owner not in snapshots:  # (a snapshot takes its best by the same rule)
+                shutil.copytree(best, tmp / "runs" / owner / run_state.BEST_DIR)
         for owner, record in records.items():
             (tmp / "runs" / owner / "finished.json").write_text(json.dumps(record, indent=2))
         for owner in snapshots:

@@ -820,3 +820,46 @@ def test_park_leaves_out_the_vehicles_frees_without_their_data_root(
     assert "ship-vehicle" not in {j.name for j in queue.jobs()}
     assert queue.freed(queue.jobs(), done) == []
     assert set(queue.park_leave_out(queue.SCENES, done)) == set(queue.shipped("vehicle"))
+
+
+@pytest.mark.parametrize("killed_at", [2, 3])
+def test_park_carries_the_best_checkpoint_its_state_names(
+    queue, tmp_path: Path, synthetic_windows, monkeypatch, killed_at: int
+) -> None:
+    """A run stopped between the save of its state and the swap of the best it staged
+    (at epoch 2 of 3: unfinished; at 3: finished) is parked with that staged best as
+    its best/, the one the state names, and never with the staged directory itself."""
+    from cddm.store import checkpoint
+    from cddm.training.pretrain import pretrain
+    from tests.conftest import TINY
+
+    train, val = synthetic_windows
+    teacher = tmp_path / "here" / "runs" / "full" / "eth" / "teacher"
+    kw = {"role": "teacher", "train_set": train, "val_set": val, "progress": False}
+    kw["data"] = {"dataset": "synthetic"}
+    real, calls = run_state.promote_best, {"n": 0}
+
+    def stopped(out: Path) -> None:
+        calls["n"] += 1
+        if calls["n"] == killed_at:
+            raise KeyboardInterrupt
+        real(out)
+
+    monkeypatch.setattr(run_state, "promote_best", stopped)
+    cfg = TINY.override(epochs=3, lr=3e-3)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(cfg, out=teacher, **kw)
+    monkeypatch.undo()
+    assert checkpoint.read_card(teacher / "best.staged").epoch == killed_at
+    assert checkpoint.read_card(teacher / "best").epoch == killed_at - 1
+    parked = tmp_path / "parked"
+    manifest = queue.park(teacher.parent.parent.parent, parked, max_mb=10)  # runs/
+    assert not any("best.staged" in name for name in manifest["files"])
+    assert "runs/full/eth/teacher/best/card.json" in manifest["files"]
+    fresh = tmp_path / "fresh"
+    queue.unpark(parked, fresh)
+    moved = fresh / "runs/full/eth/teacher"
+    assert checkpoint.read_card(moved / "best").epoch == killed_at
+    checkpoint.load_checkpoint(moved / "best")  # whole
+    info = pretrain(cfg, out=moved, **kw)  # goes on (or, finished, stays) from there
+    assert info.epochs_run == 3 and checkpoint.read_card(moved / "best").epoch == info.best_epoch

@@ -39,7 +39,7 @@ from cddm.training import state as run_state
 from cddm.training.config import MIRROR_SEED_OFFSET, TrainConfig, model_config
 from cddm.training.learner import Learner, OptimConfig, freeze
 
-BEST_DIR = "best"
+BEST_DIR = run_state.BEST_DIR
 LOG_FILE = "log.jsonl"
 
 
@@ -187,6 +187,7 @@ def _start(
         if "global_rng" in tensors:  # dropout's generator
             torch.set_rng_state(tensors["global_rng"])
         run.meta = {k: v for k, v in meta.items() if k != "train_config"}
+    run_state.settle_best(out, int(run.meta["best_epoch"]))  # what a kill left
     how_trunk = trunk.impl_for(model.denoiser, device, resolve_precision(cfg.precision, device))
     card = card.with_(precision={**(card.precision or {}), "trunk": how_trunk})
     run.card = card
@@ -303,7 +304,7 @@ def _train_epoch(
 
 
 def _select(run: _Run, val_set: WindowSet, epoch: int, out: Path) -> tuple[dict[str, float], bool]:
-    """Score the EMA model on the val subset; keep it in ``best/`` if it is the best so far."""
+    """Score the EMA model on the val subset; stage it for ``best/`` if it is the best so far."""
     cfg = run.cfg
     val = evaluate_windows(
         run.learner.ema,
@@ -324,7 +325,8 @@ def _select(run: _Run, val_set: WindowSet, epoch: int, out: Path) -> tuple[dict[
             epoch=epoch + 1,
             metrics=metrics | {"val_windows": len(run.val_idx), "val_samples": cfg.val_samples},
         )
-        checkpoint.save_checkpoint(out / BEST_DIR, run.learner.ema, card)
+        # staged: best/ changes only once the state naming this epoch is saved (_epochs)
+        checkpoint.save_checkpoint(run_state.stage_best(out), run.learner.ema, card)
     return val, improved
 
 
@@ -504,6 +506,7 @@ def _epochs(
                 run.meta["stopped_early"] = epoch + 1
                 log.write(json.dumps({"event": "early_stop", "epoch": epoch + 1}) + "\n")
             _save(run, out)
+            run_state.promote_best(out)
             if run.meta.get("stopped_early"):
                 break
 

@@ -68,8 +68,9 @@ def save_snapshot(run: Path, dest: Path) -> Path:
     (tmp / META).write_text(json.dumps(meta, indent=2) + "\n")
     if (run / LOG).is_file():
         shutil.copyfile(run / LOG, tmp / LOG)
-    if (run / BEST).is_dir():
-        model, card = checkpoint.load_checkpoint(run / BEST)
+    best = run_state.best_for(run, int(meta.get("best_epoch", -1)))  # the state's own best
+    if best is not None:
+        model, card = checkpoint.load_checkpoint(best)
         # marked: its weights are rounded (its val metrics were measured before)
         card = card.with_(extra={**card.extra, "rounded_by_snapshot": "fp16"})
         checkpoint.save_checkpoint(tmp / BEST, model.half(), card)

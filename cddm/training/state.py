@@ -6,6 +6,12 @@ at every instant either ``state/`` or ``state.old/`` is complete, and
 
 :func:`exclusive` keeps a second process from training into the same directory
 (both would save state over each other's).
+
+A run's best checkpoint (``best/``) is kept in step with its state: a new best
+is written to ``best.staged/`` while the epoch is scored, swapped in only after
+the state that names it is saved (:func:`promote_best`), and a resumed run
+settles what a kill left (:func:`settle_best`). A kill at any instant leaves a
+``best/`` that is whole and is the best epoch of the state the run resumes from.
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ from torch import Tensor
 from cddm.store import checkpoint
 
 STATE_DIR = "state"
+BEST_DIR = "best"
+_STAGED = ".staged"
 _TENSORS = "state.safetensors"
 _META = "state.json"
 _LOCK = ".lock"
@@ -57,12 +65,63 @@ def save_state(out: Path, tensors: dict[str, Tensor], meta: dict[str, Any]) -> N
     tmp.mkdir(parents=True)
     checkpoint.save_tensors(tmp / _TENSORS, tensors)
     (tmp / _META).write_text(json.dumps(meta, indent=2) + "\n")
-    final, old = out / STATE_DIR, out / (STATE_DIR + ".old")
+    swap_in(tmp, out / STATE_DIR)
+
+
+def swap_in(tmp: Path, final: Path) -> None:
+    """Replace the directory ``final`` by the complete directory ``tmp`` with two renames:
+    at every instant ``final`` or ``final.old`` is whole."""
+    old = final.with_name(final.name + ".old")
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)
         final.rename(old)
     tmp.rename(final)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def stage_best(out: Path) -> Path:
+    """The empty directory a new best checkpoint is written to before the state naming it
+    is saved (then :func:`promote_best`)."""
+    staged = out / (BEST_DIR + _STAGED)
+    shutil.rmtree(staged, ignore_errors=True)
+    return staged
+
+
+def _whole(directory: Path) -> bool:
+    # a checkpoint's manifest is written last (cddm.store.checkpoint.save_checkpoint)
+    return (directory / checkpoint.MANIFEST).is_file()
+
+
+def promote_best(out: Path) -> None:
+    """Swap a staged best checkpoint in as ``best/``, once the state that names it is saved."""
+    staged = out / (BEST_DIR + _STAGED)
+    if _whole(staged):
+        swap_in(staged, out / BEST_DIR)
+
+
+def best_for(out: Path, best_epoch: int) -> Path | None:
+    """The whole best checkpoint that goes with a state whose best epoch is ``best_epoch``
+    (0-based, as the state counts): the staged one where the state was saved after it
+    but the swap had not happened, else ``best/`` (or ``best.old/`` mid-swap)."""
+    staged = out / (BEST_DIR + _STAGED)
+    if _whole(staged) and checkpoint.read_card(staged).epoch == best_epoch + 1:
+        return staged
+    for name in (BEST_DIR, BEST_DIR + ".old"):
+        if _whole(out / name):
+            return out / name
+    return None
+
+
+def settle_best(out: Path, best_epoch: int) -> None:
+    """Before a run resumes: make ``best/`` the checkpoint of its state's best epoch
+    (:func:`best_for`) and drop what a kill left beside it (a staged best that the
+    state never named: its epoch is trained again)."""
+    keep = best_for(out, best_epoch)
+    final = out / BEST_DIR
+    if keep is not None and keep != final:
+        swap_in(keep, final)
+    shutil.rmtree(out / (BEST_DIR + _STAGED), ignore_errors=True)
+    shutil.rmtree(out / (BEST_DIR + ".old"), ignore_errors=True)
 
 
 def latest_state(out: Path) -> Path | None:

@@ -72,3 +72,31 @@ def test_a_mirrored_run_keeps_its_mirror_generator_through_a_snapshot(
 def test_cli_refuses_a_run_without_state(tmp_path: Path, capsys) -> None:
     assert main(["save", str(tmp_path / "none"), str(tmp_path / "snap")]) == 2
     assert "no training state" in capsys.readouterr().err
+
+
+def test_a_snapshot_takes_the_best_its_state_names(
+    tmp_path: Path, synthetic_windows, monkeypatch
+) -> None:
+    """Snapshotted between the save of its state and the swap of the best it staged,
+    a run carries the staged best (the one its state names), not the best/ before it."""
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=3, lr=3e-3)
+    run, snap, moved = tmp_path / "run", tmp_path / "snap", tmp_path / "moved"
+    kw = dict(role="teacher", train_set=train, val_set=val, data=DATA, progress=False)
+    real, calls = run_state.promote_best, {"n": 0}
+
+    def stopped(out: Path) -> None:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        real(out)
+
+    monkeypatch.setattr(run_state, "promote_best", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(cfg, out=run, **kw)  # type: ignore[arg-type]
+    monkeypatch.undo()
+    assert checkpoint.read_card(run / "best").epoch == 1
+    save_snapshot(run, snap)
+    assert checkpoint.read_card(snap / "best").epoch == 2
+    restore_snapshot(snap, moved)
+    assert checkpoint.read_card(moved / "best").epoch == 2

@@ -735,3 +735,54 @@ def test_a_resumed_run_may_change_precision_and_counts_its_epochs_in_each(
     card = checkpoint.read_card(info.best_dir)  # counted up to the best epoch
     by = card.precision["epochs"]
     assert sum(by.values()) == info.best_epoch and by["fp32"] == min(2, info.best_epoch)
+
+
+class _Killed(Exception):
+    """Stands for a kill at one instant of an epoch's end."""
+
+
+@pytest.mark.parametrize("where", ["before_state", "before_swap"])
+def test_a_kill_at_an_epochs_end_leaves_a_best_that_goes_with_the_state(
+    tmp_path: Path, synthetic_windows, monkeypatch, where: str
+) -> None:
+    """A new best is staged while the epoch is scored and becomes best/ only once the
+    state naming it is saved: killed before that save, best/ is still the state's best
+    (the staged one is dropped and its epoch trained again); killed after it but before
+    the swap, the resumed run swaps it in. best/ is whole at every instant."""
+    from cddm.training import pretrain as pretrain_mod
+
+    train, val = synthetic_windows
+    cfg = TINY.override(epochs=3, lr=3e-3)
+    out = tmp_path / "k"
+    kw = dict(role="teacher", train_set=train, val_set=val, out=out, data=DATA, progress=False)
+    target = (pretrain_mod, "_save") if where == "before_state" else (run_state, "promote_best")
+    real = getattr(*target)
+    calls = {"n": 0}
+
+    def kill_at_the_third(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise _Killed
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(*target, kill_at_the_third)
+    with pytest.raises(_Killed):
+        pretrain(cfg, **kw)  # type: ignore[arg-type]
+    monkeypatch.undo()
+    assert _epochs(out)[-1]["epoch"] == 3 and _epochs(out)[-1]["best"]  # epoch 3 staged
+    assert checkpoint.read_card(out / "best.staged").epoch == 3
+    assert checkpoint.read_card(out / "best").epoch == 2  # not yet swapped in
+    state = json.loads((out / "state" / "state.json").read_text())
+    assert state["epoch"] == (2 if where == "before_state" else 3)
+    named = run_state.best_for(out, state["best_epoch"])
+    assert named == out / ("best" if where == "before_state" else "best.staged")
+
+    info = pretrain(cfg, **kw)  # type: ignore[arg-type]
+    assert not (out / "best.staged").exists() and not (out / "best.old").exists()
+    card = checkpoint.read_card(out / "best")
+    assert card.epoch == info.best_epoch == 3
+    checkpoint.load_checkpoint(out / "best")  # whole: its manifest's hashes hold
+    epochs = [r["epoch"] for r in _epochs(out)]
+    # killed before its state: epoch 3 is trained again; after: it is not
+    assert epochs == ([1, 2, 3, 3] if where == "before_state" else [1, 2, 3])
+    assert (out / "finished.json").is_file()
