@@ -37,8 +37,10 @@ one_scene() {  # pretrain teacher + student, then CPD 128 -> 2 with every round 
   # the processes share the machine's cores (torch would start one thread per core each)
   export OMP_NUM_THREADS="${THREADS_PER_SCENE:-3}" MKL_NUM_THREADS="${THREADS_PER_SCENE:-3}"
   "$CDDM" pretrain --scene "$s" --preset "$PRESET" --device "$DEVICE" --out "$run" --no-progress
+  # TEACHER_PRECISION: the large model's passes (the preset's, auto in `gpu`, unless set)
   "$CDDM" distill --scene "$s" --preset "$DISTILL_PRESET" --device "$DEVICE" \
     --teacher "$run/teacher/best" --student "$run/student/best" --method cpd \
+    ${TEACHER_PRECISION:+--teacher-precision "$TEACHER_PRECISION"} \
     --out "$run/cpd" --registry "$run/registry" --model-name "$s" --no-progress
 }
 
