@@ -666,6 +666,54 @@ def refuse_another_record(out: Path, wanted: dict[str, Any]) -> dict[str, Any] |
     return had
 
 
+@dataclass(frozen=True)
+class RecordPlan:
+    """What :func:`check_record` would do to a run directory's record: the stop rule the
+    run goes on with, the events to log and the record to write (None: none)."""
+
+    out: Path
+    rule: dict[str, Any]
+    events: list[dict[str, Any]]
+    write: dict[str, Any] | None
+
+    def apply(self) -> dict[str, Any]:
+        """Log the events and write the record; returns the stop rule."""
+        if self.events:
+            with (self.out / "log.jsonl").open("a") as log:
+                for ev in self.events:
+                    log.write(json.dumps(ev) + "\n")
+        if self.write is not None:
+            (self.out / "config.json").write_text(json.dumps(self.write, indent=2) + "\n")
+        return self.rule
+
+
+def plan_record(out: Path, wanted: dict[str, Any], *, keep_stop_rule: bool = True) -> RecordPlan:
+    """:func:`check_record` without touching ``out`` (reads only): a caller that checks
+    several directories together applies the plans once every one has passed."""
+    given = {k: wanted["distill_config"][k] for k in STOP_RULE}
+    had = refuse_another_record(out, wanted)
+    if had is None:
+        return RecordPlan(out, given, [], wanted)
+    kept = {k: had["distill_config"][k] for k in STOP_RULE}
+    rule = kept if keep_stop_rule else given
+    events = []
+    if kept != given:
+        event = "stop_rule_kept" if keep_stop_rule else "stop_rule_changed"
+        events.append({"event": event, "from_to": {k: [kept[k], given[k]] for k in STOP_RULE}})
+    taken = {
+        k: [had["distill_config"][k], wanted["distill_config"][k]]
+        for k in TAKEN_ON_RESUME
+        if had["distill_config"][k] != wanted["distill_config"][k]
+    }
+    if taken:
+        events.append({"event": "resume_changed", "from_to": taken})
+    # the record keeps what the run started with for TAKEN_ON_RESUME (each round's report
+    # says what it ran), and the stop rule it goes on with
+    started = {k: had["distill_config"][k] for k in TAKEN_ON_RESUME}
+    now = {**wanted, "distill_config": {**wanted["distill_config"], **rule, **started}}
+    return RecordPlan(out, rule, events, now if now != had else None)
+
+
 def check_record(
     out: Path, wanted: dict[str, Any], *, keep_stop_rule: bool = True
 ) -> dict[str, Any]:
@@ -680,36 +728,7 @@ def check_record(
     report says what it ran (``teacher_precision``, ``teacher_passes``). Every
     difference is logged.
     """
-    record = out / "config.json"
-    given = {k: wanted["distill_config"][k] for k in STOP_RULE}
-    had = refuse_another_record(out, wanted)
-    if had is None:
-        record.write_text(json.dumps(wanted, indent=2) + "\n")
-        return given
-    kept = {k: had["distill_config"][k] for k in STOP_RULE}
-    rule = kept if keep_stop_rule else given
-    events = []
-    if kept != given:
-        event = "stop_rule_kept" if keep_stop_rule else "stop_rule_changed"
-        events.append({"event": event, "from_to": {k: [kept[k], given[k]] for k in STOP_RULE}})
-    taken = {
-        k: [had["distill_config"][k], wanted["distill_config"][k]]
-        for k in TAKEN_ON_RESUME
-        if had["distill_config"][k] != wanted["distill_config"][k]
-    }
-    if taken:
-        events.append({"event": "resume_changed", "from_to": taken})
-    if events:
-        with (out / "log.jsonl").open("a") as log:
-            for ev in events:
-                log.write(json.dumps(ev) + "\n")
-    # the record keeps what the run started with for TAKEN_ON_RESUME (each round's report
-    # says what it ran), and the stop rule it goes on with
-    started = {k: had["distill_config"][k] for k in TAKEN_ON_RESUME}
-    now = {**wanted, "distill_config": {**wanted["distill_config"], **rule, **started}}
-    if now != had:
-        record.write_text(json.dumps(now, indent=2) + "\n")  # what was trained stays valid
-    return rule
+    return plan_record(out, wanted, keep_stop_rule=keep_stop_rule).apply()
 
 
 # The settings that only decide when a round ends: a resumed run keeps those it started

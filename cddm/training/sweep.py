@@ -53,13 +53,13 @@ from cddm.training.distill import (
     Provenance,
     RoundStop,
     card_template,
-    check_record,
     clear_round_state,
     frozen_copy,
     frozen_encode,
     load_round_state,
     make_learner,
     passes_so_far,
+    plan_record,
     refuse_another_record,
     round_dir,
     round_inputs,
@@ -290,11 +290,15 @@ def distill_lambdas(
             for target in targets
         }
         _check_together(where, records, lams)
-        rules = [
-            check_record(d, records[t], keep_stop_rule=keep_stop_rule) for t, d in where.items()
+        # every directory checked before any is written: a refusal leaves them as they were
+        plans = [
+            plan_record(d, records[t], keep_stop_rule=keep_stop_rule) for t, d in where.items()
         ]
+        rules = [plan.rule for plan in plans]
         if any(r != rules[0] for r in rules):
             raise ValueError(f"the targets' directories hold other stop rules: {rules}")
+        for plan in plans:
+            plan.apply()
         logs = {t: stack.enter_context((d / "log.jsonl").open("a")) for t, d in where.items()}
         cfg = replace(cfg, **rules[0])
         torch.manual_seed(cfg.seed)

@@ -798,6 +798,18 @@ def test_cli_a_sweep_over_targets_writes_each_targets_students_as_its_own_sweep(
             assert (card.target, card.lam, card.steps) == (target, float(lam), 2)
         log = (tmp_path / f"sweep-{target}" / "log.jsonl").read_text().splitlines()
         assert [json.loads(x)["steps"] for x in log if '"event": "round"' in x] == [4, 2]
+    # targets' directories that disagree are refused before either is written to: here
+    # the teacher precision a resume takes would be logged in each, were it not refused
+    paper = tmp_path / "sweep-paper" / "config.json"
+    record = json.loads(paper.read_text())
+    record["distill_config"]["round_patience"] += 1
+    kept = paper.read_bytes()
+    paper.write_text(json.dumps(record))
+    exact = tmp_path / "sweep-exact"
+    before = {name: (exact / name).read_bytes() for name in ("config.json", "log.jsonl")}
+    assert main([*both, "--teacher-precision", "bf16"]) == 2
+    assert {name: (exact / name).read_bytes() for name in before} == before
+    paper.write_bytes(kept)
     report = tmp_path / "sweep-paper" / "lam0" / "round02-k2" / "report.json"
     before = report.read_text()
     assert main(both) == 0 and report.read_text() == before  # done rounds are skipped
