@@ -222,13 +222,17 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     # The vehicles' chain first (a whole benchmark, about a tenth of the pedestrians'
     # work, so the first to finish), then ETH's chain, `all` (the shipped model) and
     # the other leave-one-out scenes. The five-scene CPD choice needs every scene's
-    # sweep, so the order among them does not move the pedestrians' end.
+    # sweep, and each scene's chain is a teacher's hours, then its sweep's: the other
+    # scenes' teachers start before any of their sweeps, so that the last teacher ends
+    # as soon as it can and the sweeps left then fill both slots to the end (scene by
+    # scene, the last teacher's sweep and PD would run alone beside an idle slot).
     ns_jobs = ("pretrain", "pd", "sweep", "test", "teacher-all", "ddim-steps")
     order: dict[str, float] = {f"{k}-nuscenes": 0 for k in ns_jobs}
     order["spread-nuscenes"] = order["paired-nuscenes"] = 1.5  # after ETH's chain starts
     order["spread-eth"] = order["paired-eth"] = 1
     order["pretrain-vehicle"] = order["ship-vehicle"] = 0
     order.update({"pretrain-eth": 1, "pd-eth": 1, "sweep-eth": 1, "pretrain-all": 2})
+    order.update({f"pretrain-{s}": 3 for s in scenes if s != EXTRAS_SCENE})
     out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes
     if tuple(scenes) == SCENES:
