@@ -481,9 +481,11 @@ def progress(runs: Path) -> list[str]:
 # ``state/``, or ``state.old/`` in the instant of a swap), locks, the queue's logs and pid
 # files, and the training state of a finished pretraining run (``finished.json`` says it
 # finished; its ``best/`` checkpoint is what the next stage reads).
-# A pretraining run's staged best checkpoint is parked as its best/ where the state
-# names it (cddm.training.state.best_for), never as itself.
-_SKIP_DIRS = {"state.tmp", "best.staged", "__pycache__"}
+_SKIP_DIRS = {"state.tmp", "__pycache__"}
+# A pretraining run's staged best checkpoint (and the best/ a swap moved aside) is parked
+# as its best/ where its state names it (cddm.training.state.best_for), never as itself;
+# a live park's copy of the runs keeps both, for park to choose from.
+_SKIP_WHEN_PARKED = {"best.staged", "best.old"}
 _SKIP_FILES = {".lock"}
 _STATE_DIRS = ("state", "state.old")
 
@@ -496,7 +498,7 @@ def _parked_files(runs: Path) -> list[Path]:
             continue
         rel = path.relative_to(runs)
         parts = set(rel.parts[:-1])
-        if parts & _SKIP_DIRS:
+        if parts & (_SKIP_DIRS | _SKIP_WHEN_PARKED):
             continue
         state_dirs = [i for i, part in enumerate(rel.parts[:-1]) if part in _STATE_DIRS]
         if state_dirs:

@@ -826,13 +826,15 @@ def test_park_leaves_out_the_vehicles_frees_without_their_data_root(
     assert set(queue.park_leave_out(queue.SCENES, done)) == set(queue.shipped("vehicle"))
 
 
+@pytest.mark.parametrize("live", [False, True])
 @pytest.mark.parametrize("killed_at", [2, 3])
 def test_park_carries_the_best_checkpoint_its_state_names(
-    queue, tmp_path: Path, synthetic_windows, monkeypatch, killed_at: int
+    queue, tmp_path: Path, synthetic_windows, monkeypatch, killed_at: int, live: bool
 ) -> None:
     """A run stopped between the save of its state and the swap of the best it staged
     (at epoch 2 of 3: unfinished; at 3: finished) is parked with that staged best as
-    its best/, the one the state names, and never with the staged directory itself."""
+    its best/, the one the state names, and never with the staged directory itself;
+    alike when parked from a live park's copy of the runs (a run paused there)."""
     from cddm.store import checkpoint
     from cddm.training.pretrain import pretrain
     from tests.conftest import TINY
@@ -856,8 +858,12 @@ def test_park_carries_the_best_checkpoint_its_state_names(
     monkeypatch.undo()
     assert checkpoint.read_card(teacher / "best.staged").epoch == killed_at
     assert checkpoint.read_card(teacher / "best").epoch == killed_at - 1
+    runs = teacher.parent.parent.parent
+    if live:  # what --park --live copies of a paused run, then parks
+        queue._copy_tree(runs, tmp_path / "stage")
+        runs = tmp_path / "stage"
     parked = tmp_path / "parked"
-    manifest = queue.park(teacher.parent.parent.parent, parked, max_mb=10)  # runs/
+    manifest = queue.park(runs, parked, max_mb=10)
     assert not any("best.staged" in name for name in manifest["files"])
     assert "runs/full/eth/teacher/best/card.json" in manifest["files"]
     fresh = tmp_path / "fresh"

@@ -107,10 +107,11 @@ def restore_snapshot(dest: Path, run: Path) -> Path:
     restored = {k: (v.float() if v.is_floating_point() else v) for k, v in tensors.items()}
     meta["restored_from_snapshot"] = [*meta.get("restored_from_snapshot", []), int(meta["epoch"])]
     run.mkdir(parents=True, exist_ok=True)
-    run_state.save_state(run, restored, meta)
-    if (dest / BEST).is_dir():
+    if (dest / BEST).is_dir():  # staged first: a kill before the state leaves no state
         model, card = checkpoint.load_checkpoint(dest / BEST)
-        checkpoint.save_checkpoint(run / BEST, model.float(), card)
+        checkpoint.save_checkpoint(run_state.stage_best(run), model.float(), card)
+    run_state.save_state(run, restored, meta)
+    run_state.promote_best(run)  # (or the resumed run does: settle_best)
     if (dest / LOG).is_file():
         shutil.copyfile(dest / LOG, run / LOG)
     with (run / LOG).open("a") as log:

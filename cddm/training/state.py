@@ -101,15 +101,17 @@ def promote_best(out: Path) -> None:
 
 def best_for(out: Path, best_epoch: int) -> Path | None:
     """The whole best checkpoint that goes with a state whose best epoch is ``best_epoch``
-    (0-based, as the state counts): the staged one where the state was saved after it
-    but the swap had not happened, else ``best/`` (or ``best.old/`` mid-swap)."""
-    staged = out / (BEST_DIR + _STAGED)
-    if _whole(staged) and checkpoint.read_card(staged).epoch == best_epoch + 1:
-        return staged
-    for name in (BEST_DIR, BEST_DIR + ".old"):
-        if _whole(out / name):
-            return out / name
-    return None
+    (0-based, as the state counts; a card counts from 1): of ``best.staged/`` (the state
+    was saved after it, the swap had not happened), ``best/`` and ``best.old/`` (mid-swap),
+    the first whose card names that epoch; where none does (a run from before the
+    staging, killed with its best/ ahead of its state), ``best/``, else ``best.old/``,
+    else the staged one: never none where one is whole."""
+    staged, final, old = (out / (BEST_DIR + x) for x in (_STAGED, "", ".old"))
+    whole = [d for d in (staged, final, old) if _whole(d)]
+    for d in whole:
+        if checkpoint.read_card(d).epoch == best_epoch + 1:
+            return d
+    return ([d for d in whole if d != staged] + whole + [None])[0]
 
 
 def settle_best(out: Path, best_epoch: int) -> None:
