@@ -105,6 +105,7 @@ class Variant:
     mask: str = "torch"  # dropout masks: torch's bernoulli_ or cddm.model.dropout's native
     native_context: bool = False  # the frozen encoder's f by cddm.model.fused.FrozenEncoder
     trunk: str = "torch"  # the small denoiser's layers in training: torch's or cddm.model.trunk
+    student_fp32: bool = False  # CPD: bf16 for the large model's passes only, the student fp32
     kinds: tuple[str, ...] = KINDS
 
 
@@ -132,6 +133,17 @@ VARIANTS: tuple[Variant, ...] = (
         mask="native",
         native_context=True,
         trunk="native",
+    ),
+    Variant(
+        "adopted-large-bf16",
+        "adopted + bf16 autocast for the large model's passes only (the frozen teacher's and "
+        "the accelerated teacher's), the student fp32: the `full` preset's CPD iteration",
+        bf16=True,
+        mask="native",
+        native_context=True,
+        trunk="native",
+        student_fp32=True,
+        kinds=("cpd",),
     ),
     Variant("compile-bf16", "torch.compile(denoiser) + bf16 autocast", bf16=True, compile=True),
     Variant("compile-fp32", "torch.compile(denoiser), fp32", compile=True),
@@ -360,15 +372,15 @@ def build_pretrain(kind: str, v: Variant) -> StepFn:
     return step
 
 
-def _distill_cfg(v: Variant) -> DistillConfig:
-    cfg = DISTILL_PRESETS["cpu"]
+def _distill_cfg(v: Variant, preset: str = "cpu") -> DistillConfig:
+    cfg = DISTILL_PRESETS[preset]
     if v.batch_mult != 1:
         cfg = replace(cfg, batch_size=cfg.batch_size * v.batch_mult, lr=cfg.lr * v.batch_mult)
     return cfg
 
 
-def build_cpd(v: Variant, student_steps: int) -> StepFn:
-    cfg = _distill_cfg(v)
+def build_cpd(v: Variant, student_steps: int, preset: str = "cpu") -> StepFn:
+    cfg = _distill_cfg(v, preset)
     big, small = _teacher_init(v), _student_init(v)
     conv = "paper" if cfg.target == "paper" else "standard"
     teacher = frozen_copy(big)
@@ -404,7 +416,7 @@ def build_cpd(v: Variant, student_steps: int) -> StepFn:
             target=cfg.target,
             teacher_convention=teacher.config.sampler,
         )
-        with fwd():
+        with contextlib.nullcontext() if v.student_fp32 else fwd():
             v_s = student.velocity(tgt.z_t, tgt.label, f)
             l_teacher = torch.mean((v_s - tgt.v_teacher) ** 2)
             l_true = torch.mean((v_s - tgt.v_true) ** 2)
@@ -470,8 +482,9 @@ class Bench:
         self.args = args
         self.native_bf16 = native_bf16
         t_cfg, s_cfg = PRESETS["cpu"].teacher, PRESETS["cpu"].student
-        d_cfg = DISTILL_PRESETS["cpu"]
+        d_cfg = DISTILL_PRESETS[args.distill_preset]
         self.student_steps = t_cfg.steps // 2  # the first CPD round: 128 -> 64
+        self.d_iterations = d_cfg.iterations
         per_t = min(t_cfg.windows_per_epoch or len(ws), len(ws))
         per_s = min(s_cfg.windows_per_epoch or len(ws), len(ws))
         self.plans = {
@@ -487,13 +500,13 @@ class Bench:
 
     def build(self, v: Variant, kind: str) -> StepFn:
         if kind == "cpd":
-            return build_cpd(v, self.student_steps)
+            return build_cpd(v, self.student_steps, self.args.distill_preset)
         return build_pretrain(kind, v)
 
     # -- pretensor data: the whole epoch (CPD: round) prepared up front --------------------
     def prepare(self, kind: str, context: bool) -> None:
         plan = self.plans[kind]
-        n = plan.batches_per_epoch if kind != "cpd" else DISTILL_PRESETS["cpu"].iterations
+        n = plan.batches_per_epoch if kind != "cpd" else self.d_iterations
         info = self.prep_info.setdefault(kind, {"batches": n, "windows": n * plan.batch_size})
         if kind not in self.prepared:
             t0 = time.perf_counter()
@@ -713,6 +726,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-profile", action="store_true", help="skip the per-op profiles")
     p.add_argument("--variants", default="", help="comma-separated subset (eager-fp32 is kept)")
     p.add_argument("--kinds", default=",".join(KINDS), help="comma-separated step kinds")
+    p.add_argument(
+        "--distill-preset",
+        default="cpu",
+        choices=sorted(DISTILL_PRESETS),
+        help="the CPD iteration's batch size and settings (default cpu: 128 windows)",
+    )
     p.add_argument(
         "--slow-factor",
         type=float,
@@ -950,6 +969,7 @@ def _settings(
         "compile_cache": start.compile_cache,
         "compile_s": "first batch (compiles) minus the median batch",
         "cpd_student_steps": bench.student_steps,
+        "distill_preset": args.distill_preset,
         "ratio": "speedup = eager-fp32 median / variant median (> 1: faster)",
         "loss_rel_diff": "first timed batch vs eager-fp32 at the same batch, max over the "
         "step's losses (CPD: student, accelerated teacher)",

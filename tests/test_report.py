@@ -958,3 +958,39 @@ def test_full_extras_tables_iv_to_vi(tmp_path: Path) -> None:
     # Table VI: N = 5 from the extras, N = 20 the test job's row
     assert "| 5 | 0.404 / 0.800 | 0.71 / 1.28 | not run yet | 0.71 / 1.26 |" in text
     assert "| 20 | 0.304 / 0.600 | 0.46 / 0.69 | 0.302 / 0.600 | 0.49 / 0.74 |" in text
+
+
+def test_the_full_presets_cpd_iteration_is_shown_with_its_command_less_the_paused_pids(
+    tmp_path: Path,
+) -> None:
+    from tools.report.training_speed import _cpd_full, _targets
+
+    assert _cpd_full(tmp_path) == []
+
+    def step(s: float, x: float) -> dict:
+        return {"status": "ok", "median_s": s, "speedup": x, "gflops": 70.0 * x}
+
+    argv = ["--threads", "1", "--kinds", "cpd", "--pause", "123", "456", "--out", "o.json"]
+    bench = {
+        "argv": argv,
+        "threads": 1,
+        "paused_pids": 2,
+        "machine": {"cpu": "test cpu"},
+        "settings": {"kinds": ["cpd"], "rounds_done": 3, "cpd_student_steps": 64},
+        "wall_s": 120.0,
+        "load": {"start": [1.5], "end": [1.0]},
+        "variants": {
+            "eager-fp32": {"steps": {"cpd": step(2.4, 1.0)}},
+            "adopted": {"steps": {"cpd": step(2.0, 1.2)}},
+            "adopted-large-bf16": {"steps": {"cpd": step(0.8, 3.0)}},
+        },
+    }
+    bench["settings"]["batch_sizes"] = {"cpd": 256}
+    (tmp_path / "bench_train_cpd.json").write_text(json.dumps(bench))
+    text = "\n".join(_cpd_full(tmp_path))
+    assert "`python scripts/bench_train.py --threads 1 --kinds cpd --out o.json`" in text
+    assert "123" not in text and "2 processes" in text and "256 windows" in text
+    assert "| adopted-large-bf16 | 0.800 | 3.00x | – |" in text
+    assert "0.80 s an iteration against 2.00 s" in text and "2.50x faster" in text
+    # a run of the CPD kind alone says nothing of the pretraining steps' targets
+    assert _targets(bench) == []

@@ -66,7 +66,10 @@ def _best(bench: dict[str, Any], kind: str, names: tuple[str, ...] | None) -> tu
 
 def _targets(bench: dict[str, Any]) -> list[str]:
     lines = []
+    measured = bench["settings"].get("kinds", list(TARGET_SPEEDUP))
     for kind, goal in TARGET_SPEEDUP.items():
+        if kind not in measured:  # a run of other kinds says nothing of this target
+            continue
         same, same_x = _best(bench, kind, SAME_RECIPE)
         any_name, any_x = _best(bench, kind, None)
         verdict = "met" if same_x >= goal else "NOT met"
@@ -268,6 +271,7 @@ def training_speed_section(results_root: Path) -> list[str]:
         *_impl_check(results_root, "trunk"),
         *_impl_check(results_root, "precision"),
         *_teacher_precision(results_root),
+        *_cpd_full(results_root),
         *_eval_sampler(results_root),
     ]
     return lines
@@ -460,6 +464,76 @@ def _one_thread(results_root: Path) -> list[str]:
         "",
         *_targets(bench),
     ]
+
+
+CPD_FULL = "bench_train_cpd.json"  # the `full` preset's CPD iteration (command below)
+# From this commit time on, bench_train's CPD step runs the frozen teacher's network at the
+# variant's precision, as cddm.training.distill.round_inputs does (commit 9f030f1);
+# before, its passes ran in fp32 whatever the variant.
+CPD_TEACHER_AT_VARIANT = "2026-12-24T16:26:36+00:00"
+
+
+def _cpd_full(results_root: Path) -> list[str]:
+    """The CPD iteration as the ``full`` preset runs it: one thread, 256 windows, the
+    large model's passes in bf16 and the student fp32 (``adopted-large-bf16``)."""
+    path = results_root / CPD_FULL
+    if not path.is_file():
+        return []
+    bench = json.loads(path.read_text())
+    load, settings = bench["load"], bench["settings"]
+    cpd = {name: v["steps"].get("cpd", {}) for name, v in bench["variants"].items()}
+    argv, paused, skipping = [], bench.get("paused_pids", 0), False
+    for a in bench["argv"]:  # the command as run, less the pids it paused (this machine's)
+        skipping = a == "--pause" or (skipping and a.isdigit())
+        if not skipping:
+            argv.append(a)
+    pause = (
+        f"the queue's two runs paused for it (`--pause <their pids>`: {paused} processes)"
+        if paused
+        else "nothing paused (what else ran is in the load average)"
+    )
+    lines = [
+        "",
+        f"### CPD's iteration as the `full` preset runs it (`python scripts/bench_train.py "
+        f"{' '.join(argv)}`)",
+        "",
+        f"One iteration of the first round (K = 128 -> {settings['cpd_student_steps']}): "
+        f"{settings['batch_sizes']['cpd']} windows, two passes of the frozen H=256 teacher, "
+        f"a step of the H=16 student and one of the accelerated H=256 teacher. "
+        f"{bench['machine']['cpu']}, {bench['threads']} torch thread (what the queue's runs "
+        f"use), {pause}; "
+        f"{settings['rounds_done']} interleaved rounds; wall time "
+        f"{bench['wall_s'] / 60:.1f} min; load average {load['start'][0]:.2f} at the start, "
+        f"{load['end'][0]:.2f} at the end.",
+        "",
+        "| variant | s / iteration | ratio to eager fp32 | GFLOP/s (% of its dtype's GEMM rate) |",
+        "|---|---|---|---|",
+    ]
+    for name, step in cpd.items():
+        if "median_s" not in step:
+            continue
+        gf, frac = step.get("gflops"), step.get("frac_gemm_own_dtype")
+        rate = f"{gf:.0f} ({100 * frac:.0f}%)" if gf is not None and frac is not None else "–"
+        lines.append(f"| {name} | {step['median_s']:.3f} | {step['speedup']:.2f}x | {rate} |")
+    large, adopted = cpd.get("adopted-large-bf16", {}), cpd.get("adopted", {})
+    if "median_s" in large and "median_s" in adopted:
+        lines += [
+            "",
+            f"`adopted-large-bf16` (what `full` runs: `teacher_precision: auto`, the student "
+            f"fp32) takes {large['median_s']:.2f} s an iteration against "
+            f"{adopted['median_s']:.2f} s for the same step all in fp32, "
+            f"{adopted['median_s'] / large['median_s']:.2f}x faster.",
+        ]
+    main = results_root / "bench_train.json"
+    if main.is_file() and json.loads(main.read_text())["created"] < CPD_TEACHER_AT_VARIANT:
+        lines += [
+            "",
+            "The CPD column of the two-thread table above was measured before the "
+            "benchmark's CPD step ran the frozen teacher at the variant's precision: its "
+            "bf16 rows time the frozen teacher's passes in fp32 (and its `adopted-bf16` runs "
+            "the student in bf16 too, which `full` does not).",
+        ]
+    return lines
 
 
 def _eval_sampler(results_root: Path) -> list[str]:
