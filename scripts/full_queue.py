@@ -236,7 +236,22 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes
     if tuple(scenes) == SCENES:
-        every = tuple(f"{k}-{s}" for s in scenes for k in ("sweep", "pd"))
+        # each scene's baseline on test (the H=256 teacher at 128 steps, about half an
+        # hour a scene) needs nothing of the val choice: a job per scene, after every
+        # scene's chain in the order, so that it takes a slot nothing of those is ready
+        # for, and the test job waits for them (inside it they would run one by one)
+        baselines = [
+            Job(
+                f"baseline-{s}",
+                ["scripts/run_full_test.sh"],
+                {"SCENES": s, "STAGE": "baseline"},
+                (f"pretrain-{s}",),
+                scene=s,
+            )
+            for s in scenes
+        ]
+        out.extend(baselines)  # after every scene's chain, before the jobs of the choice
+        every = tuple(f"{k}-{s}" for s in scenes for k in ("sweep", "pd", "baseline"))
         out.append(Job("test", ["scripts/run_full_test.sh"], {}, every))
         # and the shipped pedestrian model rebuilt from `all` with that configuration
         sweeps = tuple(f"sweep-{s}" for s in scenes)

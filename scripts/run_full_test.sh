@@ -14,6 +14,9 @@
 # seeded answers are recorded for tests/service/test_golden.py (GOLDEN_DIR/<scene>.json).
 # Resumable: finished evaluations are skipped, published versions kept.
 #   nohup scripts/run_full_test.sh > runs/full_test.log 2>&1 &
+# STAGE=baseline: only the baseline (the H=256 teacher at 128 steps) of each scene, and no
+# choice: it needs nothing of the val sweep, so the queue runs it per scene wherever a
+# slot is free (scripts/full_queue.py), and the whole run later finds it done.
 # The body is one brace group, read whole before it runs: a long job's bash instance
 # is not derailed by this file being edited under it (bash reads a script as it goes).
 {
@@ -36,12 +39,16 @@ TEACHER_PRECISION="${TEACHER_PRECISION:-auto}"
 REGISTRY="${REGISTRY:-registry-benchmark}"
 GOLDEN_DIR="${GOLDEN_DIR:-tests/service/golden/benchmark}"
 : "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
+STAGE="${STAGE:-all}"
+case "$STAGE" in all|baseline) ;; *) echo "STAGE must be all or baseline, got $STAGE" >&2; exit 2;; esac
 manifest="$RESULTS/manifest.jsonl"
 students=()  # every test window unless WINDOWS is set
 [ -n "${WINDOWS:-}" ] && students=(--max-windows "$WINDOWS")
-choice="${CHOICE:-$("$PY" -m tools.report.sweep "$RESULTS")}"
-read -r target lam <<< "$choice"
-echo "$(date -u +%H:%M:%S) chosen on val: target $target, lambda $lam"
+if [ "$STAGE" = all ]; then
+  choice="${CHOICE:-$("$PY" -m tools.report.sweep "$RESULTS")}"
+  read -r target lam <<< "$choice"
+  echo "$(date -u +%H:%M:%S) chosen on val: target $target, lambda $lam"
+fi
 for scene in $SCENES; do
   run="$RUNS/$scene"; res="$RESULTS/$scene/test"; mkdir -p "$res"
   ev() {  # ev OUT CHECKPOINT STEPS RUN [evaluate args]
@@ -52,6 +59,7 @@ for scene in $SCENES; do
   echo "$(date -u +%H:%M:%S) test $scene"
   ev "$res/baseline-k128.json" "$run/teacher/best" 128 baseline --max-windows "$TEACHER_WINDOWS" \
     --seeds "$TEACHER_SEEDS" --precision "$TEACHER_PRECISION"
+  [ "$STAGE" = baseline ] && continue
   ev "$res/ddim.json" "$run/student/best" 4,2 ddim "${students[@]}"
   for pair in "pd-exact pd" "sweep-$target/lam$lam cddm"; do
     read -r dir name <<< "$pair"
@@ -64,6 +72,7 @@ for scene in $SCENES; do
   mapfile -t cks < <("$PY" -m tools.rounds "$run/sweep-$target/lam$lam" --role student | cut -f2)
   "$CDDM" registry publish --root "$REGISTRY" --model "$scene" --checkpoint "${cks[@]}" > /dev/null
 done
+[ "$STAGE" = baseline ] && { echo "$(date -u +%H:%M:%S) done (baseline)"; exit; }
 "$CDDM" registry verify --root "$REGISTRY"
 mkdir -p "$GOLDEN_DIR"
 for scene in $SCENES; do

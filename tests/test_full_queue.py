@@ -78,8 +78,16 @@ def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
     for scene in queue.SCENES:
         assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
     assert all(set(j.after) <= set(names) for j in jobs)
-    test = next(j for j in jobs if j.name == "test")  # after every sweep and PD run
-    assert set(test.after) == {f"{k}-{s}" for s in queue.SCENES for k in ("sweep", "pd")}
+    # after every sweep and PD run, and every scene's baseline on test: those need no
+    # choice, so they come after every scene's chain, each after its teacher
+    test = next(j for j in jobs if j.name == "test")
+    kinds = ("sweep", "pd", "baseline")
+    assert set(test.after) == {f"{k}-{s}" for s in queue.SCENES for k in kinds}
+    first = names.index("baseline-eth")
+    assert names[first : first + 6] == [*(f"baseline-{s}" for s in queue.SCENES), "test"]
+    chains = [n for n in names if n.split("-")[0] in ("pretrain", "sweep", "pd", "paired")]
+    assert all(names.index(n) < first for n in chains)
+    assert next(j for j in jobs if j.name == "baseline-zara2").after == ("pretrain-zara2",)
     assert all((ROOT / j.command[0]).exists() for j in jobs)
 
 

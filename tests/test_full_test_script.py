@@ -34,6 +34,13 @@ def test_full_test_driver_evaluates_once_and_publishes(
         GOLDEN_DIR=str(tmp_path / "golden"),
         CDDM_DATA_ROOT=str(synthetic_root),
     )
+    # the baseline alone needs no choice: it runs before the sweep, and the whole run
+    # later finds it done (the manifest below holds it once)
+    base = run_driver("run_full_test", {**env, "STAGE": "baseline"})
+    assert base.returncode == 0, base.stdout + base.stderr
+    assert {p.name.split(".")[0] for p in (results / "eth" / "test").iterdir()} == {"baseline-k128"}
+    assert not reg.exists()
+    assert run_driver("run_full_test", {**env, "STAGE": "bogus"}).returncode == 2
     sweep = run_driver("run_val_sweep", env)
     assert sweep.returncode == 0, sweep.stdout + sweep.stderr
     # one scene of five: the stated rule refuses to choose, so the driver stops
