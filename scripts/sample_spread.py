@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tools/: run from
 
 from cddm.data.features import collate
 from cddm.eval.evaluate import autocast, load_eval_windows, window_subset
+from cddm.eval.machine import describe
 from cddm.eval.metrics import best_of_n, displacement, endpoint_spread
 from cddm.model.trajectory import feature_args
 from cddm.store import checkpoint
@@ -154,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                 "windows_total": len(ws),
                 "num_samples": args.num_samples,
                 "seed": args.seed,
+                "machine": describe(),
                 "rows": rows,
             },
             indent=1,

@@ -855,7 +855,7 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
         return json.dumps({"results": res, "windows_evaluated": n, "windows_total": 400})
 
     lines = full_test_section(tmp_path)
-    assert "No paper-budget model has been evaluated on test yet." in lines
+    assert any("No pedestrian (ETH-UCY) paper-budget model has been evaluated" in x for x in lines)
     assert sum("not measured yet" in line for line in lines) == 6
     for scene in SCENES:
         test = tmp_path / "full" / scene / "test"

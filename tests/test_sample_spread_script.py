@@ -48,6 +48,7 @@ def test_full_layout_scores_what_exists_on_val(
     assert sample_spread.main([*args, "--max-windows", "8", "--num-samples", "4"]) == 0
     got = json.loads((results / "full" / "eth" / "spread-val.json").read_text())
     assert got["split"] == "val" and got["windows_evaluated"] == 8
+    assert got["machine"]["cores"] >= 1 and got["machine"]["cpu"]  # where it was measured
     labels = {(r["label"], r["steps"]) for r in got["rows"]}
     for k in (4, 2):  # no PD chain, no paper-target sweep: skipped
         assert {("Baseline H=256", k), ("CDDM chain lambda=0.5", k)} <= labels

@@ -163,6 +163,12 @@ def full_spread_section(results_root: Path) -> list[str]:
     return lines
 
 
+def _machine(m: dict[str, Any] | None) -> str:
+    if not m:
+        return "a machine not recorded (a run before the script recorded it)"
+    return f"{m['cpu']}, {m['cores']} cores, {m['threads']} torch thread(s)"
+
+
 def spread_lines(sp: dict[str, Any], title: str, where: str) -> list[str]:
     """A spread file's table and, per K and lambda series, whether the spread falls."""
     lines = [
@@ -171,7 +177,8 @@ def spread_lines(sp: dict[str, Any], title: str, where: str) -> list[str]:
         f"{where}; one seed, {sp['windows_evaluated']:,} of "
         f"{sp['windows_total']:,} windows, N = {sp['num_samples']}; "
         f"{sum(r.get('seconds', 0.0) for r in sp['rows']) / 60:.1f} min of sampling in all "
-        "(under load from other runs). Mean ADE is over all samples (not the best); the "
+        f"(under load from other runs) on {_machine(sp.get('machine'))}. Mean ADE is over "
+        "all samples (not the best); the "
         "endpoint spread is the RMS distance of the sampled endpoints from their mean. "
         "It tests whether the data term (whose minimiser is the posterior mean) "
         "narrows the few-step student's samples.",

@@ -103,7 +103,8 @@ def full_runs_section(results_root: Path) -> list[str]:
         "one or two runs at a time (threads and load in each run's summary, "
         "`results/full/<scene>/<role>_train.json`); val = minADE20 / minFDE20 at "
         f"K={teacher.val_steps} on the fixed val subset (selection",
-        "only; test numbers come when a model is done). Minutes per epoch include the val",
+        "only; test numbers come once the val sweep has chosen CPD's configuration, below). "
+        "Minutes per epoch include the val",
         f"metric. Machine: {where.get('cpu', 'not recorded')}, {where.get('cores', '?')} cores.",
         "",
         "| scene | model | epochs | best epoch | best val | last val | per epoch |",

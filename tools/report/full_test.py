@@ -238,7 +238,15 @@ def full_test_section(results_root: Path, docs: Path | None = None) -> list[str]
             paper = " | ".join(_fmt_paper(paper_value(scene, method, k)) for k in PAPER_STEPS)
             rows.append(f"| {label} | ours {method} | {ours} | {windows} |")
             rows.append(f"| {label} | paper {method} | {paper} | |")
-    lines += rows if measured else ["", "No paper-budget model has been evaluated on test yet."]
+    lines += (
+        rows
+        if measured
+        else [
+            "",
+            "No pedestrian (ETH-UCY) paper-budget model has been evaluated on test yet (the "
+            'vehicles\' are in "nuScenes vehicles" below).',
+        ]
+    )
     lines += _targets(root)
     if docs is not None and _plot(root, docs / "full_test_steps.png"):
         lines += ["", "![Paper budget: accuracy against steps](full_test_steps.png)"]

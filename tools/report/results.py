@@ -80,11 +80,12 @@ def _budget_note(cpu: Path) -> list[str]:
         + " passes over their train windows; the `paper` preset's "
         f"{paper.epochs} full epochs are {min(ratios):.0f}-{max(ratios):.0f}x more. At the "
         f"fastest measured {fastest:.2f} s per batch of {rows[0][4]} here, the paper preset's "
-        f"H=256 pretraining of these scenes would take about {hours:.0f} h of this 2-core "
-        "machine, before distillation; on a GPU it is a matter of minutes per scene. The "
+        f"H=256 pretraining of these scenes would take about {hours:.0f} h at that speed, "
+        "before distillation. The "
         f"teacher's val minADE was lower at its last epoch than two epochs before in {falling} "
-        f"of {len(rows)} scenes (curves below): more epochs are where the gap to the paper "
-        "is expected to close (not verified here).",
+        f"of {len(rows)} scenes (curves below): more epochs were expected to close the gap "
+        "to the paper; the `full` preset gives every model the paper's budget (\"Paper-budget "
+        'runs" below).',
     ]
 
 
@@ -342,11 +343,10 @@ def _training_runs(idx: ResultIndex) -> list[str]:
             )
     lines += [
         "",
-        "Wall times are as run on the 2-core machine, which the runs shared: the runs "
-        "marked 'yes' ran two at a time with one torch thread each (or beside "
-        "distillation jobs), so their seconds per epoch are inflated over a machine "
-        "to themselves (the two runs that had it alone, eth and hotel before the fix, "
-        "took 60-62 s per teacher epoch).",
+        "Wall times are as run on the 2-core machine, which the runs shared (two at a "
+        "time with one torch thread each, or beside distillation jobs: the threads / "
+        "load column), so their seconds per epoch are inflated over a machine "
+        "to themselves.",
     ]
     return lines
 
