@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tools/: run from
 
 from cddm.cli import _data_root
 from cddm.eval.evaluate import evaluate_checkpoint
+from cddm.eval.machine import describe
 from cddm.eval.paired import (
     PAIRED_METRICS,
     WindowErrors,
@@ -145,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         "reference": {"target": ref.target, "lam": ref.lam, "run": ref_name},
         "rows": rows,
         "wall_s": time.perf_counter() - t0,
+        "machine": describe(),
     }
     dest = args.results / "full" / scene / "paired-val.json"
     dest.write_text(json.dumps(report, indent=2) + "\n")

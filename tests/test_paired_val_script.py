@@ -48,6 +48,7 @@ def test_paired_val_against_the_chosen_configuration(
     assert paired_val.main(["--scene", "eth", "--runs", str(runs), "--results", str(results)]) == 0
     assert dropped.is_file()
     got = json.loads((results / "full" / "eth" / "paired-val.json").read_text())
+    assert got["machine"]["cpu"] and got["machine"]["threads"] >= 1  # where it ran
     chosen = got["reference"]["run"]
     assert chosen in ("sweep-exact-lam0", "sweep-exact-lam0.5")
     other = ({"sweep-exact-lam0", "sweep-exact-lam0.5"} - {chosen}).pop()

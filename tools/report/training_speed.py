@@ -412,11 +412,12 @@ def _target_noise(path: Path) -> list[str]:
         return []
     got = json.loads(path.read_text())
     rows = got["rounds"]
+    cpu = got.get("machine", {}).get("cpu", "machine not recorded")
     lines = [
         "",
         f"How far bf16 moves the targets (`python scripts/target_precision.py --chain "
         f"{got['chain']}`; {rows[0]['batches']} train batches of {rows[0]['batch_size']} a "
-        f"round, the same draws both ways; {got['threads']} thread, load average "
+        f"round, the same draws both ways; {cpu}, {got['threads']} thread, load average "
         f"{got['load_end'][0]:.2f} at the end, {got['wall_s']:.0f} s): the mean square of "
         "the bf16 target's difference from the fp32 target, against the fp32 target's own "
         "mean square and (exact, the target the chain's students regress) against the "
