@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from cddm.data.ethucy import ALL_SCENES, SCENES, DataError, resolve_data_root
+from cddm.eval import machine
 from cddm.eval.evaluate import EVAL_SAMPLERS, PRECISIONS
 from cddm.store.card import Role
 from cddm.training.config import get_preset
@@ -126,6 +127,7 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         # 1-minute load average at the end (above the thread count: it was shared)
         "threads": torch.get_num_threads(),
         "load_avg_1m": round(os.getloadavg()[0], 2),
+        "machine": machine.describe(),
     }
     prior = out / "summary.json"
     if info.epochs_trained == 0 and prior.is_file():
@@ -133,6 +135,10 @@ def _train_one(args: argparse.Namespace, role: Role, out: Path, encoder_from: Pa
         # the call that trained the last epochs, not this one's
         had = json.loads(prior.read_text())
         summary.update({k: had[k] for k in ("threads", "load_avg_1m") if k in had})
+        if "machine" in had:
+            summary["machine"] = had["machine"]
+        else:  # trained before summaries named their machine: not this one
+            del summary["machine"]
     tmp = out / "summary.json.tmp"  # whole or not at all: a later call reads it back
     tmp.write_text(json.dumps(summary, indent=2) + "\n")
     tmp.replace(out / "summary.json")

@@ -54,10 +54,18 @@ def test_a_call_that_trains_nothing_keeps_the_machine_record_of_the_one_that_did
     path = tmp_path / "t" / "summary.json"
     first = json.loads(path.read_text())
     assert first["threads"] == torch.get_num_threads()
-    path.write_text(json.dumps({**first, "threads": 64, "load_avg_1m": 63.5}))
+    assert first["machine"]["cores"] >= 1 and first["machine"]["cpu"]  # the machine it ran on
+    other = {**first["machine"], "cpu": "another machine"}
+    path.write_text(json.dumps({**first, "threads": 64, "load_avg_1m": 63.5, "machine": other}))
     assert main(args) == 0
     again = json.loads(path.read_text())
     assert (again["threads"], again["load_avg_1m"]) == (64, 63.5)
+    assert again["machine"]["cpu"] == "another machine"
+    # a summary from before the machine was recorded does not get this one's
+    del again["machine"]
+    path.write_text(json.dumps(again))
+    assert main(args) == 0
+    assert "machine" not in json.loads(path.read_text())
     assert {k: again[k] for k in ("best_epoch", "epochs_run", "seconds")} == {
         k: first[k] for k in ("best_epoch", "epochs_run", "seconds")
     }

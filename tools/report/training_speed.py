@@ -157,7 +157,8 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
         f"{any_run['scene']}, one torch thread, beside the background training) "
         f"{pair}{note}, "
         "two seeds each; val minADE20 / minFDE20 at "
-        "K = 8 of the best epoch (val only: a check of the training tool).",
+        "K = 8 of the best epoch (val only: a check of the training tool). "
+        f"Machine: {_summary_machine(any_run)}{_training_minutes(runs.values())}.",
         "",
         f"| {column} | seed | best val | s per epoch |",
         "|---|---|---|---|",
@@ -189,6 +190,19 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
             f"{seed_gap:.3f} m between seeds of one implementation.",
         ]
     return lines + _both_ways(root)
+
+
+def _training_minutes(summaries: Any) -> str:
+    seconds = [r.get("seconds") for r in summaries]
+    if None in seconds:
+        return ""
+    return f"; wall time {sum(seconds) / 60:.0f} min of training in all"
+
+
+def _summary_machine(summary: dict[str, Any]) -> str:
+    """A training summary's machine (``cddm train`` records it since it was added)."""
+    m = summary.get("machine")
+    return f"{m['cpu']}, {m['cores']} cores" if m else "not recorded (a run from before)"
 
 
 def _both_ways(root: Path) -> list[str]:
