@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cddm.data import nuscenes as ns
+from cddm.eval.machine import describe
 
 CANDIDATES = (10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0, 60.0, 80.0)
 
@@ -119,6 +120,7 @@ def main() -> None:
         "chosen_radius_m": chosen,
         "configured_radius_m": ns.NEIGHBOUR_RADIUS,
         "wall_s": time.time() - t_start,
+        "machine": describe(),
     }
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
     print(f"chosen {chosen} m (configured {ns.NEIGHBOUR_RADIUS} m); wrote {args.out}")

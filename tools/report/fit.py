@@ -136,7 +136,7 @@ def section(results_root: Path) -> list[str]:
         "round's student on the chain's selection subset (the same windows for every chain of",
         f"a scene). Machine: {where.get('cpu', 'not recorded')}, {where.get('cores', '?')} cores;",
         "`full` preset; a round's wall time is its training's and val's, across restarts, with",
-        "what else ran beside it (threads, other jobs) in the closing note of its session.",
+        "the queue's other run beside it (two runs at a time, one torch thread each).",
         "",
         *body,
     ]

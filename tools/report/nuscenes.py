@@ -133,7 +133,7 @@ GAP_RUNS = (
         64,
         "the pretrained H=16 student at 64 DDIM steps (the same encoder, data, "
         "recipe and epochs; its denoiser 16x narrower, sampled in half the teacher's "
-        "steps, where DDIM's accuracy is flat from 64 to 16 steps: the table above)",
+        "steps: DDIM's accuracy from 64 to 16 steps is in the table above)",
     ),
     ("cddm", 2, "the CDDM student at K=2 (distilled from this teacher)"),
 )
@@ -328,7 +328,8 @@ def nuscenes_section(results_root: Path, docs: Path | None = None) -> list[str]:
         f"{w['test']:,} windows.",
         "",
         "Neighbour radius, chosen on val by `python scripts/nuscenes_radius.py` "
-        f"({r['wall_s']:.0f} s): over the {r['samples']:,} val samples, the neighbours the "
+        f"({r['wall_s']:.0f} s on {r.get('machine', {}).get('cpu', 'a machine not recorded')}): "
+        f"over the {r['samples']:,} val samples, the neighbours the "
         "encoder sees at t0, and the recall of the vehicles that matter (present at t0 "
         f"and within {r['close_m']:g} m of the ego at one of its future steps; "
         f"{r['rows'][0]['close_vehicles']:,} such pairs). The smallest radius with recall "

@@ -569,8 +569,8 @@ def _eval_sampler(results_root: Path) -> list[str]:
         f"{bench['rows'][0]['samples']}; median of {bench['repeats']} interleaved calls on "
         f"the same noise. {bench['machine']['cpu']}, {bench['threads']} torch thread(s); "
         f"wall time {bench['wall_s'] / 60:.1f} min; load average {load['start'][0]:.2f} at "
-        f"the start, {load['end'][0]:.2f} at the end (what else ran is in the session's "
-        "closing note).",
+        f"the start, {load['end'][0]:.2f} at the end (above the thread count: other runs "
+        "shared the machine).",
         "",
         "| H | K | windows | torch s | fused s | torch / fused | max position difference |",
         "|---|---|---|---|---|---|---|",
