@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -40,6 +41,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    t_start = time.perf_counter()
     rows = []
     for hidden, precisions in ((256, ("fp32", "bf16")), (16, ("fp32",))):
         model = TrajectoryModel(ModelConfig().with_hidden(hidden)).eval()
@@ -66,6 +68,8 @@ def main() -> None:
         "torch": torch.__version__,
         "repeats": "5 (K=128) / 50",
         "rows": rows,
+        "wall_s": time.perf_counter() - t_start,
+        "load_average_end": os.getloadavg()[0],
     }
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=2) + "\n")

@@ -470,6 +470,12 @@ def _cost_section() -> list[str]:
     ]
 
 
+def _latency_wall(lat: dict[str, Any]) -> str:
+    if "wall_s" not in lat:
+        return "wall time not recorded (a run from before the script recorded it)"
+    return f"wall time {lat['wall_s']:.0f} s, load average {lat['load_average_end']:.2f} at the end"
+
+
 def _latency_section(results_root: Path) -> list[str]:
     """scripts/bench_latency.py: the model alone on this CPU."""
     lat = _load(results_root / "bench_latency.json")
@@ -481,7 +487,7 @@ def _latency_section(results_root: Path) -> list[str]:
         "",
         f"`python scripts/bench_latency.py` ({lat['machine']}, {lat['threads']} threads): "
         "one agent with 5 neighbours, N = 20 samples, encoder once + K denoiser steps; "
-        f"median of {lat['repeats']} runs.",
+        f"median of {lat['repeats']} runs; {_latency_wall(lat)}.",
         "",
         "| H | precision | K | median ms | p90 ms |",
         "|---|---|---|---|---|",
