@@ -142,3 +142,9 @@ def test_real_benchmark_counts(nuscenes_root: Path) -> None:
         ws = ns.build_scene_windows(scenes, samples_only=True)
         assert len(ws) == n_windows, split
         assert ws.hist_mask.all() and np.isfinite(ws.fut).all()
+    # what training reads: every vehicle with a complete future and MIN_OBS observed steps
+    from cddm.training.data import MIN_OBS
+
+    train = ns.load_split(nuscenes_root, "train")
+    every = ns.build_scene_windows(train, samples_only=False, full_only=False, min_obs=MIN_OBS)
+    assert len(every) == 50_719
