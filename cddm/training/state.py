@@ -119,11 +119,14 @@ def settle_best(out: Path, best_epoch: int) -> None:
     (:func:`best_for`) and drop what a kill left beside it (a staged best that the
     state never named: its epoch is trained again)."""
     keep = best_for(out, best_epoch)
-    final = out / BEST_DIR
-    if keep is not None and keep != final:
+    final, old = out / BEST_DIR, out / (BEST_DIR + ".old")
+    if keep == old:  # (swap_in would clear best.old/ to move best/ aside)
+        shutil.rmtree(final, ignore_errors=True)  # killed here: best.old/ is still taken
+        old.rename(final)
+    elif keep is not None and keep != final:
         swap_in(keep, final)
     shutil.rmtree(out / (BEST_DIR + _STAGED), ignore_errors=True)
-    shutil.rmtree(out / (BEST_DIR + ".old"), ignore_errors=True)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def latest_state(out: Path) -> Path | None:

@@ -50,3 +50,14 @@ def test_the_best_the_state_names_wins_and_a_whole_one_is_never_dropped(
     (out / "best").rename(out / "best.staged")
     run_state.settle_best(out, 1)
     assert _epoch(out / "best") == 4 and not (out / "best.staged").exists()
+
+
+def test_a_best_moved_aside_that_the_state_names_is_moved_back(tmp_path: Path, tiny_model) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    _best(tiny_model, out / "best", 5)  # not the state's
+    _best(tiny_model, out / "best.old", 4)  # the state's (best_epoch 3)
+    assert run_state.best_for(out, 3) == out / "best.old"
+    run_state.settle_best(out, 3)
+    assert _epoch(out / "best") == 4 and sorted(p.name for p in out.iterdir()) == ["best"]
+    checkpoint.load_checkpoint(out / "best")  # whole
