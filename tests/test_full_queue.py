@@ -71,10 +71,16 @@ def test_the_pipeline_has_every_scene_and_no_unknown_dependency(queue) -> None:
         "pretrain-eth", "sweep-eth", "pd-eth", "spread-eth", "paired-eth", "pretrain-eth-h64",
         "pretrain-all",
     ]  # fmt: skip
-    # then the other scenes' teachers, before any of their sweeps (the last teacher to
-    # end sets when the five-scene choice can be made)
+    # then each other scene's short jobs after its sweep (a scene finished, and its chain's
+    # round teachers freed, before another teacher starts), then the other scenes'
+    # teachers, before any of their sweeps (the last teacher to end sets when the
+    # five-scene choice can be made)
     others = [s for s in queue.SCENES if s != "eth"]
-    assert names[7:11] == [f"pretrain-{s}" for s in others]
+    short = [f"{k}-{s}" for s in others for k in ("pd", "spread", "paired")]
+    assert names[7 : 7 + len(short)] == short
+    teachers = 7 + len(short)
+    assert names[teachers : teachers + 4] == [f"pretrain-{s}" for s in others]
+    assert all(n.startswith("sweep-") for n in names[teachers + 4 : teachers + 8])
     for scene in queue.SCENES:
         assert {f"pretrain-{scene}", f"pd-{scene}", f"sweep-{scene}"} <= set(names)
     assert all(set(j.after) <= set(names) for j in jobs)
