@@ -232,14 +232,12 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
     order["spread-eth"] = order["paired-eth"] = 1
     order["pretrain-vehicle"] = order["ship-vehicle"] = 0
     order.update({"pretrain-eth": 1, "pd-eth": 1, "sweep-eth": 1, "pretrain-all": 2})
-    order.update({f"pretrain-{s}": 3 for s in scenes if s != EXTRAS_SCENE})
     # but a scene's short jobs after its sweep (PD, minutes; the spread, which frees the
     # chain's six H=256 round teachers, 132 MB that one session's park can hardly carry
     # beside anything else; the paired check) before another teacher starts: a scene is
     # finished, and parked small, as soon as its sweep is done
-    for s in scenes:
-        if s != EXTRAS_SCENE:
-            order.update({f"pd-{s}": 2.5, f"spread-{s}": 2.5, f"paired-{s}": 2.5})
+    for s in (s for s in scenes if s != EXTRAS_SCENE):
+        order.update({f"pd-{s}": 2.5, f"spread-{s}": 2.5, f"paired-{s}": 2.5, f"pretrain-{s}": 3})
     out.sort(key=lambda j: order.get(j.name, 4))
     # test once, with the configuration chosen on val over all five scenes
     if tuple(scenes) == SCENES:

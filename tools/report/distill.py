@@ -15,7 +15,7 @@ from cddm.data.ethucy import SCENES
 from cddm.model.cost import cost_report
 from cddm.training.distill import PRESETS
 from tools.report.index import ResultIndex, Summary
-from tools.report.markdown import table_head
+from tools.report.markdown import machine_text, table_head
 from tools.report.paper_numbers import PAPER_STEPS, paper_value, save_figure, steps_axis
 
 METHODS = ("Baseline", "DDIM", "PD", "CDDM")
@@ -163,12 +163,6 @@ def full_spread_section(results_root: Path) -> list[str]:
     return lines
 
 
-def _machine(m: dict[str, Any] | None) -> str:
-    if not m:
-        return "a machine not recorded (a run before the script recorded it)"
-    return f"{m['cpu']}, {m['cores']} cores, {m['threads']} torch thread(s)"
-
-
 def spread_lines(sp: dict[str, Any], title: str, where: str) -> list[str]:
     """A spread file's table and, per K and lambda series, whether the spread falls."""
     lines = [
@@ -177,7 +171,7 @@ def spread_lines(sp: dict[str, Any], title: str, where: str) -> list[str]:
         f"{where}; one seed, {sp['windows_evaluated']:,} of "
         f"{sp['windows_total']:,} windows, N = {sp['num_samples']}; "
         f"{sum(r.get('seconds', 0.0) for r in sp['rows']) / 60:.1f} min of sampling in all "
-        f"(under load from other runs) on {_machine(sp.get('machine'))}. Mean ADE is over "
+        f"(under load from other runs) on {machine_text(sp.get('machine'))}. Mean ADE is over "
         "all samples (not the best); the "
         "endpoint spread is the RMS distance of the sampled endpoints from their mean. "
         "It tests whether the data term (whose minimiser is the posterior mean) "

@@ -26,6 +26,7 @@ from typing import Any
 
 from cddm.data.ethucy import SCENES
 from tools.report.index import ResultIndex
+from tools.report.markdown import machine_text
 
 TARGETS = ("exact", "paper")
 LAMBDAS = (0.0, 0.25, 0.5, 0.75)
@@ -131,12 +132,6 @@ def _model_label(name: str) -> str:
     return f"CDDM {target}, lambda {lam}"
 
 
-def _where(machine: dict[str, Any] | None) -> str:
-    if not machine:
-        return "one torch thread (machine not recorded)"
-    return f"{machine['cpu']}, {machine['threads']} torch thread(s)"
-
-
 def _own_se(results_root: Path, scene: str, ref: dict[str, Any]) -> str:
     """The chosen configuration's own K=2 mean's standard error over the windows."""
     path = results_root / "full" / scene / "sweep" / f"{ref['run']}-k{CHOICE_STEPS}.json"
@@ -162,7 +157,7 @@ def paired_table(results_root: Path, scene: str) -> list[str]:
     lines = [
         "",
         f"Paired on val (`python scripts/paired_val.py --scene {scene}`; its last run "
-        f"{r['wall_s'] / 60:.1f} min on {_where(r.get('machine'))} beside the queue, the "
+        f"{r['wall_s'] / 60:.1f} min on {machine_text(r.get('machine'))} beside the queue, the "
         "evaluations it finds reused): each model minus the "
         f"chosen configuration (CDDM {ref['target']}, lambda {ref['lam']:g}) on the same "
         f"{rows[0]['windows']:,} val windows and {rows[0]['seeds']} sampling seeds, each "

@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from tools.report.markdown import machine_text
+
 KINDS = (("teacher", "teacher H=256 step"), ("student", "student H=16 step"), ("cpd", "CPD iter"))
 # The targets: a training step this many times faster than eager fp32, same threads.
 TARGET_SPEEDUP = {"teacher": 3.0, "student": 2.0}
@@ -158,7 +160,7 @@ def _impl_check(results_root: Path, kind: str) -> list[str]:
         f"{pair}{note}, "
         "two seeds each; val minADE20 / minFDE20 at "
         "K = 8 of the best epoch (val only: a check of the training tool). "
-        f"Machine: {_summary_machine(any_run)}{_training_minutes(runs.values())}.",
+        f"Machine: {machine_text(any_run.get('machine'))}{_training_minutes(runs.values())}.",
         "",
         f"| {column} | seed | best val | s per epoch |",
         "|---|---|---|---|",
@@ -197,12 +199,6 @@ def _training_minutes(summaries: Any) -> str:
     if None in seconds:
         return ""
     return f"; wall time {sum(seconds) / 60:.0f} min of training in all"
-
-
-def _summary_machine(summary: dict[str, Any]) -> str:
-    """A training summary's machine (``cddm train`` records it since it was added)."""
-    m = summary.get("machine")
-    return f"{m['cpu']}, {m['cores']} cores" if m else "not recorded (a run from before)"
 
 
 def _both_ways(root: Path) -> list[str]:
