@@ -336,8 +336,17 @@ def start(job: Job, threads: int) -> subprocess.Popen[bytes]:
     )
 
 
-def run(all_jobs: list[Job], slots: int, threads: int, poll: float) -> int:
-    """Run every job to the end (or to a failure that blocks the rest); 0 if all are done."""
+def run(
+    all_jobs: list[Job], slots: int, threads: int, poll: float, defer: tuple[str, ...] = ()
+) -> int:
+    """Run every job to the end (or to a failure that blocks the rest); 0 if all are done.
+
+    Jobs whose names match a pattern of ``defer`` are not started (a running one is
+    adopted as usual): near the end of a session, a CPD chain that cannot finish before
+    the park would leave 130 MB of round teachers too many to park, so the slot is given
+    to jobs that end in time (a scene's test baseline, say) and the chain waits for the
+    next queue.
+    """
     children: dict[str, subprocess.Popen[bytes]] = {}  # started by this queue
     names = {j.name for j in all_jobs}
     for j in all_jobs:
@@ -361,14 +370,19 @@ def run(all_jobs: list[Job], slots: int, threads: int, poll: float) -> int:
         for job in all_jobs:
             if busy >= slots:
                 break
-            if states[job.name] == "waiting" and all(states[d] == "done" for d in job.after):
+            ready = states[job.name] == "waiting" and all(states[d] == "done" for d in job.after)
+            if ready and not any(fnmatch.fnmatchcase(job.name, p) for p in defer):
                 children[job.name] = start(job, threads)
                 states[job.name] = "running"
                 busy += 1
                 print(f"{time.strftime('%H:%M:%S', time.gmtime())} start {job.name}", flush=True)
         if busy == 0:
             blocked = [n for n, s in states.items() if s != "done"]
-            print(f"queue idle; not done: {blocked or 'none'}", flush=True)
+            print(
+                f"queue idle; not done: {blocked or 'none'}"
+                + (f" (deferred: {', '.join(defer)})" if defer else ""),
+                flush=True,
+            )
             return 1 if blocked else 0
         time.sleep(poll)
 
@@ -1203,6 +1217,13 @@ def main(argv: list[str] | None = None) -> int:
         "as it is, runs and done markers, their progress left to a later park (to keep "
         "one session's change under the cap)",
     )
+    ap.add_argument(
+        "--defer",
+        default="",
+        help="jobs (comma-separated names or glob patterns, e.g. 'sweep-*') this queue does "
+        "not start: they wait for a later queue (near a session's end, a chain that would "
+        "not finish before the park)",
+    )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument(
         "--stop", action="store_true", help="stop the queue and its jobs (end of a session)"
@@ -1217,6 +1238,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stopped {', '.join(stop()) or 'nothing'}")
         return 0
     all_jobs = jobs(tuple(s for s in args.scenes.split(",") if s))
+    unknown = [
+        d
+        for d in args.defer.split(",")
+        if d and not any(fnmatch.fnmatchcase(j.name, d) for j in all_jobs)
+    ]
+    if unknown:  # a typo would defer nothing and let the chain start
+        ap.error(f"--defer: no job matches {', '.join(unknown)} (--list shows the jobs)")
     # files under runs/full that no job still to run reads (their jobs are done)
     scenes = tuple(s for s in args.scenes.split(",") if s)
     unread = park_leave_out(scenes, QUEUE) if args.park else []
@@ -1289,7 +1317,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.retry:
             for j in all_jobs:
                 (QUEUE / f"{j.name}.failed").unlink(missing_ok=True)
-        return run(all_jobs, args.slots, args.threads, args.poll)
+        defer = tuple(d for d in args.defer.split(",") if d)
+        return run(all_jobs, args.slots, args.threads, args.poll, defer)
     finally:
         (QUEUE / "queue.pid").unlink(missing_ok=True)
 

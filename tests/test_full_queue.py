@@ -887,3 +887,25 @@ def test_park_carries_the_best_checkpoint_its_state_names(
     checkpoint.load_checkpoint(moved / "best")  # whole
     info = pretrain(cfg, out=moved, **kw)  # goes on (or, finished, stays) from there
     assert info.epochs_run == 3 and checkpoint.read_card(moved / "best").epoch == info.best_epoch
+
+
+def test_deferred_jobs_are_not_started_and_the_rest_run_past_them(queue, tmp_path: Path) -> None:
+    order = tmp_path / "order"
+    jobs = [
+        _sh(queue, "sweep-a", f"echo sweep-a >> {order}"),
+        _sh(queue, "spread-a", f"echo spread-a >> {order}", after=("sweep-a",)),
+        _sh(queue, "baseline-a", f"echo baseline-a >> {order}"),
+    ]
+    # the deferred chain and what waits on it stay waiting; the baseline takes the slot
+    assert queue.run(jobs, slots=1, threads=1, poll=0.05, defer=("sweep-*",)) == 1
+    assert order.read_text().split() == ["baseline-a"]
+    assert [queue.state(j) for j in jobs] == ["waiting", "waiting", "done"]
+    # a later queue without --defer goes on with them
+    assert queue.run(jobs, slots=1, threads=1, poll=0.05) == 0
+    assert order.read_text().split() == ["baseline-a", "sweep-a", "spread-a"]
+
+
+def test_a_defer_pattern_that_matches_no_job_is_refused(queue, capsys) -> None:
+    with pytest.raises(SystemExit):
+        queue.main(["--defer", "sweep-zarra1"])
+    assert "no job matches sweep-zarra1" in capsys.readouterr().err
