@@ -11,6 +11,11 @@
 #                                 engine can be had (or none can start a container) it prints
 #                                 SKIP and exits 0
 #   deploy/test_image.sh --no-build   test the image already built (IMAGE)
+#   deploy/test_image.sh --ci --record results/image_check.txt
+#                                 the same, its output also written to that file (with
+#                                 the command, date, load average and git commit) once it
+#                                 ends: `python -m tools.report` puts the last recorded run
+#                                 into docs/operations.md
 #
 # Offline machines (these): when pip's find-links folder (PIP_FIND_LINKS or `pip config`)
 # holds the lock's torch wheel, every file of requirements.lock is fetched once with pip
@@ -29,14 +34,37 @@ cd "$(dirname "$0")/.."
 T_START=$SECONDS
 CI=0
 BUILD=1
-for arg in "$@"; do
-  case $arg in
-    --ci) CI=1 ;;
-    --no-build) BUILD=0 ;;
+RECORD=""
+ARGS=()  # the arguments less --record, for the recorded command line
+while [ $# -gt 0 ]; do
+  case $1 in
+    --ci) CI=1; ARGS+=("$1") ;;
+    --no-build) BUILD=0; ARGS+=("$1") ;;
+    --record)
+      [ $# -ge 2 ] && [ -n "$2" ] || { echo "--record needs a file" >&2; exit 2; }
+      RECORD=$2; shift ;;
     -h|--help) sed -n '2,/^set -uo/p' "$0" | sed '$d'; exit 0 ;;
-    *) echo "unknown argument: $arg" >&2; exit 2 ;;
+    *) echo "unknown argument: $1" >&2; exit 2 ;;
   esac
+  shift
 done
+
+if [ -n "$RECORD" ]; then
+  # run this script again without --record, its output both shown and kept; the file is
+  # replaced only once the run has ended (a cut run leaves the last record as it was)
+  mkdir -p "$(dirname "$RECORD")"
+  tmp="$RECORD.tmp.$$"
+  {
+    echo "\$ deploy/test_image.sh ${ARGS[*]}"
+    echo "INFO: recorded $(date -u +%Y-%m-%dT%H:%M:%SZ) at commit $(git rev-parse --short HEAD 2>/dev/null || echo unknown)$(git diff --quiet HEAD 2>/dev/null || echo ' (with uncommitted changes)'); load average at the start $(cut -d' ' -f1-3 /proc/loadavg)"
+  } > "$tmp"
+  "$0" "${ARGS[@]}" 2>&1 | tee -a "$tmp"
+  rc=${PIPESTATUS[0]}
+  echo "INFO: exit status $rc" >> "$tmp"
+  mv "$tmp" "$RECORD"
+  echo "recorded in $RECORD (exit status $rc)"
+  exit "$rc"
+fi
 
 IMAGE=${IMAGE:-cddm:test}
 NAME=cddm-test-$$
@@ -307,6 +335,7 @@ print(fused.available(), trunk.available(), min(_fused.openmp(), _trunk.openmp()
 [ "$(echo "$native" | tail -n 1)" = "True True True 1" ] \
   && pass "native sampler and trunk load in the image (OpenMP, one runtime: torch's)" \
   || fail "native kernels in the image: $native"
+info "models in the image's registry: $($E exec "$NAME" ls /app/registry | tr '\n' ' ')"
 info "inside: /opt/venv $($E exec "$NAME" du -sm /opt/venv | cut -f1) MB, of which torch $($E exec "$NAME" du -sm /opt/venv/lib/python3.11/site-packages/torch | cut -f1) MB"
 
 # Health: Docker probes by itself (interval 10 s); podman without systemd runs the check

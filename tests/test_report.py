@@ -994,3 +994,60 @@ def test_the_full_presets_cpd_iteration_is_shown_with_its_command_less_the_pause
     assert "0.80 s an iteration against 2.00 s" in text and "2.50x faster" in text
     # a run of the CPD kind alone says nothing of the pretraining steps' targets
     assert _targets(bench) == []
+
+
+def _image_record(path: Path, root: Path, rc: int) -> None:
+    path.write_text(
+        "$ deploy/test_image.sh --ci\n"
+        "INFO: recorded 2026-12-24T21:40:00Z at commit abc1234; load average at the start 2.1\n"
+        f"INFO: building cddm:test: podman build -f {root.resolve()}/deploy/Dockerfile .\n"
+        "PASS: image size 814 MB (777 MiB) <= 900 MB\n"
+        + ("FAIL: container not healthy\n" if rc else "PASS: image cddm:test: every check passed\n")
+        + f"INFO: exit status {rc}\n"
+    )
+
+
+def test_the_image_check_block_is_the_last_record_with_no_machine_path(tmp_path: Path) -> None:
+    from tools.report.image_check import BEGIN, END, write_image_check
+
+    root, results = tmp_path / "repo", tmp_path / "results"
+    root.mkdir()
+    results.mkdir()
+    page = tmp_path / "operations.md"
+    page.write_text(f"# Ops\n\nbefore\n\n{BEGIN}\nold pasted output\n{END}\n\nafter\n")
+    assert write_image_check(results, page, root) is None  # no record yet: left as it is
+    assert "old pasted output" in page.read_text()
+    _image_record(results / "image_check.txt", root, rc=0)
+    write_image_check(results, page, root)
+    text = page.read_text()
+    assert "old pasted output" not in text
+    assert text.startswith("# Ops\n\nbefore\n\n") and text.endswith(f"{END}\n\nafter\n")
+    assert "podman build -f deploy/Dockerfile ." in text and str(root.resolve()) not in text
+    assert "2026-12-24T21:40:00Z, commit abc1234" in text and "every check passed." in text
+    # written again from a failed run: the page says so, and the block is replaced once
+    _image_record(results / "image_check.txt", root, rc=1)
+    write_image_check(results, page, root)
+    text = page.read_text()
+    assert "it failed (exit status 1)" in text and text.count(BEGIN) == 1
+
+
+def test_the_image_check_needs_its_markers_and_a_whole_record(tmp_path: Path) -> None:
+    from tools.report.image_check import BEGIN, END, write_image_check
+
+    (tmp_path / "image_check.txt").write_text("PASS: image size 814 MB\n")  # cut short
+    page = tmp_path / "ops.md"
+    page.write_text("# Ops\n")
+    with pytest.raises(ValueError, match=r"no .* block"):
+        write_image_check(tmp_path, page, tmp_path)
+    page.write_text(f"{BEGIN}\n{END}\n")
+    with pytest.raises(ValueError, match="not a record"):
+        write_image_check(tmp_path, page, tmp_path)
+
+
+def test_operations_shows_the_recorded_image_check_as_it_was_recorded() -> None:
+    from tools.report.image_check import BEGIN, END, RECORD, block
+
+    root = Path(__file__).resolve().parent.parent
+    lines = (root / "docs" / "operations.md").read_text().splitlines()
+    shown = lines[lines.index(BEGIN) : lines.index(END) + 1]
+    assert shown == block(root / "results" / RECORD, root)  # python -m tools.report
