@@ -1023,7 +1023,7 @@ def test_the_image_check_block_is_the_last_record_with_no_machine_path(tmp_path:
     assert "old pasted output" not in text
     assert text.startswith("# Ops\n\nbefore\n\n") and text.endswith(f"{END}\n\nafter\n")
     assert "podman build -f deploy/Dockerfile ." in text and str(root.resolve()) not in text
-    assert "2026-12-24T21:40:00Z, commit abc1234" in text and "every check passed." in text
+    assert "2026-12-24T21:40:00Z, commit abc1234; the machine" in text and "every check passed." in text
     # written again from a failed run: the page says so, and the block is replaced once
     _image_record(results / "image_check.txt", root, rc=1)
     write_image_check(results, page, root)

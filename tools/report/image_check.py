@@ -28,7 +28,7 @@ def block(record: Path, root: Path) -> list[str]:
     """The lines between the markers: a sentence on the run, then its output."""
     text = _portable(record.read_text(), root).rstrip("\n")
     status = re.search(r"^INFO: exit status (\d+)$", text, re.M)
-    recorded = re.search(r"^INFO: recorded (\S+) at commit (\S+)", text, re.M)
+    recorded = re.search(r"^INFO: recorded (\S+) at commit ([0-9a-f]+|unknown)", text, re.M)
     if status is None or recorded is None:
         raise ValueError(f"{record}: not a record of {COMMAND} (no recorded/exit status line)")
     verdict = (
