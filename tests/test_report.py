@@ -1023,7 +1023,10 @@ def test_the_image_check_block_is_the_last_record_with_no_machine_path(tmp_path:
     assert "old pasted output" not in text
     assert text.startswith("# Ops\n\nbefore\n\n") and text.endswith(f"{END}\n\nafter\n")
     assert "podman build -f deploy/Dockerfile ." in text and str(root.resolve()) not in text
-    assert "2026-12-24T21:40:00Z, commit abc1234; the machine" in text and "every check passed." in text
+    assert (
+        "2026-12-24T21:40:00Z, commit abc1234; the machine" in text
+        and "every check passed." in text
+    )
     # written again from a failed run: the page says so, and the block is replaced once
     _image_record(results / "image_check.txt", root, rc=1)
     write_image_check(results, page, root)
@@ -1051,3 +1054,50 @@ def test_operations_shows_the_recorded_image_check_as_it_was_recorded() -> None:
     lines = (root / "docs" / "operations.md").read_text().splitlines()
     shown = lines[lines.index(BEGIN) : lines.index(END) + 1]
     assert shown == block(root / "results" / RECORD, root)  # python -m tools.report
+
+
+def test_the_budgets_cost_sums_what_each_run_recorded_once(tmp_path: Path) -> None:
+    from tools.report.full_cost import full_cost_section, scene_cost
+
+    def put(rel: str, obj: object) -> None:
+        path = tmp_path / "full" / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(obj))
+
+    log = tmp_path / "full" / "eth" / "teacher_log.jsonl"
+    log.parent.mkdir(parents=True)
+    epochs = [
+        {"event": "epoch", "epoch": 1, "seconds": 1000.0, "val_seconds": 200.0},
+        {"event": "step", "epoch": 1, "loss": 0.1},
+        {"event": "epoch", "epoch": 2, "seconds": 999.0},  # killed before its state save
+        {"event": "epoch", "epoch": 2, "seconds": 1000.0, "val_seconds": 200.0},  # counts
+    ]
+    log.write_text("\n".join(json.dumps(e) for e in epochs) + "\n")
+    put("eth/rounds/cpd-exact/round01-k64.json", {"seconds": 1800.0})
+    put("eth/rounds/cpd-exact/config.json", {"seconds": 99999.0})  # not a round
+    for target in ("exact", "paper"):  # one process trains the sweep's students
+        for lam in ("lam0", "lam0.5"):
+            put(f"eth/rounds/sweep-{target}/{lam}/round01-k64.json", {"seconds": 3600.0})
+    put("eth/rounds/pd-exact/round01-k64.json", {"seconds": 120.0})
+    put("eth/rounds/abl-no-init/round01-k4.json", {"seconds": 600.0})
+    put("eth/val/ddim-k2.json", {"results": {"2": {"seconds": 30.0}}, "seconds": 31.0})
+    put("eth/paired-val.json", {"wall_s": 30.0, "rows": []})
+    put("eth/teacher_train.json", {"seconds": 2400.0})  # the log's seconds, not again
+    cost = scene_cost(tmp_path / "full" / "eth")
+    assert cost == {
+        "pretraining": 2400.0,
+        "CPD chain": 1800.0,
+        "val sweep": 3600.0,
+        "PD": 120.0,
+        "other distillation": 600.0,
+        "evaluation": 60.0,
+    }
+    lost = tmp_path / "full" / "eth-lost"
+    lost.mkdir()
+    (lost / "superseded.txt").write_text("lost with a machine")
+    (lost / "teacher_log.jsonl").write_text(json.dumps(epochs[0]) + "\n")
+    text = "\n".join(full_cost_section(tmp_path))
+    assert "| eth | 40 min | 30 min | 1.0 h | 2 min | 10 min | 1 min | 2.4 h |" in text
+    assert "| eth-lost (lost with a machine) | 20 min |" in text
+    assert "| **kept** |" in text and "**2.4 h** |" in text
+    assert "| **all** | 1.0 h |" in text and "**2.7 h** |" in text

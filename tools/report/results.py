@@ -19,6 +19,7 @@ from cddm.model.cost import cost_report
 from cddm.training.config import get_preset
 from tools.report.distill import distill_section, full_spread_section
 from tools.report.fit import section as fit_section
+from tools.report.full_cost import full_cost_section
 from tools.report.full_extras import full_extras_section
 from tools.report.full_runs import full_runs_section
 from tools.report.full_test import full_test_section
@@ -522,6 +523,7 @@ def write_results(results_root: Path, out: Path) -> Path:
     lines += _latency_section(results_root)
     lines += training_speed_section(results_root)
     lines += full_runs_section(results_root)
+    lines += full_cost_section(results_root)
     lines += sweep_section(results_root)
     lines += full_spread_section(results_root)
     lines += fit_section(results_root)
