@@ -1081,7 +1081,8 @@ def test_the_budgets_cost_sums_what_each_run_recorded_once(tmp_path: Path) -> No
     put("eth/rounds/pd-exact/round01-k64.json", {"seconds": 120.0})
     put("eth/rounds/abl-no-init/round01-k4.json", {"seconds": 600.0})
     put("eth/val/ddim-k2.json", {"results": {"2": {"seconds": 30.0}}, "seconds": 31.0})
-    put("eth/paired-val.json", {"wall_s": 30.0, "rows": []})
+    put("eth/paired-val.json", {"wall_s": 20.0, "rows": []})
+    put("eth/spread-val.json", {"rows": [{"seconds": 8.0}, {"seconds": 2.0}], "seed": 0})
     put("eth/teacher_train.json", {"seconds": 2400.0})  # the log's seconds, not again
     cost = scene_cost(tmp_path / "full" / "eth")
     assert cost == {

@@ -8,7 +8,8 @@ summed from what the runs recorded under ``results/full/<scene>/`` (never typed)
   (``sweep-*``, trained together in one process: its seconds once), PD (``pd-*``) and
   the ablations' and widths' runs;
 * evaluation: each evaluation's sampling seconds (``results[K].seconds``, across
-  restarts) and the paired and spread diagnostics' wall time.
+  restarts), the paired diagnostic's wall time and the spread diagnostic's seconds per
+  model.
 
 A run is one process on one torch thread, two at a time on the two cores: the hours are
 a run's own (core-hours), and the machine's wall time is about half their sum.
@@ -75,6 +76,13 @@ def _eval_seconds(d: dict[str, Any]) -> float:
         ks = [v.get("seconds") for v in per_k.values() if isinstance(v, dict)]
         if ks and all(isinstance(s, int | float) for s in ks):
             return float(sum(ks))
+    rows = d.get("rows")
+    if (
+        isinstance(rows, list)
+        and rows
+        and all(isinstance(r, dict) and "seconds" in r for r in rows)
+    ):
+        return float(sum(r["seconds"] for r in rows))  # the spread diagnostic: per model
     for key in ("wall_s", "seconds"):
         if isinstance(d.get(key), int | float):
             return float(d[key])
@@ -156,9 +164,9 @@ def full_cost_section(results_root: Path) -> list[str]:
         "Hours of every paper-budget run so far, summed by `python -m tools.report` from what "
         "each run recorded (pretraining: each epoch's training and val seconds in its log; "
         "distillation: each round's seconds in `results/full/<scene>/rounds/`; evaluation: "
-        "each evaluation's sampling seconds and the diagnostics' wall time; not counted: "
-        "jobs that recorded none, such as a spread diagnostic from before it recorded its "
-        "time). Each run is one process on one torch thread, two at a time on the two cores, "
+        "each evaluation's sampling seconds and the diagnostics' wall time; where a job "
+        "recorded none, it is not counted). Each run is one process on one torch thread, "
+        "two at a time on the two cores, "
         "so these are a run's own hours and the machine's wall time is about half their sum. "
         "Machines: the 2-core machines of the sessions that ran them, not one machine "
         f"throughout (the latest, `results/full/machine.json`: {where}).",
