@@ -348,6 +348,10 @@ def test_full_runs_progress_from_logs(tmp_path: Path) -> None:
     (tmp_path / "full" / "hotel" / "teacher_log.jsonl").write_text(json.dumps(unscored) + "\n")
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| hotel")]
     assert "1 / 90 (unfinished) | – | – | – | 1.0 min" in row
+    short = {"event": "epoch", "epoch": 1, "seconds": 7.6, "validated": False}  # a student's
+    (tmp_path / "full" / "hotel" / "student_log.jsonl").write_text(json.dumps(short) + "\n")
+    (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| hotel | stud")]
+    assert row.endswith("| – | – | – | 8 s |")
     (d / "superseded.txt").write_text("a better recipe\n")
     (row,) = [line for line in full_runs_section(tmp_path) if line.startswith("| eth")]
     assert "4 / 90 (stopped by hand: a better recipe)" in row

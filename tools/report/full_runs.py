@@ -66,8 +66,14 @@ def _row(
         vals = "– | – | –"
     return (
         f"| {scene} | {role} | {len(epochs)} / {cfg.epochs} ({state}) | {vals} | "
-        f"{per_epoch / 60:.1f} min{note} |"
+        f"{_per_epoch(per_epoch)}{note} |"
     )
+
+
+def _per_epoch(seconds: float) -> str:
+    """An epoch's wall time: minutes, or seconds where under a minute (an H=16 student's
+    epoch over a small scene takes seconds)."""
+    return f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
 
 
 def _stop_rule(who: str, patience: int | None) -> str:
