@@ -1104,5 +1104,5 @@ def test_the_budgets_cost_sums_what_each_run_recorded_once(tmp_path: Path) -> No
     text = "\n".join(full_cost_section(tmp_path))
     assert "| eth | 40 min | 30 min | 1.0 h | 2 min | 10 min | 1 min | 2.4 h |" in text
     assert "| eth-lost (lost with a machine) | 20 min |" in text
-    assert "| **kept** |" in text and "**2.4 h** |" in text
-    assert "| **all** | 1.0 h |" in text and "**2.7 h** |" in text
+    assert "| **total kept** |" in text and "**2.4 h** |" in text
+    assert "| **total** | 1.0 h |" in text and "**2.7 h** |" in text

@@ -174,7 +174,7 @@ def full_cost_section(results_root: Path) -> list[str]:
         "| runs (results/full/) | " + " | ".join(COLUMNS) + " | total |",
         "|---|" + "---|" * (len(COLUMNS) + 1),
         *rows,
-        total_row("kept", kept),
-        *([total_row("lost or given up", lost)] if any(lost.values()) else []),
-        total_row("all", every),
+        total_row("total kept", kept),
+        *([total_row("total lost or given up", lost)] if any(lost.values()) else []),
+        total_row("total", every),
     ]
