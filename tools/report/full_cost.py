@@ -74,8 +74,9 @@ def _eval_seconds(d: dict[str, Any]) -> float:
     per_k = d.get("results")
     if isinstance(per_k, dict):
         ks = [v.get("seconds") for v in per_k.values() if isinstance(v, dict)]
-        if ks and all(isinstance(s, int | float) for s in ks):
-            return float(sum(ks))
+        secs = [float(s) for s in ks if isinstance(s, int | float)]
+        if secs and len(secs) == len(ks):
+            return sum(secs)
     rows = d.get("rows")
     if (
         isinstance(rows, list)
