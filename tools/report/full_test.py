@@ -213,7 +213,10 @@ def full_test_section(results_root: Path, docs: Path | None = None) -> list[str]
         "Baseline = the H=256 teacher at 128 steps (on a fixed subset of the test windows:",
         "the count is in the last column); DDIM = the pretrained H=16 student at fewer",
         "steps; PD and CDDM = every round's H=16 student at its own K. minADE20 / minFDE20",
-        "in metres, mean over the sampling seeds; no rescaling.",
+        "in metres, mean over the sampling seeds; no rescaling. The baseline needs nothing",
+        "of the val choice, so each scene's runs as soon as its teacher is trained",
+        "(`STAGE=baseline scripts/run_full_test.sh`, the queue's `baseline-<scene>`); the",
+        "rest once, with the chosen configuration.",
     ]
     rows = [
         "",
