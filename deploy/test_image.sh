@@ -61,6 +61,9 @@ if [ -n "$RECORD" ]; then
   "$0" "${ARGS[@]}" 2>&1 | tee -a "$tmp"
   rc=${PIPESTATUS[0]}
   echo "INFO: exit status $rc" >> "$tmp"
+  # the record is tracked: this machine's checkout and home directory made relative
+  sed -i -e "s|$(pwd -P)/||g" "$tmp"
+  [ -n "${HOME:-}" ] && [ "$HOME" != / ] && sed -i -e "s|${HOME%/}|~|g" "$tmp"
   mv "$tmp" "$RECORD"
   echo "recorded in $RECORD (exit status $rc)"
   exit "$rc"
