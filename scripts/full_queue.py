@@ -337,7 +337,12 @@ def start(job: Job, threads: int) -> subprocess.Popen[bytes]:
 
 
 def run(
-    all_jobs: list[Job], slots: int, threads: int, poll: float, defer: tuple[str, ...] = ()
+    all_jobs: list[Job],
+    slots: int,
+    threads: int,
+    poll: float,
+    defer: tuple[str, ...] = (),
+    first: tuple[str, ...] = (),
 ) -> int:
     """Run every job to the end (or to a failure that blocks the rest); 0 if all are done.
 
@@ -345,8 +350,15 @@ def run(
     adopted as usual): near the end of a session, a CPD chain that cannot finish before
     the park would leave 130 MB of round teachers too many to park, so the slot is given
     to jobs that end in time (a scene's test baseline, say) and the chain waits for the
-    next queue.
+    next queue. Jobs matching a pattern of ``first`` take a free slot before any other
+    ready job (in the pipeline's order among themselves): the other way round, a chain
+    that can still finish before the park goes ahead of the short, parkable jobs (a
+    baseline's partial state parks in kilobytes; a chain cut at the park does not).
     """
+    if first:  # stable: the pipeline's order within each group
+        all_jobs = sorted(
+            all_jobs, key=lambda j: not any(fnmatch.fnmatchcase(j.name, p) for p in first)
+        )
     children: dict[str, subprocess.Popen[bytes]] = {}  # started by this queue
     names = {j.name for j in all_jobs}
     for j in all_jobs:
@@ -1224,6 +1236,12 @@ def main(argv: list[str] | None = None) -> int:
         "not start: they wait for a later queue (near a session's end, a chain that would "
         "not finish before the park)",
     )
+    ap.add_argument(
+        "--first",
+        default="",
+        help="jobs (comma-separated names or glob patterns) that take a free slot before "
+        "any other ready job (a chain that can still finish before the session's park)",
+    )
     ap.add_argument("--poll", type=float, default=10.0, help=argparse.SUPPRESS)
     ap.add_argument(
         "--stop", action="store_true", help="stop the queue and its jobs (end of a session)"
@@ -1238,13 +1256,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stopped {', '.join(stop()) or 'nothing'}")
         return 0
     all_jobs = jobs(tuple(s for s in args.scenes.split(",") if s))
-    unknown = [
-        d
-        for d in args.defer.split(",")
-        if d and not any(fnmatch.fnmatchcase(j.name, d) for j in all_jobs)
-    ]
-    if unknown:  # a typo would defer nothing and let the chain start
-        ap.error(f"--defer: no job matches {', '.join(unknown)} (--list shows the jobs)")
+    for flag, value in (("--defer", args.defer), ("--first", args.first)):
+        unknown = [
+            d
+            for d in value.split(",")
+            if d and not any(fnmatch.fnmatchcase(j.name, d) for j in all_jobs)
+        ]
+        if unknown:  # a typo would defer (or put first) nothing and let the chain start
+            ap.error(f"{flag}: no job matches {', '.join(unknown)} (--list shows the jobs)")
     # files under runs/full that no job still to run reads (their jobs are done)
     scenes = tuple(s for s in args.scenes.split(",") if s)
     unread = park_leave_out(scenes, QUEUE) if args.park else []
@@ -1318,7 +1337,8 @@ def main(argv: list[str] | None = None) -> int:
             for j in all_jobs:
                 (QUEUE / f"{j.name}.failed").unlink(missing_ok=True)
         defer = tuple(d for d in args.defer.split(",") if d)
-        return run(all_jobs, args.slots, args.threads, args.poll, defer)
+        first = tuple(d for d in args.first.split(",") if d)
+        return run(all_jobs, args.slots, args.threads, args.poll, defer, first)
     finally:
         (QUEUE / "queue.pid").unlink(missing_ok=True)
 

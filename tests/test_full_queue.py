@@ -909,3 +909,22 @@ def test_a_defer_pattern_that_matches_no_job_is_refused(queue, capsys) -> None:
     with pytest.raises(SystemExit):
         queue.main(["--defer", "sweep-zarra1"])
     assert "no job matches sweep-zarra1" in capsys.readouterr().err
+
+
+def test_first_jobs_take_a_free_slot_before_earlier_ready_ones(queue, tmp_path: Path) -> None:
+    order = tmp_path / "order"
+    jobs = [
+        _sh(queue, "sweep-a", f"echo sweep-a >> {order}"),
+        _sh(queue, "spread-a", f"echo spread-a >> {order}", after=("sweep-a",)),
+        _sh(queue, "baseline-a", f"echo baseline-a >> {order}"),
+        _sh(queue, "ship-all", f"echo ship-all >> {order}", after=("sweep-a",)),
+    ]
+    # ship-all is ready only after the sweep; then it goes ahead of spread and baseline
+    assert queue.run(jobs, slots=1, threads=1, poll=0.05, first=("ship-*",)) == 0
+    assert order.read_text().split() == ["sweep-a", "ship-all", "spread-a", "baseline-a"]
+
+
+def test_a_first_pattern_that_matches_no_job_is_refused(queue, capsys) -> None:
+    with pytest.raises(SystemExit):
+        queue.main(["--first", "shipall"])
+    assert "--first: no job matches shipall" in capsys.readouterr().err
