@@ -134,6 +134,8 @@ def test_progress_is_refused_for_changed_model_settings_or_window_data(
     # the same settings go on
     res = evaluate_checkpoint(ck, data_root=synthetic_root, progress_dir=where, **ARGS)
     assert res["resumed"] == [{"k": 2, "seed": 0, "windows": 4}]
+    # the process that finished it says where it ran, with its thread count
+    assert res["machine"]["threads"] == torch.get_num_threads() and res["machine"]["cpu"]
 
 
 def test_the_fingerprint_holds_the_precision_as_resolved(

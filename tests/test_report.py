@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -852,11 +853,17 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     from tools.report.full_test import full_test_section
 
     def result(ade: float, fde: float, ks: tuple[int, ...], n: int = 100, se: bool = False) -> str:
-        res = {str(k): {"min_ade": {"mean": ade}, "min_fde": {"mean": fde}} for k in ks}
+        res: dict[str, Any] = {
+            str(k): {"min_ade": {"mean": ade}, "min_fde": {"mean": fde}, "seconds": 60.0}
+            for k in ks
+        }
         if se:  # the teacher's: the average's is sqrt(5 x 0.01^2) / 5 = 0.0045 (FDE 0.0089)
             for r in res.values():
                 r["min_ade"]["window_se"], r["min_fde"]["window_se"] = 0.01, 0.02
-        return json.dumps({"results": res, "windows_evaluated": n, "windows_total": 400})
+        out: dict[str, Any] = {"results": res, "windows_evaluated": n, "windows_total": 400}
+        if not se:  # the students' results say where they ran; the teacher's predate that
+            out["machine"] = {"cpu": "Test CPU", "cores": 2, "threads": 1}
+        return json.dumps(out)
 
     lines = full_test_section(tmp_path)
     assert any("No pedestrian (ETH-UCY) paper-budget model has been evaluated" in x for x in lines)
@@ -882,6 +889,13 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     # the results say no precision: fp32 (from before the field was resolved)
     teacher = "- Teacher H=256 at 128 steps (sampled in fp32) <= 0.26 / 0.46, ours 0.250 / 0.440"
     assert f"{teacher} (± 0.004 / 0.009 over the windows): met." in lines
+    # beside it, the paper's average with its ETH row divided by MID's 0.6: context only
+    at = lines.index(f"{teacher} (± 0.004 / 0.009 over the windows): met.")
+    assert "(0.291 / 0.513 m;" in lines[at + 1] and lines[at + 1].endswith("-14% / -14%.")
+    # sampling time per method (60 s a K a scene) and the machines the results name
+    timing = next(line for line in lines if line.startswith("Sampling time"))
+    assert "Baseline 5 min, DDIM 10 min, PD 10 min, CDDM 10 min;" in timing
+    assert "Machines: Test CPU, 2 cores, 1 torch thread(s); not recorded by eth Baseline," in timing
     assert "- CDDM H=16 at K=4 <= 0.27 / 0.47, ours 0.260 / 0.450: met." in lines
     assert "- CDDM H=16 at K=2 <= 0.28 / 0.49, ours 0.260 / 0.500: NOT met." in lines
     retention = next(line for line in lines if line.startswith("- Retention"))

@@ -23,6 +23,7 @@ import torch
 from cddm.data import nuscenes
 from cddm.data.features import collate
 from cddm.data.windows import WindowSet, load_windows
+from cddm.eval.machine import describe
 from cddm.eval.metrics import best_of_n
 from cddm.eval.paired import PAIRED_METRICS, save_window_errors
 from cddm.eval.progress import Partial, Progress, card_digest, fingerprint, windows_digest
@@ -339,4 +340,6 @@ def evaluate_checkpoint(
         "results": results,
         "seconds": time.perf_counter() - t0,  # this process's wall time
         "resumed": resumed,  # the (K, seed) continued from saved progress, and from where
+        # where this process ran (a resumed evaluation's earlier parts may have run elsewhere)
+        "machine": describe(),
     }

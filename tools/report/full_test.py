@@ -22,7 +22,14 @@ from cddm.eval.paired import (
     paired_difference,
     windows_path,
 )
-from tools.report.paper_numbers import PAPER_STEPS, ours_vs_paper_figure, paper_value
+from tools.report.markdown import machine_text
+from tools.report.paper_numbers import (
+    MID_ETH_SCALE,
+    PAPER_STEPS,
+    ours_vs_paper_figure,
+    paper_avg_eth_unscaled,
+    paper_value,
+)
 
 METHODS = (("baseline", "Baseline"), ("ddim", "DDIM"), ("pd", "PD"), ("cddm", "CDDM"))
 # the issue's targets, five-scene test averages (minADE20, minFDE20 at most)
@@ -150,6 +157,14 @@ def _targets(root: Path) -> list[str]:
     )
     sampled = f" (sampled in {' and '.join(ran)})" if ran else ""
     lines.append(f"- Teacher H=256 at 128 steps{sampled} {_at_most(teacher, TEACHER_TARGET, se)}.")
+    unscaled = paper_avg_eth_unscaled("Baseline", 128, SCENES)
+    if teacher is not None and unscaled is not None:
+        lines.append(
+            f"  Context, not the target: against the paper's Baseline average with only its "
+            f"ETH row divided by {MID_ETH_SCALE} ({unscaled[0]:.3f} / {unscaled[1]:.3f} m; "
+            f"the ETH note under issue 2), ours is {teacher[0] / unscaled[0] - 1:+.0%} / "
+            f"{teacher[1] / unscaled[1] - 1:+.0%}."
+        )
     for k, goal in CDDM_TARGETS.items():
         got, se = _pair(root, "avg", "cddm", k), _window_se(root, "avg", "cddm", k)
         lines.append(f"- CDDM H=16 at K={k} {_at_most(got, goal, se)}.")
@@ -186,6 +201,41 @@ def _targets(root: Path) -> list[str]:
             f"{'met' if ok else 'NOT met'}; against " + ", ".join(parts) + tail + "."
         )
     return lines
+
+
+def _hours(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+
+
+def _time_and_machines(root: Path) -> list[str]:
+    """Each method's sampling time over the scenes (the results' own per-K seconds,
+    summed over restarts) and the machines the results say they ran on."""
+    parts, machines, unrecorded = [], set(), []
+    for run, method in METHODS:
+        seconds, files = 0.0, 0
+        for scene in SCENES:
+            test = root / scene / "test"
+            for path in sorted({*test.glob(f"{run}-k*.json"), *test.glob(f"{run}.json")}):
+                res = json.loads(path.read_text())
+                seconds += sum(r.get("seconds", 0.0) for r in res["results"].values())
+                files += 1
+                if res.get("machine"):
+                    machines.add(machine_text(res["machine"]))
+                else:
+                    unrecorded.append(f"{scene} {method}")
+        if files:
+            parts.append(f"{method} {_hours(seconds)}")
+    if not parts:
+        return []
+    where = sorted(machines)
+    if unrecorded:  # evaluated before results recorded their machine
+        where.append(f"not recorded by {', '.join(unrecorded)} (evaluated before results did)")
+    return [
+        "",
+        f"Sampling time over the five scenes (each result's own seconds, summed over "
+        f"restarts): {', '.join(parts)}; each job one of the queue's two at a time, one "
+        f"torch thread each. Machines: {'; '.join(where)}.",
+    ]
 
 
 def _plot(root: Path, png: Path) -> bool:
@@ -250,6 +300,8 @@ def full_test_section(results_root: Path, docs: Path | None = None) -> list[str]
             'vehicles\' are in "nuScenes vehicles" below).',
         ]
     )
+    if measured:
+        lines += _time_and_machines(root)
     lines += _targets(root)
     if docs is not None and _plot(root, docs / "full_test_steps.png"):
         lines += ["", "![Paper budget: accuracy against steps](full_test_steps.png)"]

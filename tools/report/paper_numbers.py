@@ -7,6 +7,7 @@ CDDM are the H=16 models. Never used for training or selection.
 
 from __future__ import annotations
 
+import statistics
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
@@ -290,6 +291,24 @@ def paper_value(scene: str, method: str, steps: int) -> tuple[float, float] | No
     if steps not in PAPER_STEPS:
         return None
     return TABLE_III[scene][method][PAPER_STEPS.index(steps)]
+
+
+# MID's evaluation code scales ETH errors by this; we never do (context lines only)
+MID_ETH_SCALE = 0.6
+
+
+def paper_avg_eth_unscaled(
+    method: str, steps: int, scenes: tuple[str, ...]
+) -> tuple[float, float] | None:
+    """The paper's five-scene average of ``method`` at ``steps`` with only its ETH row
+    divided by :data:`MID_ETH_SCALE` (the scale our unscaled ETH rows are on, if the
+    paper's carry MID's factor), or None where a cell is missing. Context, never a target."""
+    cells = [paper_value(sc, method, steps) for sc in scenes]
+    if any(c is None for c in cells):
+        return None
+    scale = [MID_ETH_SCALE if sc == "eth" else 1.0 for sc in scenes]
+    pairs = [(c[0] / f, c[1] / f) for c, f in zip(cells, scale, strict=True) if c is not None]
+    return statistics.fmean(a for a, _ in pairs), statistics.fmean(b for _, b in pairs)
 
 
 def steps_axis(ax: Any, ylabel: str, legend_size: int = 7) -> None:

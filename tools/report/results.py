@@ -26,7 +26,12 @@ from tools.report.full_test import full_test_section
 from tools.report.index import ResultIndex
 from tools.report.markdown import table_head
 from tools.report.nuscenes import nuscenes_section
-from tools.report.paper_numbers import paper_value, save_figure
+from tools.report.paper_numbers import (
+    MID_ETH_SCALE,
+    paper_avg_eth_unscaled,
+    paper_value,
+    save_figure,
+)
 from tools.report.round_length import section as round_length_section
 from tools.report.round_schedule import section as round_schedule_section
 from tools.report.sweep import sweep_section
@@ -34,8 +39,6 @@ from tools.report.training_speed import training_speed_section
 
 STEPS = (128, 32, 8, 4, 2)
 MODELS = (("teacher", "H=256", "Baseline"), ("student", "H=16", "DDIM"))  # role, size, paper row
-
-MID_ETH_SCALE = 0.6  # MID's evaluation code scales ETH errors by this; we never do
 
 
 def _load(path: Path) -> Any:
@@ -264,11 +267,9 @@ def _baseline_target(idx: ResultIndex) -> list[str]:
         f"{f:.3f} m vs the paper's {pa:.2f} / {pf:.2f} m ({ra:+.0%} / {rf:+.0%}): "
         f"{verdict} 10%.",
     ]
-    unscaled = [paper_value(sc, "Baseline", 128) for sc in SCENES]
-    if all(v is not None for v in unscaled):
-        scale = [MID_ETH_SCALE if sc == "eth" else 1.0 for sc in SCENES]
-        ua = statistics.fmean(v[0] / c for v, c in zip(unscaled, scale, strict=True) if v)
-        uf = statistics.fmean(v[1] / c for v, c in zip(unscaled, scale, strict=True) if v)
+    unscaled = paper_avg_eth_unscaled("Baseline", 128, SCENES)
+    if unscaled is not None:
+        ua, uf = unscaled
         lines += [
             "",
             f"Against the paper's average with only its ETH row divided by {MID_ETH_SCALE} "
