@@ -148,9 +148,17 @@ def extras_jobs(scenes: tuple[str, ...]) -> list[Job]:
         f"spread-{s}",
         *(f"sweep-{x}" for x in scenes),
     )
-    frees = (f"{s}/{CHAIN_TEACHERS}", f"{s}/cpd-h*/round*/student/*")
     env = {"SCENE": s, "HIDDENS": " ".join(map(str, EXTRAS_HIDDENS))}
-    out.append(Job(f"extras-{s}", ["scripts/run_full_extras.sh"], env, after, frees, s))
+    # two jobs on two slots: Tables V and VI (H=16 rounds and sampling, minutes; what
+    # they leave parks small) and Table IV (the width chains, hours); then a join that
+    # frees what both read, once neither does
+    parts = [f"extras-{s}-{part}" for part in ("tables", "widths")]
+    for name, part in zip(parts, ("tables", "widths"), strict=True):
+        cmd = ["scripts/run_full_extras.sh"]
+        out.append(Job(name, cmd, {**env, "PART": part}, after, scene=s))
+    frees = (f"{s}/{CHAIN_TEACHERS}", f"{s}/cpd-h*/round*/student/*")
+    join = [".venv/bin/python", "-c", "pass"]  # nothing to run: its done marker frees them
+    out.append(Job(f"extras-{s}", join, {}, tuple(parts), frees, s))
     return out
 
 
@@ -266,10 +274,11 @@ def jobs(scenes: tuple[str, ...] = SCENES, nuscenes: bool | None = None) -> list
         # Tables IV-VI on ETH: its other widths' pretraining beside ETH's chain, the rest
         # once the five-scene choice is made (the driver applies the rule itself; the
         # report takes their H=16, N=20 rows from the test job)
-        *pretrain_widths, extras = extras_jobs(tuple(scenes))
+        extras = extras_jobs(tuple(scenes))
+        pretrain_widths = [j for j in extras if j.name.startswith("pretrain-")]
         at = next(i for i, j in enumerate(out) if j.name == "pretrain-all")
         out[at:at] = pretrain_widths  # after ETH's chain (and its diagnostics)
-        out.append(extras)
+        out.extend(j for j in extras if j not in pretrain_widths)
     return out
 
 

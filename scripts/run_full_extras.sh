@@ -18,6 +18,9 @@
 # All on test, every window, the evaluation's three seeds; each result is recorded in
 # RESULTS/manifest.jsonl (split test) and kept in RESULTS/<scene>/extras/. Resumable:
 # cddm train and distill skip what is finished, finished evaluations are skipped.
+# PART=tables runs Tables V and VI only (minutes of H=16 rounds and sampling), PART=widths
+# Table IV only (the width chains: hours, one as wide as the teacher); the queue runs
+# them as two jobs on two slots. PART=all (the default) runs both, one after the other.
 #   nohup scripts/run_full_extras.sh > runs/full_extras.log 2>&1 &
 # The body is one brace group, read whole before it runs: a long job's bash instance
 # is not derailed by this file being edited under it (bash reads a script as it goes).
@@ -32,6 +35,8 @@ RESULTS="${RESULTS:-results/full}"
 scene="${SCENE:-eth}"
 HIDDENS="${HIDDENS:-64}"
 BEST_OF="${BEST_OF:-1 5 10 40}"
+PART="${PART:-all}"
+case "$PART" in all|tables|widths) ;; *) echo "PART must be all, tables or widths, got $PART" >&2; exit 2;; esac
 students=()  # every test window unless WINDOWS is set
 [ -n "${WINDOWS:-}" ] && students=(--max-windows "$WINDOWS")
 : "${CDDM_DATA_ROOT:?set CDDM_DATA_ROOT to the ETH-UCY root}"
@@ -56,6 +61,7 @@ keep() {  # keep RUN NAME: a finished distillation's summary beside the results
   cp "$1/summary.json" "$res/$2-train.json"
 }
 
+if [ "$PART" != widths ]; then
 echo "$(stamp) Table VI: best of N"
 for k in 4 2; do
   ck=$(round_ck "$chosen" student "$k")
@@ -79,7 +85,9 @@ for a in no-collab-accel no-collab-compress no-init; do
   ev "$res/abl-$a-k4.json" "$(round_ck "$run/abl-$a" student 4)" 4 "abl-$a"
 done
 ev "$res/abl-no-data-reg-k4.json" "$(round_ck "$run/sweep-$target/lam0" student 4)" 4 abl-no-data-reg
+fi
 
+if [ "$PART" != tables ]; then
 echo "$(stamp) Table IV: denoiser widths"
 wide=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['hidden'])" \
   "$run/teacher/best/card.json")
@@ -101,6 +109,7 @@ for h in $HIDDENS "$wide"; do
     ev "$res/cddm-h$h-k$k.json" "$(round_ck "$run/cpd-h$h" student "$k")" "$k" "cddm-h$h"
   done
 done
-echo "$(stamp) done"
+fi
+echo "$(stamp) done ($PART)"
 exit
 }

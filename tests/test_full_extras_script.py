@@ -37,10 +37,21 @@ def test_extras_driver_runs_tables_iv_to_vi_once(tmp_path: Path, synthetic_root:
     assert smoke.teacher.steps == 8
     env |= {"CHOICE": "exact 0.5", "K8_TEACHER": str(runs / "eth" / "teacher" / "best")}
     env |= {"HIDDENS": str(3 * smoke.student.hidden), "BEST_OF": "1 5"}
-    for _ in range(2):  # the second run finds everything done
-        res = run_driver("run_full_extras", env)
-        assert res.returncode == 0, res.stdout + res.stderr
+    out = results / "eth" / "extras"
+    # the queue's two jobs: Tables V-VI, then Table IV (on two slots: either order)
+    res = run_driver("run_full_extras", env | {"PART": "tables"})
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert (out / "bestof-n5-k2.json").is_file() and (out / "abl-no-init-k4.json").is_file()
+    assert not list(out.glob("cddm-h*")) and "Table IV" not in res.stdout
+    res = run_driver("run_full_extras", env | {"PART": "widths"})
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "Table VI" not in res.stdout and list(out.glob("cddm-h*-k2.json"))
+    # the whole driver then finds everything done
+    res = run_driver("run_full_extras", env)
+    assert res.returncode == 0, res.stdout + res.stderr
     assert "target exact, lambda 0.5" in res.stdout
+    bad = run_driver("run_full_extras", env | {"PART": "widht"})
+    assert bad.returncode == 2 and "PART must be all, tables or widths" in bad.stderr
     test = [e for e in read_manifest(results / "manifest.jsonl") if e.split == "test"]
     wide, narrow = smoke.teacher.hidden, 3 * smoke.student.hidden
     got = sorted((e.run, e.steps, e.num_samples) for e in test)
@@ -51,8 +62,7 @@ def test_extras_driver_runs_tables_iv_to_vi_once(tmp_path: Path, synthetic_root:
             ("abl-no-data-reg", 4, 20),
             *[(f"cddm-h{h}", k, 20) for h in (narrow, wide) for k in (4, 2)],
         ]
-    )  # each once: the second run evaluated nothing again
-    out = results / "eth" / "extras"
+    )  # each once: the last run evaluated nothing again
     # the ablations: their settings in the round cards, lambda and target the chosen ones
     eth = runs / "eth"
     for a, method in (("no-collab-accel", "pd"), ("no-collab-compress", "cpd"), ("no-init", "cpd")):

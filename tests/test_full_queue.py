@@ -213,11 +213,20 @@ def test_tables_iv_to_vi_wait_for_the_choice_and_free_the_eth_chain(queue, tmp_p
     jobs = {j.name: j for j in queue.jobs(nuscenes=False)}
     names = list(jobs)
     extras = jobs["extras-eth"]
-    assert extras.command == ["scripts/run_full_extras.sh"]
-    assert extras.env == {"SCENE": "eth", "HIDDENS": "64"}
     sweeps = {f"sweep-{s}" for s in queue.SCENES}  # the five-scene choice
-    assert set(extras.after) == {"pretrain-eth-h64", "spread-eth", *sweeps}
-    assert names.index("extras-eth") > names.index("test")
+    # Tables V-VI and Table IV: two jobs of the driver, for two slots
+    for part in ("tables", "widths"):
+        job = jobs[f"extras-eth-{part}"]
+        assert job.command == ["scripts/run_full_extras.sh"]
+        assert job.env == {"SCENE": "eth", "HIDDENS": "64", "PART": part}
+        assert set(job.after) == {"pretrain-eth-h64", "spread-eth", *sweeps}
+        assert names.index(job.name) > names.index("test") and job.frees == ()
+    # then a join that frees what both read
+    assert extras.command[1:] == ["-c", "pass"] and extras.after == (
+        "extras-eth-tables",
+        "extras-eth-widths",
+    )
+    assert names.index("extras-eth") > names.index("extras-eth-widths")
     # the other width's student: as soon as ETH's teacher is done, beside ETH's chain
     h64 = jobs["pretrain-eth-h64"]
     assert h64.after == ("pretrain-eth",)

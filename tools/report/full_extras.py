@@ -68,8 +68,9 @@ def full_extras_section(results_root: Path) -> list[str]:
         "",
         "### Tables IV-VI at the paper's budget (ETH test)",
         "",
-        "`scripts/run_full_extras.sh` (queued by `scripts/full_queue.py` as `extras-eth`, "
-        "once the five-scene val choice is made): the chosen CPD configuration "
+        "`scripts/run_full_extras.sh` (queued by `scripts/full_queue.py` as "
+        "`extras-eth-tables`, Tables V and VI, and `extras-eth-widths`, Table IV, on two "
+        "slots once the five-scene val choice is made): the chosen CPD configuration "
         f"({chosen}) at other denoiser widths, without each of its components, and "
         "sampled N times. minADE20 / minFDE20 (minADEN / minFDEN in Table VI) in metres on "
         "every ETH test window, mean over three sampling seeds; H=16 at N=20 is the test "
