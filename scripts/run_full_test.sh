@@ -47,6 +47,7 @@ students=()  # every test window unless WINDOWS is set
 if [ "$STAGE" = all ]; then
   choice="${CHOICE:-$("$PY" -m tools.report.sweep "$RESULTS")}"
   read -r target lam <<< "$choice"
+  lam=$("$PY" -c "import sys; print(f'{float(sys.argv[1]):g}')" "$lam")  # as cddm names it: 0.50 -> 0.5
   echo "$(date -u +%H:%M:%S) chosen on val: target $target, lambda $lam"
 fi
 for scene in $SCENES; do

@@ -49,6 +49,7 @@ export OMP_NUM_THREADS="$THREADS" MKL_NUM_THREADS="$THREADS"
 stamp() { date -u +%H:%M:%S; }
 choice="${CHOICE:-$("$PY" -m tools.report.sweep "$RESULTS" "${sweep[@]}")}"
 read -r target lam <<< "$choice"
+lam=$("$PY" -c "import sys; print(f'{float(sys.argv[1]):g}')" "$lam")  # as cddm names it: 0.50 -> 0.5
 run="$RUN"; name=$(basename "$run")
 staging="$RUNS/registry-$name-$target-lam$lam"  # one per choice
 echo "$(stamp) cpd $name: target $target, lambda $lam"

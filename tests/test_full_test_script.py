@@ -46,10 +46,12 @@ def test_full_test_driver_evaluates_once_and_publishes(
     # one scene of five: the stated rule refuses to choose, so the driver stops
     refused = run_driver("run_full_test", env)
     assert refused.returncode != 0 and "configurations" in refused.stderr
-    env["CHOICE"] = "exact 0.5"
+    # a lambda written by hand as 0.50 names the folder cddm wrote (lam0.5)
+    env["CHOICE"] = "exact 0.50"
     for _ in range(2):  # the second run finds everything done
         res = run_driver("run_full_test", env)
         assert res.returncode == 0, res.stdout + res.stderr
+    assert "target exact, lambda 0.5\n" in res.stdout
     test = [e for e in read_manifest(results / "manifest.jsonl") if e.split == "test"]
     got = sorted((e.run, e.steps) for e in test)
     assert got == sorted(

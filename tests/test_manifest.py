@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
+import threading
 from pathlib import Path
 
 import pytest
@@ -47,6 +49,36 @@ def test_round_trip(tmp_path: Path) -> None:
     assert (
         line["seeds"] == [0, 1, 2] and line["steps"] == 4 and line["file"] == "eth/distill/a.json"
     )
+
+
+def test_a_reader_waits_for_a_writer_midway_through_an_append(tmp_path: Path) -> None:
+    """An append that crosses a page is not visible whole at once: readers take a shared
+    lock that a writer's exclusive one keeps out, and see all of it once it is done."""
+    path = tmp_path / "manifest.jsonl"
+    append_entry(path, _entry())
+    got: list[list[ManifestEntry]] = []
+    with path.open("ab") as writer:
+        fcntl.flock(writer.fileno(), fcntl.LOCK_EX)  # a writer's append in progress
+        writer.write(json.dumps(_entry(steps=2).to_json())[:40].encode())  # half a line
+        writer.flush()
+        reader = threading.Thread(target=lambda: got.append(read_manifest(path)))
+        reader.start()
+        reader.join(0.3)
+        assert reader.is_alive() and not got  # it waits, rather than fail on half a line
+        writer.write(json.dumps(_entry(steps=2).to_json())[40:].encode() + b"\n")
+        writer.flush()
+        fcntl.flock(writer.fileno(), fcntl.LOCK_UN)
+    reader.join(5)
+    assert got == [[_entry(), _entry(steps=2)]]
+    # and a writer does the same with another writer's lock
+    with path.open("ab") as other:
+        fcntl.flock(other.fileno(), fcntl.LOCK_EX)
+        appender = threading.Thread(target=append_entry, args=(path, _entry(steps=8)))
+        appender.start()
+        appender.join(0.3)
+        assert appender.is_alive() and len(path.read_text().splitlines()) == 2
+    appender.join(5)
+    assert [e.steps for e in read_manifest(path)] == [4, 2, 8]
 
 
 def test_latest_entry_of_a_key_wins(tmp_path: Path) -> None:

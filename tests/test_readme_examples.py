@@ -112,3 +112,25 @@ def test_the_readme_shows_what_its_examples_print_against_the_shipped_registry()
     new, changed = rx.update(stale, ROOT / "registry", report=lambda _: None)
     assert changed == ["grpc"]
     assert new == lines
+
+
+def test_a_readme_edited_while_its_examples_run_is_not_overwritten(
+    tmp_path: Path, monkeypatch, capsys
+) -> None:
+    """The examples run for minutes; an edit meanwhile (a session's, a checkout's) would be
+    lost to the rewrite of the page as it was read: it is refused, the edit kept."""
+    page = tmp_path / "README.md"
+    page.write_text(SYNTHETIC)
+
+    def update(lines: list[str], registry: Path, **_: object) -> tuple[list[str], list[str]]:
+        page.write_text(SYNTHETIC + "\nan edit\n")  # made while the examples ran
+        return ["rewritten"], ["py-console"]
+
+    monkeypatch.setattr(rx, "update", update)
+    assert rx.main(["--readme", str(page), "--registry", str(tmp_path)]) == 1
+    assert page.read_text().endswith("an edit\n")
+    assert "changed while the examples ran" in capsys.readouterr().out
+    # unchanged meanwhile: rewritten
+    monkeypatch.setattr(rx, "update", lambda lines, registry, **_: (["rewritten"], []))
+    assert rx.main(["--readme", str(page), "--registry", str(tmp_path)]) == 0
+    assert page.read_text() == "rewritten"

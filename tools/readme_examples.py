@@ -269,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--readme", type=Path, default=README)
     ap.add_argument("--check", action="store_true", help="compare only; exit 1 on a difference")
     args = ap.parse_args(argv)
-    lines = args.readme.read_text().split("\n")
+    text = args.readme.read_text()
+    lines = text.split("\n")
     new, changed = update(lines, args.registry)
     n = len(find(lines))
     if args.check:
@@ -277,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{n} examples, {len(changed)} differ" + (f": {', '.join(changed)}" if changed else "")
         )
         return 1 if changed else 0
+    if args.readme.read_text() != text:  # edited while the examples ran (minutes)
+        print(f"{args.readme} changed while the examples ran: not rewritten; run again")
+        return 1
     args.readme.write_text("\n".join(new))
     print(f"{n} examples run; rewritten: {', '.join(changed) or 'none'}")
     return 0

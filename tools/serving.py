@@ -27,12 +27,17 @@ def free_port() -> int:
 
 def wait_ready(url: str, proc: subprocess.Popen[Any], timeout_s: float) -> bool:
     """Whether the service at ``url`` (run by ``proc``) answers /readyz with 200 within
-    ``timeout_s``; False as soon as its process ends."""
+    ``timeout_s``; False as soon as its process ends. A 200 counts only while ``proc``
+    runs: another service that took the port first (:func:`free_port` frees it before
+    ``proc`` binds it) answers too, and ``proc``, failing to bind, ends."""
     t0 = time.monotonic()
     while True:
         try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return True
+            ok = httpx.get(f"{url}/readyz", timeout=1).status_code == 200
+            if ok and proc.poll() is None:
+                time.sleep(0.5)  # a bind that failed ends the process within this
+                if proc.poll() is None:
+                    return True
         except httpx.TransportError:
             pass
         if proc.poll() is not None or time.monotonic() - t0 > timeout_s:

@@ -15,6 +15,7 @@ A later line with the same :attr:`ManifestEntry.key` replaces an earlier one
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 from collections.abc import Iterable
@@ -156,17 +157,23 @@ def append_entries(path: Path, entries: Iterable[ManifestEntry]) -> None:
     """Append ``entries`` to the manifest at ``path`` (created with its directory).
 
     All lines go out in one ``write`` on a file opened for appending, then
-    flush and fsync, so concurrent writers do not interleave within a line.
+    flush and fsync, under an exclusive ``flock`` of the manifest held from the read
+    that finds what is new to the end of the write: concurrent writers neither
+    interleave nor both append the same entry, and a reader (:func:`read_manifest`,
+    a shared lock) never sees half a line (an append that crosses a page is not
+    visible whole at once without it).
     An entry equal to the latest one with its key is not written again.
     """
     entries = list(entries)
-    latest = {e.key: e for e in read_manifest(path)} if path.is_file() else {}
-    new = [e for e in entries if latest.get(e.key) != e]
-    if not new:
-        return
-    data = "".join(json.dumps(e.to_json(), sort_keys=True) + "\n" for e in new).encode()
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("ab", buffering=0) as fh:  # O_APPEND; unbuffered: one write(2)
+    with path.open("a+b", buffering=0) as fh:  # O_APPEND; unbuffered: one write(2)
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        fh.seek(0)
+        latest = {e.key: e for e in _parse(path, fh.read().decode("utf-8").split("\n"))}
+        new = [e for e in entries if latest.get(e.key) != e]
+        if not new:
+            return
+        data = "".join(json.dumps(e.to_json(), sort_keys=True) + "\n" for e in new).encode()
         written = fh.write(data)
         if written != len(data):
             raise OSError(f"{path}: short write ({written} of {len(data)} bytes)")
@@ -185,14 +192,19 @@ def read_manifest(path: Path) -> list[ManifestEntry]:
     Blank lines are skipped; any other line that is not a valid entry raises
     :class:`ManifestError` naming the file and the line number.
     """
-    latest: dict[EntryKey, ManifestEntry] = {}
     with path.open(encoding="utf-8") as fh:
-        for number, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            try:
-                entry = ManifestEntry.from_json(json.loads(line))
-            except (json.JSONDecodeError, ManifestError, TypeError) as exc:
-                raise ManifestError(f"{path}:{number}: not a manifest entry ({exc})") from None
-            latest[entry.key] = entry
+        fcntl.flock(fh.fileno(), fcntl.LOCK_SH)  # no writer is midway through an append
+        return _parse(path, fh.read().split("\n"))
+
+
+def _parse(path: Path, lines: list[str]) -> list[ManifestEntry]:
+    latest: dict[EntryKey, ManifestEntry] = {}
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            entry = ManifestEntry.from_json(json.loads(line))
+        except (json.JSONDecodeError, ManifestError, TypeError) as exc:
+            raise ManifestError(f"{path}:{number}: not a manifest entry ({exc})") from None
+        latest[entry.key] = entry
     return list(latest.values())

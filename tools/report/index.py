@@ -37,7 +37,13 @@ class ResultIndex:
         kept = []
         for e in entries:
             if not (cpu / e.file).is_file():
-                if (cpu / f"{e.file}.partial").is_dir():
+                # a writer finishing meanwhile renames the result in, then drops .partial/:
+                # look at .partial first and at the result again after it
+                partial = (cpu / f"{e.file}.partial").is_dir()
+                if (cpu / e.file).is_file():
+                    kept.append(e)
+                    continue
+                if partial:
                     # `cddm evaluate --out` records its entries, then writes the result:
                     # killed in between, the rerun that continues its progress writes it
                     print(
