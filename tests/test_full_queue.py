@@ -898,13 +898,14 @@ def test_park_carries_the_best_checkpoint_its_state_names(
     assert info.epochs_run == 3 and checkpoint.read_card(moved / "best").epoch == info.best_epoch
 
 
+def _echo_jobs(queue, order: Path, *names_after: tuple[str, tuple[str, ...]]) -> list:
+    """Jobs that write their name to ``order`` as they run, each after the named ones."""
+    return [_sh(queue, n, f"echo {n} >> {order}", after=after) for n, after in names_after]
+
+
 def test_deferred_jobs_are_not_started_and_the_rest_run_past_them(queue, tmp_path: Path) -> None:
     order = tmp_path / "order"
-    jobs = [
-        _sh(queue, "sweep-a", f"echo sweep-a >> {order}"),
-        _sh(queue, "spread-a", f"echo spread-a >> {order}", after=("sweep-a",)),
-        _sh(queue, "baseline-a", f"echo baseline-a >> {order}"),
-    ]
+    jobs = _echo_jobs(queue, order, ("sweep-a", ()), ("spread-a", ("sweep-a",)), ("baseline-a", ()))
     # the deferred chain and what waits on it stay waiting; the baseline takes the slot
     assert queue.run(jobs, slots=1, threads=1, poll=0.05, defer=("sweep-*",)) == 1
     assert order.read_text().split() == ["baseline-a"]
@@ -914,26 +915,23 @@ def test_deferred_jobs_are_not_started_and_the_rest_run_past_them(queue, tmp_pat
     assert order.read_text().split() == ["baseline-a", "sweep-a", "spread-a"]
 
 
-def test_a_defer_pattern_that_matches_no_job_is_refused(queue, capsys) -> None:
-    with pytest.raises(SystemExit):
-        queue.main(["--defer", "sweep-zarra1"])
-    assert "no job matches sweep-zarra1" in capsys.readouterr().err
-
-
 def test_first_jobs_take_a_free_slot_before_earlier_ready_ones(queue, tmp_path: Path) -> None:
     order = tmp_path / "order"
-    jobs = [
-        _sh(queue, "sweep-a", f"echo sweep-a >> {order}"),
-        _sh(queue, "spread-a", f"echo spread-a >> {order}", after=("sweep-a",)),
-        _sh(queue, "baseline-a", f"echo baseline-a >> {order}"),
-        _sh(queue, "ship-all", f"echo ship-all >> {order}", after=("sweep-a",)),
-    ]
+    jobs = _echo_jobs(
+        queue,
+        order,
+        ("sweep-a", ()),
+        ("spread-a", ("sweep-a",)),
+        ("baseline-a", ()),
+        ("ship-all", ("sweep-a",)),
+    )
     # ship-all is ready only after the sweep; then it goes ahead of spread and baseline
     assert queue.run(jobs, slots=1, threads=1, poll=0.05, first=("ship-*",)) == 0
     assert order.read_text().split() == ["sweep-a", "ship-all", "spread-a", "baseline-a"]
 
 
-def test_a_first_pattern_that_matches_no_job_is_refused(queue, capsys) -> None:
+@pytest.mark.parametrize("flag, typo", [("--defer", "sweep-zarra1"), ("--first", "shipall")])
+def test_a_pattern_that_matches_no_job_is_refused(queue, capsys, flag: str, typo: str) -> None:
     with pytest.raises(SystemExit):
-        queue.main(["--first", "shipall"])
-    assert "--first: no job matches shipall" in capsys.readouterr().err
+        queue.main([flag, typo])
+    assert f"{flag}: no job matches {typo}" in capsys.readouterr().err
