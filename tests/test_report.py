@@ -1120,3 +1120,36 @@ def test_the_budgets_cost_sums_what_each_run_recorded_once(tmp_path: Path) -> No
     assert "| eth-lost (lost with a machine) | 20 min |" in text
     assert "| **total kept** |" in text and "**2.4 h** |" in text
     assert "| **total** | 1.0 h |" in text and "**2.7 h** |" in text
+
+
+def test_five_scene_paired_table_averages_each_scenes_paired_difference(tmp_path: Path) -> None:
+    from tools.report.sweep import LAMBDAS, TARGETS, Candidate, five_scene_paired_table, run_name
+
+    ref = Candidate("paper", 0.25, 0.0, 0.0)
+    models = [run_name(t, lam) for t in TARGETS for lam in LAMBDAS] + ["pd", "ddim"]
+
+    def write(scene: str, name: str, k: int, ade: list[float]) -> None:
+        where = "val" if name in ("pd", "ddim") else "sweep"
+        path = tmp_path / "full" / scene / where / f"{name}-k{k}.windows.safetensors"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        t = torch.tensor(ade)
+        save_window_errors(path, np.arange(2), {(k, 0): {"min_ade": t, "min_fde": 2 * t}})
+
+    for i, scene in enumerate(SCENES):
+        for name in models:
+            for k in (4, 2):
+                if name == "pd":  # PD worse by 0.1 + 0.1 i on one window of two
+                    write(scene, name, k, [1.0 + 0.1 + 0.1 * i, 1.0])
+                else:
+                    write(scene, name, k, [1.0, 1.0])
+    lines = five_scene_paired_table(tmp_path, ref)
+    pd = [row for row in lines if row.startswith("| PD")]
+    # per scene (0.1 + 0.1 i) / 2, mean 0.15; its se per scene (0.1 + 0.1 i) / 2, so the
+    # mean's sqrt(sum of squares) / 5 = 0.0742 (FDE twice both)
+    label = "PD (the exact target, lambda 0, self-distilled)"
+    assert pd == [f"| {label} | {k} | +0.150 ± 0.074 | +0.300 ± 0.148 |" for k in (4, 2)]
+    assert sum(row.startswith("| CDDM") for row in lines) == 14  # seven others, two K
+    assert "(2 windows" not in lines[1] and "10 over the five scenes" in lines[1]
+    # one scene without a model's errors: no table
+    (tmp_path / "full" / "zara2" / "val" / "ddim-k2.windows.safetensors").unlink()
+    assert five_scene_paired_table(tmp_path, ref) == []

@@ -25,6 +25,14 @@ from pathlib import Path
 from typing import Any
 
 from cddm.data.ethucy import SCENES
+from cddm.eval.paired import (
+    PAIRED_METRICS,
+    Paired,
+    WindowErrors,
+    load_window_errors,
+    paired_difference,
+    windows_path,
+)
 from tools.report.index import ResultIndex
 from tools.report.markdown import machine_text
 
@@ -176,10 +184,62 @@ def paired_table(results_root: Path, scene: str) -> list[str]:
     return lines
 
 
+def five_scene_paired_table(results_root: Path, ref: Candidate) -> list[str]:
+    """Each sweep configuration, PD and DDIM minus the five-scene choice ``ref``, paired
+    per scene over the same val windows and seeds (the per-window errors that
+    ``scripts/paired_val.py`` keeps beside each result), then averaged over the scenes:
+    the standard error of that mean of five independent differences is the root of the
+    sum of their squares over five. Empty until every scene has all of them."""
+    full = results_root / "full"
+    ref_name = run_name(ref.target, ref.lam)
+
+    def errors(scene: str, name: str, k: int) -> WindowErrors | None:
+        where = "val" if name in ("pd", "ddim") else "sweep"
+        path = windows_path(full / scene / where / f"{name}-k{k}.json")
+        return load_window_errors(path) if path.is_file() else None
+
+    models = [run_name(t, lam) for t in TARGETS for lam in LAMBDAS]
+    models = [m for m in models if m != ref_name] + ["pd", "ddim"]
+    rows, windows, seeds = [], 0, 0
+    for k in (4, CHOICE_STEPS):
+        for name in models:
+            diffs: list[tuple[Paired, Paired]] = []
+            for scene in SCENES:
+                a, b = errors(scene, name, k), errors(scene, ref_name, k)
+                if a is None or b is None:
+                    return []
+                ade, fde = (paired_difference(a, k, b, k, m) for m in PAIRED_METRICS)
+                diffs.append((ade, fde))
+            windows, seeds = sum(d[0].windows for d in diffs), min(d[0].seeds for d in diffs)
+            cells = []
+            for i in range(2):
+                mean = statistics.fmean(d[i].difference for d in diffs)
+                se = sum(d[i].se ** 2 for d in diffs) ** 0.5 / len(diffs)
+                cells.append(f"{mean:+.3f} ± {se:.3f}")
+            rows.append(f"| {_model_label(name)} | {k} | {cells[0]} | {cells[1]} |")
+    return [
+        "",
+        f"Paired on val, five scenes: each model minus the chosen configuration (CDDM "
+        f"{ref.target}, lambda {ref.lam:g}) on the same val windows ({windows:,} over the "
+        f"five scenes) and {seeds} sampling seeds, per scene (the per-window errors that "
+        "`python scripts/paired_val.py --scene <s>` keeps), then the five scenes' mean; ± "
+        "its standard error. Positive: the chosen configuration is better. Val only.",
+        "",
+        "| model | K | minADE20 difference | minFDE20 difference |",
+        "|---|---|---|---|",
+        *rows,
+    ]
+
+
 def sweep_section(results_root: Path) -> list[str]:
     """The val sweep of CPD's target and lambda (issue 11; nuScenes' own, issue 14)."""
     idx = ResultIndex.open(results_root / "full")
     ped = _table(idx, SCENES, "### Pedestrians: val, five leave-one-out scenes")
+    cands = candidates(idx, CHOICE_STEPS, SCENES)
+    if ped and len(cands) == len(TARGETS) * len(LAMBDAS):
+        best = choose(cands)
+        if best is not None:
+            ped += five_scene_paired_table(results_root, best)
     veh = _table(idx, ("nuscenes",), "### Vehicles: nuScenes val (its own sweep)")
     if veh:
         veh += paired_table(results_root, "nuscenes")
