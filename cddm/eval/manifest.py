@@ -165,6 +165,8 @@ def append_entries(path: Path, entries: Iterable[ManifestEntry]) -> None:
     An entry equal to the latest one with its key is not written again.
     """
     entries = list(entries)
+    if not entries:  # nothing to append: no manifest is created
+        return
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a+b", buffering=0) as fh:  # O_APPEND; unbuffered: one write(2)
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
