@@ -1150,6 +1150,7 @@ def test_five_scene_paired_table_averages_each_scenes_paired_difference(tmp_path
     assert pd == [f"| {label} | {k} | +0.150 ± 0.074 | +0.300 ± 0.148 |" for k in (4, 2)]
     assert sum(row.startswith("| CDDM") for row in lines) == 14  # seven others, two K
     assert "(2 windows" not in lines[1] and "10 over the five scenes" in lines[1]
+    assert lines[1].endswith("(0.0 min in all, the evaluations they found reused) on not recorded.")
     # one scene without a model's errors: no table
     (tmp_path / "full" / "zara2" / "val" / "ddim-k2.windows.safetensors").unlink()
     assert five_scene_paired_table(tmp_path, ref) == []

@@ -93,3 +93,17 @@ def paired_difference(a: WindowErrors, k_a: int, b: WindowErrors, k_b: int, metr
     n = diff.numel()
     se = float(diff.std() / n**0.5) if n > 1 else float("nan")
     return Paired(float(diff.mean()), se, n, len(seeds))
+
+
+def mean_of_independent(parts: list[Paired]) -> Paired:
+    """The mean of paired differences over independent sets of windows (the scenes of a
+    benchmark): its standard error is the root of the sum of theirs squared over their
+    count; windows summed, seeds the fewest any part shares."""
+    if not parts:
+        raise ValueError("no paired differences to average")
+    return Paired(
+        sum(p.difference for p in parts) / len(parts),
+        sum(p.se**2 for p in parts) ** 0.5 / len(parts),
+        sum(p.windows for p in parts),
+        min(p.seeds for p in parts),
+    )

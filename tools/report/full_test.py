@@ -19,6 +19,7 @@ from cddm.eval.paired import (
     Paired,
     WindowErrors,
     load_window_errors,
+    mean_of_independent,
     paired_difference,
     windows_path,
 )
@@ -82,13 +83,8 @@ def _paired_avg(root: Path, run: str, other: str, k: int) -> tuple[Paired, Paire
     per_scene = [paired(root / s / "test", run, other, k) for s in SCENES]
     if any(d is None for d in per_scene):
         return None
-    out = []
-    for i in range(2):
-        ds = [d[i] for d in per_scene if d is not None]
-        diff = statistics.fmean(p.difference for p in ds)
-        se = sum(p.se**2 for p in ds) ** 0.5 / len(ds)
-        out.append(Paired(diff, se, sum(p.windows for p in ds), min(p.seeds for p in ds)))
-    return out[0], out[1]
+    ade, fde = (mean_of_independent([d[i] for d in per_scene if d is not None]) for i in (0, 1))
+    return ade, fde
 
 
 def _pair(root: Path, scene: str, run: str, k: int) -> Pair | None:

@@ -30,6 +30,7 @@ from cddm.eval.paired import (
     Paired,
     WindowErrors,
     load_window_errors,
+    mean_of_independent,
     paired_difference,
     windows_path,
 )
@@ -200,30 +201,37 @@ def five_scene_paired_table(results_root: Path, ref: Candidate) -> list[str]:
 
     models = [run_name(t, lam) for t in TARGETS for lam in LAMBDAS]
     models = [m for m in models if m != ref_name] + ["pd", "ddim"]
-    rows, windows, seeds = [], 0, 0
+    rows, avg = [], None
     for k in (4, CHOICE_STEPS):
         for name in models:
-            diffs: list[tuple[Paired, Paired]] = []
+            per_metric: list[list[Paired]] = [[] for _ in PAIRED_METRICS]
             for scene in SCENES:
                 a, b = errors(scene, name, k), errors(scene, ref_name, k)
                 if a is None or b is None:
                     return []
-                ade, fde = (paired_difference(a, k, b, k, m) for m in PAIRED_METRICS)
-                diffs.append((ade, fde))
-            windows, seeds = sum(d[0].windows for d in diffs), min(d[0].seeds for d in diffs)
-            cells = []
-            for i in range(2):
-                mean = statistics.fmean(d[i].difference for d in diffs)
-                se = sum(d[i].se ** 2 for d in diffs) ** 0.5 / len(diffs)
-                cells.append(f"{mean:+.3f} ± {se:.3f}")
-            rows.append(f"| {_model_label(name)} | {k} | {cells[0]} | {cells[1]} |")
+                for out, m in zip(per_metric, PAIRED_METRICS, strict=True):
+                    out.append(paired_difference(a, k, b, k, m))
+            ade, fde = (mean_of_independent(d) for d in per_metric)
+            avg = ade  # its windows and seeds: the same for every row
+            rows.append(
+                f"| {_model_label(name)} | {k} | {ade.difference:+.3f} ± {ade.se:.3f} | "
+                f"{fde.difference:+.3f} ± {fde.se:.3f} |"
+            )
+    if avg is None:
+        return []
+    runs = [full / s / "paired-val.json" for s in SCENES]
+    recorded = [json.loads(r.read_text()) for r in runs if r.is_file()]
+    where = sorted({machine_text(r.get("machine")) for r in recorded}) or ["not recorded"]
+    wall = sum(r.get("wall_s", 0.0) for r in recorded)
     return [
         "",
         f"Paired on val, five scenes: each model minus the chosen configuration (CDDM "
-        f"{ref.target}, lambda {ref.lam:g}) on the same val windows ({windows:,} over the "
-        f"five scenes) and {seeds} sampling seeds, per scene (the per-window errors that "
+        f"{ref.target}, lambda {ref.lam:g}) on the same val windows ({avg.windows:,} over the "
+        f"five scenes) and {avg.seeds} sampling seeds, per scene (the per-window errors that "
         "`python scripts/paired_val.py --scene <s>` keeps), then the five scenes' mean; ± "
-        "its standard error. Positive: the chosen configuration is better. Val only.",
+        "its standard error. Positive: the chosen configuration is better. Val only. The "
+        f"per-window errors: the sweep's evaluations and paired_val.py's runs ({wall / 60:.1f} "
+        f"min in all, the evaluations they found reused) on {'; '.join(where)}.",
         "",
         "| model | K | minADE20 difference | minFDE20 difference |",
         "|---|---|---|---|",
