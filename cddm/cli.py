@@ -292,6 +292,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
         "round_patience": args.round_patience,
         "round_min_delta": args.round_min_delta,
         "teacher_precision": args.teacher_precision,
+        "precision": args.precision,
     }
     cfg = replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     cfg = apply_ablation(cfg, args.ablation, t_card.steps)
@@ -634,6 +635,14 @@ def _add_distill(sub: Any) -> None:
         type=float,
         default=None,
         help="the relative val gain that counts as one (the preset's by default)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=None,
+        help="the student's training: fp32, bf16 autocast or auto (bf16 where native); the "
+        "preset's by default (fp32: at H=16 bf16 is slower). A student as wide as the "
+        "teacher trains as the teachers do with auto",
     )
     p.add_argument(
         "--teacher-precision",

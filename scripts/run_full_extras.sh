@@ -13,7 +13,7 @@
 #   Table IV  CDDM at other denoiser widths: a student of each H in HIDDENS pretrained
 #             like the H=16 one (the full preset's schedule, the teacher's encoder frozen
 #             in it), and one as wide as the teacher (starting from the pretrained teacher
-#             itself), each distilled with the chosen configuration on the chain's
+#             itself, trained as the teachers are: bf16 where native), each distilled with the chosen configuration on the chain's
 #             accelerated teachers (--teachers-from cpd-exact) and scored at K = 4 and 2
 # All on test, every window, the evaluation's three seeds; each result is recorded in
 # RESULTS/manifest.jsonl (split test) and kept in RESULTS/<scene>/extras/. Resumable:
@@ -92,8 +92,10 @@ echo "$(stamp) Table IV: denoiser widths"
 wide=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['hidden'])" \
   "$run/teacher/best/card.json")
 for h in $HIDDENS "$wide"; do
+  how=()  # the students' precision: the preset's (fp32, bf16 is slower at H=16)
   if [ "$h" = "$wide" ]; then
     student="$run/teacher/best"  # as wide as the teacher: it starts from the teacher
+    how=(--precision auto)  # and trains as the teachers do (bf16 where native)
   else
     student="$run/student-h$h/best"
     "$CDDM" train "${common[@]}" --role student --hidden "$h" \
@@ -103,7 +105,7 @@ for h in $HIDDENS "$wide"; do
   fi
   "$CDDM" distill "${common[@]}" --teacher "$run/teacher/best" --student "$student" \
     --method cpd --target "$target" --lam "$lam" --teachers-from "$run/cpd-exact" \
-    --out "$run/cpd-h$h" > /dev/null
+    "${how[@]}" --out "$run/cpd-h$h" > /dev/null
   keep "$run/cpd-h$h" "cpd-h$h"
   for k in 4 2; do
     ev "$res/cddm-h$h-k$k.json" "$(round_ck "$run/cpd-h$h" student "$k")" "$k" "cddm-h$h"

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from cddm.cli import main
+from cddm.eval.evaluate import resolve_precision
 from cddm.eval.manifest import read_manifest
 from cddm.store.checkpoint import load_checkpoint
 from cddm.training.config import PRESETS
@@ -82,6 +83,11 @@ def test_extras_driver_runs_tables_iv_to_vi_once(tmp_path: Path, synthetic_root:
     assert narrow_ck["hidden"] == narrow and wide_ck["hidden"] == wide
     _, card = load_checkpoint(eth / f"student-h{narrow}" / "best")
     assert card.hidden == narrow
+    # the wide student trains as the teachers do (bf16 where native), the narrow in fp32
+    for h, how in ((narrow, "fp32"), (wide, resolve_precision("auto"))):
+        last = sorted(p for p in (eth / f"cpd-h{h}").glob("round*") if p.is_dir())[-1]
+        _, card = load_checkpoint(last / "student")
+        assert card.precision is not None and card.precision["train"] == how, h
     assert (out / f"student-h{narrow}_log.jsonl").is_file()
     best_of = json.loads((out / "bestof-n1-k4.json").read_text())
     assert best_of["num_samples"] == 1 and best_of["windows_evaluated"] == 8

@@ -967,6 +967,13 @@ def test_full_extras_tables_iv_to_vi(tmp_path: Path) -> None:
     assert "| 16 | 153K | 52K (56K) | 5.29M | 0.304 / 0.600 | 0.46 / 0.69 | 4.10M | " in text
     assert "| 64 | 153K | 433K (526K) |" in text and "| 0.252 / 0.500 | 0.51 / 0.72 |" in text
     assert "| 256 | 153K | 5,389K (9,043K) |" in text and "not run yet" in text
+    assert "training precision" not in text  # no chain's record yet
+    cfg = {"config": {"precision": "fp32"}}
+    (eth / "extras" / "cpd-h64-train.json").write_text(json.dumps(cfg | {"rounds": [{}]}))
+    rounds = [{"student_precision": "fp32"}, {"student_precision": "bf16"}]
+    (eth / "extras" / "cpd-h256-train.json").write_text(json.dumps(cfg | {"rounds": rounds}))
+    text = "\n".join(full_extras_section(results))
+    assert "training precision: H=256 bf16, H=64 fp32, H=16 fp32" in text  # as the last round
     # Table V: the ablation run, the others pending, CDDM itself from the test job
     assert (
         "(random init, one round from the 8-step teacher) | 0.504 / 1.000 | 0.60 / 0.76 |" in text

@@ -864,6 +864,7 @@ def _run_round(
         # (a round resumed on another machine may have run its earlier part at another)
         "teacher_precision": resolve_precision(cfg.teacher_passes, chain.device),
         PASSES_KEY: ran,
+        "student_precision": resolve_precision(cfg.precision, chain.device),  # its training
     }
     common = chain.template.with_(round=n, steps=k)
     s_card = common.with_(

@@ -496,6 +496,15 @@ def test_cli_distill_smoke(tmp_path: Path, pretrained, synthetic_root) -> None:
     assert (teacher_how["train"], teacher_how["teacher"]) == ("bf16", "bf16")
     assert (student_how["train"], student_how["teacher"]) == ("fp32", "bf16")
     assert main(["registry", "verify", "--root", str(tmp_path / "reg")]) == 0
+    # --precision: the student's own training (a student as wide as the teacher)
+    args = ["distill", "--scene", "eth", "--data-root", str(synthetic_root), "--teacher"]
+    args += [str(t_dir), "--student", str(s_dir), "--preset", "smoke", "--no-progress"]
+    assert main([*args, "--precision", "bf16", "--out", str(tmp_path / "b")]) == 0
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["config"]["precision"] == "bf16"
+    assert [r["student_precision"] for r in summary["rounds"]] == ["bf16", "bf16"]
+    _, card = checkpoint.load_checkpoint(tmp_path / "b" / "round02-k2" / "student")
+    assert card.precision is not None and card.precision["train"] == "bf16"
 
 
 def test_teachers_from_an_earlier_run(tmp_path: Path, pretrained, synthetic_windows) -> None:

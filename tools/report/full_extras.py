@@ -51,6 +51,25 @@ def _cddm(root: Path, k: int, hidden: int = 16) -> dict[str, Any] | None:
     return stage_result(root / "extras", f"cddm-h{hidden}", k)
 
 
+def _width_precisions(extras: Path) -> str:
+    """The students' training precision per width, from their chains' records (a round
+    recorded before it was kept: the run's setting, which the fp32 ones were)."""
+    got = []
+    for h in PAPER_TABLE_IV:
+        path = extras / f"cpd-h{h}-train.json"
+        if h == 16 or not path.is_file():
+            continue
+        rec = json.loads(path.read_text())
+        last = rec["rounds"][-1] if rec.get("rounds") else {}
+        got.append(f"H={h} {last.get('student_precision', rec['config']['precision'])}")
+    if not got:
+        return ""
+    return (
+        f" Students' training precision: {', '.join(got)}, H=16 fp32 (the preset's: bf16 is "
+        "slower at H=16; a student as wide as the teacher trains as the teachers do)."
+    )
+
+
 def _choice(results_root: Path) -> Candidate | None:
     """The configuration the five-scene val rule chose, once every one is complete."""
     cands = candidates(ResultIndex.open(results_root / "full"))
@@ -81,7 +100,8 @@ def full_extras_section(results_root: Path) -> list[str]:
         "Parameters and FLOPs counted by `cddm cost` (one agent, five neighbours, one "
         "sample: the encoder once and K denoiser steps). The H=256 student starts from "
         "the pretrained teacher, the others from students of their width pretrained on "
-        "the same schedule; all are distilled on the same chain of accelerated teachers.",
+        "the same schedule; all are distilled on the same chain of accelerated teachers."
+        + _width_precisions(extras),
         "",
         "| H | encoder | decoder (paper) | FLOPs K=4 | ours K=4 | paper K=4 | FLOPs K=2 | "
         "ours K=2 | paper K=2 |",
