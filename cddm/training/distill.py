@@ -641,12 +641,22 @@ def _check_inputs(
     for (name, a), b in zip(
         teacher.encoder.state_dict().items(), student.encoder.state_dict().values(), strict=True
     ):
-        if not torch.equal(a, b):
+        if not same_frozen_weights(a, b):
             raise ValueError(
                 f"student and teacher encoders differ ({name}): the student "
                 "must be pretrained with the teacher's frozen encoder"
             )
     return student
+
+
+def same_frozen_weights(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether two copies of the frozen encoder's tensor are the same weights: equal, or
+    equal once both are rounded to fp16, as a run restored from a parked fp16 snapshot
+    holds them (``cddm.training.snapshot``; ETH's CPD chain from its round 3 on). Another
+    encoder differs far beyond that rounding."""
+    if torch.equal(a, b):
+        return True
+    return a.is_floating_point() and torch.equal(a.half(), b.half())
 
 
 def refuse_another_record(out: Path, wanted: dict[str, Any]) -> dict[str, Any] | None:

@@ -455,6 +455,29 @@ def test_pd_and_ablations(tmp_path: Path, pretrained, synthetic_windows) -> None
         apply_ablation(base, "no-init", 128)
 
 
+def test_a_student_needs_the_teachers_encoder_up_to_a_parked_snapshots_rounding(
+    pretrained,
+) -> None:
+    from cddm.training.distill import _check_inputs
+
+    teacher, _ = checkpoint.load_checkpoint(pretrained[0])
+    student, _ = checkpoint.load_checkpoint(pretrained[1])
+    cfg = DistillConfig()
+    assert _check_inputs(cfg, teacher, student) is student
+    with torch.no_grad():  # a teacher restored from an fp16 snapshot (ETH's chain, round 3 on)
+        for p in teacher.encoder.parameters():
+            p.copy_(p.half().float())
+    assert any(
+        not torch.equal(a, b)
+        for a, b in zip(teacher.encoder.parameters(), student.encoder.parameters(), strict=True)
+    )
+    assert _check_inputs(cfg, teacher, student) is student
+    with torch.no_grad():  # another encoder: refused
+        next(teacher.encoder.parameters()).add_(1e-2)
+    with pytest.raises(ValueError, match="encoders differ"):
+        _check_inputs(cfg, teacher, student)
+
+
 def test_cli_distill_smoke(tmp_path: Path, pretrained, synthetic_root) -> None:
     t_dir, s_dir = pretrained
     rc = main(
