@@ -900,6 +900,7 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     assert "- CDDM H=16 at K=2 <= 0.28 / 0.49, ours 0.260 / 0.500: NOT met." in lines
     retention = next(line for line in lines if line.startswith("- Retention"))
     assert retention.endswith("ours 96.2% / 88.0%: NOT met.")
+    assert not any("teacher's own windows" in line for line in lines)  # it kept none
     ahead = [line for line in lines if "ahead of PD and DDIM" in line]
     assert (
         ahead[0].startswith("- CDDM 0.260 / 0.450 ahead of PD and DDIM at K=4")
@@ -910,6 +911,14 @@ def test_full_test_section_marks_every_issue_target(tmp_path: Path) -> None:
     assert ahead[1].endswith("standard error): PD -0.250 ± 0.112 / -0.500 ± 0.224 m.")
     assert "paired" not in ahead[0]  # none kept at K=4
     assert (tmp_path / "docs" / "full_test_steps.png").is_file()
+    # the retention again over only the windows the teacher sampled (here window 1)
+    for scene in SCENES:
+        t = torch.tensor([0.2])
+        errors = {(128, 0): {"min_ade": t, "min_fde": 2 * t}}
+        test = tmp_path / "full" / scene / "test"
+        save_window_errors(test / "baseline-k128.windows.safetensors", np.array([1]), errors)
+    same = next(x for x in full_test_section(tmp_path) if "teacher's own windows" in x)
+    assert "(CDDM 2.000 / 4.000 there" in same and same.endswith("12.5% / 11.0%: NOT met.")
 
 
 def test_every_heading_of_the_page_follows_a_blank_line() -> None:

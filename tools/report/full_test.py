@@ -14,6 +14,9 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
+
 from cddm.data.ethucy import SCENES
 from cddm.eval.paired import (
     Paired,
@@ -85,6 +88,33 @@ def _paired_avg(root: Path, run: str, other: str, k: int) -> tuple[Paired, Paire
         return None
     ade, fde = (mean_of_independent([d[i] for d in per_scene if d is not None]) for i in (0, 1))
     return ade, fde
+
+
+def _on_teacher_windows(root: Path, run: str, k: int) -> Pair | None:
+    """The five-scene average of ``run`` at K over only the windows the teacher's baseline
+    sampled (its fixed subset), each window's error the mean over ``run``'s seeds: what
+    the retention compares like for like. None until every scene has both per-window
+    errors."""
+    cells = []
+    for s in SCENES:
+        test = root / s / "test"
+        base, got = stage_windows(test, "baseline", 128), stage_windows(test, run, k)
+        if base is None or got is None:
+            return None
+        keep = torch.from_numpy(np.isin(got.windows, base.windows))
+        if int(keep.sum()) != len(base.windows):
+            return None  # the baseline sampled a window the run did not
+        cells.append(
+            tuple(
+                float(
+                    torch.stack([got.errors[(k, sd, m)] for sd in got.seeds(k)])
+                    .mean(0)[keep]
+                    .mean()
+                )
+                for m in ("min_ade", "min_fde")
+            )
+        )
+    return statistics.fmean(c[0] for c in cells), statistics.fmean(c[1] for c in cells)
 
 
 def _pair(root: Path, scene: str, run: str, k: int) -> Pair | None:
@@ -175,6 +205,14 @@ def _targets(root: Path) -> list[str]:
         ret = (teacher[0] / cddm[0], teacher[1] / cddm[1])
         ok = ret[0] >= RETENTION_TARGET[0] and ret[1] >= RETENTION_TARGET[1]
         lines.append(f"{head}, ours {ret[0]:.1%} / {ret[1]:.1%}: {'met' if ok else 'NOT met'}.")
+        same = _on_teacher_windows(root, "cddm", RETENTION_K)
+        if same is not None:
+            ret = (teacher[0] / same[0], teacher[1] / same[1])
+            ok = ret[0] >= RETENTION_TARGET[0] and ret[1] >= RETENTION_TARGET[1]
+            lines.append(
+                f"  On the teacher's own windows only (CDDM {_fmt(same)} there, the mean over "
+                f"its seeds): {ret[0]:.1%} / {ret[1]:.1%}: {'met' if ok else 'NOT met'}."
+            )
     for k in CDDM_TARGETS:
         c = _pair(root, "avg", "cddm", k)
         others = {m: _pair(root, "avg", run, k) for run, m in METHODS[1:3]}
